@@ -1,0 +1,250 @@
+"""Model against measurement: misfit metrics, a noise-or-structure test of the residual, plots.
+
+Pure numpy/scipy on arrays (SI: seconds, metres); the model curve must already be sampled at
+the measured times (`measurements.resample_model`). See docs/measurements.md.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from .measurements import noise_from_second_differences
+
+PHASES = ("ramp", "dwell", "return")
+NOISE_ESTIMATOR = "MAD of second differences of the data / sqrt(6)"
+
+
+def estimate_noise(u) -> float:
+    """White-noise std of a smooth curve plus noise (see measurements.noise_from_second_differences)."""
+    return noise_from_second_differences(u)
+
+
+def _durations(protocol) -> tuple[float, float]:
+    """(ramp_s, dwell_s) from a Protocol, a Schedule or a mapping with those keys."""
+    get = protocol.get if isinstance(protocol, dict) else lambda k: getattr(protocol, k)
+    return float(get("ramp_s")), float(get("dwell_s"))
+
+
+def phase_of(t, protocol) -> np.ndarray:
+    """Phase label per time; t = 0 is the ramp start, any pre-ramp baseline counts as ramp."""
+    ramp, dwell = _durations(protocol)
+    t = np.asarray(t, float)
+    return np.where(t < ramp, "ramp", np.where(t < ramp + dwell, "dwell", "return"))
+
+
+def _rms(x) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if len(x) else float("nan")
+
+
+def metrics(t, data_u, model_u, protocol, sigma=None) -> dict:
+    """Misfit of model_u against data_u (same times). Lengths in metres.
+
+    protocol: anything with ramp_s and dwell_s (Protocol, Schedule, dict), or None (no phases).
+
+    chi2 uses the per-point sigma when given, else a noise level estimated from the data
+    itself (`NOISE_ESTIMATOR`); `noise` and `noise_source` say which.
+    """
+    t, d, m = (np.asarray(a, float) for a in (t, data_u, model_u))
+    if not (t.shape == d.shape == m.shape):
+        raise ValueError(f"t {t.shape}, data {d.shape} and model {m.shape} must match")
+    r = d - m
+    phase = phase_of(t, protocol) if protocol is not None else np.full(t.shape, "")
+    if sigma is not None:
+        s = np.broadcast_to(np.asarray(sigma, float), d.shape)
+        noise, source = float(np.sqrt(np.mean(s ** 2))), "sigma given per point (RMS shown)"
+    else:
+        noise = estimate_noise(d)
+        source = f"estimated from the data: {NOISE_ESTIMATOR}"
+        s = np.full(d.shape, noise)
+    with np.errstate(divide="ignore", invalid="ignore"):  # an exact point adds 0, even if s = 0
+        chi2 = float(np.sum(np.where(r == 0, 0.0, (r / s) ** 2)))
+    sum_exp, peak = float(np.sum(d)), float(np.max(np.abs(d)))
+    return {
+        "n_points": int(d.size),
+        "rmse": _rms(r),
+        "nrmse": _rms(r) / peak if peak > 0 else float("nan"),
+        "max_abs_error": float(np.max(np.abs(r))),
+        "rmse_phase": {p: _rms(r[phase == p]) for p in PHASES if np.any(phase == p)},
+        "n_phase": {p: int(np.sum(phase == p)) for p in PHASES if np.any(phase == p)},
+        "e_rel": (sum_exp - float(np.sum(m))) / sum_exp if sum_exp else float("nan"),
+        "chi2": chi2,
+        "chi2_per_point": chi2 / d.size,
+        "noise": noise,
+        "noise_source": source,
+        "units": "m (rmse, max_abs_error, rmse_phase, noise); nrmse, e_rel, chi2 dimensionless",
+    }
+
+
+def _runs_test(r) -> tuple[float, float, int]:
+    """Wald-Wolfowitz runs test on the signs about the median: (z, two-sided p, runs)."""
+    x = r[r != np.median(r)]  # ties with the median carry no sign
+    pos = x > 0
+    n1, n2 = int(pos.sum()), int((~pos).sum())
+    if n1 == 0 or n2 == 0:
+        return float("inf"), 0.0, 1
+    runs = 1 + int(np.sum(pos[1:] != pos[:-1]))
+    n = n1 + n2
+    mean = 2.0 * n1 * n2 / n + 1.0
+    var = 2.0 * n1 * n2 * (2.0 * n1 * n2 - n) / (n * n * (n - 1.0))
+    z = (runs - mean) / math.sqrt(var) if var > 0 else 0.0
+    return z, float(2 * stats.norm.sf(abs(z))), runs
+
+
+def _acf(r, lags) -> np.ndarray:
+    x = r - r.mean()
+    c0 = float(np.dot(x, x))
+    return np.array([np.dot(x[:-k], x[k:]) / c0 for k in range(1, lags + 1)])
+
+
+def structure_test(residual, t=None, phase=None, lags=10, alpha=0.01) -> dict:
+    """Is the residual white noise, or structure the model misses?
+
+    Rejects when the Ljung-Box p < alpha or |runs z| >= 2.58 (both at 1 %), or when the mean
+    is off zero by more than 2.58 standard errors (a bias neither of the two sees).
+    The phase with the largest RMS residual relative to the noise (second-difference estimate
+    on the residual) is named as the strongest misfit.
+    """
+    r = np.asarray(residual, float)
+    n = r.size
+    out = {"n": int(n)}
+    if n < 8 or np.all(r == r[0]):
+        out.update(lag1_autocorr=0.0, runs_z=0.0, runs_p=1.0, ljung_box_q=0.0,
+                   ljung_box_p=1.0, mean_z=0.0, verdict="consistent with noise",
+                   note="residual too short or constant: nothing to test")
+        return out
+    h = int(min(lags, max(1, n // 5)))
+    rho = _acf(r, h)
+    q = float(n * (n + 2) * np.sum(rho ** 2 / (n - np.arange(1, h + 1))))
+    z, p_runs, runs = _runs_test(r)
+    mean_z = float(r.mean() / (r.std(ddof=1) / math.sqrt(n)))
+    noise = estimate_noise(r)
+    out.update(lag1_autocorr=float(rho[0]), runs=runs, runs_z=float(z), runs_p=p_runs,
+               ljung_box_q=q, ljung_box_lags=h, ljung_box_p=float(stats.chi2.sf(q, h)),
+               mean_z=mean_z, noise=noise, rms=_rms(r))
+    z_crit = float(stats.norm.isf(alpha / 2))
+    failed = [name for name, bad in (("Ljung-Box", out["ljung_box_p"] < alpha),
+                                     ("runs", abs(z) >= z_crit), ("mean", abs(mean_z) >= z_crit))
+              if bad]
+    out["rejected_by"] = failed
+    if phase is not None:
+        phase = np.asarray(phase)
+        out["rms_over_noise_phase"] = {p: _rms(r[phase == p]) / noise if noise > 0 else
+                                       _rms(r[phase == p]) for p in PHASES if np.any(phase == p)}
+    if t is not None:
+        out["peak_time_s"] = _peak_time(np.asarray(t, float), r)
+    if not failed:
+        out["verdict"] = "consistent with noise"
+    elif "rms_over_noise_phase" in out:
+        worst = max(out["rms_over_noise_phase"], key=out["rms_over_noise_phase"].get)
+        out["verdict"] = f"systematic misfit, strongest in the {worst} phase"
+    else:
+        out["verdict"] = "systematic misfit"
+    return out
+
+
+def _peak_time(t, r, width=11) -> float:
+    """Time of the largest |residual| after a short moving average (not a single noisy sample)."""
+    w = min(width, r.size)
+    smooth = np.convolve(r, np.ones(w) / w, mode="same")
+    return float(t[int(np.argmax(np.abs(smooth)))])
+
+
+# --------------------------------------------------------------------------- plots
+_SHADE = {"ramp": "#dbe9f6", "dwell": "#fde2c4", "return": "#dcefd9"}
+
+
+def _shade_phases(ax, t, protocol):
+    if protocol is None:  # no protocol known: nothing to shade
+        return
+    ramp, dwell = _durations(protocol)
+    edges = {"ramp": (0.0, ramp), "dwell": (ramp, ramp + dwell),
+             "return": (ramp + dwell, max(float(t[-1]), ramp + dwell))}
+    for name, (a, b) in edges.items():
+        ax.axvspan(a, b, color=_SHADE[name], zorder=0, lw=0)
+        ax.text((a + b) / 2, 1.01, name, transform=ax.get_xaxis_transform(),
+                ha="center", va="bottom", fontsize=9)
+
+
+def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None) -> list[Path]:
+    """overlay.png (data points, model line, mm) and residual.png (um, +-noise band)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    t, d, m = (np.asarray(a, float) for a in (t, data_u, model_u))
+    noise = (float(np.sqrt(np.mean(np.square(sigma)))) if sigma is not None
+             else estimate_noise(d))
+    paths = [outdir / "overlay.png", outdir / "residual.png"]
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), layout="constrained")
+    _shade_phases(ax, t, protocol)
+    ax.plot(t, d * 1e3, ".", ms=2.5, color="0.25", label="measured", zorder=2)
+    ax.plot(t, m * 1e3, "-", lw=1.6, color="tab:red", label="model", zorder=3)
+    ax.set(xlabel="time (s)", ylabel="deflection (mm, into the skin)", xlim=(t[0], t[-1]))
+    ax.set_title(title, pad=16)
+    ax.legend(loc="upper right")
+    ax.grid(alpha=0.3)
+    fig.savefig(paths[0], dpi=120)
+    plt.close(fig)
+
+    r_um = (d - m) * 1e6
+    fig, ax = plt.subplots(figsize=(8, 3.5), layout="constrained")
+    _shade_phases(ax, t, protocol)
+    ax.axhspan(-noise * 1e6, noise * 1e6, color="0.6", alpha=0.35, lw=0, zorder=1,
+               label=f"±noise ({noise * 1e6:.2g} µm)")
+    ax.axhline(0.0, color="0.3", lw=0.8, zorder=1)
+    ax.plot(t, r_um, ".", ms=2.5, color="tab:blue", label="measured − model", zorder=2)
+    ax.set(xlabel="time (s)", ylabel="residual (µm)", xlim=(t[0], t[-1]))
+    ax.set_title(f"{title}: residual", pad=16)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.savefig(paths[1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+# --------------------------------------------------------------------------- reports
+def _jsonable(x):
+    """numpy scalars -> Python, NaN/inf -> None (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.generic,)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_metrics(outdir, metrics: dict, structure: dict) -> list[Path]:
+    """metrics.json (everything) and metrics.md (a short table in um)."""
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    js = outdir / "metrics.json"
+    js.write_text(json.dumps(_jsonable({"metrics": metrics, "structure": structure}),
+                             indent=2) + "\n", encoding="utf-8")
+    um = lambda v: f"{v * 1e6:.3g}"  # noqa: E731
+    rows = [("points", str(metrics["n_points"])),
+            ("RMSE (µm)", um(metrics["rmse"])),
+            ("NRMSE (RMSE / max abs data)", f"{metrics['nrmse']:.3g}"),
+            ("max abs error (µm)", um(metrics["max_abs_error"]))]
+    rows += [(f"RMSE {p} (µm)", um(v)) for p, v in metrics["rmse_phase"].items()
+             if math.isfinite(v)]
+    rows += [("e_rel Eq. 11 (signed, comparison only)", f"{metrics['e_rel']:.3g}"),
+             ("chi² per point", f"{metrics['chi2_per_point']:.3g}"),
+             ("noise (µm)", f"{um(metrics['noise'])} — {metrics['noise_source']}"),
+             ("lag-1 autocorrelation", f"{structure['lag1_autocorr']:.3f}"),
+             ("runs test z", f"{structure['runs_z']:.2f}"),
+             ("Ljung-Box p", f"{structure['ljung_box_p']:.3g}"),
+             ("verdict", structure["verdict"])]
+    text = "| quantity | value |\n|---|---|\n" + "".join(f"| {a} | {b} |\n" for a, b in rows)
+    md = outdir / "metrics.md"
+    md.write_text(text, encoding="utf-8")
+    return [js, md]

@@ -1,0 +1,255 @@
+"""Taichi kernels of the large-strain Zener lattice (PHYSICS.md sections 4-5).
+
+Element: trilinear hexahedron with a mean-dilatation volumetric term: the deviatoric stress at
+the 8 Gauss points, one pressure per cell from J_bar = v / V (current over reference volume,
+both integrated exactly). The split follows from the energy
+W = sum_g w_g W_dev(dev H_g) + V W_vol(ln J_bar), so it passes the patch test on distorted
+cells, is objective, and does not lock at nu = 0.45.
+
+Constitutive law: corotated Hencky-strain Zener (Latorre & Montans), per quadrature point:
+    H = ln U = 1/2 ln C,   T = 2 G_inf dev H + K_inf tr H I + Q_dev + q_vol I   (rotated Kirchhoff)
+    Q_dev(n+1) = a_d Q_dev(n) + b_d (dev H(n+1) - dev H(n)),  a = exp(-dt/tau), b = 2 G1 tau/dt (1-a)
+    q_vol(n+1) = a_v q_vol(n) + b_v (ln J(n+1) - ln J(n)),   b_v = K1 tau_v/dt (1-a_v)
+    P = F U^-1 T U^-1  (= tau F^-T with tau = R T R^T),  f_a = - sum_g P grad_X N_a w_g det J_g.
+
+Every field carries a leading ensemble (batch) axis b: B parameter sets of one lattice.
+Extra stress terms (effects) plug in through `terms`: objects with @ti.func methods
+`stress(b, e, g, lay, H, devH, lnJ, commit) -> 3x3` (rotated Kirchhoff, added to T).
+"""
+
+
+import numpy as np
+
+from ..lattice import HEX_CORNERS
+from .runtime import init
+
+# Gauss points of the 2x2x2 rule, then the centre point (index 8)
+_G = 1.0 / np.sqrt(3.0)
+XI = np.array([[(2 * di - 1) * _G, (2 * dj - 1) * _G, (2 * dk - 1) * _G]
+               for di, dj, dk in HEX_CORNERS] + [[0.0, 0.0, 0.0]])
+
+
+def shape_gradients_ref() -> np.ndarray:
+    """dN_a/dxi at the 9 points: (9, 8, 3)."""
+    s = 2.0 * HEX_CORNERS - 1.0                       # corner signs (8, 3)
+    out = np.zeros((9, 8, 3))
+    for g, (x, y, z) in enumerate(XI):
+        for a in range(8):
+            sx, sy, sz = s[a]
+            out[g, a] = 0.125 * np.array([sx * (1 + sy * y) * (1 + sz * z),
+                                          sy * (1 + sx * x) * (1 + sz * z),
+                                          sz * (1 + sx * x) * (1 + sy * y)])
+    return out
+
+
+def build_kernels(lattice, batch: int = 1, n_layers: int | None = None, arch="cpu",
+                  precision="f64", small_strain: bool = False, terms=()):
+    """Create the kernel object for one lattice shape (compiled once, reused every step)."""
+    ti, real = init(arch, precision)
+    return _make_class(ti, real)(lattice, batch, n_layers or len(lattice.layer_names),
+                                 small_strain, list(terms))
+
+
+_CLASS = {}
+
+
+def _make_class(ti, real):
+    if real in _CLASS:
+        return _CLASS[real]
+    eps = 1e-15 if real == ti.f64 else 1e-7
+
+    @ti.func
+    def jacobi_eig(A):
+        """Eigen-decomposition A = V diag(w) V^T of a symmetric 3x3 (cyclic Jacobi, robust
+        for the nearly equal eigenvalues of small strains, unlike closed-form solvers)."""
+        V = ti.Matrix.identity(real, 3)
+        scale = A.norm_sqr() + 1e-300
+        for _sweep in range(10):
+            off = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
+            if off > eps * eps * scale:
+                for p, q in ti.static([(0, 1), (0, 2), (1, 2)]):
+                    if ti.abs(A[p, q]) > 1e-300:
+                        theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
+                        t = 1.0 / (ti.abs(theta) + ti.sqrt(theta * theta + 1.0))
+                        if theta < 0:
+                            t = -t
+                        c = 1.0 / ti.sqrt(t * t + 1.0)
+                        s = t * c
+                        J = ti.Matrix.identity(real, 3)
+                        J[p, p] = c
+                        J[q, q] = c
+                        J[p, q] = s
+                        J[q, p] = -s
+                        A = J.transpose() @ A @ J
+                        V = V @ J
+        return ti.Vector([A[0, 0], A[1, 1], A[2, 2]]), V
+
+    @ti.data_oriented
+    class LatticeKernels:
+        def __init__(self, lattice, B, n_layers, small_strain, terms):
+            self.B, self.C, self.N, self.L = B, lattice.n_cells, lattice.n_nodes, n_layers
+            self.small = small_strain
+            self.terms = terms
+            self.real = real
+            N, C = self.N, self.C
+            self.X = ti.Vector.field(3, real, N)
+            self.hexes = ti.Vector.field(8, ti.i32, C)
+            self.layer = ti.field(ti.i32, C)
+            self.dNdxi = ti.Vector.field(3, real, (9, 8))
+            self.u = ti.Vector.field(3, real, (B, N))
+            self.f = ti.Vector.field(3, real, (B, N))
+            self.active = ti.field(ti.i32, B)
+            self.bad_cell = ti.field(ti.i32, B)          # 1 + first cell with det F <= 0
+            for name in ("G_inf", "K_inf", "a_d", "b_d", "a_v", "b_v"):
+                setattr(self, name, ti.field(real, (B, n_layers)))
+            self.Qd = ti.Matrix.field(3, 3, real, (B, C, 8))    # Maxwell deviatoric overstress
+            self.Hd = ti.Matrix.field(3, 3, real, (B, C, 8))    # dev H at the last step
+            self.qv = ti.field(real, (B, C))                     # Maxwell volumetric overstress
+            self.lnJ = ti.field(real, (B, C))                    # ln J_c at the last step
+            self.sig = ti.Vector.field(6, real, (B, C))          # cell-mean Cauchy stress
+            self.X.from_numpy(lattice.points.astype(np.float64))
+            self.hexes.from_numpy(lattice.hexes.astype(np.int32))
+            self.layer.from_numpy(lattice.cell_layer_id.astype(np.int32))
+            self.dNdxi.from_numpy(shape_gradients_ref())
+            self.active.fill(1)
+
+        # ---- host helpers --------------------------------------------------------------
+        def set_layer_params(self, name, values):
+            """values: (B, n_layers) array."""
+            getattr(self, name).from_numpy(np.ascontiguousarray(values, dtype=np.float64))
+
+        def reset_state(self):
+            for fld in (self.Qd, self.Hd, self.qv, self.lnJ, self.u, self.f, self.bad_cell):
+                fld.fill(0)
+
+        # ---- element routine -----------------------------------------------------------
+        @ti.func
+        def grad_N(self, Xe, g):
+            """Shape-function gradients in the reference frame at point g, and det(dX/dxi)."""
+            Jx = ti.Matrix.zero(real, 3, 3)
+            for a in ti.static(range(8)):
+                Jx += Xe[a, :].outer_product(self.dNdxi[g, a])
+            detJ = Jx.determinant()
+            Jinv = Jx.inverse()
+            G = ti.Matrix.zero(real, 8, 3)
+            for a in ti.static(range(8)):
+                G[a, :] = Jinv.transpose() @ self.dNdxi[g, a]
+            return G, detJ
+
+        @ti.func
+        def element(self, b, e, mode: ti.template()):
+            """PHYSICS.md 4-5: nodal forces of cell e (mode 0), plus history commit (1),
+            or the cell-mean Cauchy stress (2)."""
+            lay = self.layer[e]
+            Gm, Km = self.G_inf[b, lay], self.K_inf[b, lay]
+            ad, bd = self.a_d[b, lay], self.b_d[b, lay]
+            av, bv = self.a_v[b, lay], self.b_v[b, lay]
+            Xe = ti.Matrix.zero(real, 8, 3)
+            Ue = ti.Matrix.zero(real, 8, 3)
+            for a in ti.static(range(8)):
+                n = self.hexes[e][a]
+                Xe[a, :] = self.X[n]
+                Ue[a, :] = self.u[b, n]
+            I = ti.Matrix.identity(real, 3)
+            fe = ti.Matrix.zero(real, 8, 3)
+            sig = ti.Matrix.zero(real, 3, 3)
+            # mean dilatation: J_bar = v / V with v and dv/dx_a integrated at the 8 points
+            V0 = 0.0
+            v = 0.0
+            dv = ti.Matrix.zero(real, 8, 3)
+            # deviatoric terms at the 8 Gauss points
+            for g in range(8):
+                Gg, detJ = self.grad_N(Xe, g)
+                F = I + Ue.transpose() @ Gg
+                cofF = I
+                Jg = 1.0 + (F - I).trace()
+                if ti.static(not self.small):
+                    Jg = F.determinant()
+                    cofF = Jg * F.inverse().transpose()
+                V0 += detJ
+                v += Jg * detJ
+                dv += Gg @ cofF.transpose() * detJ
+                H = ti.Matrix.zero(real, 3, 3)
+                Uinv = I
+                lnJ = 0.0
+                if ti.static(self.small):
+                    H = 0.5 * (F + F.transpose()) - I
+                    lnJ = H.trace()
+                else:
+                    if Jg <= 0:
+                        ti.atomic_max(self.bad_cell[b], e + 1)
+                    w, V = jacobi_eig(0.5 * (F.transpose() @ F - I))   # Green strain
+                    lam = ti.max(1.0 + 2.0 * w, 1e-300)                   # eigenvalues of C
+                    h = 0.5 * ti.log(lam)
+                    H = V @ ti.Matrix([[h[0], 0, 0], [0, h[1], 0], [0, 0, h[2]]]) @ V.transpose()
+                    r = 1.0 / ti.sqrt(lam)
+                    Uinv = V @ ti.Matrix([[r[0], 0, 0], [0, r[1], 0], [0, 0, r[2]]]) @ V.transpose()
+                    lnJ = h.sum()
+                devH = H - (lnJ / 3.0) * I
+                Q = ad * self.Qd[b, e, g] + bd * (devH - self.Hd[b, e, g])
+                T = 2.0 * Gm * devH + Q
+                for t in ti.static(self.terms):
+                    T += t.stress(b, e, g, lay, H, devH, lnJ, mode)
+                P = T
+                if ti.static(not self.small):
+                    P = F @ Uinv @ T @ Uinv
+                fe -= Gg @ P.transpose() * detJ
+                if ti.static(mode == 1):
+                    self.Qd[b, e, g] = Q
+                    self.Hd[b, e, g] = devH
+                if ti.static(mode == 2):
+                    if ti.static(self.small):
+                        sig += 0.125 * P
+                    else:
+                        sig += (0.125 / F.determinant()) * (P @ F.transpose())
+            # volumetric term, one pressure per cell (PHYSICS.md section 4)
+            Jb = v / V0
+            if Jb <= 0:
+                ti.atomic_max(self.bad_cell[b], e + 1)
+            lnJb = ti.log(ti.max(Jb, 1e-300))
+            Jdiv = Jb
+            if ti.static(self.small):
+                lnJb = Jb - 1.0
+                Jdiv = 1.0
+            q = av * self.qv[b, e] + bv * (lnJb - self.lnJ[b, e])
+            p = Km * lnJb + q                                  # Kirchhoff pressure
+            fe -= (p / Jdiv) * dv
+            if ti.static(mode == 1):
+                self.qv[b, e] = q
+                self.lnJ[b, e] = lnJb
+            if ti.static(mode == 2):
+                sig += (p / Jdiv) * I
+                self.sig[b, e] = ti.Vector([sig[0, 0], sig[1, 1], sig[2, 2],
+                                            sig[1, 2], sig[0, 2], sig[0, 1]])
+            else:
+                for a in ti.static(range(8)):
+                    n = self.hexes[e][a]
+                    self.f[b, n] += fe[a, :]
+
+        # ---- kernels -------------------------------------------------------------------
+        @ti.kernel
+        def internal_force(self):
+            """f = f_int(u): PHYSICS.md section 4 (sum of P grad N over quadrature points)."""
+            for b, n in self.f:
+                if self.active[b]:
+                    self.f[b, n] = ti.Vector.zero(real, 3)
+            for b, e in ti.ndrange(self.B, self.C):
+                if self.active[b]:
+                    self.element(b, e, 0)
+
+        @ti.kernel
+        def commit(self):
+            """Accept the converged step: Maxwell overstress update, PHYSICS.md section 5."""
+            for b, n in self.f:
+                self.f[b, n] = ti.Vector.zero(real, 3)
+            for b, e in ti.ndrange(self.B, self.C):
+                self.element(b, e, 1)
+
+        @ti.kernel
+        def cauchy(self):
+            """Cell-mean Cauchy stress sigma = tau / J (PHYSICS.md section 4)."""
+            for b, e in ti.ndrange(self.B, self.C):
+                self.element(b, e, 2)
+
+    _CLASS[real] = LatticeKernels
+    return LatticeKernels

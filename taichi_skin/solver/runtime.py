@@ -1,0 +1,40 @@
+"""Taichi is initialised once per process; every later request must agree with the first."""
+from __future__ import annotations
+
+import os
+
+_STATE: dict = {}
+
+ARCHS = ("cpu", "cuda", "vulkan", "auto")
+PRECISIONS = ("f64", "f32")
+
+
+def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None):
+    """Initialise Taichi (first call only). Returns (ti, real dtype)."""
+    import taichi as ti
+    if arch not in ARCHS:
+        raise ValueError(f"solver.arch: unknown arch {arch!r}; allowed: {', '.join(ARCHS)}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"solver.precision: unknown {precision!r}; allowed: f64, f32")
+    if _STATE:
+        if (_STATE["arch"], _STATE["precision"]) != (arch, precision):
+            # Taichi cannot be re-initialised without destroying every field: keep the first.
+            import warnings
+            warnings.warn(f"Taichi already initialised with arch={_STATE['arch']} "
+                          f"precision={_STATE['precision']}; ignoring arch={arch} "
+                          f"precision={precision}", stacklevel=2)
+        return ti, _STATE["real"]
+    real = ti.f64 if precision == "f64" else ti.f32
+    ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan, "auto": ti.gpu}[arch]
+    kw = dict(arch=ti_arch, default_fp=real, offline_cache=True, log_level=ti.WARN)
+    if arch == "cpu":
+        kw["cpu_max_num_threads"] = threads or int(os.environ.get("TAICHI_SKIN_THREADS", 0)) \
+            or os.cpu_count() or 1
+    ti.init(**kw)
+    _STATE.update(arch=arch, precision=precision, real=real,
+                  actual=str(ti.lang.impl.current_cfg().arch))
+    return ti, real
+
+
+def info() -> dict:
+    return dict(_STATE)

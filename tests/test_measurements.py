@@ -1,0 +1,201 @@
+"""Measurement format: malformed files fail with one clear line; good files round-trip."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_skin.measurements import (MeasurementError, Measurement, Protocol, detect_onset,
+                                      read_measurement, read_measurements, resample_model,
+                                      synth_noise, write_measurement)
+
+DATA = Path(__file__).parent / "data" / "measurements"
+GOOD = "time_s,deflection_mm\n0.0,0.0\n0.5,0.1\n1.0,0.2\n"
+PROTO = "# ramp_s = 0.5\n# dwell_s = 0.25\n# return_s = 0.25\n"
+
+# (id, file text, sidecar text or None, fragments the message must contain)
+MALFORMED = [
+    ("missing_required", "time_s\n0\n1\n", None, ["column 'deflection_mm'", "missing required"]),
+    ("unknown_column", "time_s,deflection_mm,temp_C\n0,0,20\n1,1,20\n", None,
+     ["column 'temp_C'", "unknown column", "time_s, deflection_mm"]),
+    ("no_unit_time", "time,deflection_mm\n0,0\n1,1\n", None,
+     ["column 'time'", "units must be in the header, e.g. time_s"]),
+    ("no_unit_deflection", "time_s,deflection\n0,0\n1,1\n", None,
+     ["column 'deflection'", "deflection_mm"]),
+    ("wrong_unit", "time_ms,deflection_mm\n0,0\n1,1\n", None, ["column 'time_ms'", "time_s"]),
+    ("duplicate_column", "time_s,deflection_mm,deflection_mm\n0,0,0\n1,1,1\n", None,
+     ["column 'deflection_mm'", "duplicate"]),
+    ("non_numeric", "time_s,deflection_mm\n0,0\n0.5,abc\n1,0.2\n", None,
+     [":3:", "column 'deflection_mm'", "'abc'"]),
+    ("empty_value", "time_s,deflection_mm\n0,0\n0.5,\n1,0.2\n", None, [":3:", "deflection_mm", "empty value"]),
+    ("nan", "time_s,deflection_mm\n0,0\n0.5,nan\n1,0.2\n", None, [":3:", "not finite"]),
+    ("inf", "time_s,deflection_mm\n0,0\n0.5,0.1\n1,inf\n", None, [":4:", "not finite"]),
+    ("duplicate_time", "time_s,deflection_mm\n0,0\n0.5,0.1\n0.5,0.2\n", None,
+     [":4:", "column 'time_s'", "duplicate time"]),
+    ("time_backwards", "time_s,deflection_mm\n0,0\n0.5,0.1\n0.4,0.2\n", None,
+     [":4:", "column 'time_s'", "backwards"]),
+    ("empty_file", "", None, ["empty"]),
+    ("comments_only", "# subject = \"S01\"\n", None, ["empty"]),
+    ("header_only", "time_s,deflection_mm\n", None, [":1:", "no data rows"]),
+    ("one_row", "time_s,deflection_mm\n0,0\n", None, ["only 1 data row", "at least 2"]),
+    ("wrong_field_count", "time_s,deflection_mm\n0,0\n0.5,0.1,7\n1,0.2\n", None,
+     [":3:", "row", "3 fields"]),
+    ("flux_and_pressure", "time_s,deflection_mm,flux_nl_min,pressure_Pa\n0,0,0,0\n1,1,1,1\n",
+     None, ["column 'pressure_Pa'", "both"]),
+    ("negative_sigma", "time_s,deflection_mm,sigma_mm\n0,0,0.001\n1,1,-0.001\n", None,
+     [":3:", "column 'sigma_mm'", "> 0"]),
+    ("negative_flux", "time_s,deflection_mm,flux_nl_min\n0,0,-0.5\n1,1,1\n", None,
+     [":2:", "column 'flux_nl_min'", "negative flux"]),
+    ("negative_flux_meta", "# flux_nl_min = -20.0\n" + GOOD, None,
+     [":1:", "key 'flux_nl_min'", "negative flux"]),
+    ("unknown_meta_key", "# operator = \"me\"\n" + GOOD, None,
+     [":1:", "key 'operator'", "unknown metadata key", "subject"]),
+    ("unquoted_meta_string", "# subject = S01\n" + GOOD, None,
+     [":1:", "key 'subject'", "quoted"]),
+    ("protocol_too_long", "# ramp_s = 9.1\n# dwell_s = 1.0\n# return_s = 14.0\n" + GOOD, None,
+     [":3:", "key 'return_s'", "ends after the record"]),
+    ("protocol_incomplete", "# ramp_s = 0.5\n# dwell_s = 0.5\n" + GOOD, None,
+     ["key 'return_s'", "incomplete"]),
+    ("no_header", "0,0\n1,1\n", None, [":1:", "header"]),
+    ("semicolons", "time_s;deflection_mm\n0;0\n1;1\n", None, [":1:", "comma-separated"]),
+    ("comment_after_header", "time_s,deflection_mm\n0,0\n# subject = \"x\"\n1,1\n", None,
+     [":3:", "before the header"]),
+    ("sidecar_unknown_key", GOOD, 'subject = "S01"\nlaser = "LK-G82"\n',
+     ["sidecar_unknown_key.toml", ":2:", "key 'laser'", "unknown metadata key"]),
+    ("sidecar_contradicts", '# subject = "A"\n' + GOOD, 'subject = "B"\n',
+     ["sidecar_contradicts.toml", "key 'subject'", "contradicts"]),
+]
+
+
+@pytest.mark.parametrize("name,text,sidecar,fragments", MALFORMED, ids=[c[0] for c in MALFORMED])
+def test_malformed_file_fails_with_one_line(tmp_path, name, text, sidecar, fragments):
+    path = tmp_path / f"{name}.csv"
+    path.write_text(text)
+    if sidecar is not None:
+        (tmp_path / f"{name}.toml").write_text(sidecar)
+    with pytest.raises(MeasurementError) as err:
+        read_measurement(path)
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert f"{name}.csv" in msg or f"{name}.toml" in msg
+    assert "allowed:" in msg
+    for frag in fragments:
+        assert frag in msg, (frag, msg)
+
+
+def test_at_least_twelve_malformed_cases():
+    assert len(MALFORMED) >= 12
+
+
+def test_record_longer_than_protocol_only_warns(tmp_path):
+    path = tmp_path / "long.csv"
+    path.write_text("# ramp_s = 0.5\n# dwell_s = 0.1\n# return_s = 0.1\n"
+                    + GOOD + "1.5,0.1\n2.0,0.0\n")
+    with pytest.warns(UserWarning, match="after the end of the protocol"):
+        m = read_measurement(path)
+    assert m.time_s.size == 5  # nothing dropped
+
+
+def test_write_read_round_trip(tmp_path):
+    t = np.linspace(0.0, 24.1, 242)
+    u = 1e-3 * np.sin(t / 8.0) ** 2
+    flux = np.clip(t / 9.1, 0, 1) * 20.0
+    sigma = np.full(t.size, 0.5e-6)
+    meta = {"subject": 'S "7"', "site": "forearm", "ramp_s": 9.1, "dwell_s": 1.0,
+            "return_s": 14.0, "flux_nl_min": 20.0, "notes": "round trip"}
+    path = write_measurement(tmp_path / "sub" / "rt.csv", t, u, meta=meta, flux_nl_min=flux,
+                             sigma_m=sigma)
+    m = read_measurement(path)
+    assert m.name == "rt" and m.meta == meta
+    assert m.protocol == Protocol(9.1, 1.0, 14.0, 20.0)
+    np.testing.assert_allclose(m.time_s, t, rtol=1e-11)
+    np.testing.assert_allclose(m.deflection_m, u, rtol=1e-10, atol=1e-18)
+    np.testing.assert_allclose(m.flux_nl_min, flux, rtol=1e-11)
+    np.testing.assert_allclose(m.sigma_m, sigma, rtol=1e-11)
+    assert m.pressure_Pa is None
+
+
+def test_write_rejects_unknown_meta_key(tmp_path):
+    with pytest.raises(MeasurementError, match="key 'operator'"):
+        write_measurement(tmp_path / "x.csv", [0, 1], [0, 1e-3], meta={"operator": "me"})
+
+
+def test_metadata_from_header():
+    m = read_measurement(DATA / "header_meta.csv")
+    assert m.meta["subject"] == "S01" and m.meta["site"] == "forearm, volar"
+    assert m.protocol == Protocol(2.0, 1.0, 3.0, 20.0)
+    assert m.flux_nl_min is not None and m.sigma_m is not None
+    assert m.deflection_m.max() == pytest.approx(1.0375e-3)  # mm in the file, m here
+
+
+def test_metadata_from_sidecar():
+    m = read_measurement(DATA / "sidecar_meta.csv")
+    assert m.meta["subject"] == "S02"
+    assert m.protocol == Protocol(2.0, 1.0, 3.0, 20.0)
+    assert m.flux_nl_min is None and m.sigma_m is None
+
+
+def test_read_measurements_directory():
+    ms = read_measurements(DATA)
+    assert [m.name for m in ms] == ["header_meta", "sidecar_meta"]
+
+
+def _creep_curve(t, t0, ramp=9.1, dwell=1.0):
+    """Creep-like deflection (m) under a linear flux ramp from t0: pressure ~ flux^2."""
+    s = np.clip(t - t0, 0.0, None)
+    load = np.clip(s / ramp, 0.0, 1.0) ** 2
+    u = 0.8e-3 * load + 0.2e-3 * load * (1.0 - np.exp(-s / 2.0))
+    off = s >= ramp + dwell
+    u[off] = 0.2e-3 * (1 - np.exp(-(ramp + dwell) / 2.0)) * np.exp(-(s[off] - ramp - dwell) / 2.0)
+    return u
+
+
+def test_onset_from_deflection_of_shifted_curve():
+    t = np.arange(0.0, 25.0, 0.01)
+    u = synth_noise(_creep_curve(t, 0.37), t, 0.5, seed=3)
+    shift, sentence = detect_onset(Measurement("shifted", "shifted.csv", t, u))
+    assert shift == pytest.approx(0.37, abs=0.03)
+    assert "deflection" in sentence and "not applied" in sentence
+
+
+def test_onset_from_flux_column():
+    t = np.arange(0.0, 25.0, 0.01)
+    flux = np.where(t < 0.37 + 10.1, np.clip((t - 0.37) / 9.1, 0, 1) * 20.0, 0.0)
+    m = Measurement("f", "f.csv", t, _creep_curve(t, 0.37), flux_nl_min=flux)
+    shift, sentence = detect_onset(m)
+    assert shift == pytest.approx(0.37, abs=0.005)
+    assert "flux_nl_min" in sentence
+
+
+def test_onset_not_applied():
+    t = np.arange(0.0, 25.0, 0.01)
+    u = _creep_curve(t, 0.5)
+    m = Measurement("n", "n.csv", t.copy(), u.copy())
+    detect_onset(m)
+    np.testing.assert_array_equal(m.time_s, t)
+
+
+def test_synth_noise_level_and_drift():
+    t = np.arange(0.0, 20.0, 0.01)
+    clean = np.zeros_like(t)
+    noisy = synth_noise(clean, t, 0.5, seed=1)
+    assert np.std(noisy) * 1e6 == pytest.approx(0.5, rel=0.05)
+    drift = synth_noise(clean, t, 0.0, drift_um_per_s=2.0)
+    assert drift[-1] * 1e6 == pytest.approx(2.0 * t[-1])
+    np.testing.assert_array_equal(synth_noise(clean, t, 0.5, seed=1), noisy)
+
+
+def test_resample_model():
+    mt = np.linspace(0, 10, 11)
+    out = resample_model(mt, 2 * mt, [0.5, 9.5])
+    np.testing.assert_allclose(out, [1.0, 19.0])
+    with pytest.raises(ValueError, match="covers"):
+        resample_model(mt, mt, [-0.1, 5.0])
+    with pytest.raises(ValueError, match="covers"):
+        resample_model(mt, mt, [5.0, 10.5])
+
+
+def test_write_rejects_bad_data_and_leaves_no_file(tmp_path):
+    path = tmp_path / "bad.csv"
+    with pytest.raises(MeasurementError, match="column 'time_s'"):
+        write_measurement(path, [0.0, 0.0], [0.0, 1e-3])
+    assert not path.exists()
