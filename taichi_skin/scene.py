@@ -17,8 +17,8 @@ Every problem raises `SceneError` with one line `<source>: <dotted.key>: <proble
 List elements are named `key[i]` in messages (`effects[0].kind`).
 
 z nodes (`z_node_depths_m`, shared with the lattice): uniform inside every layer but the last
-(bottom, HY); the last layer is split at its middle into two halves of cells/2 cells, each half
-geometric with ratio `hy_growth`, smallest cell at its top. So every layer interface, the middle
+(bottom, HY); the last layer is split at its middle into two halves of cells/2 cells, the upper
+half geometric with ratio `hy_growth` (smallest cell at the DE-HY interface), the lower uniform. So every layer interface, the middle
 of every layer with an even cell count and the middle of HY are exact nodes.
 """
 import copy
@@ -157,7 +157,7 @@ class Schedule:
     return_growth: float = 1.0                # geometric growth of dt in the return; 1 = fixed
     dt_return_first_s: float | None = None    # None: the stepper's default (dt_dwell_s * 10)
     adaptive: bool = False
-    adaptive_tol: float = 0.02
+    adaptive_tol: float = 2e-3                # local error per step, relative to the peak deflection
     dt_min_s: float = 1e-4
     dt_max_s: float = 100.0
 
@@ -231,9 +231,9 @@ class Scene:
 
 LATTICE_PRESETS = {
     "tiny": dict(nx=4, dx0_mm=1.0, cells_z=dict(SC=2, VE=1, DE=2, HY=4), hy_growth=1.5),
-    "coarse": dict(nx=10, dx0_mm=0.35, cells_z=dict(SC=2, VE=2, DE=4, HY=8), hy_growth=1.35),
-    "standard": dict(nx=28, dx0_mm=0.12, cells_z=dict(SC=2, VE=2, DE=6, HY=16), hy_growth=1.18),
-    "fine": dict(nx=40, dx0_mm=0.08, cells_z=dict(SC=2, VE=4, DE=10, HY=24), hy_growth=1.12),
+    "coarse": dict(nx=12, dx0_mm=0.35, cells_z=dict(SC=2, VE=2, DE=4, HY=8), hy_growth=1.35),
+    "standard": dict(nx=32, dx0_mm=0.12, cells_z=dict(SC=2, VE=2, DE=6, HY=16), hy_growth=1.18),
+    "fine": dict(nx=48, dx0_mm=0.08, cells_z=dict(SC=2, VE=4, DE=10, HY=24), hy_growth=1.12),
 }
 LATTICE_PRESET_NAMES = (*LATTICE_PRESETS, "custom")
 PROFILES = ("gaussian",)
@@ -368,9 +368,10 @@ def _z_nodes_mm(thickness_mm, cells, hy_growth) -> list[float]:
         a, c = bounds[i], bounds[i + 1]
         if i < last:
             nodes += _split(a, c, n, 1.0)
-        else:  # HY: two geometric halves, so mid-HY is a node
+        else:  # HY: upper half geometric from the DE-HY interface, lower half uniform,
+            # so mid-HY is a node and the cell size does not jump back down there
             b = a + 0.5 * (c - a)
-            nodes += _split(a, b, n // 2, hy_growth) + _split(b, c, n // 2, hy_growth)
+            nodes += _split(a, b, n // 2, hy_growth) + _split(b, c, n // 2, 1.0)
     return nodes
 
 

@@ -162,12 +162,13 @@ def test_z_nodes_hold_the_seven_probes(preset):
     assert len(z) == 1 + sum(LATTICE_PRESETS[preset]["cells_z"].values())
     for d in PAPER_DEPTHS_MM:
         assert np.min(np.abs(z - d * 1e-3)) < 1e-12
-    # HY cells grow geometrically away from the DE-HY interface, in each half
+    # HY cells grow geometrically away from the DE-HY interface in the upper half; the
+    # lower half is uniform (no jump back to small cells at mid-HY)
     hy = np.diff(z[z >= 1.11e-3 - 1e-15])
     half = len(hy) // 2
     g = s.lattice.hy_growth
     assert hy[1:half] / hy[: half - 1] == pytest.approx(g)
-    assert hy[half:] == pytest.approx(hy[:half])
+    assert hy[half:] == pytest.approx(np.full(half, 5e-3 / half))
 
 
 def test_other_thicknesses_move_the_default_probes():

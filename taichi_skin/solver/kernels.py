@@ -107,6 +107,8 @@ def _make_class(ti, real):
             self.qv = ti.field(real, (B, C))                     # Maxwell volumetric overstress
             self.lnJ = ti.field(real, (B, C))                    # ln J_c at the last step
             self.sig = ti.Vector.field(6, real, (B, C))          # cell-mean Cauchy stress
+            self.dq2 = ti.field(real, B)     # sum |Q(n+1) - Q(n)|^2 dV: adaptive time steps
+            self.q2 = ti.field(real, B)      # sum |Q(n+1)|^2 dV
             self.X.from_numpy(lattice.points.astype(np.float64))
             self.hexes.from_numpy(lattice.hexes.astype(np.int32))
             self.layer.from_numpy(lattice.cell_layer_id.astype(np.int32))
@@ -193,7 +195,10 @@ def _make_class(ti, real):
                 P = T
                 if ti.static(not self.small):
                     P = F @ Uinv @ T @ Uinv
-                fe -= Gg @ P.transpose() * detJ
+                fe += Gg @ P.transpose() * detJ
+                if ti.static(mode == 1 or mode == 3):
+                    self.dq2[b] += (Q - self.Qd[b, e, g]).norm_sqr() * detJ
+                    self.q2[b] += Q.norm_sqr() * detJ
                 if ti.static(mode == 1):
                     self.Qd[b, e, g] = Q
                     self.Hd[b, e, g] = devH
@@ -213,7 +218,10 @@ def _make_class(ti, real):
                 Jdiv = 1.0
             q = av * self.qv[b, e] + bv * (lnJb - self.lnJ[b, e])
             p = Km * lnJb + q                                  # Kirchhoff pressure
-            fe -= (p / Jdiv) * dv
+            fe += (p / Jdiv) * dv
+            if ti.static(mode == 1 or mode == 3):
+                self.dq2[b] += 3.0 * (q - self.qv[b, e]) ** 2 * V0
+                self.q2[b] += 3.0 * q * q * V0
             if ti.static(mode == 1):
                 self.qv[b, e] = q
                 self.lnJ[b, e] = lnJb
@@ -221,7 +229,7 @@ def _make_class(ti, real):
                 sig += (p / Jdiv) * I
                 self.sig[b, e] = ti.Vector([sig[0, 0], sig[1, 1], sig[2, 2],
                                             sig[1, 2], sig[0, 2], sig[0, 1]])
-            else:
+            elif ti.static(mode != 3):
                 for a in ti.static(range(8)):
                     n = self.hexes[e][a]
                     self.f[b, n] += fe[a, :]
@@ -242,8 +250,20 @@ def _make_class(ti, real):
             """Accept the converged step: Maxwell overstress update, PHYSICS.md section 5."""
             for b, n in self.f:
                 self.f[b, n] = ti.Vector.zero(real, 3)
+            for b in self.dq2:
+                self.dq2[b] = 0.0
+                self.q2[b] = 0.0
             for b, e in ti.ndrange(self.B, self.C):
                 self.element(b, e, 1)
+
+        @ti.kernel
+        def overstress_change(self):
+            """|Q(n+1) - Q(n)| and |Q(n+1)| of the trial step, no commit (rate-driven dt)."""
+            for b in self.dq2:
+                self.dq2[b] = 0.0
+                self.q2[b] = 0.0
+            for b, e in ti.ndrange(self.B, self.C):
+                self.element(b, e, 3)
 
         @ti.kernel
         def cauchy(self):

@@ -1,0 +1,101 @@
+"""The air-jet load (PHYSICS.md section 2): its schedule in time and its nodal forces in space.
+
+Time: the mass-flow controller sets the flux Q(t); the stagnation pressure is
+p0 = 0.5 rho_N (Q / A)^2, so a ramp linear in flux is quadratic in pressure. Ramp, dwell, then
+the valve cuts the flux at once (free return).
+Space: p(r) = p0 exp(-(r / a)^2) acting on the top surface, by default vertical on the reference
+surface (dead load).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+PHASES = ("ramp", "dwell", "return")
+
+
+def flux_fraction(t, schedule) -> np.ndarray:
+    """Q(t) / Q_set over the protocol (0 after the release)."""
+    t = np.asarray(t, dtype=float)
+    s = schedule
+    ramp = np.clip(t / s.ramp_s, 0.0, 1.0)
+    if s.ramp_shape == "table":
+        tt, ff = np.array(s.ramp_table, dtype=float).T
+        ramp = np.interp(t, tt, ff)
+    elif s.ramp_shape == "linear_pressure":
+        ramp = np.sqrt(ramp)
+    release = s.ramp_s + s.dwell_s
+    return np.where(t <= release + 1e-12, ramp, 0.0)
+
+
+def pressure_fraction(t, schedule) -> np.ndarray:
+    """p0(t) / p0_peak = (Q / Q_set)^2 (stagnation pressure of the jet, PHYSICS.md 2)."""
+    return flux_fraction(t, schedule) ** 2
+
+
+def phase_at(t, schedule) -> str:
+    """Phase of the step ending at t."""
+    if t <= schedule.ramp_s + 1e-12:
+        return "ramp"
+    if t <= schedule.ramp_s + schedule.dwell_s + 1e-12:
+        return "dwell"
+    return "return"
+
+
+def gaussian_profile(r, a):
+    return np.exp(-(r / a) ** 2)
+
+
+def quarter_resultant(a, Lx, Ly) -> float:
+    """Exact integral of exp(-(r/a)^2) over the quarter [0, Lx] x [0, Ly] (per unit p0)."""
+    from math import erf, pi, sqrt
+    return (0.5 * sqrt(pi) * a) ** 2 * erf(Lx / a) * erf(Ly / a)
+
+
+def nodal_load(lattice, a_m: float, order: int = 6) -> np.ndarray:
+    """Consistent nodal forces (n_nodes, 3) of the unit-peak Gaussian pressure on the top
+    reference surface, pointing down (-z): f_n = -e_z int p N_n dA (Gauss order^2 per face)."""
+    pts, wts = np.polynomial.legendre.leggauss(order)
+    x, y = lattice.x_m, lattice.y_m
+    nx, ny, nz = lattice.shape
+    f = np.zeros((lattice.n_nodes, 3))
+    faces = lattice.top_faces.reshape(nx, ny, 4)
+    for gi, (xi, wi) in enumerate(zip(pts, wts)):
+        for gj, (eta, wj) in enumerate(zip(pts, wts)):
+            # bilinear quad on the rectilinear cell [x_i, x_i+1] x [y_j, y_j+1]
+            hx, hy = np.diff(x)[:, None], np.diff(y)[None, :]
+            X = x[:-1, None] + 0.5 * (1 + xi) * hx
+            Y = y[:-1][None, :] + 0.5 * (1 + eta) * hy
+            p = gaussian_profile(np.hypot(X, Y), a_m) * wi * wj * 0.25 * hx * hy
+            N = [0.25 * (1 - xi) * (1 - eta), 0.25 * (1 + xi) * (1 - eta),
+                 0.25 * (1 + xi) * (1 + eta), 0.25 * (1 - xi) * (1 + eta)]
+            for c in range(4):
+                np.add.at(f[:, 2], faces[:, :, c].ravel(), -(N[c] * p).ravel())
+    return f
+
+
+def time_grid(schedule, dt_scale: float = 1.0) -> np.ndarray:
+    """Fixed-step times over ramp, dwell and return (PHYSICS.md section 1; paper's steps).
+
+    The return may grow geometrically (schedule.return_growth) from its first step."""
+    s = schedule
+    out = [0.0]
+
+    def add(t0, t1, dt):
+        n = max(1, int(np.ceil((t1 - t0) / dt - 1e-9)))
+        out.extend(np.linspace(t0, t1, n + 1)[1:])
+
+    add(0.0, s.ramp_s, s.dt_ramp_s * dt_scale)
+    if s.dwell_s > 0:
+        add(s.ramp_s, s.ramp_s + s.dwell_s, s.dt_dwell_s * dt_scale)
+    t0, t_end = s.ramp_s + s.dwell_s, s.total_s
+    if s.return_s > 0:
+        if s.return_growth > 1.0:
+            dt = (s.dt_return_first_s or 10 * s.dt_dwell_s) * dt_scale
+            t = t0
+            while t < t_end - 1e-9:
+                t = min(t + dt, t_end)
+                out.append(t)
+                dt = min(dt * s.return_growth, s.dt_max_s)
+        else:
+            add(t0, t_end, s.dt_return_s * dt_scale)
+    return np.array(out)

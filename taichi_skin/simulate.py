@@ -1,0 +1,458 @@
+"""Runs a scene's schedule (PHYSICS.md sections 1, 5, 6): builds, steps, records.
+
+One `Simulation` holds one lattice and B ensemble members (parameter sets of the same lattice:
+material, effect parameters, load amplitude). All members share the time grid; each has its
+own state, convergence and failure.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+
+import os
+
+import numpy as np
+
+from . import jet as jetmod
+from .lattice import build_lattice
+from .scene import Scene, load_scene, scene_to_toml
+from .solver import kernels as kmod
+from .solver import precondition, stiffness
+from .solver.relax import ConvergenceError, DynamicRelaxation
+
+_DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
+
+# scene keys that change the lattice or the load pattern: equal in every ensemble member
+_SHARED = ("size_mm", "lattice", "probes")
+
+
+@dataclass
+class RunResult:
+    scene: Scene
+    time_s: np.ndarray
+    phase: list
+    pressure_Pa: np.ndarray
+    probe_uz_m: np.ndarray            # (n_steps+1, n_probes), z up: negative under the jet
+    probe_szz_Pa: np.ndarray
+    iterations: np.ndarray            # DR iterations per step (0 for t = 0)
+    residual: np.ndarray
+    status: str = "ok"
+    wall_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def deflection_m(self) -> np.ndarray:
+        """Top-centre deflection, positive into the skin."""
+        return -self.probe_uz_m[:, 0]
+
+    def deflection_at(self, t):
+        return np.interp(t, self.time_s, self.deflection_m)
+
+
+def apply_overrides(scene: Scene, overrides: dict | None) -> Scene:
+    if not overrides:
+        return scene
+    raw = tomllib.loads(scene_to_toml(scene))
+    return load_scene(raw, overrides)
+
+
+class Progress:
+    """One status line on stderr, rewritten in place (no dependency)."""
+
+    def __init__(self, name, total_s, quiet=False):
+        self.name, self.total, self.quiet = name, total_s, quiet
+        self.t0 = time.time()
+        self.tty = sys.stderr.isatty()
+        self.last = 0.0
+
+    def update(self, t, step, phase, its, res):
+        if self.quiet:
+            return
+        now = time.time()
+        if not self.tty and now - self.last < 5.0 and t < self.total:
+            return
+        self.last = now
+        frac = min(1.0, t / self.total) if self.total > 0 else 1.0
+        bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
+        line = (f"[{self.name}] |{bar}| t={t:9.3f}/{self.total:.1f} s step {step:5d} "
+                f"{phase:6s} DR it {its:4d} res {res:8.1e} {now - self.t0:7.1f} s")
+        sys.stderr.write(("\r" if self.tty else "") + line + ("" if self.tty else "\n"))
+        sys.stderr.flush()
+
+    def done(self):
+        if not self.quiet and self.tty:
+            sys.stderr.write("\n")
+
+
+class Simulation:
+    """Lattice, kernels and solver of one scene (and its ensemble members)."""
+
+    def __init__(self, scene: Scene, members: list[dict] | None = None, arch=None,
+                 precision=None, quiet=False, terms_factory=None):
+        self.base = scene
+        self.scenes = [apply_overrides(scene, o) for o in (members or [None])]
+        for s in self.scenes[1:]:
+            for key in _SHARED:
+                if getattr(s, key) != getattr(scene, key):
+                    raise ValueError(f"ensemble member changes '{key}': members must share "
+                                     "the lattice; run them separately")
+        self.B = len(self.scenes)
+        self.quiet = quiet
+        sv = scene.solver
+        self.arch, self.precision = arch or sv.arch, precision or sv.precision
+        self.lattice = build_lattice(scene)
+        self.free = ~self.lattice.fixed_mask()
+        t0 = time.time()
+        self.k = kmod.build_kernels(self.lattice, self.B, len(scene.layers), self.arch,
+                                    self.precision, small_strain=sv.kinematics == "small",
+                                    terms=terms_factory(self) if terms_factory else ())
+        self.info = {"lattice": self.lattice.describe(), "cells": self.lattice.n_cells,
+                     "dofs": self.lattice.n_dofs, "members": self.B, "arch": self.arch,
+                     "precision": self.precision, "preconditioner": sv.preconditioner}
+        self._setup_material()
+        self._setup_load()
+        self.k.internal_force()                  # compile (or load from the offline cache)
+        self.info["compile_s"] = time.time() - t0
+        self._stiff_cache = None
+        self._built_for = None
+        self._stale = False
+        self.rebuild_iterations = 80      # a step slower than this rebuilds the tangent
+        self.dr = None
+
+    # ---- set-up ------------------------------------------------------------------------
+    def _setup_material(self):
+        L = len(self.base.layers)
+        arr = lambda attr: np.array([[getattr(l, attr) for l in s.layers] for s in self.scenes])
+        self.G_inf, self.K_inf = arr("G_inf_Pa"), arr("K_inf_Pa")
+        self.G1, self.K1 = arr("G1_Pa"), arr("K1_Pa")
+        self.tau_d, self.tau_v = arr("tau_d_s"), arr("tau_v_s")
+        assert self.G_inf.shape == (self.B, L)
+        self.k.set_layer_params("G_inf", self.G_inf)
+        self.k.set_layer_params("K_inf", self.K_inf)
+
+    def _setup_load(self):
+        cache = {}
+        self.g = np.zeros((self.B, self.lattice.n_nodes, 3))
+        self.p_peak = np.zeros(self.B)
+        for b, s in enumerate(self.scenes):
+            a = s.jet.a_m
+            if a not in cache:
+                cache[a] = jetmod.nodal_load(self.lattice, a)
+            self.g[b] = cache[a]
+            self.p_peak[b] = s.jet.peak_pressure_Pa_effective
+
+    def set_step(self, dt):
+        """Exponential-integrator coefficients of every layer for a step dt (PHYSICS.md 5)."""
+        def coeffs(M1, tau):
+            x = np.where(np.isfinite(tau), dt / np.where(np.isfinite(tau), tau, 1.0), 0.0)
+            a = np.exp(-x)
+            g = np.where(x > 1e-12, -np.expm1(-x) / np.maximum(x, 1e-300), 1.0)
+            return a, M1 * g
+        ad, bd = coeffs(2.0 * self.G1, self.tau_d)
+        av, bv = coeffs(self.K1, self.tau_v)
+        for name, val in (("a_d", ad), ("b_d", bd), ("a_v", av), ("b_v", bv)):
+            self.k.set_layer_params(name, val)
+        self._ensure_preconditioner(dt)
+
+    def _ensure_preconditioner(self, dt):
+        """(Re)build the preconditioner at the current state when the step's tangent moduli
+        moved by > 25 %, or when the last step showed that the tangent has drifted from the
+        one it was built on (many iterations or a restart): checked, not assumed."""
+        Ge, Ke = stiffness.effective_moduli(self.G_inf, self.K_inf, self.G1, self.K1,
+                                            self.tau_d, self.tau_v, dt)
+        if self._built_for is not None and not self._stale:
+            if np.max(np.abs(Ge / self._built_for - 1.0)) < 0.25:
+                return
+        t0 = time.time()
+        lay = self.lattice.cell_layer_id
+        fixed = self.lattice.fixed_mask()
+        u = self.k.u.to_numpy() if self._built_for is not None else None
+        sig = None
+        if u is not None and self.base.solver.kinematics == "large":
+            self.k.cauchy()
+            sig = self.k.sig.to_numpy()
+        cache = self._stiff_cache = self._stiff_cache or {}
+
+        def tangent(b):
+            if u is None or sig is None:
+                K, _ = stiffness.assemble(self.lattice, Ge[b][lay], Ke[b][lay], cache)
+            else:
+                S = stiffness.second_piola(self.lattice, u[b], sig[b], cache)
+                K, _ = stiffness.assemble(self.lattice, Ge[b][lay], Ke[b][lay], cache, u[b], S)
+            return stiffness.apply_dirichlet(K, fixed)
+
+        A0 = tangent(0)
+        M = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed)
+        rhs = (self.g[0] * self.free).reshape(-1, 1)
+        l0, h0 = precondition.lanczos_extremes(A0, M, rhs, iters=40)
+        lo, hi = np.full(self.B, l0[0]), np.full(self.B, h0[0])
+        for b in range(1, self.B):                # members with other moduli: own estimate
+            if np.max(np.abs(Ge[b] / Ge[0] - 1)) > 0.05 or np.max(np.abs(Ke[b] / Ke[0] - 1)) > 0.05:
+                lb, hb = precondition.lanczos_extremes(tangent(b), M, rhs, iters=40)
+                lo[b], hi[b] = lb[0], hb[0]
+        sv = self.base.solver
+        if self.dr is None:
+            self.dr = DynamicRelaxation(self.k, self.free, M, (lo, hi), sv.tolerance,
+                                        sv.residual_floor_N, sv.max_iterations)
+        else:
+            self.dr.M, self.dr.lo, self.dr.hi = M, lo, hi
+        if u is not None and sv.kinematics == "large":
+            # the assembled tangent is approximate: measure l_max on the true one
+            self.dr.hi = np.maximum(hi, 1.15 * self.dr.estimate_lmax(u))
+        self._built_for = Ge
+        self._stale = False
+        self._top_at_build = 0.0 if u is None else float(np.max(np.abs(u[:, self.lattice.top_node, 2])))
+        self.info.setdefault("preconditioner_builds", []).append(
+            {"dt_s": dt, "seconds": round(time.time() - t0, 3), "kappa": float(hi[0] / lo[0]),
+             "levels": getattr(M, "describe", lambda: "")()})
+
+    # ---- outputs -----------------------------------------------------------------------
+    def probe_values(self):
+        """u_z and sigma_zz at the probe nodes for every member: (B, n_probes) each."""
+        self.k.cauchy()
+        u = self.k.u.to_numpy()
+        sig = self.k.sig.to_numpy()
+        lat = self.lattice
+        nz = lat.shape[2]
+        pn = lat.probe_nodes
+        kk = pn % (nz + 1)                                  # node row on the axis
+        uz = u[:, pn, 2]
+        # nodal sigma_zz = mean of the axis cells above and below (cell id (0,0,k) = k)
+        below = np.clip(kk - 1, 0, nz - 1)
+        above = np.clip(kk, 0, nz - 1)
+        szz = 0.5 * (sig[:, below, 2] + sig[:, above, 2])
+        return uz, szz, u, sig
+
+    # ---- time loop ---------------------------------------------------------------------
+    def run(self, recorders=None, dt_scale=1.0, adaptive=None, max_steps=200000):
+        """Run the schedule for all members. recorders: list of B Recorder or None."""
+        sched = self.base.schedule
+        adaptive = sched.adaptive if adaptive is None else adaptive
+        wall0 = time.time()
+        B = self.B
+        self.k.reset_state()
+        u = np.zeros((B, self.lattice.n_nodes, 3))
+        times, phases, pres = [0.0], ["ramp"], [np.zeros(B)]
+        uz0, szz0, _, _ = self.probe_values()
+        uzs, szzs, its, ress = [uz0], [szz0], [np.zeros(B, int)], [np.zeros(B)]
+        status = ["ok"] * B
+        alive = np.ones(B, dtype=bool)
+        prog = Progress(self.base.name, sched.total_s, self.quiet)
+        snaps = self._snapshot_times()
+        for rec in recorders or []:
+            if rec is not None:
+                rec.step(0.0, "ramp", 0.0, uz0[0] * 0, szz0[0] * 0, 0, 0.0)
+        stepper = (AdaptiveSteps(self, sched) if adaptive else
+                   FixedSteps(jetmod.time_grid(sched, dt_scale)))
+        t, u_prev, dt_prev = 0.0, None, None
+        self._fext_prev = None
+        n = 0
+        try:
+            while not stepper.done(t) and n < max_steps:
+                dt = stepper.next_dt(t)
+                t_new = t + dt
+                phase = jetmod.phase_at(t_new, sched)
+                self.set_step(dt)
+                frac = float(jetmod.pressure_fraction(t_new, sched))
+                fext = (frac * self.p_peak)[:, None, None] * self.g
+                self._dt_now = dt
+                u0, pred = u.copy(), None
+                if u_prev is not None and stepper.smooth(t, t_new):
+                    pred = u + (dt / dt_prev) * (u - u_prev)       # 2nd-order predictor
+                    u0 = u + min(dt / dt_prev, 1.0) * (u - u_prev)
+                members = np.flatnonzero(alive)
+                u_new, st = self.dr.solve(u0, fext, members)
+                if not st.converged[alive].all() and not getattr(self, "_continuing", False):
+                    u_new, st = self._continuation(u, fext, t_new, members)
+                accept, dt_retry = stepper.check(self, t, dt, st, u_new, pred)
+                if _DEBUG:
+                    print(f"  step t={t_new:.5g} dt={dt:.3g} {phase} it={st.iterations.tolist()} "
+                          f"restarts={st.restarts.tolist()} res={st.residual.max():.2e}", flush=True)
+                if not accept:
+                    stepper.retry(dt_retry)
+                    continue
+                for b, msg in st.messages:
+                    if alive[b]:
+                        alive[b] = False
+                        status[b] = self._failure(b, n + 1, t_new, phase, st, msg)
+                if B == 1 and not alive[0]:
+                    raise ConvergenceError(status[0])
+                self.k.commit()
+                self._fext_prev = fext
+                top = float(np.max(np.abs(u_new[:, self.lattice.top_node, 2])))
+                drift = abs(top - self._top_at_build) > 0.25 * max(self._top_at_build, 1e-7)
+                if drift or st.iterations.max() > self.rebuild_iterations or st.restarts.max() > 0:
+                    self._stale = True
+                u_prev, dt_prev, u, t = u, dt, u_new, t_new
+                n += 1
+                uz, szz, ufull, sig = self.probe_values()
+                times.append(t); phases.append(phase); pres.append(frac * self.p_peak)
+                uzs.append(uz); szzs.append(szz); its.append(st.iterations); ress.append(st.residual)
+                for b, rec in enumerate(recorders or []):
+                    if rec is None:
+                        continue
+                    rec.step(t, phase, frac * self.p_peak[b], uz[b], szz[b],
+                             int(st.iterations[b]), float(st.residual[b]))
+                    for label in [lab for ts, lab in snaps if abs(ts - t) < 1e-9]:
+                        rec.snapshot(t, label, ufull[b], sig[b])
+                prog.update(t, n, phase, int(st.iterations[alive].max() if alive.any() else 0),
+                            float(st.residual[alive].max() if alive.any() else 0))
+        except KeyboardInterrupt:
+            status = ["interrupted at t = %.4g s" % t if s == "ok" else s for s in status]
+        finally:
+            prog.done()
+        wall = time.time() - wall0
+        its_arr = np.array(its)
+        out = []
+        for b in range(B):
+            info = dict(self.info, steps=n, total_dr_iterations=int(its_arr[:, b].sum()),
+                        mean_dr_iterations=float(its_arr[1:, b].mean()) if n else 0.0,
+                        max_dr_iterations=int(its_arr[:, b].max()))
+            out.append(RunResult(self.scenes[b], np.array(times), list(phases),
+                                 np.array(pres)[:, b], np.array(uzs)[:, b], np.array(szzs)[:, b],
+                                 its_arr[:, b], np.array(ress)[:, b], status[b], wall, info))
+        return out
+
+    def _continuation(self, u, fext, t_new, members, parts=4):
+        """Retry a step that failed by walking its load increment in `parts` sub-increments
+        (same dt and history, so the equilibrium sought is the same; only the start improves).
+        Needed at the release, where the whole load vanishes in one instant."""
+        sched = self.base.schedule
+        f_old = self._fext_prev if self._fext_prev is not None else np.zeros_like(fext)
+        uc = u.copy()
+        self._stale = True
+        self._ensure_preconditioner(self._dt_now)
+        for j in range(1, parts + 1):
+            lam = j / parts
+            uc, st = self.dr.solve(uc, f_old + lam * (fext - f_old), members)
+            if not st.converged[members].all():
+                return uc, st
+        return uc, st
+
+    def _snapshot_times(self):
+        s = self.base.schedule
+        out = [(s.ramp_s, "end_of_ramp"), (s.ramp_s + s.dwell_s, "end_of_dwell"),
+               (s.total_s, "end_of_return")]
+        out += [(ts, f"t_{ts:g}s") for ts in self.base.outputs.snapshot_times_s]
+        return out
+
+    def _failure(self, b, step, t, phase, st, msg):
+        """One line naming step, time, phase, cell/layer and residual (PHYSICS.md 6)."""
+        bad = int(self.k.bad_cell.to_numpy()[b])
+        where = ""
+        if bad > 0:
+            cell = bad - 1
+            layer = self.base.layers[self.lattice.cell_layer_id[cell]].name
+            where = f", cell {cell} in layer {layer}"
+        else:
+            where = self._worst_layer(b)
+        return (f"member {b} ({self.scenes[b].name}): {msg} at step {step}, t = {t:.6g} s "
+                f"({phase}){where}, relative residual {st.residual[b]:.3e}")
+
+    def _worst_layer(self, b):
+        r = (self.k.f.to_numpy()[b] * self.free)
+        nz1 = self.lattice.node_shape[2]
+        per_row = np.linalg.norm(r.reshape(-1, nz1, 3), axis=(0, 2))
+        k = int(np.argmax(per_row))
+        lay = self.lattice.cell_layer[min(k, len(self.lattice.cell_layer) - 1)]
+        return f", largest residual in layer {self.base.layers[lay].name} (node row {k})"
+
+
+class FixedSteps:
+    """The paper's fixed steps per phase (0.1 s ramp, 0.001 s dwell, 1 s return)."""
+
+    def __init__(self, grid):
+        self.grid = grid
+        self.i = 0
+
+    def done(self, t):
+        return self.i >= len(self.grid) - 1
+
+    def next_dt(self, t):
+        return self.grid[self.i + 1] - self.grid[self.i]
+
+    def smooth(self, t0, t1):
+        return True
+
+    def check(self, sim, t, dt, st, u_new=None, pred=None):
+        self.i += 1
+        return True, None
+
+    def retry(self, dt):
+        pass
+
+
+class AdaptiveSteps:
+    """Rate-driven steps (fast-solver issue, item 4).
+
+    - ramp: the load may change by at most `load_tol` of its peak per step;
+    - everywhere: the local error of the step, measured as the gap between the converged
+      displacement and its linear extrapolation from the last two steps (a second-order
+      estimate, ~ dt^2 u''), must stay below `adaptive_tol` times the peak deflection; and the
+      Maxwell overstress may change by at most `q_tol` of its peak (the viscoelastic rate).
+    A step over 2x the tolerance is redone with half the step. The step just after the
+    release is short (dt_dwell_s, at most tau/50): an instantaneous jump is not a rate."""
+
+    load_tol = 0.04
+    q_tol = 0.25
+
+    def __init__(self, sim, sched):
+        self.s = sched
+        self.release = sched.ramp_s + sched.dwell_s
+        self.end = sched.total_s
+        self.dt = min(sched.dt_ramp_s, sched.ramp_s)
+        self.q_peak = np.zeros(sim.B)
+        self.u_peak = 1e-9
+        self.top = sim.lattice.top_node
+        self.tau_min = float(np.nanmin(np.where(sim.tau_d > 0, sim.tau_d, np.inf)))
+
+    def done(self, t):
+        return t >= self.end - 1e-9
+
+    def next_dt(self, t):
+        s = self.s
+        dt = self.dt
+        if t < s.ramp_s - 1e-12:                  # ramp: bound the load increment
+            df = 2.0 * max(t, 1e-6) / s.ramp_s ** 2 if s.ramp_shape == "linear_flux" else 1 / s.ramp_s
+            dt = min(dt, self.load_tol / df, s.dt_ramp_s * 5)
+        if abs(t - self.release) < 1e-9 and s.return_s > 0:
+            dt = min(s.dt_dwell_s, 0.02 * self.tau_min)   # first step after the release
+        dt = float(np.clip(dt, s.dt_min_s, s.dt_max_s))
+        for tb in (s.ramp_s, self.release, self.end):     # land exactly on the next boundary
+            if t < tb - 1e-9:
+                if t + 1.2 * dt >= tb:
+                    dt = tb - t
+                break
+        return dt
+
+    def smooth(self, t0, t1):
+        # no extrapolation across the release, nor from the jump step itself
+        return not (t0 <= self.release + 1e-9 < t1) and not self.after_jump
+
+    after_jump = False
+
+    def check(self, sim, t, dt, st, u_new=None, pred=None):
+        sim.k.overstress_change()
+        dq = np.sqrt(np.maximum(sim.k.dq2.to_numpy(), 0))
+        q = np.sqrt(np.maximum(sim.k.q2.to_numpy(), 0))
+        self.q_peak = np.maximum(self.q_peak, q)
+        rho_q = float(np.max(dq / np.maximum(self.q_peak, 1e-300))) / self.q_tol
+        self.u_peak = max(self.u_peak, float(np.max(np.abs(u_new[:, self.top, 2]))))
+        rho_u = 0.0
+        if pred is not None:
+            rho_u = float(np.max(np.abs(u_new - pred))) / self.u_peak / self.s.adaptive_tol
+        jump = t <= self.release + 1e-9 < t + dt
+        in_ramp = t + dt <= self.s.ramp_s + 1e-9
+        rho = 0.0 if in_ramp else max(rho_u, rho_q)    # the load increment rules the ramp
+        if not jump and rho > 2.0 and dt > 2 * self.s.dt_min_s:
+            return False, 0.5 * dt
+        self.after_jump = jump
+        grow = 2.0 if (rho < 1e-12 or jump) else float(np.clip(0.9 / np.sqrt(rho), 0.5, 2.0))
+        self.dt = dt * grow
+        return True, None
+
+    def retry(self, dt):
+        self.dt = dt

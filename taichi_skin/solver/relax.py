@@ -1,0 +1,144 @@
+"""Preconditioned dynamic relaxation of one quasi-static step (PHYSICS.md section 6).
+
+Pseudo-transient iteration M dv/dtau = f_ext - f_int(u) - C v, written in its discrete
+heavy-ball form with the preconditioner M (the fictitious mass):
+    v <- beta v + alpha M^-1 (f_ext - f_int(u)),   u <- u + v,
+with alpha = 4 / (sqrt(l_max) + sqrt(l_min))^2 and beta = ((sqrt k - 1) / (sqrt k + 1))^2
+(k = l_max / l_min), the optimal stationary momentum for the extreme eigenvalues of M^-1 K
+(beta plays the role of the damping C). The eigenvalues come from a Lanczos estimate on the
+assembled tangent; if the true tangent proves stiffer (residual growth, an inverted cell) the
+member restarts from the step's start with a larger l_max: checked, not assumed.
+Every member of the ensemble is tracked on its own; a converged member stops costing work.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import os
+
+import numpy as np
+
+_DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
+_DEBUG_DR = os.environ.get("TAICHI_SKIN_DEBUG") == "dr"
+
+
+class ConvergenceError(RuntimeError):
+    """A member did not converge; the message names step, time, layer/cell and residual."""
+
+
+@dataclass
+class StepStats:
+    iterations: np.ndarray
+    residual: np.ndarray
+    converged: np.ndarray
+    restarts: np.ndarray
+    messages: list = field(default_factory=list)
+
+
+class DynamicRelaxation:
+    def __init__(self, kernels, free_mask, precond, spectrum, tol=1e-6, floor=1e-9,
+                 max_iterations=3000):
+        self.k = kernels
+        self.free = free_mask.astype(float)[None]            # (1, n_nodes, 3)
+        self.M = precond
+        self.lo = np.array(spectrum[0], dtype=float)
+        self.hi = np.array(spectrum[1], dtype=float)
+        self.tol, self.floor, self.max_it = tol, floor, max_iterations
+        self.total_iterations = 0
+
+    def estimate_lmax(self, u, iters=12):
+        """Largest eigenvalue of M^-1 J(u) for every member by power iteration, J the true
+        tangent of the kernels (finite-difference directional derivatives of f_int)."""
+        B = u.shape[0]
+        rng = np.random.default_rng(0)
+        z = rng.standard_normal(u.shape) * self.free
+        self.k.u.from_numpy(u)
+        self.k.internal_force()
+        f0 = self.k.f.to_numpy()
+        lam = np.zeros(B)
+        for _ in range(iters):
+            z /= np.linalg.norm(z.reshape(B, -1), axis=1)[:, None, None]
+            scale = 1e-6 * np.maximum(np.abs(u).reshape(B, -1).max(axis=1), 1e-9)
+            self.k.u.from_numpy(u + scale[:, None, None] * z)
+            self.k.internal_force()
+            Jz = (self.k.f.to_numpy() - f0) / scale[:, None, None] * self.free
+            y = self.M.apply(Jz.reshape(B, -1).T).T.reshape(u.shape) * self.free
+            lam = np.einsum("bi,bi->b", y.reshape(B, -1), z.reshape(B, -1))   # Rayleigh
+            z = y
+        self.k.u.from_numpy(u)
+        return np.abs(lam)
+
+    def momentum(self, b):
+        lo, hi = 0.9 * self.lo[b], 1.1 * self.hi[b]        # margins for the nonlinear tangent
+        sl, sh = np.sqrt(lo), np.sqrt(hi)
+        return 4.0 / (sl + sh) ** 2, ((sh - sl) / (sh + sl)) ** 2
+
+    def residual(self, u, fext, members):
+        """f_ext - f_int(u) on the free dofs for all members (inactive ones untouched)."""
+        self.k.u.from_numpy(u)
+        self.k.internal_force()
+        r = (fext - self.k.f.to_numpy()) * self.free
+        bad = self.k.bad_cell.to_numpy()
+        return r, bad
+
+    def solve(self, u0, fext, members=None):
+        """Relax every member in `members` (default all) from u0 to equilibrium with fext."""
+        B = u0.shape[0]
+        members = np.arange(B) if members is None else np.asarray(members)
+        u = u0.copy()
+        v = np.zeros_like(u)
+        act = np.zeros(B, dtype=bool)
+        act[members] = True
+        fnorm = np.linalg.norm((fext * self.free).reshape(B, -1), axis=1)
+        target = np.maximum(self.tol * fnorm, self.floor)
+        it = np.zeros(B, dtype=int)
+        res = np.full(B, np.inf)
+        best = np.full(B, np.inf)
+        restarts = np.zeros(B, dtype=int)
+        conv = np.zeros(B, dtype=bool)
+        msgs = []
+        self.k.bad_cell.fill(0)
+        for _ in range(self.max_it + 1):
+            self.k.active.from_numpy(act.astype(np.int32))
+            r, bad = self.residual(u, fext, act)
+            rn = np.linalg.norm(r.reshape(B, -1), axis=1)
+            if _DEBUG and _DEBUG_DR and it[0] % 10 == 0:
+                print(f"    DR it {it[0]:5d} rel res {rn[0] / max(fnorm[0], 1e-300):.3e} "
+                      f"restarts {restarts[0]} hi {self.hi[0]:.3g}", flush=True)
+            skip = np.zeros(B, dtype=bool)
+            for b in np.flatnonzero(act):
+                res[b] = rn[b]
+                diverged = not np.isfinite(rn[b]) or bad[b] > 0 or rn[b] > 1e3 * max(best[b], target[b])
+                if diverged and restarts[b] < 6:
+                    restarts[b] += 1
+                    self.hi[b] *= 1.5                       # the tangent was stiffer: safer step
+                    u[b], v[b] = u0[b], 0.0
+                    best[b] = np.inf
+                    skip[b] = True
+                    continue
+                if diverged:
+                    act[b] = False
+                    msgs.append((b, "diverged" + (f" (inverted cell {bad[b] - 1})" if bad[b] else "")))
+                    continue
+                best[b] = min(best[b], rn[b])
+                if rn[b] <= target[b]:
+                    act[b], conv[b] = False, True
+                elif it[b] >= self.max_it:
+                    act[b] = False
+                    msgs.append((b, f"no convergence in {self.max_it} iterations"))
+            if not act.any():
+                break
+            self.k.bad_cell.fill(0)
+            idx = np.flatnonzero(act & ~skip)
+            if idx.size == 0:
+                continue
+            Z = self.M.apply(r[idx].reshape(idx.size, -1).T).T.reshape(idx.size, -1, 3)
+            for j, b in enumerate(idx):
+                alpha, beta = self.momentum(b)
+                v[b] = beta * v[b] + alpha * Z[j] * self.free[0]
+                u[b] += v[b]
+                it[b] += 1
+        self.k.active.fill(1)
+        self.total_iterations += int(it.sum())
+        rel = res / np.maximum(fnorm, self.floor / self.tol)
+        return u, StepStats(it, rel, conv, restarts, msgs)

@@ -1,0 +1,106 @@
+"""Assembled small-strain stiffness of the lattice (PHYSICS.md section 6: the preconditioner).
+
+Same element as the kernels, linearised at u = 0: deviatoric 2 G dev(eps) at the 8 Gauss
+points, mean-dilatation volumetric K (div u)_bar^2 V. The moduli are the step's effective ones
+(G_inf + G1 g(dt/tau_d), K_inf + K1 g(dt/tau_v), g(x) = (1 - e^-x)/x), the tangent of the
+exponential integrator at the start of a step.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .kernels import shape_gradients_ref
+
+
+def element_gradients(lattice):
+    """grad_X N at the 8 Gauss points (n_cells, 8 gp, 8 nodes, 3) and det J (n_cells, 8)."""
+    dN = shape_gradients_ref()[:8]                              # (8 gp, 8 nodes, 3)
+    Xe = lattice.points[lattice.hexes]                          # (C, 8, 3)
+    J = np.einsum("cai,gaj->cgij", Xe, dN)                      # dX_i / dxi_j
+    detJ = np.linalg.det(J)
+    Jinv = np.linalg.inv(J)
+    G = np.einsum("gaj,cgji->cgai", dN, Jinv)                   # dN/dX_i = dN/dxi_j dxi_j/dX_i
+    return G, detJ
+
+
+def effective_moduli(G_inf, K_inf, G1, K1, tau_d, tau_v, dt):
+    """Per-layer moduli of one implicit step of the exponential integrator (PHYSICS.md 5)."""
+    def g(tau):
+        tau = np.asarray(tau, dtype=float)
+        x = np.where(np.isfinite(tau), dt / np.where(np.isfinite(tau), tau, 1.0), 0.0)
+        return np.where(x > 1e-12, -np.expm1(-x) / np.maximum(x, 1e-300), 1.0)
+    return np.asarray(G_inf) + np.asarray(G1) * g(tau_d), \
+        np.asarray(K_inf) + np.asarray(K1) * g(tau_v)
+
+
+def _geometry(lattice, cache):
+    if "G" not in cache:
+        G, detJ = element_gradients(lattice)
+        cache["G"], cache["detJ"] = G, detJ
+        dofs = (3 * lattice.hexes[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 24)
+        cache["rows"] = np.repeat(dofs, 24, axis=1).ravel()
+        cache["cols"] = np.tile(dofs, (1, 24)).ravel()
+    return cache["G"], cache["detJ"]
+
+
+def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None):
+    """Global tangent (n_dofs, n_dofs) CSR for cell moduli G_cell, K_cell (n_cells,).
+
+    With u (n_nodes, 3) the total-Lagrangian tangent at that state: material part on
+    delta E = sym(F^T grad delta u), plus the initial-stress part grad N_a . S grad N_b with
+    the cell 2nd Piola-Kirchhoff stress S_cell (n_cells, 3, 3). It matters here: the
+    stretched stratum corneum is a membrane whose stiffness comes from its tension."""
+    cache = {} if cache is None else cache
+    G, detJ = _geometry(lattice, cache)
+    C = G.shape[0]
+    I3 = np.eye(3)
+    ue = None if u is None else u[lattice.hexes]                    # (C, 8, 3)
+    Kd = np.zeros((C, 24, 24))
+    Kg = np.zeros((C, 24, 24))
+    bbar = np.zeros((C, 24))
+    for g in range(8):
+        Bg = G[:, g]                                                # (C, 8, 3)
+        w = detJ[:, g]
+        F = np.broadcast_to(I3, (C, 3, 3)) if ue is None else \
+            I3 + np.einsum("cai,caj->cij", ue, Bg)
+        # delta E_kl for a unit displacement of node a along i: 1/2 (F_ik N_a,l + F_il N_a,k)
+        FN = np.einsum("cik,cal->caikl", F, Bg)
+        E = 0.5 * (FN + FN.transpose(0, 1, 2, 4, 3))
+        tr = np.einsum("caikk->cai", E)
+        Edev = E - tr[..., None, None] * I3 / 3.0
+        Kd += 2.0 * np.einsum("caikl,cbjkl,c->caibj", Edev, E, w).reshape(C, 24, 24)
+        bbar += (tr * w[:, None, None]).reshape(C, 24)
+        if S_cell is not None:
+            gSg = np.einsum("cak,ckl,cbl,c->cab", Bg, S_cell, Bg, w)
+            Kg += np.einsum("cab,ij->caibj", gSg, I3).reshape(C, 24, 24)
+    V = detJ.sum(axis=1)
+    Kv = np.einsum("ca,cb,c->cab", bbar, bbar, 1.0 / V)
+    data = G_cell[:, None, None] * Kd + K_cell[:, None, None] * Kv + Kg
+    n = lattice.n_dofs
+    K = sp.coo_matrix((data.ravel(), (cache["rows"], cache["cols"])), shape=(n, n)).tocsr()
+    K.sum_duplicates()
+    return K, cache
+
+
+def second_piola(lattice, u, cauchy6, cache):
+    """Cell 2nd Piola-Kirchhoff stress S = J F^-1 sigma F^-T at the cell centre."""
+    from .kernels import shape_gradients_ref
+    dN = shape_gradients_ref()[8]
+    Xe = lattice.points[lattice.hexes]
+    J = np.einsum("cai,aj->cij", Xe, dN)
+    Gc = np.einsum("aj,cji->cai", dN, np.linalg.inv(J))
+    F = np.eye(3) + np.einsum("cai,caj->cij", u[lattice.hexes], Gc)
+    s = cauchy6
+    sig = np.stack([np.stack([s[:, 0], s[:, 5], s[:, 4]], -1),
+                    np.stack([s[:, 5], s[:, 1], s[:, 3]], -1),
+                    np.stack([s[:, 4], s[:, 3], s[:, 2]], -1)], 1)
+    Fi = np.linalg.inv(F)
+    return np.linalg.det(F)[:, None, None] * Fi @ sig @ Fi.transpose(0, 2, 1)
+
+
+def apply_dirichlet(K, fixed):
+    """Zero rows and columns of fixed dofs, unit diagonal (homogeneous Dirichlet)."""
+    free = (~fixed.ravel()).astype(float)
+    D = sp.diags(free)
+    return (D @ K @ D + sp.diags(1.0 - free)).tocsr()
