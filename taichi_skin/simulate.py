@@ -119,7 +119,7 @@ class Simulation:
         self._stiff_cache = None
         self._built_for = None
         self._stale = False
-        self.rebuild_iterations = 80      # a step slower than this rebuilds the tangent
+        self.rebuild_iterations = 120     # a step slower than this rebuilds the tangent
         self.dr = None
 
     # ---- set-up ------------------------------------------------------------------------
@@ -204,7 +204,7 @@ class Simulation:
             self.dr.hi = np.maximum(hi, 1.15 * self.dr.estimate_lmax(u))
         self._built_for = Ge
         self._stale = False
-        self._top_at_build = 0.0 if u is None else float(np.max(np.abs(u[:, self.lattice.top_node, 2])))
+        self._its_after_build = None
         self.info.setdefault("preconditioner_builds", []).append(
             {"dt_s": dt, "seconds": round(time.time() - t0, 3), "kappa": float(hi[0] / lo[0]),
              "levels": getattr(M, "describe", lambda: "")()})
@@ -282,10 +282,7 @@ class Simulation:
                     raise ConvergenceError(status[0])
                 self.k.commit()
                 self._fext_prev = fext
-                top = float(np.max(np.abs(u_new[:, self.lattice.top_node, 2])))
-                drift = abs(top - self._top_at_build) > 0.25 * max(self._top_at_build, 1e-7)
-                if drift or st.iterations.max() > self.rebuild_iterations or st.restarts.max() > 0:
-                    self._stale = True
+                self._check_tangent(st)
                 u_prev, dt_prev, u, t = u, dt, u_new, t_new
                 n += 1
                 uz, szz, ufull, sig = self.probe_values()
@@ -315,6 +312,16 @@ class Simulation:
                                  np.array(pres)[:, b], np.array(uzs)[:, b], np.array(szzs)[:, b],
                                  its_arr[:, b], np.array(ress)[:, b], status[b], wall, info))
         return out
+
+    def _check_tangent(self, st):
+        """Mark the preconditioner stale when the iterations show that the tangent drifted:
+        50 % more iterations than just after the build, any restart, or the hard budget."""
+        its = int(st.iterations.max())
+        if self._its_after_build is None:
+            self._its_after_build = its
+        slow = its > max(1.5 * self._its_after_build, self._its_after_build + 15)
+        if slow or its > self.rebuild_iterations or st.restarts.max() > 0:
+            self._stale = True
 
     def _continuation(self, u, fext, t_new, members, parts=4):
         """Retry a step that failed by walking its load increment in `parts` sub-increments
