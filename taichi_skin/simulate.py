@@ -282,7 +282,7 @@ class Simulation:
                     raise ConvergenceError(status[0])
                 self.k.commit()
                 self._fext_prev = fext
-                self._check_tangent(st)
+                self._check_tangent(st, jump=not stepper.smooth(t, t_new))
                 u_prev, dt_prev, u, t = u, dt, u_new, t_new
                 n += 1
                 uz, szz, ufull, sig = self.probe_values()
@@ -313,14 +313,15 @@ class Simulation:
                                  its_arr[:, b], np.array(ress)[:, b], status[b], wall, info))
         return out
 
-    def _check_tangent(self, st):
+    def _check_tangent(self, st, jump=False):
         """Mark the preconditioner stale when the iterations show that the tangent drifted:
         50 % more iterations than just after the build, any restart, or the hard budget."""
         its = int(st.iterations.max())
         if self._its_after_build is None:
             self._its_after_build = its
-        slow = its > max(1.5 * self._its_after_build, self._its_after_build + 15)
-        if slow or its > self.rebuild_iterations or st.restarts.max() > 0:
+        self._its_after_build = min(self._its_after_build, its)
+        slow = its > max(1.5 * self._its_after_build, self._its_after_build + 15, 30)
+        if slow or its > self.rebuild_iterations or st.restarts.max() > 0 or jump:
             self._stale = True
 
     def _continuation(self, u, fext, t_new, members, parts=4):
@@ -403,7 +404,7 @@ class AdaptiveSteps:
     A step over 2x the tolerance is redone with half the step. The step just after the
     release is short (dt_dwell_s, at most tau/50): an instantaneous jump is not a rate."""
 
-    load_tol = 0.04
+    load_tol = 0.15
     q_tol = 0.25
 
     def __init__(self, sim, sched):
@@ -447,13 +448,18 @@ class AdaptiveSteps:
         q = np.sqrt(np.maximum(sim.k.q2.to_numpy(), 0))
         self.q_peak = np.maximum(self.q_peak, q)
         rho_q = float(np.max(dq / np.maximum(self.q_peak, 1e-300))) / self.q_tol
-        self.u_peak = max(self.u_peak, float(np.max(np.abs(u_new[:, self.top, 2]))))
-        rho_u = 0.0
-        if pred is not None:
-            rho_u = float(np.max(np.abs(u_new - pred))) / self.u_peak / self.s.adaptive_tol
+        top = float(np.max(np.abs(u_new[:, self.top, 2])))
+        self.u_peak = max(self.u_peak, top)
         jump = t <= self.release + 1e-9 < t + dt
         in_ramp = t + dt <= self.s.ramp_s + 1e-9
-        rho = 0.0 if in_ramp else max(rho_u, rho_q)    # the load increment rules the ramp
+        scale = self.u_peak
+        if in_ramp:      # early in the ramp, measure against the projected peak deflection
+            frac = float(jetmod.pressure_fraction(t + dt, self.s))
+            scale = max(scale, top / max(frac, 1e-3))
+        rho_u = 0.0
+        if pred is not None:
+            rho_u = float(np.max(np.abs(u_new - pred))) / scale / self.s.adaptive_tol
+        rho = rho_u if in_ramp else max(rho_u, rho_q)
         if not jump and rho > 2.0 and dt > 2 * self.s.dt_min_s:
             return False, 0.5 * dt
         self.after_jump = jump

@@ -139,7 +139,7 @@ def _make_class(ti, real):
             return G, detJ
 
         @ti.func
-        def element(self, b, e, mode: ti.template()):
+        def element(self, b, e, mode: ti.template(), u: ti.template(), f: ti.template()):
             """PHYSICS.md 4-5: nodal forces of cell e (mode 0), plus history commit (1),
             or the cell-mean Cauchy stress (2)."""
             lay = self.layer[e]
@@ -151,7 +151,7 @@ def _make_class(ti, real):
             for a in ti.static(range(8)):
                 n = self.hexes[e][a]
                 Xe[a, :] = self.X[n]
-                Ue[a, :] = self.u[b, n]
+                Ue[a, :] = u[b, n]
             I = ti.Matrix.identity(real, 3)
             fe = ti.Matrix.zero(real, 8, 3)
             sig = ti.Matrix.zero(real, 3, 3)
@@ -232,18 +232,30 @@ def _make_class(ti, real):
             elif ti.static(mode != 3):
                 for a in ti.static(range(8)):
                     n = self.hexes[e][a]
-                    self.f[b, n] += fe[a, :]
+                    f[b, n] += fe[a, :]
 
-        # ---- kernels -------------------------------------------------------------------
+        # ---- kernels ----------------------------------------------------------------------
+        # Each kernel exists twice: on the fields (u, f) and on external arrays (numpy on the
+        # CPU: zero copy, the dynamic relaxation's hot path).
+        @ti.func
+        def _force(self, u: ti.template(), f: ti.template()):
+            for b, n in ti.ndrange(self.B, self.N):
+                if self.active[b]:
+                    f[b, n] = ti.Vector.zero(real, 3)
+            for b, e in ti.ndrange(self.B, self.C):
+                if self.active[b]:
+                    self.element(b, e, 0, u, f)
+
         @ti.kernel
         def internal_force(self):
             """f = f_int(u): PHYSICS.md section 4 (sum of P grad N over quadrature points)."""
-            for b, n in self.f:
-                if self.active[b]:
-                    self.f[b, n] = ti.Vector.zero(real, 3)
-            for b, e in ti.ndrange(self.B, self.C):
-                if self.active[b]:
-                    self.element(b, e, 0)
+            self._force(self.u, self.f)
+
+        @ti.kernel
+        def internal_force_nd(self, u: ti.types.ndarray(dtype=ti.math.vec3, ndim=2),
+                              f: ti.types.ndarray(dtype=ti.math.vec3, ndim=2)):
+            """f = f_int(u) on external arrays (PHYSICS.md section 4)."""
+            self._force(u, f)
 
         @ti.kernel
         def commit(self):
@@ -254,7 +266,7 @@ def _make_class(ti, real):
                 self.dq2[b] = 0.0
                 self.q2[b] = 0.0
             for b, e in ti.ndrange(self.B, self.C):
-                self.element(b, e, 1)
+                self.element(b, e, 1, self.u, self.f)
 
         @ti.kernel
         def overstress_change(self):
@@ -263,13 +275,13 @@ def _make_class(ti, real):
                 self.dq2[b] = 0.0
                 self.q2[b] = 0.0
             for b, e in ti.ndrange(self.B, self.C):
-                self.element(b, e, 3)
+                self.element(b, e, 3, self.u, self.f)
 
         @ti.kernel
         def cauchy(self):
             """Cell-mean Cauchy stress sigma = tau / J (PHYSICS.md section 4)."""
             for b, e in ti.ndrange(self.B, self.C):
-                self.element(b, e, 2)
+                self.element(b, e, 2, self.u, self.f)
 
     _CLASS[real] = LatticeKernels
     return LatticeKernels

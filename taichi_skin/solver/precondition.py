@@ -35,9 +35,25 @@ def _column_blocks(A, line_dofs):
     return sp.csc_matrix((A.data[keep], (A.row[keep], A.col[keep])), shape=A.shape)
 
 
+class _BandedSPD:
+    """Cholesky of a symmetric banded matrix (the z-lines: 3 dofs per node, neighbours k +- 1,
+    so half-bandwidth 5), solved by LAPACK's banded routines: O(n) per solve."""
+
+    def __init__(self, M):
+        import scipy.linalg as sla
+        M = sp.triu(sp.csr_matrix(M)).tocoo()
+        u = int((M.col - M.row).max()) if M.nnz else 0
+        ab = np.zeros((u + 1, M.shape[0]))
+        ab[u + M.row - M.col, M.col] = M.data
+        self._solve = sla.cho_solve_banded
+        self.cb = (sla.cholesky_banded(ab, lower=False, check_finite=False), False)
+
+    def solve(self, b):
+        return self._solve(self.cb, b, check_finite=False)
+
+
 def _lu(M):
-    return spla.splu(sp.csc_matrix(M), permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                     options=dict(SymmetricMode=True))
+    return _BandedSPD(M)
 
 
 class ZLine:

@@ -69,21 +69,23 @@ class DynamicRelaxation:
         return np.abs(lam)
 
     def momentum(self, b):
-        lo, hi = 0.9 * self.lo[b], 1.1 * self.hi[b]        # margins for the nonlinear tangent
+        hi = 1.1 * self.hi[b]                               # margins for the nonlinear tangent
+        lo = min(max(0.9 * self.lo[b], 1e-4 * hi), 0.5 * hi)
         sl, sh = np.sqrt(lo), np.sqrt(hi)
         return 4.0 / (sl + sh) ** 2, ((sh - sl) / (sh + sl)) ** 2
 
     def residual(self, u, fext, members):
         """f_ext - f_int(u) on the free dofs for all members (inactive ones untouched)."""
-        self.k.u.from_numpy(u)
-        self.k.internal_force()
-        r = (fext - self.k.f.to_numpy()) * self.free
+        f = self._f
+        self.k.internal_force_nd(np.ascontiguousarray(u), f)
+        r = (fext - f) * self.free
         bad = self.k.bad_cell.to_numpy()
         return r, bad
 
     def solve(self, u0, fext, members=None):
         """Relax every member in `members` (default all) from u0 to equilibrium with fext."""
         B = u0.shape[0]
+        self._f = np.zeros_like(u0)
         members = np.arange(B) if members is None else np.asarray(members)
         u = u0.copy()
         v = np.zeros_like(u)
@@ -139,6 +141,7 @@ class DynamicRelaxation:
                 u[b] += v[b]
                 it[b] += 1
         self.k.active.fill(1)
+        self.k.u.from_numpy(u)                 # the fields hold the accepted trial state
         self.total_iterations += int(it.sum())
         rel = res / np.maximum(fnorm, self.floor / self.tol)
         return u, StepStats(it, rel, conv, restarts, msgs)

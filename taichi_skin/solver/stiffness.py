@@ -84,7 +84,7 @@ def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None):
 
 
 def second_piola(lattice, u, cauchy6, cache):
-    """Cell 2nd Piola-Kirchhoff stress S = J F^-1 sigma F^-T at the cell centre."""
+    """Tensile part of the cell 2nd Piola-Kirchhoff stress S = J F^-1 sigma F^-T."""
     from .kernels import shape_gradients_ref
     dN = shape_gradients_ref()[8]
     Xe = lattice.points[lattice.hexes]
@@ -96,7 +96,11 @@ def second_piola(lattice, u, cauchy6, cache):
                     np.stack([s[:, 5], s[:, 1], s[:, 3]], -1),
                     np.stack([s[:, 4], s[:, 3], s[:, 2]], -1)], 1)
     Fi = np.linalg.inv(F)
-    return np.linalg.det(F)[:, None, None] * Fi @ sig @ Fi.transpose(0, 2, 1)
+    S = np.linalg.det(F)[:, None, None] * Fi @ sig @ Fi.transpose(0, 2, 1)
+    # keep the tensile part only: the preconditioner must stay SPD (a compressed stratum
+    # corneum softens the true tangent; the dynamic relaxation handles that, not M)
+    w, V = np.linalg.eigh(0.5 * (S + S.transpose(0, 2, 1)))
+    return np.einsum("cij,cj,ckj->cik", V, np.maximum(w, 0.0), V)
 
 
 def apply_dirichlet(K, fixed):
