@@ -26,7 +26,8 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None):
         return ti, _STATE["real"]
     real = ti.f64 if precision == "f64" else ti.f32
     ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan, "auto": ti.gpu}[arch]
-    kw = dict(arch=ti_arch, default_fp=real, offline_cache=True, log_level=ti.WARN)
+    kw = dict(arch=ti_arch, default_fp=real, log_level=ti.WARN,
+              offline_cache=not os.environ.get("TAICHI_SKIN_NO_OFFLINE_CACHE"))
     if arch == "cpu":
         kw["cpu_max_num_threads"] = threads or int(os.environ.get("TAICHI_SKIN_THREADS", 0)) \
             or os.cpu_count() or 1

@@ -1,0 +1,132 @@
+"""Solver benchmark: prints the figures of the core and fast-solver issues (not a test).
+
+    python benchmarks/bench_solver.py [--lattices coarse standard] [--ensemble 8] [--compare-line]
+
+For each lattice: cells, dofs, kernel compile time (cold: offline cache off, in a fresh process;
+cached), seconds per DR iteration, cell-updates per second of the force kernel and its share of
+this machine's memory bandwidth (measured with a copy in the same run), DR iterations per step
+for ramp, dwell and return, and the wall time of the young in vivo protocol (9.1/1/14 s).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "scenes" / "young_in_vivo.toml"
+
+
+def compile_time(lattice: str, cached: bool) -> float:
+    """Kernel build + first force evaluation in a fresh process."""
+    code = ("import time, taichi_skin as ts\n"
+            "from taichi_skin.simulate import Simulation\n"
+            f"s = ts.load_scene({str(SCENE)!r}, {{'lattice.preset': {lattice!r}}})\n"
+            "t = time.time(); sim = Simulation(s, quiet=True); print(sim.info['compile_s'])\n")
+    env = dict(os.environ)
+    if not cached:
+        env["TAICHI_SKIN_NO_OFFLINE_CACHE"] = "1"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    try:
+        return float(out.stdout.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return float("nan")
+
+
+def bandwidth_GBs() -> float:
+    a = np.ones(50_000_000)
+    b = np.empty_like(a)
+    t = time.time()
+    for _ in range(5):
+        np.copyto(b, a)
+    return 2 * a.nbytes * 5 / (time.time() - t) / 1e9
+
+
+def force_kernel(sim, reps=30):
+    u = np.zeros((sim.B, sim.lattice.n_nodes, 3))
+    f = np.zeros_like(u)
+    sim.k.internal_force_nd(u, f)
+    t = time.time()
+    for _ in range(reps):
+        sim.k.internal_force_nd(u, f)
+    dt = (time.time() - t) / reps
+    C, N = sim.lattice.n_cells, sim.lattice.n_nodes
+    # bytes touched per evaluation: u and f (read/write), X, connectivity, Maxwell history
+    # (Q_dev and dev H at 8 points, 9 doubles each), layer id
+    nbytes = sim.B * (2 * N * 24 + C * 8 * 2 * 72 + C * 16) + N * 24 + C * 36
+    return dt, sim.B * C / dt, nbytes / dt / 1e9
+
+
+def protocol(lattice, preconditioner="multigrid", members=1, max_steps=200000):
+    import taichi_skin as ts
+    from taichi_skin.simulate import Simulation
+    s = ts.load_scene(SCENE, {"lattice.preset": lattice, "solver.preconditioner": preconditioner})
+    mem = None if members == 1 else [{} for _ in range(members)]
+    sim = Simulation(s, mem, quiet=True)
+    t = time.time()
+    res = sim.run(max_steps=max_steps)[0]
+    wall = time.time() - t
+    its = res.iterations[1:]
+    ph = np.array(res.phase[1:])
+    per = {p: (float(its[ph == p].mean()), int(its[ph == p].max()), int((ph == p).sum()))
+           for p in ("ramp", "dwell", "return") if (ph == p).any()}
+    return sim, res, wall, per
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--lattices", nargs="+", default=["coarse", "standard"])
+    ap.add_argument("--ensemble", type=int, default=8)
+    ap.add_argument("--compare-line", action="store_true",
+                    help="also the line (z-column) preconditioner, first 5 steps")
+    ap.add_argument("--skip-compile", action="store_true")
+    ap.add_argument("--json", default=str(ROOT / "outputs" / "benchmarks" / "solver.json"))
+    args = ap.parse_args()
+    from taichi_skin.solver.runtime import init
+    init("cpu", "f64")
+    bw = bandwidth_GBs()
+    print(f"memory bandwidth (numpy copy): {bw:.1f} GB/s; cores: {os.cpu_count()}")
+    report = {"bandwidth_GBs": bw, "lattices": {}}
+    for lat in args.lattices:
+        r = {}
+        if not args.skip_compile:
+            r["compile_cold_s"] = compile_time(lat, cached=False)
+            r["compile_cached_s"] = compile_time(lat, cached=True)
+        sim, res, wall, per = protocol(lat)
+        dt, cups, gbs = force_kernel(sim)
+        n_it = int(res.iterations.sum())
+        r.update(cells=sim.lattice.n_cells, dofs=sim.lattice.n_dofs, steps=res.info["steps"],
+                 protocol_wall_s=wall, dr_iterations_total=n_it,
+                 seconds_per_dr_iteration=wall / max(n_it, 1),
+                 force_kernel_ms=dt * 1e3, cell_updates_per_s=cups,
+                 force_kernel_GBs=gbs, bandwidth_fraction=gbs / bw,
+                 iterations_per_phase={k: {"mean": v[0], "max": v[1], "steps": v[2]}
+                                       for k, v in per.items()},
+                 max_deflection_mm=float(res.deflection_m.max() * 1e3),
+                 preconditioner_builds=len(res.info.get("preconditioner_builds", [])))
+        print(f"\n== {lat}: {sim.lattice.describe()}")
+        for k, v in r.items():
+            print(f"  {k}: {v}")
+        if args.ensemble > 1 and lat == "coarse":
+            _, _, wall_b, _ = protocol(lat, members=args.ensemble)
+            r["ensemble"] = {"members": args.ensemble, "wall_s": wall_b, "ratio_to_one": wall_b / wall}
+            print(f"  ensemble of {args.ensemble}: {wall_b:.1f} s = {wall_b / wall:.2f} x one member")
+        if args.compare_line:
+            for pc in ("line", "multigrid"):
+                _, resl, wl, perl = protocol(lat, pc, max_steps=5)
+                r[f"first5_{pc}"] = {"wall_s": wl, "iterations": resl.iterations[1:].tolist()}
+                print(f"  first 5 steps, {pc}: {wl:.1f} s, DR iterations {resl.iterations[1:].tolist()}")
+        report["lattices"][lat] = r
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2))
+    print(f"\nwrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
