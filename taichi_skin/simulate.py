@@ -18,7 +18,8 @@ import numpy as np
 
 from . import jet as jetmod
 from .lattice import build_lattice
-from .scene import Scene, load_scene, scene_to_toml
+from .effects import build_effects
+from .scene import Scene, SceneError, load_scene, scene_to_toml
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
 from .solver.relax import ConvergenceError, DynamicRelaxation
@@ -43,10 +44,12 @@ class RunResult:
     wall_s: float = 0.0
     info: dict = field(default_factory=dict)
 
+    observed_m: np.ndarray | None = None   # after measurement-side effects
+
     @property
     def deflection_m(self) -> np.ndarray:
-        """Top-centre deflection, positive into the skin."""
-        return -self.probe_uz_m[:, 0]
+        """Top-centre deflection as the laser sees it, positive into the skin."""
+        return -self.probe_uz_m[:, 0] if self.observed_m is None else self.observed_m
 
     def deflection_at(self, t):
         return np.interp(t, self.time_s, self.deflection_m)
@@ -106,9 +109,20 @@ class Simulation:
         self.lattice = build_lattice(scene)
         self.free = ~self.lattice.fixed_mask()
         t0 = time.time()
+        from .solver.runtime import init
+        self.real = init(self.arch, self.precision)[1]
+        self._material_arrays()
+        try:
+            self.effects = build_effects(self.scenes, self)
+        except ValueError as exc:
+            raise SceneError(f"{scene.source or scene.name}: {exc}") from None
+        for e in self.effects:
+            if e.hook == "material":
+                e.material(self.__dict__)
+        terms = [t for t in (e.term() for e in self.effects if e.hook == "stress") if t is not None]
         self.k = kmod.build_kernels(self.lattice, self.B, len(scene.layers), self.arch,
                                     self.precision, small_strain=sv.kinematics == "small",
-                                    terms=terms_factory(self) if terms_factory else ())
+                                    terms=terms)
         self.info = {"lattice": self.lattice.describe(), "cells": self.lattice.n_cells,
                      "dofs": self.lattice.n_dofs, "members": self.B, "arch": self.arch,
                      "precision": self.precision, "preconditioner": sv.preconditioner}
@@ -123,13 +137,14 @@ class Simulation:
         self.dr = None
 
     # ---- set-up ------------------------------------------------------------------------
-    def _setup_material(self):
-        L = len(self.base.layers)
+    def _material_arrays(self):
+        """Per-member, per-layer Zener parameters (B, L), SI (PHYSICS.md section 5)."""
         arr = lambda attr: np.array([[getattr(l, attr) for l in s.layers] for s in self.scenes])
         self.G_inf, self.K_inf = arr("G_inf_Pa"), arr("K_inf_Pa")
         self.G1, self.K1 = arr("G1_Pa"), arr("K1_Pa")
         self.tau_d, self.tau_v = arr("tau_d_s"), arr("tau_v_s")
-        assert self.G_inf.shape == (self.B, L)
+
+    def _setup_material(self):
         self.k.set_layer_params("G_inf", self.G_inf)
         self.k.set_layer_params("K_inf", self.K_inf)
 
@@ -155,6 +170,8 @@ class Simulation:
         av, bv = coeffs(self.K1, self.tau_v)
         for name, val in (("a_d", ad), ("b_d", bd), ("a_v", av), ("b_v", bv)):
             self.k.set_layer_params(name, val)
+        for e in self.effects:
+            e.set_step(dt)
         self._ensure_preconditioner(dt)
 
     def _ensure_preconditioner(self, dt):
@@ -234,6 +251,8 @@ class Simulation:
         wall0 = time.time()
         B = self.B
         self.k.reset_state()
+        for e in self.effects:
+            e.reset()
         u = np.zeros((B, self.lattice.n_nodes, 3))
         times, phases, pres = [0.0], ["ramp"], [np.zeros(B)]
         uz0, szz0, _, _ = self.probe_values()
@@ -256,7 +275,7 @@ class Simulation:
                 t_new = t + dt
                 phase = jetmod.phase_at(t_new, sched)
                 self.set_step(dt)
-                frac = float(jetmod.pressure_fraction(t_new, sched))
+                frac = self.load_fraction(t_new)
                 fext = (frac * self.p_peak)[:, None, None] * self.g
                 self._dt_now = dt
                 u0, pred = u.copy(), None
@@ -264,7 +283,7 @@ class Simulation:
                     pred = u + (dt / dt_prev) * (u - u_prev)       # 2nd-order predictor
                     u0 = u + min(dt / dt_prev, 1.0) * (u - u_prev)
                 members = np.flatnonzero(alive)
-                u_new, st = self.dr.solve(u0, fext, members)
+                u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
                 if not st.converged[alive].all() and not getattr(self, "_continuing", False):
                     u_new, st = self._continuation(u, fext, t_new, members)
                 accept, dt_retry = stepper.check(self, t, dt, st, u_new, pred)
@@ -291,7 +310,7 @@ class Simulation:
                 for b, rec in enumerate(recorders or []):
                     if rec is None:
                         continue
-                    rec.step(t, phase, frac * self.p_peak[b], uz[b], szz[b],
+                    rec.step(t, phase, frac[b] * self.p_peak[b], uz[b], szz[b],
                              int(st.iterations[b]), float(st.residual[b]))
                     for label in [lab for ts, lab in snaps if abs(ts - t) < 1e-9]:
                         rec.snapshot(t, label, ufull[b], sig[b])
@@ -308,10 +327,39 @@ class Simulation:
             info = dict(self.info, steps=n, total_dr_iterations=int(its_arr[:, b].sum()),
                         mean_dr_iterations=float(its_arr[1:, b].mean()) if n else 0.0,
                         max_dr_iterations=int(its_arr[:, b].max()))
-            out.append(RunResult(self.scenes[b], np.array(times), list(phases),
-                                 np.array(pres)[:, b], np.array(uzs)[:, b], np.array(szzs)[:, b],
-                                 its_arr[:, b], np.array(ress)[:, b], status[b], wall, info))
+            r = RunResult(self.scenes[b], np.array(times), list(phases),
+                          np.array(pres)[:, b], np.array(uzs)[:, b], np.array(szzs)[:, b],
+                          its_arr[:, b], np.array(ress)[:, b], status[b], wall, info)
+            obs = -r.probe_uz_m[:, 0]
+            for e in self.effects:
+                if e.hook == "measurement":
+                    obs = e.observe(r.time_s, obs, self.base.schedule, b)
+            r.observed_m = None if obs is None or np.array_equal(obs, -r.probe_uz_m[:, 0]) else obs
+            out.append(r)
         return out
+
+    def load_fraction(self, t):
+        """Per-member p0(t) / p0_peak: the schedule (PHYSICS.md 2), then the load effects."""
+        frac = np.full(self.B, float(jetmod.pressure_fraction(t, self.base.schedule)))
+        for e in self.effects:
+            if e.hook == "load":
+                frac = e.load_fraction(t, frac, self.base.schedule)
+        return frac
+
+    def _load_fn(self, fext):
+        """f_ext(u) when an effect makes the load depend on the deflection, else None."""
+        fx = [e for e in self.effects if e.hook == "load" and e.load_factor(np.zeros(self.B)) is not None]
+        if not fx:
+            return None
+        top = self.lattice.top_node
+
+        def fn(u):
+            w = -u[:, top, 2]
+            factor = np.ones(self.B)
+            for e in fx:
+                factor = factor * e.load_factor(w)
+            return fext * factor[:, None, None]
+        return fn
 
     def _check_tangent(self, st, jump=False):
         """Mark the preconditioner stale when the iterations show that the tangent drifted:
@@ -335,7 +383,8 @@ class Simulation:
         self._ensure_preconditioner(self._dt_now)
         for j in range(1, parts + 1):
             lam = j / parts
-            uc, st = self.dr.solve(uc, f_old + lam * (fext - f_old), members)
+            fl = f_old + lam * (fext - f_old)
+            uc, st = self.dr.solve(uc, fl, members, self._load_fn(fl))
             if not st.converged[members].all():
                 return uc, st
         return uc, st

@@ -82,7 +82,7 @@ class DynamicRelaxation:
         bad = self.k.bad_cell.to_numpy()
         return r, bad
 
-    def solve(self, u0, fext, members=None):
+    def solve(self, u0, fext, members=None, load_fn=None):
         """Relax every member in `members` (default all) from u0 to equilibrium with fext."""
         B = u0.shape[0]
         self._f = np.zeros_like(u0)
@@ -102,6 +102,8 @@ class DynamicRelaxation:
         self.k.bad_cell.fill(0)
         for _ in range(self.max_it + 1):
             self.k.active.from_numpy(act.astype(np.int32))
+            if load_fn is not None:                  # a deflection-dependent load
+                fext = load_fn(u)
             r, bad = self.residual(u, fext, act)
             rn = np.linalg.norm(r.reshape(B, -1), axis=1)
             if _DEBUG and _DEBUG_DR and it[0] % 10 == 0:

@@ -1,0 +1,14 @@
+"""Physical effects the base Zener model lacks (PHYSICS.md section 8), as plug-ins.
+
+Each effect is one module: a name, a paragraph of physics with its source, parameters with
+units, bounds and the value that switches it off (so the base model is nested in the extended
+one), and one hook into the simulation:
+- "stress": an extra rotated-Kirchhoff stress term compiled into the force kernel
+  (a Taichi object with a @ti.func `stress(...)`, its own state fields, `set_step(dt)`);
+- "load": a change to the jet load (its time history, or its dependence on the deflection);
+- "material": a change to the per-layer Zener parameters before the run;
+- "measurement": a transform of the predicted deflection before it meets the data.
+A user effect is one Python file with a class deriving from `Effect`, named in a scene as
+`[[effects]] kind = "my_effects.py:Crosslinks"` (path relative to the scene file).
+"""
+from .base import Effect, Param, build_effects, effect_class, registry  # noqa: F401

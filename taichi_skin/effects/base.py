@@ -1,0 +1,116 @@
+"""The effect interface and registry (see the package docstring)."""
+from __future__ import annotations
+
+import importlib.util
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Param:
+    unit: str           # also the suffix of the parameter's key, e.g. "E2_MPa"
+    off: float          # the value at which the effect vanishes exactly
+    lower: float        # bounds for fitting
+    upper: float
+    typical: float      # a realistic "switched on a little" size for fingerprints
+    log: bool = True    # fit in log space (positive parameters)
+
+
+class Effect:
+    """Base class. Subclasses set `name`, `hook`, `params` and override the hooks they use."""
+    name = "effect"
+    hook = "stress"              # "stress" | "load" | "material" | "measurement"
+    params: dict[str, Param] = {}
+    __doc__ = "An effect."
+
+    def __init__(self, values: list[dict], sim):
+        """values: for each ensemble member, its parameter values (off values if absent)."""
+        self.B = len(values)
+        self.v = {k: np.array([m.get(k, p.off) for m in values], dtype=float)
+                  for k, p in self.params.items()}
+        self.sim = sim
+
+    # --- hooks (defaults: do nothing) --------------------------------------------------
+    def term(self):
+        """Kernel term object (hook "stress"), created before the kernels compile."""
+        return None
+
+    def set_step(self, dt):
+        """Coefficients of a step of size dt (hook "stress")."""
+
+    def reset(self):
+        """Zero the effect's state before a run."""
+
+    def material(self, arrays: dict):
+        """Modify per-member per-layer arrays G_inf, K_inf, G1, K1, tau_d, tau_v (B, L)."""
+
+    def load_fraction(self, t, frac, sched):
+        """Per-member pressure fraction (B,) at time t from the base fraction frac (B,)."""
+        return frac
+
+    def load_factor(self, deflection_m):
+        """Per-member factor (B,) on the pressure for the current central deflection."""
+        return None
+
+    def observe(self, t, u, sched, b):
+        """Deflection (positive into the skin) as the laser would see it, member b."""
+        return u
+
+    def is_off(self, b) -> bool:
+        return all(self.v[k][b] == p.off for k, p in self.params.items())
+
+
+registry: dict[str, type] = {}
+
+
+def register(cls):
+    registry[cls.name] = cls
+    return cls
+
+
+def effect_class(kind: str, base_dir: str | Path | None = None) -> type:
+    """A built-in effect by name, or "file.py:ClassName" loaded from a user file."""
+    from . import builtin  # noqa: F401  (fills the registry)
+    if ":" in kind:
+        file, cls_name = kind.rsplit(":", 1)
+        path = Path(file)
+        if not path.is_absolute() and base_dir is not None:
+            path = Path(base_dir) / path
+        if not path.exists():
+            raise ValueError(f"effects.kind: file {path} not found; allowed: a built-in effect "
+                             f"({', '.join(sorted(registry))}) or 'file.py:ClassName'")
+        spec = importlib.util.spec_from_file_location(f"taichi_skin_user_{path.stem}", path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        cls = getattr(mod, cls_name, None)
+        if not (isinstance(cls, type) and issubclass(cls, Effect)):
+            raise ValueError(f"effects.kind: {kind}: no Effect subclass {cls_name!r} in {path}")
+        return cls
+    if kind not in registry:
+        raise ValueError(f"effects.kind: unknown effect {kind!r}; allowed: "
+                         f"{', '.join(sorted(registry))} or 'file.py:ClassName'")
+    return registry[kind]
+
+
+def build_effects(scenes, sim) -> list[Effect]:
+    """One Effect object per kind used by any member; absent members get the off values."""
+    kinds: dict[str, type] = {}
+    per_member: dict[str, list[dict]] = {}
+    for b, s in enumerate(scenes):
+        base_dir = Path(s.source).parent if s.source else None
+        for i, spec in enumerate(s.effects):
+            cls = effect_class(spec.kind, base_dir)
+            for k in spec.params:
+                if k not in cls.params:
+                    raise ValueError(f"effects[{i}].{k}: unknown parameter of {cls.name}; "
+                                     f"allowed: {', '.join(cls.params)}")
+            kinds[cls.name] = cls
+            per_member.setdefault(cls.name, [{} for _ in scenes])[b] = dict(spec.params)
+    return [cls(per_member[name], sim) for name, cls in kinds.items()]
+
+
+def finite(x):
+    return math.isfinite(x)

@@ -1,0 +1,225 @@
+"""The built-in effects (PHYSICS.md section 8). Each is nested: at its off value the base Zener
+model is recovered exactly."""
+
+
+import numpy as np
+
+from .base import Effect, Param, register
+
+
+def _ti():
+    from ..solver.runtime import init
+    return init()[0]
+
+
+@register
+class SecondMaxwell(Effect):
+    """A second, slower Maxwell branch (generalised Maxwell / Prony series) in every layer.
+
+    Skin relaxes over several time scales (e.g. Pailler-Mattei et al. 2008; Flynn et al. 2011):
+    one Maxwell branch (E1, tau_d) captures the fast one, a second branch E2 with its own
+    relaxation time tau2 (deviatoric, same exponential integrator as PHYSICS.md 5) the slow one:
+    Q2(n+1) = a2 Q2(n) + b2 (dev H(n+1) - dev H(n)), a2 = exp(-dt/tau2),
+    b2 = 2 G2 tau2/dt (1 - a2), G2 = E2 / (2 (1 + nu)). Off: E2 = 0."""
+    name = "second_maxwell"
+    hook = "stress"
+    params = {"E2_MPa": Param("MPa", 0.0, 1e-6, 1.0, 1e-3),
+              "tau2_s": Param("s", 100.0, 0.05, 1e5, 100.0)}
+
+    def is_off(self, b):
+        return self.v["E2_MPa"][b] == 0.0
+
+    def term(self):
+        ti = _ti()
+        sim = self.sim
+        B, C, L = sim.B, sim.lattice.n_cells, len(sim.base.layers)
+        nu = np.array([[l.nu for l in s.layers] for s in sim.scenes])
+        self.G2 = self.v["E2_MPa"][:, None] * 1e6 / (2 * (1 + nu))
+        real = sim.real
+
+        @ti.data_oriented
+        class Term:
+            def __init__(self):
+                self.Q = ti.Matrix.field(3, 3, real, (B, C, 8))
+                self.Hn = ti.Matrix.field(3, 3, real, (B, C, 8))
+                self.a = ti.field(real, (B, L))
+                self.b = ti.field(real, (B, L))
+
+            @ti.func
+            def stress(self, b, e, g, lay, H, devH, lnJ, mode: ti.template()):
+                Q = self.a[b, lay] * self.Q[b, e, g] + self.b[b, lay] * (devH - self.Hn[b, e, g])
+                if ti.static(mode == 1):
+                    self.Q[b, e, g] = Q
+                    self.Hn[b, e, g] = devH
+                return Q
+
+        self._term = Term()
+        return self._term
+
+    def set_step(self, dt):
+        tau = self.v["tau2_s"][:, None]
+        a = np.exp(-dt / tau) * np.ones_like(self.G2)
+        b = 2 * self.G2 * tau / dt * (1 - np.exp(-dt / tau))
+        self._term.a.from_numpy(a)
+        self._term.b.from_numpy(b)
+
+    def reset(self):
+        self._term.Q.fill(0)
+        self._term.Hn.fill(0)
+
+
+@register
+class StrainStiffening(Effect):
+    """Strain stiffening of the collagen network: exponential (Fung-type) deviatoric energy
+    W = G/beta (exp(beta |dev H|^2) - 1) per layer, so the elastic branch's stress becomes
+    2 G exp(beta |dev H|^2) dev H (Fung 1993; the exponential skin laws of Tong & Fung 1976).
+    The extra stress 2 G (exp(beta |dev H|^2) - 1) dev H vanishes at beta = 0 (off)."""
+    name = "strain_stiffening"
+    hook = "stress"
+    params = {"beta": Param("-", 0.0, 1e-3, 200.0, 10.0)}
+
+    def term(self):
+        ti = _ti()
+        sim = self.sim
+        B, L = sim.B, len(sim.base.layers)
+        real = sim.real
+        G = sim.G_inf.copy()
+        beta = self.v["beta"]
+
+        @ti.data_oriented
+        class Term:
+            def __init__(self):
+                self.G = ti.field(real, (B, L))
+                self.beta = ti.field(real, B)
+                self.G.from_numpy(G)
+                self.beta.from_numpy(beta)
+
+            @ti.func
+            def stress(self, b, e, g, lay, H, devH, lnJ, mode: ti.template()):
+                x = self.beta[b] * devH.norm_sqr()
+                return 2.0 * self.G[b, lay] * (ti.exp(x) - 1.0) * devH
+
+        return Term()
+
+
+@register
+class Pretension(Effect):
+    """In vivo in-plane pre-tension of the skin layers (Langer lines: anisotropic): a constant
+    rotated-Kirchhoff stress diag(sigma_x, sigma_y, 0) in the SC, VE and DE (not the HY),
+    carried by the lateral supports, in equilibrium in the reference state (Flynn et al. 2011
+    use such a prestress on the forearm). Off: sigma_x = sigma_y = 0."""
+    name = "pretension"
+    hook = "stress"
+    params = {"sigma_x_kPa": Param("kPa", 0.0, -50.0, 200.0, 5.0, log=False),
+              "sigma_y_kPa": Param("kPa", 0.0, -50.0, 200.0, 5.0, log=False)}
+    layers = ("SC", "VE", "DE")
+
+    def term(self):
+        ti = _ti()
+        sim = self.sim
+        B, L = sim.B, len(sim.base.layers)
+        real = sim.real
+        mask = np.array([[1.0 if l.name in self.layers else 0.0 for l in sim.base.layers]] * B)
+        sx = self.v["sigma_x_kPa"][:, None] * 1e3 * mask
+        sy = self.v["sigma_y_kPa"][:, None] * 1e3 * mask
+
+        @ti.data_oriented
+        class Term:
+            def __init__(self):
+                self.sx = ti.field(real, (B, L))
+                self.sy = ti.field(real, (B, L))
+                self.sx.from_numpy(sx)
+                self.sy.from_numpy(sy)
+
+            @ti.func
+            def stress(self, b, e, g, lay, H, devH, lnJ, mode: ti.template()):
+                T = ti.Matrix.zero(real, 3, 3)
+                T[0, 0] = self.sx[b, lay]
+                T[1, 1] = self.sy[b, lay]
+                return T
+
+        return Term()
+
+
+@register
+class VolumetricCreep(Effect):
+    """Volumetric creep / fluid drainage: the volumetric Maxwell part relaxes with its own
+    time tau_v = ratio * tau_d (finite eta_v, paper Eq. 8; a poroelastic-like drainage when
+    tau_v >> tau_d). The base model has tau_v = tau_d (ratio 1, off)."""
+    name = "volumetric_creep"
+    hook = "material"
+    params = {"tau_v_ratio": Param("-", 1.0, 0.01, 1e3, 10.0)}
+
+    def material(self, arrays):
+        arrays["tau_v"] = arrays["tau_d"] * self.v["tau_v_ratio"][:, None]
+
+
+@register
+class StandoffJet(Effect):
+    """Standoff-dependent jet: as the skin sinks by w, the nozzle-skin gap grows from h0 to
+    h0 + w and the stagnation pressure of the impinging jet falls. Beyond the potential core
+    (about 5 nozzle diameters; here h0 = 10 mm = 5 d) the centreline velocity decays as 1/x,
+    so p0 ~ x^-2 (Beltaos & Rajaratnam 1974): p = p0 (h0 / (h0 + w))^n. Off: n = 0."""
+    name = "standoff_jet"
+    hook = "load"
+    params = {"n": Param("-", 0.0, 1e-3, 20.0, 2.0)}
+
+    def load_factor(self, deflection_m):
+        h0 = np.array([s.jet.standoff_mm * 1e-3 for s in self.sim.scenes])
+        return (h0 / (h0 + np.maximum(deflection_m, -0.9 * h0))) ** self.v["n"]
+
+
+@register
+class ValveLag(Effect):
+    """Flow-controller / valve lag: the delivered flux follows the set point through a
+    first-order lag, dQ/dt = (Q_set - Q) / tau, on the ramp and on the release (the valve does
+    not cut the jet at once). p0 ~ Q^2 as in PHYSICS.md 2. Off: tau = 0."""
+    name = "valve_lag"
+    hook = "load"
+    params = {"tau_valve_s": Param("s", 0.0, 1e-3, 10.0, 0.3)}
+
+    def load_fraction(self, t, frac, sched):
+        out = np.array(frac, dtype=float)
+        for b, tau in enumerate(self.v["tau_valve_s"]):
+            if tau > 0:
+                ts, q = self._lagged(b, tau, sched)
+                out[b] = np.interp(t, ts, q) ** 2
+        return out
+
+    def _lagged(self, b, tau, sched):
+        """Exact first-order filter of the set point on a fine uniform grid (cached)."""
+        from scipy.signal import lfilter
+        from ..jet import flux_fraction
+        cache = self.__dict__.setdefault("_cache", {})
+        if b not in cache:
+            dt = min(tau / 20, 1e-3)
+            t_end = min(sched.total_s, sched.ramp_s + sched.dwell_s + 40 * tau)
+            ts = np.arange(0.0, t_end + dt, dt)
+            x = flux_fraction(ts, sched)
+            a = np.exp(-dt / tau)
+            mid = np.concatenate([[0.0], 0.5 * (x[1:] + x[:-1])])
+            q = lfilter([1 - a], [1, -a], mid)
+            ts, q = np.append(ts, sched.total_s + 1), np.append(q, 0.0)
+            cache[b] = (ts, q)
+        return cache[b]
+
+
+@register
+class IncompleteRecovery(Effect):
+    """Incomplete recovery: a non-recovering viscous flow in series with the skin (the series
+    dashpot of a Burgers model), linear in the load: the laser sees
+    u_obs(t) = u(t) + c * int_0^t p(s)/p_peak ds, which grows under the jet and stays after
+    the release. Off: c = 0."""
+    name = "incomplete_recovery"
+    hook = "measurement"
+    params = {"flow_um_per_s": Param("um/s", 0.0, 1e-4, 100.0, 1.0)}
+
+    def observe(self, t, u, sched, b):
+        from ..jet import pressure_fraction
+        c = self.v["flow_um_per_s"][b] * 1e-6
+        if c == 0.0:
+            return u
+        tf = np.linspace(0, t[-1], max(2000, 4 * len(t)))
+        imp = np.concatenate([[0], np.cumsum(0.5 * np.diff(tf) * (pressure_fraction(tf[1:], sched)
+                                                                  + pressure_fraction(tf[:-1], sched)))])
+        return u + c * np.interp(t, tf, imp)
