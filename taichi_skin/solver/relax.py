@@ -79,8 +79,7 @@ class DynamicRelaxation:
         f = self._f
         self.k.internal_force_nd(np.ascontiguousarray(u), f)
         r = (fext - f) * self.free
-        bad = self.k.bad_cell.to_numpy()
-        return r, bad
+        return r
 
     def solve(self, u0, fext, members=None, load_fn=None):
         """Relax every member in `members` (default all) from u0 to equilibrium with fext."""
@@ -100,12 +99,21 @@ class DynamicRelaxation:
         conv = np.zeros(B, dtype=bool)
         msgs = []
         self.k.bad_cell.fill(0)
+        bad = np.zeros(B, dtype=np.int32)
+        sent = None
         for _ in range(self.max_it + 1):
-            self.k.active.from_numpy(act.astype(np.int32))
+            if sent is None or not np.array_equal(sent, act):   # one launch only on change
+                sent = act.copy()
+                self.k.active.from_numpy(act.astype(np.int32))
             if load_fn is not None:                  # a deflection-dependent load
                 fext = load_fn(u)
-            r, bad = self.residual(u, fext, act)
+            r = self.residual(u, fext, act)
             rn = np.linalg.norm(r.reshape(B, -1), axis=1)
+            # inverted cells: the flag is read when the residual looks wrong and every 8
+            # iterations (each read is a kernel launch)
+            if (it.max() % 8 == 0 or not np.all(np.isfinite(rn[act]))
+                    or np.any(rn[act] <= target[act]) or np.any(rn[act] > 1e3 * best[act])):
+                bad = self.k.bad_cell.to_numpy()
             if _DEBUG and _DEBUG_DR and it[0] % 10 == 0:
                 print(f"    DR it {it[0]:5d} rel res {rn[0] / max(fnorm[0], 1e-300):.3e} "
                       f"restarts {restarts[0]} hi {self.hi[0]:.3g}", flush=True)
@@ -132,7 +140,9 @@ class DynamicRelaxation:
                     msgs.append((b, f"no convergence in {self.max_it} iterations"))
             if not act.any():
                 break
-            self.k.bad_cell.fill(0)
+            if bad.any():
+                self.k.bad_cell.fill(0)
+                bad[:] = 0
             idx = np.flatnonzero(act & ~skip)
             if idx.size == 0:
                 continue
