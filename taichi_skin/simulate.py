@@ -106,6 +106,11 @@ class Simulation:
         self.quiet = quiet
         sv = scene.solver
         self.arch, self.precision = arch or sv.arch, precision or sv.precision
+        if self.precision == "f32" and sv.tolerance < 1e-4:
+            # f32 round-off of the stiff stratum-corneum forces floors the residual near 3e-5
+            raise SceneError(f"{scene.source or scene.name}: solver.tolerance: {sv.tolerance:g} "
+                             "is below what f32 reaches on skin lattices (about 3e-5); allowed: "
+                             ">= 1e-4 with precision f32, or precision f64")
         self.lattice = build_lattice(scene)
         self.free = ~self.lattice.fixed_mask()
         t0 = time.time()
@@ -212,8 +217,12 @@ class Simulation:
                 lo[b], hi[b] = lb[0], hb[0]
         sv = self.base.solver
         if self.dr is None:
+            floor = sv.residual_floor_N
+            if self.precision == "f32":   # round-off floor of f32 forces, ~3e-5 of the peak load
+                peak = np.linalg.norm((self.g * self.free).reshape(self.B, -1), axis=1) * self.p_peak
+                floor = max(floor, 3e-5 * float(peak.max()))
             self.dr = DynamicRelaxation(self.k, self.free, M, (lo, hi), sv.tolerance,
-                                        sv.residual_floor_N, sv.max_iterations)
+                                        floor, sv.max_iterations)
         else:
             self.dr.M, self.dr.lo, self.dr.hi = M, lo, hi
         if u is not None and sv.kinematics == "large":

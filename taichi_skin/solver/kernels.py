@@ -84,6 +84,20 @@ def _make_class(ti, real):
                         V = V @ J
         return ti.Vector([A[0, 0], A[1, 1], A[2, 2]]), V
 
+    @ti.func
+    def log1p(x):
+        """ln(1 + x), accurate for the small strains that f32 would otherwise round away."""
+        r = ti.log(1.0 + x)
+        if ti.abs(x) < 1e-2:
+            r = x * (1.0 - x * (0.5 - x * (1.0 / 3.0 - x * (0.25 - 0.2 * x))))
+        return r
+
+    @ti.func
+    def det_minus_one(A):
+        """det(I + A) - 1 without cancellation: tr A + (tr^2 A - tr A^2) / 2 + det A."""
+        tr = A.trace()
+        return tr + 0.5 * (tr * tr - (A @ A).trace()) + A.determinant()
+
     @ti.data_oriented
     class LatticeKernels:
         def __init__(self, lattice, B, n_layers, small_strain, terms):
@@ -91,6 +105,7 @@ def _make_class(ti, real):
             self.small = small_strain
             self.terms = terms
             self.real = real
+            self.np_real = np.float64 if real == ti.f64 else np.float32
             N, C = self.N, self.C
             self.X = ti.Vector.field(3, real, N)
             self.hexes = ti.Vector.field(8, ti.i32, C)
@@ -157,32 +172,35 @@ def _make_class(ti, real):
             sig = ti.Matrix.zero(real, 3, 3)
             # mean dilatation: J_bar = v / V with v and dv/dx_a integrated at the 8 points
             V0 = 0.0
-            v = 0.0
+            dvol = 0.0                                   # v - V, summed without cancellation
             dv = ti.Matrix.zero(real, 8, 3)
             # deviatoric terms at the 8 Gauss points
             for g in range(8):
                 Gg, detJ = self.grad_N(Xe, g)
-                F = I + Ue.transpose() @ Gg
+                A = Ue.transpose() @ Gg                  # displacement gradient
+                F = I + A
                 cofF = I
-                Jg = 1.0 + (F - I).trace()
+                Jm1 = A.trace()
                 if ti.static(not self.small):
-                    Jg = F.determinant()
-                    cofF = Jg * F.inverse().transpose()
+                    Jm1 = det_minus_one(A)
+                    cofF = (1.0 + Jm1) * F.inverse().transpose()
+                Jg = 1.0 + Jm1
                 V0 += detJ
-                v += Jg * detJ
+                dvol += Jm1 * detJ
                 dv += Gg @ cofF.transpose() * detJ
                 H = ti.Matrix.zero(real, 3, 3)
                 Uinv = I
                 lnJ = 0.0
                 if ti.static(self.small):
-                    H = 0.5 * (F + F.transpose()) - I
+                    H = 0.5 * (A + A.transpose())
                     lnJ = H.trace()
                 else:
                     if Jg <= 0:
                         ti.atomic_max(self.bad_cell[b], e + 1)
-                    w, V = jacobi_eig(0.5 * (F.transpose() @ F - I))   # Green strain
-                    lam = ti.max(1.0 + 2.0 * w, 1e-300)                   # eigenvalues of C
-                    h = 0.5 * ti.log(lam)
+                    w, V = jacobi_eig(0.5 * (A + A.transpose() + A.transpose() @ A))  # Green E
+                    lam = ti.max(1.0 + 2.0 * w, 1e-30)                    # eigenvalues of C
+                    h = ti.Vector([0.5 * log1p(2.0 * w[0]), 0.5 * log1p(2.0 * w[1]),
+                                   0.5 * log1p(2.0 * w[2])])
                     H = V @ ti.Matrix([[h[0], 0, 0], [0, h[1], 0], [0, 0, h[2]]]) @ V.transpose()
                     r = 1.0 / ti.sqrt(lam)
                     Uinv = V @ ti.Matrix([[r[0], 0, 0], [0, r[1], 0], [0, 0, r[2]]]) @ V.transpose()
@@ -206,15 +224,16 @@ def _make_class(ti, real):
                     if ti.static(self.small):
                         sig += 0.125 * P
                     else:
-                        sig += (0.125 / F.determinant()) * (P @ F.transpose())
+                        sig += (0.125 / Jg) * (P @ F.transpose())
             # volumetric term, one pressure per cell (PHYSICS.md section 4)
-            Jb = v / V0
+            Jbm1 = dvol / V0
+            Jb = 1.0 + Jbm1
             if Jb <= 0:
                 ti.atomic_max(self.bad_cell[b], e + 1)
-            lnJb = ti.log(ti.max(Jb, 1e-300))
+            lnJb = log1p(ti.max(Jbm1, -1.0 + 1e-30))
             Jdiv = Jb
             if ti.static(self.small):
-                lnJb = Jb - 1.0
+                lnJb = Jbm1
                 Jdiv = 1.0
             q = av * self.qv[b, e] + bv * (lnJb - self.lnJ[b, e])
             p = Km * lnJb + q                                  # Kirchhoff pressure

@@ -77,14 +77,14 @@ class DynamicRelaxation:
     def residual(self, u, fext, members):
         """f_ext - f_int(u) on the free dofs for all members (inactive ones untouched)."""
         f = self._f
-        self.k.internal_force_nd(np.ascontiguousarray(u), f)
+        self.k.internal_force_nd(np.ascontiguousarray(u, dtype=self.k.np_real), f)
         r = (fext - f) * self.free
         return r
 
     def solve(self, u0, fext, members=None, load_fn=None):
         """Relax every member in `members` (default all) from u0 to equilibrium with fext."""
         B = u0.shape[0]
-        self._f = np.zeros_like(u0)
+        self._f = np.zeros(u0.shape, dtype=self.k.np_real)
         members = np.arange(B) if members is None else np.asarray(members)
         u = u0.copy()
         v = np.zeros_like(u)
