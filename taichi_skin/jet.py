@@ -99,3 +99,25 @@ def time_grid(schedule, dt_scale: float = 1.0) -> np.ndarray:
         else:
             add(t0, t_end, s.dt_return_s * dt_scale)
     return np.array(out)
+
+
+def follower_load(lattice, u, a_m: float, order: int = 6) -> np.ndarray:
+    """Nodal forces (n_nodes, 3) of the unit-peak Gaussian pressure acting normal to the
+    DEFORMED top surface, the jet fixed in space (p evaluated at the current radius):
+    f_n = -int p(r(x)) N_n n da, with n da = dx/dxi x dx/deta dxi deta (PHYSICS.md 2)."""
+    pts, wts = np.polynomial.legendre.leggauss(order)
+    faces = lattice.top_faces                              # (n_faces, 4), counter-clockwise
+    x = lattice.points[faces] + u[faces]                   # current corners (n_faces, 4, 3)
+    f = np.zeros((lattice.n_nodes, 3))
+    s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float)
+    for xi, wi in zip(pts, wts):
+        for eta, wj in zip(pts, wts):
+            N = 0.25 * (1 + s[:, 0] * xi) * (1 + s[:, 1] * eta)
+            dN_dxi = 0.25 * s[:, 0] * (1 + s[:, 1] * eta)
+            dN_deta = 0.25 * s[:, 1] * (1 + s[:, 0] * xi)
+            X = np.einsum("a,fai->fi", N, x)
+            nda = np.cross(np.einsum("a,fai->fi", dN_dxi, x), np.einsum("a,fai->fi", dN_deta, x))
+            p = gaussian_profile(np.hypot(X[:, 0], X[:, 1]), a_m) * wi * wj
+            contrib = -(p[:, None] * nda)[:, None, :] * N[None, :, None]    # (faces, 4, 3)
+            np.add.at(f, faces.ravel(), contrib.reshape(-1, 3))
+    return f

@@ -356,18 +356,27 @@ class Simulation:
         return frac
 
     def _load_fn(self, fext):
-        """f_ext(u) when an effect makes the load depend on the deflection, else None."""
+        """f_ext(u) when the load depends on the deformation (a follower pressure, or an
+        effect that makes it depend on the deflection), else None (dead load)."""
         fx = [e for e in self.effects if e.hook == "load" and e.load_factor(np.zeros(self.B)) is not None]
-        if not fx:
+        follower = [s.jet.follower for s in self.scenes]
+        if not fx and not any(follower):
             return None
         top = self.lattice.top_node
+        # the amplitude of each member's load: f_ext = amp * g for the dead pattern g
+        gn = np.einsum("bni,bni->b", self.g, self.g)
+        amp = np.einsum("bni,bni->b", fext, self.g) / np.maximum(gn, 1e-300)
 
         def fn(u):
             w = -u[:, top, 2]
             factor = np.ones(self.B)
             for e in fx:
                 factor = factor * e.load_factor(w)
-            return fext * factor[:, None, None]
+            out = fext * factor[:, None, None]
+            for b in np.flatnonzero(follower):
+                out[b] = amp[b] * factor[b] * jetmod.follower_load(self.lattice, u[b],
+                                                                    self.scenes[b].jet.a_m)
+            return out
         return fn
 
     def _check_tangent(self, st, jump=False):
