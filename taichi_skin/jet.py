@@ -88,6 +88,12 @@ def time_grid(schedule, dt_scale: float = 1.0) -> np.ndarray:
     if s.dwell_s > 0:
         add(s.ramp_s, s.ramp_s + s.dwell_s, s.dt_dwell_s * dt_scale)
     t0, t_end = s.ramp_s + s.dwell_s, s.total_s
+    if s.return_s > 0 and s.return_growth <= 1.0 and s.dt_return_s > s.dt_dwell_s:
+        # the release is a jump: a short first step resolves the instantaneous recovery
+        # (and keeps the relaxation robust); the paper's grid resumes after it
+        t_short = t0 + min(s.dt_dwell_s, 0.1 * s.dt_return_s) * dt_scale
+        out.append(t_short)
+        t0 = t_short
     if s.return_s > 0:
         if s.return_growth > 1.0:
             dt = (s.dt_return_first_s or 10 * s.dt_dwell_s) * dt_scale

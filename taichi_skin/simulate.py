@@ -56,10 +56,21 @@ class RunResult:
 
 
 def apply_overrides(scene: Scene, overrides: dict | None) -> Scene:
+    """The scene with dotted-key overrides. A `material.X` override means X in every layer:
+    the written-out scene holds every value per layer, and per-layer values win."""
     if not overrides:
         return scene
     raw = tomllib.loads(scene_to_toml(scene))
-    return load_scene(raw, overrides)
+    expanded = {}
+    for key, val in overrides.items():
+        if key.startswith("material.") and key.count(".") == 1:
+            for layer in scene.layers:
+                expanded[f"layers.{layer.name}.{key.split('.', 1)[1]}"] = val
+        else:
+            expanded[key] = val
+    out = load_scene(raw, expanded)
+    out.source = scene.source          # relative paths (user effects) stay the scene's
+    return out
 
 
 class Progress:
@@ -194,8 +205,7 @@ class Simulation:
         u = self.k.u.to_numpy() if self._built_for is not None else None
         sig = None
         if u is not None and self.base.solver.kinematics == "large":
-            self.k.cauchy()
-            sig = self.k.sig.to_numpy()
+            sig = self._last_sig                 # stress of the last accepted state
         cache = self._stiff_cache = self._stiff_cache or {}
 
         def tangent(b):
@@ -250,6 +260,7 @@ class Simulation:
         below = np.clip(kk - 1, 0, nz - 1)
         above = np.clip(kk, 0, nz - 1)
         szz = 0.5 * (sig[:, below, 2] + sig[:, above, 2])
+        self._last_sig = sig
         return uz, szz, u, sig
 
     # ---- time loop ---------------------------------------------------------------------
@@ -308,12 +319,12 @@ class Simulation:
                         status[b] = self._failure(b, n + 1, t_new, phase, st, msg)
                 if B == 1 and not alive[0]:
                     raise ConvergenceError(status[0])
+                uz, szz, ufull, sig = self.probe_values()      # the accepted (trial) state
                 self.k.commit()
                 self._fext_prev = fext
                 self._check_tangent(st, jump=not stepper.smooth(t, t_new))
                 u_prev, dt_prev, u, t = u, dt, u_new, t_new
                 n += 1
-                uz, szz, ufull, sig = self.probe_values()
                 times.append(t); phases.append(phase); pres.append(frac * self.p_peak)
                 uzs.append(uz); szzs.append(szz); its.append(st.iterations); ress.append(st.residual)
                 for b, rec in enumerate(recorders or []):

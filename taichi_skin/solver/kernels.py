@@ -88,7 +88,7 @@ def _make_class(ti, real):
     def log1p(x):
         """ln(1 + x), accurate for the small strains that f32 would otherwise round away."""
         r = ti.log(1.0 + x)
-        if ti.abs(x) < 1e-2:
+        if ti.abs(x) < ti.static(1e-3 if real == ti.f64 else 1e-2):   # series error < eps
             r = x * (1.0 - x * (0.5 - x * (1.0 / 3.0 - x * (0.25 - 0.2 * x))))
         return r
 
@@ -156,7 +156,8 @@ def _make_class(ti, real):
         @ti.func
         def element(self, b, e, mode: ti.template(), u: ti.template(), f: ti.template()):
             """PHYSICS.md 4-5: nodal forces of cell e (mode 0), plus history commit (1),
-            or the cell-mean Cauchy stress (2)."""
+            the cell-mean Cauchy stress of the trial step at u (2: read it before commit), or
+            the overstress change of the trial step (3)."""
             lay = self.layer[e]
             Gm, Km = self.G_inf[b, lay], self.K_inf[b, lay]
             ad, bd = self.a_d[b, lay], self.b_d[b, lay]

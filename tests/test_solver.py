@@ -1,0 +1,316 @@
+"""Lattice, load and solver of the quarter REV (PHYSICS.md sections 2, 3 and 6).
+
+- every lattice preset: probe nodes, boundary masks, geometric grading;
+- the Gaussian jet's nodal load against its exact resultant;
+- the dynamic relaxation against a direct sparse solve (small strain), for each preconditioner;
+- the x <-> y symmetry of the solution on the square quarter;
+- an ensemble against the same members run one by one, and the preconditioners against each
+  other over a short schedule.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse.linalg as spla
+
+import taichi_skin
+from taichi_skin import jet
+from taichi_skin.lattice import build_lattice
+from taichi_skin.scene import LATTICE_PRESETS
+from taichi_skin.simulate import Simulation, apply_overrides
+from taichi_skin.solver import stiffness
+
+from conftest import SHORT_SCHEDULE, YOUNG
+
+pytestmark = pytest.mark.usefixtures("taichi_runtime")
+
+PROBE_DEPTH_MM = [0.0, 0.005, 0.01, 0.11, 0.61, 1.11, 6.11]     # PHYSICS.md 3, young layers
+DT = 0.1                                                        # the step of the static solves
+
+
+def rel(a, b):
+    """max |a - b| / max |b|."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.abs(a - b).max() / np.abs(b).max())
+
+
+# ------------------------------------------------------------------------------ lattices
+
+@pytest.mark.parametrize("preset", list(LATTICE_PRESETS))
+def test_preset_lattice(preset):
+    """Nodes exactly at the seven probe depths, layer-conforming z, the boundary conditions
+    of PHYSICS.md 3, geometric grading in x and y from dx0 at the jet axis."""
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": preset})
+    lat = build_lattice(scene)
+    spec = LATTICE_PRESETS[preset]
+    nx, ny, nz = lat.shape
+    assert nx == ny == spec["nx"]
+    assert nz == sum(spec["cells_z"].values())
+    # probes: seven nodes on the axis, exactly at the depths (1e-12 m)
+    H = lat.height_m
+    assert H == pytest.approx(11.11e-3, rel=1e-12)
+    assert np.allclose(scene.probes.depth_mm, PROBE_DEPTH_MM, rtol=0, atol=1e-12)
+    pts = lat.points
+    pn = lat.probe_nodes
+    assert len(pn) == 7 and len(set(pn.tolist())) == 7
+    assert np.all(pts[pn, 0] == 0.0) and np.all(pts[pn, 1] == 0.0)
+    assert np.abs((H - pts[pn, 2]) - np.array(PROBE_DEPTH_MM) * 1e-3).max() <= 1e-12
+    assert lat.top_node == pn[0]
+    # layer-conforming: every interface is a node plane, each cell row in its layer
+    depth_nodes = H - lat.z_m
+    bounds = np.cumsum([0.0] + [l.thickness_mm for l in scene.layers]) * 1e-3
+    for d in bounds:
+        assert np.abs(depth_nodes - d).min() <= 1e-12
+    mid_row = 0.5 * (depth_nodes[1:] + depth_nodes[:-1])
+    expected_layer = np.searchsorted(bounds, mid_row) - 1
+    assert np.array_equal(lat.cell_layer, expected_layer)
+    for li, l in enumerate(scene.layers):
+        assert (lat.cell_layer == li).sum() == spec["cells_z"][l.name]
+    # the hypodermis: geometric from the DE-HY interface down to mid-HY, then uniform
+    n_hy = spec["cells_z"]["HY"]
+    assert np.all(lat.cell_layer[:n_hy] == 3)            # HY: the bottom cell rows
+    hy = np.diff(depth_nodes[: n_hy + 1][::-1])          # cell sizes from DE-HY downwards
+    half = n_hy // 2
+    upper, lower = hy[:half], hy[half:]
+    assert np.allclose(upper[1:] / upper[:-1], spec["hy_growth"], rtol=1e-9)
+    assert np.allclose(lower, lower[0], rtol=1e-9)
+    # boundary conditions, from the coordinates
+    X, Y, Z = pts.T
+    Lx, Ly = lat.x_m[-1], lat.y_m[-1]
+    assert Lx == pytest.approx(15e-3, rel=1e-12) and Ly == pytest.approx(15e-3, rel=1e-12)
+    expected = np.zeros((lat.n_nodes, 3), dtype=bool)
+    expected[Z == 0.0, :] = True                  # bottom fixed
+    expected[X == 0.0, 0] = True                  # symmetry plane x = 0: u_x = 0
+    expected[Y == 0.0, 1] = True                  # symmetry plane y = 0: u_y = 0
+    expected[X == Lx, 0:2] = True                 # outer faces: zero horizontal displacement
+    expected[Y == Ly, 0:2] = True
+    mask = lat.fixed_mask()
+    assert mask.shape == (lat.n_nodes, 3)
+    assert np.array_equal(mask, expected)
+    assert not mask[lat.top_node, 2]              # the jet axis moves vertically
+    # geometric grading in x and y: increasing cells, one constant ratio, first cell dx0
+    for c in (lat.x_m, lat.y_m):
+        assert c[0] == 0.0
+        h = np.diff(c)
+        q = h[1:] / h[:-1]
+        assert np.all(h > 0) and q.min() > 1.0
+        assert np.ptp(q) <= 1e-9 * q.mean()
+        assert h[0] == pytest.approx(spec["dx0_mm"] * 1e-3, rel=1e-6)
+
+
+@pytest.mark.parametrize("preset", ["tiny", "coarse"])
+def test_pressure_resultant(preset):
+    """The consistent nodal load of exp(-(r/a)^2) sums to its exact integral over the quarter,
+    acts downwards on the top nodes only."""
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": preset})
+    lat = build_lattice(scene)
+    a = scene.jet.a_m
+    assert a == pytest.approx(1e-3)
+    f = jet.nodal_load(lat, a)
+    exact = jet.quarter_resultant(a, lat.x_m[-1], lat.y_m[-1])
+    assert -f[:, 2].sum() == pytest.approx(exact, rel=1e-3)
+    assert exact == pytest.approx(np.pi * a * a / 4.0, rel=1e-6)   # the quarter holds it all
+    assert np.all(f[:, :2] == 0.0) and np.all(f[:, 2] <= 0.0)
+    top = np.zeros(lat.n_nodes, dtype=bool)
+    top[lat.top_faces.ravel()] = True
+    assert np.all(f[~top] == 0.0)
+
+
+# ------------------------------------------------------------------------------ static solves
+
+# Small-strain scenes of the dynamic-relaxation tests. Diagonal (Jacobi) masses do not converge
+# on the skin lattice (PHYSICS.md 6: kappa(M^-1 K) ~ 1e8 on the tiny lattice, from the 5 um
+# stratum-corneum cells), so the diagonal preconditioner is checked on the same tiny lattice
+# shape with thick (0.5 mm) top layers, one modulus and nu = 0.3: about 400 iterations a step.
+MILD = {"layers.SC.thickness_mm": 0.5, "layers.VE.thickness_mm": 0.5, "material.nu": 0.3,
+        **{f"layers.{n}.E_inf_MPa": 0.005 for n in ("SC", "VE", "DE", "HY")}}
+STATIC_CASES = {
+    "multigrid": ({}, "multigrid"),
+    "line": ({}, "line"),
+    "diagonal_mild": (MILD, "diagonal"),
+    "multigrid_mild": (MILD, "multigrid"),
+}
+
+
+@pytest.fixture(scope="module")
+def small_sims():
+    """Small-strain Simulations on the tiny lattice, built on first use."""
+    cache = {}
+
+    def get(case):
+        if case not in cache:
+            over, pc = STATIC_CASES[case]
+            scene = taichi_skin.load_scene(YOUNG, {
+                "lattice.preset": "tiny", "solver.kinematics": "small",
+                "solver.preconditioner": pc, "solver.tolerance": 1e-9,
+                "solver.max_iterations": 20000, **SHORT_SCHEDULE, **over})
+            cache[case] = Simulation(scene, quiet=True)
+        return cache[case]
+    return get
+
+
+def effective_moduli(scene, dt):
+    """Per-layer G_inf + G1 g(dt/tau_d), K_inf + K1 g(dt/tau_v), g(x) = (1 - e^-x) / x:
+    the tangent of one step of the exponential integrator (PHYSICS.md 5)."""
+    g = lambda tau: 1.0 if np.isinf(tau) else -np.expm1(-dt / tau) / (dt / tau)
+    G = np.array([l.G_inf_Pa + l.G1_Pa * g(l.tau_d_s) for l in scene.layers])
+    K = np.array([l.K_inf_Pa + l.K1_Pa * g(l.tau_v_s) for l in scene.layers])
+    return G, K
+
+
+@pytest.fixture(scope="module")
+def static_solutions(small_sims):
+    """(DR solution, direct solution, DR stats) of the full peak load in one step of DT from
+    rest, per case."""
+    cache = {}
+
+    def get(case):
+        if case not in cache:
+            sim = small_sims(case)
+            lat = sim.lattice
+            sim.k.reset_state()
+            sim.set_step(DT)
+            sim.dr.tol = 1e-9
+            fext = sim.p_peak[:, None, None] * sim.g
+            u, st = sim.dr.solve(np.zeros_like(fext), fext)
+            G, K = effective_moduli(sim.base, DT)
+            Gp, Kp = stiffness.effective_moduli(sim.G_inf, sim.K_inf, sim.G1, sim.K1,
+                                                sim.tau_d, sim.tau_v, DT)
+            assert np.allclose(Gp[0], G, rtol=1e-12) and np.allclose(Kp[0], K, rtol=1e-12)
+            lay = lat.cell_layer_id
+            A, _ = stiffness.assemble(lat, G[lay], K[lay])
+            A = stiffness.apply_dirichlet(A, lat.fixed_mask())
+            rhs = (fext[0] * sim.free).ravel()
+            ref = spla.spsolve(A.tocsc(), rhs)
+            ref += spla.spsolve(A.tocsc(), rhs - A @ ref)          # one refinement step
+            cache[case] = (u[0], ref.reshape(-1, 3), st, sim)
+        return cache[case]
+    return get
+
+
+@pytest.mark.parametrize("case", ["multigrid", "line", "diagonal_mild"])
+def test_dynamic_relaxation_matches_direct_solve(static_solutions, case):
+    """Small strain, one step of 0.1 s under the peak load from rest: the preconditioned DR
+    (tolerance 1e-9) reaches the direct solution of the assembled step tangent: top deflection
+    to 1e-6, displacement norm to 1e-5."""
+    u, ref, st, sim = static_solutions(case)
+    assert st.converged.all(), st.messages
+    assert st.residual[0] <= 1e-9
+    top = sim.lattice.top_node
+    assert ref[top, 2] < 0                               # pushed into the skin
+    assert abs(u[top, 2] / ref[top, 2] - 1.0) <= 1e-6
+    assert np.linalg.norm(u - ref) <= 1e-5 * np.linalg.norm(ref)
+    assert np.all(u[~sim.free] == 0.0)                  # the boundary conditions hold exactly
+
+
+def swap_error(lattice, u):
+    """max over nodes of |u_x(x, y) - u_y(y, x)|, |u_y(x, y) - u_x(y, x)|, |u_z(x, y) -
+    u_z(y, x)| relative to max |u| (x <-> y mirror of the square quarter)."""
+    nx1, ny1, nz1 = lattice.node_shape
+    assert nx1 == ny1 and np.array_equal(lattice.x_m, lattice.y_m)
+    U = u.reshape(nx1, ny1, nz1, 3)
+    S = U.transpose(1, 0, 2, 3)
+    err = max(np.abs(U[..., 0] - S[..., 1]).max(), np.abs(U[..., 1] - S[..., 0]).max(),
+              np.abs(U[..., 2] - S[..., 2]).max())
+    return err / np.abs(U).max()
+
+
+@pytest.mark.parametrize("case", ["multigrid", "line"])
+def test_small_strain_solution_is_swap_symmetric(static_solutions, case):
+    """Axisymmetric load on the square quarter: u_x(x, y) = u_y(y, x) to 1e-8 relative, for
+    the DR solution and the direct one."""
+    u, ref, st, sim = static_solutions(case)
+    assert swap_error(sim.lattice, ref) <= 1e-8
+    assert swap_error(sim.lattice, u) <= 1e-8
+
+
+# ------------------------------------------------------------------------------ ensembles
+
+MEMBERS = [{}, {"material.eta_d_MPa_s": 1e-3}, {"layers.HY.E_inf_MPa": 0.003}]
+# tight solver settings so that the comparisons measure the implementation, not the tolerance:
+# the ensemble shares one preconditioner (built on member 0's tangent) where a single run
+# builds its own, so members agree only to the solver tolerance (7e-10 at tolerance 1e-6).
+# The floor (free return, f_ext = 0) is about the tolerance times the peak load's norm (3e-3 N).
+# The release step's first attempt does not reach it (the run then walks the release in four
+# parts): a budget of 400 iterations keeps that attempt short; no step needs more than 130.
+TIGHT = {"solver.tolerance": 1e-8, "solver.residual_floor_N": 3e-11,
+         "solver.max_iterations": 400}
+DEFAULT_SOLVER = {"solver.tolerance": 1e-6, "solver.residual_floor_N": 1e-9,
+                  "solver.max_iterations": 3000}
+
+
+@pytest.fixture(scope="module")
+def young_short(young_tiny):
+    return apply_overrides(young_tiny, {**SHORT_SCHEDULE, **TIGHT})
+
+
+@pytest.fixture(scope="module")
+def ensemble_runs(young_short):
+    """The 3-member ensemble and the three members run one by one (large strain, fixed steps:
+    8 steps over ramp 1 s, dwell 0.5 s, return 1 s), and the single-run Simulations."""
+    ens = Simulation(young_short, MEMBERS, quiet=True).run()
+    sims = [Simulation(apply_overrides(young_short, m), quiet=True) for m in MEMBERS]
+    singles = [s.run()[0] for s in sims]
+    return ens, singles, sims
+
+
+def test_ensemble_equals_single_runs(ensemble_runs):
+    """Each ensemble member equals its own single run on the same time grid: probe u_z and
+    deflection to 1e-10 relative, probe sigma_zz to 1e-8 (a stress of the 5 um stratum-corneum
+    cells, differentiated from displacements converged to 1e-8)."""
+    ens, singles, _ = ensemble_runs
+    assert len(ens) == len(MEMBERS)
+    for e, s in zip(ens, singles):
+        assert e.status == "ok" and s.status == "ok", (e.status, s.status)
+        assert np.array_equal(e.time_s, s.time_s)
+        assert len(e.time_s) == 9
+        assert e.phase == s.phase
+        assert rel(e.deflection_m, s.deflection_m) <= 1e-10
+        assert rel(e.probe_uz_m, s.probe_uz_m) <= 1e-10
+        assert rel(e.probe_szz_Pa, s.probe_szz_Pa) <= 1e-8
+        assert np.array_equal(e.pressure_Pa, s.pressure_Pa)
+    # member 2 is a different problem (member 1 should be too: see the xfail test below)
+    d = [e.deflection_m for e in ens]
+    assert rel(d[2], d[0]) > 1e-2
+    assert d[2].max() < d[0].max()                        # a stiffer hypodermis
+
+
+def test_material_override_of_an_ensemble_member_takes_effect(young_short):
+    """{"material.eta_d_MPa_s": 1e-3} as an ensemble member sets eta_d in every layer, as the
+    same override does in load_scene."""
+    direct = taichi_skin.load_scene(YOUNG, {"lattice.preset": "tiny",
+                                            "material.eta_d_MPa_s": 1e-3})
+    assert [l.eta_d_MPa_s for l in direct.layers] == [1e-3] * 4
+    member = apply_overrides(young_short, MEMBERS[1])
+    assert [l.eta_d_MPa_s for l in member.layers] == [1e-3] * 4
+
+
+def test_large_strain_solution_is_swap_symmetric(ensemble_runs, young_short):
+    """Large strain, a quarter of the peak load in one step from rest: u_x(x, y) = u_y(y, x)
+    to 1e-8 relative."""
+    sim = ensemble_runs[2][0]
+    sim.k.reset_state()
+    sim.set_step(0.25)
+    fext = 0.25 * sim.p_peak[:, None, None] * sim.g
+    u, st = sim.dr.solve(np.zeros_like(fext), fext)
+    assert st.converged.all(), st.messages
+    assert -u[0, sim.lattice.top_node, 2] > 1e-4           # a large deflection (> 0.1 mm)
+    assert swap_error(sim.lattice, u[0]) <= 1e-8
+
+
+def test_preconditioners_agree_on_deflection_history(ensemble_runs, young_short, small_sims):
+    """The same schedule solved with another preconditioner: top deflection histories agree to
+    1e-6 relative. Multigrid (tolerance 1e-8) against line (the default 1e-6) on the young scene
+    (large strain); multigrid against diagonal on the mild small-strain scene (diagonal masses
+    do not converge on the skin), both at tolerance 1e-9."""
+    mg = ensemble_runs[1][0]
+    line = Simulation(apply_overrides(young_short, {**DEFAULT_SOLVER,
+                                                    "solver.preconditioner": "line"}),
+                      quiet=True).run()[0]
+    assert line.status == "ok"
+    assert np.array_equal(line.time_s, mg.time_s)
+    assert rel(line.deflection_m, mg.deflection_m) <= 1e-6
+    runs = {case: small_sims(case).run()[0] for case in ("multigrid_mild", "diagonal_mild")}
+    assert all(r.status == "ok" for r in runs.values())
+    assert rel(runs["diagonal_mild"].deflection_m, runs["multigrid_mild"].deflection_m) <= 1e-6
+    assert runs["multigrid_mild"].deflection_m.max() > 0
