@@ -1,4 +1,4 @@
-"""Command line: taichi-skin run | render | synth | compare.
+"""Command line: taichi-skin run | render | synth | compare | fit | diagnose.
 
 Errors in scenes or data files end the command with their one-line message (no traceback);
 a solve that fails names the step, time, layer and residual, and keeps what it wrote.
@@ -103,6 +103,112 @@ def cmd_compare(args):
     return 0
 
 
+def cmd_fit(args):
+    """Weighted least squares of --free parameters on the measurements (taichi_skin.fit)."""
+    from .fit import FitError, fit
+    from .scene import load_scene
+    ov = _overrides(args)
+    scene = load_scene(args.scene, ov)
+
+    def pair(item, what):
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise FitError(f"{what} {item!r}: expected NAME=VALUE")
+        return key.strip(), val.strip()
+
+    try:
+        free = [n.strip() for n in args.free.split(",") if n.strip()]
+        start = {}
+        for item in args.start or []:
+            k, v = pair(item, "--start")
+            try:
+                start[k] = float(v)
+            except ValueError:
+                raise FitError(f"--start {item!r}: {v!r} is not a number") from None
+        bounds = {}
+        for item in args.bound or []:
+            k, v = pair(item, "--bound")
+            lo, sep, hi = v.partition(":")
+            if not sep:
+                raise FitError(f"--bound {item!r}: expected NAME=LO:HI (either side may be empty)")
+            try:
+                bounds[k] = tuple(float(x) if x.strip() else None for x in (lo, hi))
+            except ValueError:
+                raise FitError(f"--bound {item!r}: not numbers") from None
+        out = Path(args.out) if args.out else Path(scene.outputs.directory) / f"{scene.name}_fit"
+        res = fit(scene, args.data, free, start=start or None, bounds=bounds or None,
+                  lattice=None, max_iter=args.max_iter, holdout=args.holdout, out=out,
+                  quiet=args.quiet)
+    except FitError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(res.table())
+    for e in res.per_measurement:
+        m = e["metrics"]
+        print(f"{e['name']}: RMSE {m['rmse'] * 1e6:.3f} um (noise {m['noise'] * 1e6:.3f} um), "
+              f"e_rel {m['e_rel']:+.4f}; {e['structure']['verdict']}")
+    for e in res.holdout:
+        print(f"holdout {e['name']}: RMSE {e['metrics']['rmse'] * 1e6:.3f} um, "
+              f"e_rel {e['metrics']['e_rel']:+.4f}; {e['structure']['verdict']}")
+    for w in res.warnings:
+        print(f"warning: {w}")
+    print(f"verdict: {res.verdict}; reduced chi2 {res.reduced_chi2:.3g}; {res.n_evaluations} "
+          f"model evaluations ({res.n_member_runs} parameter sets) in {res.wall_s:.1f} s; "
+          f"outputs in {out}")
+    return 0
+
+
+def cmd_diagnose(args):
+    """Which effect is missing from a fitted scene (taichi_skin.diagnose)."""
+    from .diagnose import DiagnoseError, diagnose, diagnose_loop
+    from .fit import FitError
+    from .scene import load_scene
+    from .simulate import apply_overrides
+    scene = load_scene(args.scene, _overrides(args))
+    try:
+        free = [n.strip() for item in args.free for n in item.split(",") if n.strip()]
+        added = []
+        for spec in args.add_effect or []:
+            kind, params = spec[0], {}
+            for item in spec[1:]:
+                k, sep, v = item.partition("=")
+                if not sep:
+                    raise DiagnoseError(f"--add-effect {kind}: {item!r}: expected PARAM=VALUE")
+                try:
+                    params[k.strip()] = float(v)
+                except ValueError:
+                    raise DiagnoseError(f"--add-effect {kind}: {item!r}: not a number") from None
+            added.append({"kind": kind, **params})
+        if added:
+            source = scene.source
+            scene = apply_overrides(scene, {"effects": [{"kind": e.kind, **e.params}
+                                                        for e in scene.effects] + added})
+            scene.source = source
+        cands = [c.strip() for c in args.candidates.split(",")] if args.candidates else None
+        floor = False if args.no_floor else True
+        out = Path(args.out) if args.out else None
+        if args.rounds > 1:
+            results = diagnose_loop(scene, args.data, free, rounds=args.rounds, candidates=cands,
+                                    out=out, fit_base=False, confirm_mode=args.confirm,
+                                    floor=floor, max_iter=args.max_iter, quiet=args.quiet)
+        else:
+            results = [diagnose(scene, args.data, free, cands, out, top=args.top,
+                                confirm_mode=args.confirm, floor=floor,
+                                max_iter=args.max_iter, quiet=args.quiet)]
+    except (DiagnoseError, FitError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for k, res in enumerate(results):
+        head = f"round {k + 1}: " if len(results) > 1 else ""
+        ranking = ", ".join(f"{r['kind']} {r['explained']:.0%}" for r in res.ranking[:4])
+        print(f"{head}{res.verdict}")
+        print(f"{head}ranking (explained fraction): {ranking}; report {res.report}")
+    if len(results) > 1:
+        print("error ladder: " + " -> ".join(f"{lab} {v * 1e6:.2f} um"
+                                             for lab, v in results[-1].ladder))
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="taichi-skin", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -136,6 +242,49 @@ def build_parser():
     q.add_argument("data", nargs="+", help="measurement CSV files or folders")
     q.add_argument("--out")
     q.set_defaults(func=cmd_compare)
+    q = sub.add_parser("fit", help="fit parameters to measurements (weighted least squares)")
+    q.add_argument("scene", help="scene TOML file")
+    q.add_argument("data", nargs="+", help="measurement CSV files or folders, fitted jointly")
+    q.add_argument("--free", required=True, metavar="NAMES",
+                   help="comma-separated: HY.E_inf_MPa,all.E1_MPa,all.eta_d_MPa_s,jet.width_mm")
+    q.add_argument("--start", action="append", metavar="NAME=VALUE",
+                   help="start value of a free parameter (default: the scene's value)")
+    q.add_argument("--bound", action="append", metavar="NAME=LO:HI",
+                   help="bounds of a free parameter (default start/100 .. start*100)")
+    q.add_argument("--holdout", action="append", metavar="DATA",
+                   help="measurement predicted with the fitted values, not fitted")
+    q.add_argument("--lattice", choices=("tiny", "coarse", "standard", "fine"), default="coarse")
+    q.add_argument("--arch", choices=("cpu", "cuda", "vulkan", "auto"))
+    q.add_argument("--precision", choices=("f64", "f32"))
+    q.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scene key, e.g. --set solver.preconditioner=line")
+    q.add_argument("--max-iter", type=int, default=20, help="most model evaluations (20)")
+    q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
+    q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
+    q.set_defaults(func=cmd_fit)
+    q = sub.add_parser("diagnose", help="which physical effect is missing from a fitted scene")
+    common(q)
+    q.add_argument("data", nargs="+", help="measurement CSV files or folders")
+    q.add_argument("--free", required=True, nargs="+", metavar="NAME",
+                   help="the fitted parameters (space- or comma-separated), e.g. "
+                        "HY.E_inf_MPa all.E1_MPa all.eta_d_MPa_s")
+    q.add_argument("--candidates", metavar="KINDS",
+                   help="comma-separated effect kinds (default: every built-in one); "
+                        "a user effect as file.py:Class")
+    q.add_argument("--add-effect", action="append", nargs="+", metavar="KIND [PARAM=VALUE]",
+                   help="switch an effect on in the fitted scene first, e.g. --add-effect "
+                        "second_maxwell E2_MPa=1e-4 tau2_s=50 (free it as effects.N.E2_MPa)")
+    q.add_argument("--confirm", choices=("fit", "linear", "none"), default="fit",
+                   help="refit the top candidates with fit.py (default), evaluate them at "
+                        "the linear estimate (one solve), or not at all")
+    q.add_argument("--top", type=int, default=3, help="candidates confirmed (3)")
+    q.add_argument("--rounds", type=int, default=1,
+                   help="add the winner, refit and diagnose again, up to N rounds")
+    q.add_argument("--max-iter", type=int, default=12, help="model evaluations per refit (12)")
+    q.add_argument("--no-floor", action="store_true",
+                   help="skip the numerical error floor (finer steps, tolerance, lattice)")
+    q.add_argument("--out", help="report folder (default outputs/<scene>/diagnose)")
+    q.set_defaults(func=cmd_diagnose)
     return p
 
 

@@ -1,0 +1,976 @@
+"""Fit model parameters to measured creep curves: weighted least squares (docs/fitting.md).
+
+    fit(scene, measurements, free=["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"])
+
+- Free parameters are named `LAYER.KEY` (`HY.E_inf_MPa`), `all.KEY` (that key in every layer;
+  `material.KEY` means the same) or any positive numeric scene key (`jet.width_mm`,
+  `jet.peak_pressure_Pa`, `effects.0.E2_MPa`). They are fitted as x = ln(p / p_start), so every
+  parameter is positive and the steps are relative.
+- Each measurement is run on its own protocol (ramp, dwell, return, flux from its metadata);
+  measurements that share a protocol share a run. One model evaluation is one ensemble solve
+  per protocol with 1 + n_free members: the nominal set and one set per parameter with
+  ln p_j + h (forward differences). So residual and Jacobian at the same x cost one solve.
+- Residuals are weighted by 1/sigma: the file's sigma_mm per point, else the noise estimated
+  from the data (compare.estimate_noise), so curves of different noise weigh right.
+- Uncertainty: cov(ln p) = (J^T W J)^-1 chi2 / (N - n_free), se(p) = p se(ln p).
+
+`evaluate_sets` is the paper's own procedure (rank given trial sets by e_rel, Eq. 11) next to
+the RMSE ranking; `paper_sets` gives Table 1's sets as overrides. `write_fit` writes a folder.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import compare as cmp
+from .measurements import Measurement, read_measurements, resample_model
+from .scene import MATERIAL_KEYS, Scene, scene_to_toml
+
+# The fit's own solves use at least this tolerance (relative residual of the DR solve): the
+# default 1e-6 leaves solver noise of ~1e-6 of the deflection in each member; 1e-8 makes it
+# ~100x smaller than the finite-difference signal of the step below (docs/fitting.md).
+FIT_TOLERANCE = 1e-8
+# Forward-difference step in ln p: a 0.1 % change of a parameter moves the deflection by
+# ~1e-4 of its peak, >> the 1e-8 solver tolerance and well inside the linear range.
+FD_STEP = 1e-3
+CORR_WARN = 0.95
+COND_WARN = 1e10
+DEFAULT_BOUND_FACTOR = 100.0       # default bounds: start / 100 .. start * 100
+NOISE_FLOOR_REL = 1e-6             # noise-free (synthetic) data: sigma = 1e-6 x peak
+
+
+class FitError(ValueError):
+    """A fit that cannot be set up (unknown parameter, model failing at the start, ...)."""
+
+
+# --------------------------------------------------------------------------- parameters
+@dataclass
+class FreeParam:
+    """One fitted quantity: its name, the scene keys it sets, the scene's value and unit."""
+    name: str
+    keys: tuple[str, ...]
+    value: float
+    unit: str
+
+
+_UNITS = (("MPa_s", "MPa s"), ("Pa_s", "Pa s"), ("nl_min", "NL/min"), ("kg_m3", "kg/m3"),
+          ("MPa", "MPa"), ("Pa", "Pa"), ("mm", "mm"), ("um", "um"), ("s", "s"), ("K", "K"),
+          ("m", "m"))
+
+
+def unit_of(key: str) -> str:
+    """The unit a scene key carries in its name (`eta_d_MPa_s` -> "MPa s"); "" if none."""
+    last = key.rsplit(".", 1)[-1]
+    for suffix, unit in _UNITS:
+        if last.endswith("_" + suffix):
+            return unit
+    return ""
+
+
+_NOT_FREE = ("schedule", "lattice", "probes", "rev", "outputs", "solver", "name")
+
+
+def _scene_value(scene: Scene, key: str):
+    """Value of a dotted scene key read from the dataclasses (None if absent)."""
+    parts = key.split(".")
+    if parts[0] == "layers" and len(parts) == 3:
+        return getattr(scene.layer(parts[1]), parts[2])
+    if parts[0] == "effects" and len(parts) == 3 and parts[1].isdigit():
+        return scene.effects[int(parts[1])].params.get(parts[2])
+    if key == "jet.peak_pressure_Pa":
+        return scene.jet.peak_pressure_Pa_effective
+    obj = scene
+    for p in parts:
+        obj = getattr(obj, p)
+    return obj
+
+
+def resolve_free(scene: Scene, name: str) -> FreeParam:
+    """Map a command-line name onto scene keys: `HY.X`, `all.X`, `material.X`, or a dotted key."""
+    layers = [l.name for l in scene.layers]
+    parts = name.split(".")
+    if len(parts) == 2 and parts[0] in ("all", "material", *layers):
+        if parts[1] not in MATERIAL_KEYS:
+            raise FitError(f"free parameter {name!r}: {parts[1]!r} is not a layer key; allowed: "
+                           f"{', '.join(MATERIAL_KEYS)}")
+        targets = layers if parts[0] in ("all", "material") else [parts[0]]
+        keys = tuple(f"layers.{l}.{parts[1]}" for l in targets)
+    elif parts[0] in _NOT_FREE:
+        raise FitError(f"free parameter {name!r}: {parts[0]} keys are shared by the ensemble "
+                       "members and cannot be fitted; allowed: layer keys (HY.E_inf_MPa, "
+                       "all.E1_MPa), jet.*, effects.N.*")
+    else:
+        keys = (name,)
+    try:
+        vals = [_scene_value(scene, k) for k in keys]
+    except (AttributeError, StopIteration, IndexError, KeyError):
+        raise FitError(f"free parameter {name!r}: no such scene key; allowed: LAYER.KEY with "
+                       f"LAYER in all, {', '.join(layers)} and KEY in {', '.join(MATERIAL_KEYS)}, "
+                       "or a numeric scene key such as jet.width_mm") from None
+    ok = [isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+          for v in vals]
+    if not all(ok):
+        raise FitError(f"free parameter {name!r}: scene value {vals} is not a positive finite "
+                       "number; allowed: positive parameters (fitted in log scale)")
+    if max(vals) > min(vals) * (1 + 1e-12):
+        raise FitError(f"free parameter {name!r}: the layers differ ({dict(zip(keys, vals))}); "
+                       "one value cannot replace them; allowed: per-layer names such as "
+                       f"{parts[0] if len(parts) > 1 else 'HY'}.{parts[-1]} -> HY.{parts[-1]}")
+    return FreeParam(name, keys, float(vals[0]), unit_of(keys[0]))
+
+
+def _overrides_of(params: list[FreeParam], values) -> dict:
+    return {k: float(v) for p, v in zip(params, values) for k in p.keys}
+
+
+# --------------------------------------------------------------------------- model runs
+_SIMS: "OrderedDict[tuple[str, int], object]" = OrderedDict()
+_SIM_CACHE_SIZE = 6
+
+
+def _fresh_members(sim, members: list[dict]) -> bool:
+    """Give a built Simulation new member parameter sets (same lattice, schedule and B).
+
+    A Taichi data-oriented kernel class is compiled per instance, so every new Simulation
+    costs the kernel compile again (15 s or more on 2 cores, whatever the lattice); a fit
+    therefore keeps one Simulation per protocol and swaps its members. Uses
+    Simulation.set_members when it exists, else repeats the set-up steps of
+    Simulation.__init__ (material arrays, effects, material, load, solver state). Stress
+    effects keep their compiled term: the new values are copied into its fields. Returns
+    False when the members cannot be swapped in (other effect kinds): build a new one."""
+    if hasattr(sim, "set_members"):
+        sim.set_members(members)
+        return True
+    from .simulate import _SHARED, apply_overrides
+    scenes = [apply_overrides(sim.base, o) for o in members]
+    for s in scenes:
+        for key in _SHARED:
+            if getattr(s, key) != getattr(sim.base, key):
+                raise FitError(f"ensemble member changes '{key}': members must share the lattice")
+        if s.schedule != sim.base.schedule:
+            raise FitError("ensemble member changes the schedule: members must share it")
+    old = list(getattr(sim, "effects", []))
+    if old:
+        from .effects import build_effects
+        new = build_effects(scenes, sim)
+        if [type(e) for e in new] != [type(e) for e in old]:
+            return False
+    sim.scenes = scenes
+    sim._material_arrays()
+    if old:
+        sim.effects = new
+        for e in new:
+            if e.hook == "material":
+                e.material(sim.__dict__)
+        compiled = iter(getattr(sim.k, "terms", []))     # in the order Simulation built them
+        for e in new:
+            if e.hook == "stress":
+                t_new = e.term()
+                if t_new is not None and not _move_term(e, t_new, next(compiled, None)):
+                    return False
+    sim._setup_material()
+    sim._setup_load()
+    sim._built_for, sim._stale, sim.dr, sim._its_after_build = None, False, None, None
+    sim.info.pop("preconditioner_builds", None)
+    return True
+
+
+def _move_term(effect, t_new, t_old) -> bool:
+    """Point a re-built stress effect at the term compiled into the kernels: the new term's
+    field values are copied into the compiled term's fields, and the effect refers to it."""
+    from taichi.lang.field import Field
+    if t_old is None or type(t_old).__name__ != type(t_new).__name__:
+        return False
+    for k, v in vars(t_new).items():
+        if isinstance(v, Field):
+            getattr(t_old, k).from_numpy(v.to_numpy())
+    for k, v in list(vars(effect).items()):
+        if v is t_new:
+            setattr(effect, k, t_old)
+    return True
+
+
+def run_members(base: Scene, members: list[dict], quiet: bool = True):
+    """One ensemble solve of `members` (override dicts) on `base`; returns B RunResults.
+
+    Simulations are kept per base scene (and ensemble size) for the process: a later call on
+    the same scene reuses the compiled kernels, padding the members with copies of the first
+    when a kept Simulation has more of them."""
+    from .simulate import Simulation
+    members = [dict(m or {}) for m in members]
+    text = scene_to_toml(base)
+    hits = [k for k in _SIMS if k[0] == text and k[1] >= len(members)]
+    if not hits:
+        sim = Simulation(base, members, quiet=quiet)
+        _SIMS[(text, len(members))] = sim
+        while len(_SIMS) > _SIM_CACHE_SIZE:
+            _SIMS.popitem(last=False)
+    else:
+        key = min(hits, key=lambda k: k[1])
+        sim = _SIMS[key]
+        _SIMS.move_to_end(key)
+        if not _fresh_members(sim, members + [members[0]] * (sim.B - len(members))):
+            del _SIMS[key]                     # half-swapped: replace it by a new one
+            sim = Simulation(base, members, quiet=quiet)
+            _SIMS[(text, len(members))] = sim
+    sim.quiet = quiet
+    return sim.run()[: len(members)]
+
+
+def protocol_overrides(m: Measurement, scene: Scene) -> dict:
+    """Scene overrides that put the model on the measurement's protocol.
+
+    The return is lengthened when the record goes on after the protocol, so the model covers
+    every sample (nothing is extrapolated)."""
+    s = scene.schedule
+    ramp, dwell, ret = s.ramp_s, s.dwell_s, s.return_s
+    ov = {}
+    if m.protocol is not None:
+        ramp, dwell, ret = m.protocol.ramp_s, m.protocol.dwell_s, m.protocol.return_s
+        ov.update({"schedule.ramp_s": ramp, "schedule.dwell_s": dwell})
+        if m.protocol.flux_nl_min is not None:
+            ov["jet.flux_nl_min"] = m.protocol.flux_nl_min
+    ret = max(ret, float(m.time_s[-1]) - ramp - dwell)
+    if ret != s.return_s or m.protocol is not None:
+        ov["schedule.return_s"] = float(ret)
+    return ov
+
+
+def sample_model(res, m: Measurement) -> np.ndarray:
+    """Model deflection at the measured times, as the laser sees it (measurement effects
+    applied: RunResult.observed_m when set); a pre-ramp baseline (t < 0) is at rest."""
+    obs = getattr(res, "observed_m", None)
+    t, u = res.time_s, (res.deflection_m if obs is None else obs)
+    if m.time_s[0] < t[0]:
+        t, u = np.r_[m.time_s[0], t], np.r_[0.0, u]
+    return resample_model(t, u, m.time_s)
+
+
+def _sigma(m: Measurement) -> tuple[np.ndarray, str]:
+    """Per-point 1-sigma of a measurement and where it came from."""
+    if m.sigma_m is not None:
+        return np.asarray(m.sigma_m, float), "sigma_mm column"
+    s = cmp.estimate_noise(m.deflection_m)
+    floor = NOISE_FLOOR_REL * float(np.max(np.abs(m.deflection_m)))
+    if s <= floor:
+        return np.full(m.time_s.shape, max(floor, 1e-12)), "noise-free data: floor 1e-6 x peak"
+    return np.full(m.time_s.shape, s), "estimated: " + cmp.NOISE_ESTIMATOR
+
+
+def _as_measurements(items) -> list[Measurement]:
+    if items is None:
+        return []
+    if isinstance(items, (Measurement, str, Path)):
+        items = [items]
+    out = []
+    for x in items:                       # a folder stands for its *.csv files, sorted
+        out += [x] if isinstance(x, Measurement) else read_measurements([x])
+    return out
+
+
+@dataclass
+class _Group:
+    """Measurements that share one protocol, hence one ensemble solve."""
+    scene: Scene
+    measurements: list[Measurement]
+
+
+def _groups(scene: Scene, ms: list[Measurement]) -> list[_Group]:
+    from .simulate import apply_overrides
+    out: dict[tuple, _Group] = {}
+    for m in ms:
+        ov = protocol_overrides(m, scene)
+        key = tuple(sorted(ov.items()))
+        if key not in out:
+            out[key] = _Group(apply_overrides(scene, ov), [])
+        out[key].measurements.append(m)
+    return list(out.values())
+
+
+def _fit_scene(scene: Scene, lattice, tolerance) -> Scene:
+    from .simulate import apply_overrides
+    ov = {}
+    if lattice:
+        ov["lattice.preset"] = lattice
+    if tolerance is not None and scene.solver.tolerance > tolerance:
+        ov["solver.tolerance"] = tolerance
+    return apply_overrides(scene, ov)
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class FitResult:
+    """Everything a fit found; `write_fit` turns it into files."""
+    scene: Scene                       # fitted parameters applied, first measurement's protocol
+    params: list[FreeParam]
+    values: dict[str, float]
+    std_error: dict[str, float]
+    start: dict[str, float]
+    bounds: dict[str, tuple[float, float]]
+    at_bound: dict[str, str]           # "" | "lower" | "upper"
+    covariance_log: np.ndarray         # of ln p
+    correlation: np.ndarray
+    condition_number: float
+    chi2: float
+    dof: int
+    reduced_chi2: float
+    rmse: float                        # all points, m
+    warnings: list[str]
+    iterations: list[dict]             # one per accepted iterate: rmse_m, chi2, values
+    evaluations: list[dict]            # every model evaluation (trial points included)
+    per_measurement: list[dict]        # name, scene, t, data, model, sigma, metrics, structure
+    verdict: str
+    holdout: list[dict]
+    n_evaluations: int                 # ensemble evaluations (one solve per protocol each)
+    n_solves: int                      # ensemble solves (evaluations x protocols)
+    n_member_runs: int                 # parameter sets run in all (solves x members)
+    wall_s: float
+    status: int
+    message: str
+    overrides: dict[str, float]        # fitted values as scene override keys
+    fit_overrides: dict = field(default_factory=dict)  # lattice / tolerance used by the fit
+
+    @property
+    def holdout_rmse(self) -> float | None:
+        return self.holdout[0]["metrics"]["rmse"] if self.holdout else None
+
+    def table(self) -> str:
+        """One line per parameter: value +- standard error, relative error, start, bound flag."""
+        w = max(len(p.name) for p in self.params)
+        lines = []
+        for p in self.params:
+            v, se = self.values[p.name], self.std_error[p.name]
+            flag = f"  AT {self.at_bound[p.name].upper()} BOUND" if self.at_bound[p.name] else ""
+            lines.append(f"{p.name:<{w}}  {v:.6g} +- {se:.3g} {p.unit}  ({se / v:.2%})  "
+                         f"start {self.start[p.name]:.6g}{flag}")
+        return "\n".join(lines)
+
+
+def _member_sets(params, values, h):
+    """Nominal overrides and one perturbed set per parameter (ln p_j + h[j]); h scalar or (n,)."""
+    h = np.broadcast_to(np.asarray(h, float), (len(params),))
+    members = [_overrides_of(params, values)]
+    for j in range(len(params)):
+        v = np.array(values, float)
+        v[j] *= math.exp(h[j])
+        members.append(_overrides_of(params, v))
+    return members
+
+
+class _Problem:
+    """The weighted residual r(x) = (data - model)/sigma and its Jacobian, x = ln(p/p_start).
+
+    Both come from one ensemble evaluation per protocol; evaluations are cached by x."""
+
+    def __init__(self, groups, params, p_start, h, quiet, upper=None):
+        self.groups, self.params, self.p0 = groups, params, np.asarray(p_start, float)
+        self.h, self.quiet = h, quiet
+        self.upper = np.full(len(params), np.inf) if upper is None else np.asarray(upper, float)
+        self.ms = [m for g in groups for m in g.measurements]
+        self.sig = {id(m): _sigma(m) for m in self.ms}
+        self.data = np.concatenate([m.deflection_m / self.sig[id(m)][0] for m in self.ms])
+        self.cache: dict[bytes, dict] = {}
+        self.evaluations: list[dict] = []
+        self.iterations: list[dict] = []
+        self.n_solves = 0
+        self.n_member_runs = 0
+        self.warnings: list[str] = []
+
+    def values(self, x) -> np.ndarray:
+        return self.p0 * np.exp(np.asarray(x, float))
+
+    def evaluate(self, x) -> dict:
+        x = np.asarray(x, float)
+        key = x.tobytes()
+        if key in self.cache:
+            return self.cache[key]
+        t0 = time.time()
+        p = self.values(x)
+        # forward differences, backward where the forward step would cross the upper bound
+        hs = np.where(p * math.exp(self.h) > self.upper, -self.h, self.h)
+        members = _member_sets(self.params, p, hs)
+        nominal, perturbed, failed = [], [[] for _ in self.params], []
+        for g in self.groups:
+            results = run_members(g.scene, members)     # quiet: one line per evaluation
+            self.n_solves += 1
+            self.n_member_runs += len(members)
+            for b, r in enumerate(results):
+                if r.status != "ok":
+                    failed.append((b, r.status))
+            for m in g.measurements:
+                s = self.sig[id(m)][0]
+                ok = results[0].status == "ok"
+                u0 = sample_model(results[0], m) if ok else np.full(m.time_s.shape, np.nan)
+                nominal.append(u0 / s)
+                for j in range(len(self.params)):
+                    rj = results[j + 1]
+                    uj = sample_model(rj, m) if (ok and rj.status == "ok") else u0
+                    perturbed[j].append(uj / s)
+        model = np.concatenate(nominal)
+        ok = bool(np.all(np.isfinite(model)))
+        models = [u * self.sig[id(m)][0] for u, m in zip(nominal, self.ms)]
+        r = self.data - model
+        J = np.column_stack([-(np.concatenate(pj) - model) / hj for pj, hj in zip(perturbed, hs)])
+        bad_cols = sorted({b - 1 for b, _ in failed if b > 0})
+        ev = {"index": len(self.evaluations), "x": x.copy(), "values": p.tolist(), "ok": ok,
+              "failed": failed, "bad_columns": bad_cols, "wall_s": 0.0, "models": models}
+        if ok:
+            scale = np.concatenate([self.sig[id(m)][0] for m in self.ms])
+            ev.update(r=r, J=J, chi2=float(r @ r), rmse_m=float(np.sqrt(np.mean((r * scale) ** 2))))
+        ev["wall_s"] = time.time() - t0
+        self.cache[key] = ev
+        self.evaluations.append(ev)
+        if not self.quiet:
+            txt = ", ".join(f"{q.name}={v:.5g}" for q, v in zip(self.params, p))
+            rm = f"RMSE {ev['rmse_m'] * 1e6:.3f} um" if ok else "model failed"
+            print(f"  evaluation {ev['index'] + 1}: {txt}: {rm} ({ev['wall_s']:.1f} s)", flush=True)
+        return ev
+
+    def fun(self, x):
+        ev = self.evaluate(x)
+        if not ev["ok"]:          # a failing model: a large residual makes trf step back
+            best = min((e["chi2"] for e in self.evaluations if e["ok"]), default=self.data @ self.data)
+            return np.full(self.data.shape, 10.0 * math.sqrt(max(best, 1.0) / self.data.size))
+        return ev["r"]
+
+    def jac(self, x):
+        ev = self.evaluate(x)
+        if not ev["ok"]:
+            return np.zeros((self.data.size, len(self.params)))
+        if not self.iterations or not np.array_equal(self.iterations[-1]["x"], ev["x"]):
+            self.iterations.append({"iteration": len(self.iterations), "evaluation": ev["index"],
+                                    "x": ev["x"], "values": ev["values"], "rmse_m": ev["rmse_m"],
+                                    "chi2": ev["chi2"]})
+        for j in ev["bad_columns"]:
+            msg = (f"the perturbed run of {self.params[j].name} failed at evaluation "
+                   f"{ev['index'] + 1}: its Jacobian column was set to 0")
+            if msg not in self.warnings:
+                self.warnings.append(msg)
+        return ev["J"]
+
+
+def _bounds(params, start, bounds):
+    lo, hi = [], []
+    for p in params:
+        b = (bounds or {}).get(p.name)
+        s = start[p.name]
+        a, c = b if b is not None else (s / DEFAULT_BOUND_FACTOR, s * DEFAULT_BOUND_FACTOR)
+        if b is None and p.keys[0].endswith(".nu"):       # Poisson ratio: 0 <= nu < 0.5
+            c = min(c, 0.4999)
+        a = 0.0 if a is None else float(a)
+        c = math.inf if c is None else float(c)
+        if not (0 <= a < s < c):
+            raise FitError(f"bounds of {p.name}: start {s:g} must lie strictly inside "
+                           f"({a:g}, {c:g}); allowed: 0 <= lower < start < upper")
+        lo.append(a)
+        hi.append(c)
+    return lo, hi
+
+
+def _uncertainty(J, r, n_free):
+    """Covariance of ln p from (J^T W J)^-1 scaled by the reduced chi-square (J is weighted)."""
+    N = r.size
+    dof = max(N - n_free, 1)
+    chi2 = float(r @ r)
+    A = J.T @ J
+    cond = float(np.linalg.cond(A)) if np.all(np.isfinite(A)) else math.inf
+    try:
+        Ainv = np.linalg.inv(A) if cond < 1e15 else np.linalg.pinv(A, rcond=1e-15)
+    except np.linalg.LinAlgError:
+        Ainv = np.linalg.pinv(A, rcond=1e-15)
+    cov = Ainv * (chi2 / dof)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corr = cov / np.outer(sd, sd)
+    corr[~np.isfinite(corr)] = 0.0
+    np.fill_diagonal(corr, 1.0)
+    return cov, corr, cond, chi2, dof
+
+
+def _assess(params, values, start, lo, hi, corr, cond, J, at_bound, status, message):
+    warn = []
+    names = [p.name for p in params]
+    for i in range(len(params)):
+        for j in range(i + 1, len(params)):
+            if abs(corr[i, j]) > CORR_WARN:
+                warn.append(f"{names[i]} and {names[j]} are correlated (r = {corr[i, j]:+.4f}): "
+                            "the data constrain a combination of them, not each one")
+    if cond > COND_WARN:
+        warn.append(f"J^T W J is ill-conditioned (condition number {cond:.3g} > {COND_WARN:.0e}):"
+                    " some parameter combination is not identifiable from these data")
+    for j, n in enumerate(names):
+        if not np.any(J[:, j]):
+            warn.append(f"{n} does not change the model at all: not identifiable")
+        if at_bound[n]:
+            b = lo[j] if at_bound[n] == "lower" else hi[j]
+            warn.append(f"{n} ended at its {at_bound[n]} bound ({b:g}): its standard error "
+                        "is not meaningful; widen the bound or fix the parameter")
+    if status <= 0:
+        warn.append(f"the optimiser stopped without converging: {message}")
+    return warn
+
+
+def _final_entry(m, scene, u, sigma, noise_source):
+    proto = m.protocol or scene.schedule
+    met = cmp.metrics(m.time_s, m.deflection_m, u, proto, m.sigma_m)
+    st = cmp.structure_test(m.deflection_m - u, m.time_s, cmp.phase_of(m.time_s, proto))
+    return {"name": m.name, "path": m.path, "scene": scene, "protocol": proto, "t": m.time_s,
+            "data": m.deflection_m, "model": u, "sigma": sigma, "weight_source": noise_source,
+            "metrics": met, "structure": st}
+
+
+def _predict(groups, overrides, quiet):
+    """Run one parameter set on groups of measurements; the compare entry per measurement."""
+    from .simulate import apply_overrides
+    out = []
+    for g in groups:
+        res = run_members(g.scene, [overrides])[0]
+        if res.status != "ok":
+            raise FitError(f"the model fails on the protocol of {g.measurements[0].name}: "
+                           f"{res.status}")
+        for m in g.measurements:
+            sig, src = _sigma(m)
+            out.append(_final_entry(m, apply_overrides(g.scene, overrides), sample_model(res, m),
+                                    sig, src))
+    return out
+
+
+def predict(scene: Scene, measurements, overrides: dict | None = None, lattice: str | None = None,
+            tolerance: float | None = FIT_TOLERANCE, n_members: int = 1,
+            quiet: bool = True) -> list[np.ndarray]:
+    """The model deflection (m) at each measurement's times, on its own protocol, with the
+    same scene the fit runs (lattice, tolerance). `overrides` may use short names
+    (HY.E_inf_MPa, all.E1_MPa). n_members > 1 builds the Simulation with that many members,
+    so that a later fit with n_members = 1 + n_free reuses its compiled kernels."""
+    ms = _as_measurements(measurements)
+    base = _fit_scene(scene, lattice, tolerance)
+    ov = set_overrides(base, overrides or {})
+    by_id = {}
+    for g in _groups(base, ms):
+        res = run_members(g.scene, [ov] * max(1, n_members), quiet)[0]
+        if res.status != "ok":
+            raise FitError(f"the model fails on the protocol of {g.measurements[0].name}: "
+                           f"{res.status}")
+        for m in g.measurements:
+            by_id[id(m)] = sample_model(res, m)
+    return [by_id[id(m)] for m in ms]
+
+
+def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
+        bounds: dict | None = None, lattice: str | None = None, max_iter: int = 20,
+        holdout=None, out=None, quiet: bool = True, tolerance: float | None = FIT_TOLERANCE,
+        step: float = FD_STEP, ftol: float = 1e-4, xtol: float = 1e-4,
+        gtol: float = 1e-8) -> FitResult:
+    """Weighted least squares of `free` parameters on measurements (jointly), trf in ln p.
+
+    scene: the model (a Scene); measurements: Measurement objects or CSV paths; free: names
+    (resolve_free); start: {name: value} (default the scene's values); bounds: {name: (lo, hi)}
+    in the parameter's unit (None for open; default start/100 .. start*100); lattice: preset
+    for the fit's runs (default: the scene's); max_iter: the most model evaluations (one
+    ensemble solve per protocol each); holdout: measurements predicted, not fitted; out: a
+    folder for write_fit; tolerance: the DR tolerance of the fit's solves (at least this tight).
+    """
+    from scipy.optimize import least_squares
+
+    from .simulate import apply_overrides
+    wall0 = time.time()
+    if not isinstance(scene, Scene):
+        from .scene import load_scene
+        scene = load_scene(scene)
+    ms = _as_measurements(measurements)
+    if not ms:
+        raise FitError("no measurements to fit")
+    free = list(dict.fromkeys(free))
+    if not free:
+        raise FitError("no free parameters; allowed: names such as HY.E_inf_MPa, all.E1_MPa")
+    base = _fit_scene(scene, lattice, tolerance)
+    params = [resolve_free(base, n) for n in free]
+    unknown = set(start or {}) - set(free)
+    if unknown:
+        raise FitError(f"start values for parameters that are not free: {sorted(unknown)}")
+    unknown = set(bounds or {}) - set(free)
+    if unknown:
+        raise FitError(f"bounds for parameters that are not free: {sorted(unknown)}")
+    p_start = {p.name: float((start or {}).get(p.name, p.value)) for p in params}
+    lo, hi = _bounds(params, p_start, bounds)
+    p0 = np.array([p_start[p.name] for p in params])
+    groups = _groups(base, ms)
+    prob = _Problem(groups, params, p0, step, quiet, upper=hi)
+    ev0 = prob.evaluate(np.zeros(len(params)))
+    if not ev0["ok"]:
+        raise FitError(f"the model fails at the start values: {ev0['failed'][:1]}")
+    xlo = np.log(np.array(lo) / p0)
+    xhi = np.log(np.array(hi) / p0)
+    with np.errstate(divide="ignore"):
+        sol = least_squares(prob.fun, np.zeros(len(params)), jac=prob.jac, bounds=(xlo, xhi),
+                            method="trf", x_scale=1.0, ftol=ftol, xtol=xtol, gtol=gtol,
+                            max_nfev=max(1, int(max_iter)))
+    ev = prob.evaluate(sol.x)                        # cached: the last accepted point
+    prob.jac(sol.x)                                  # records it as the last iterate
+    values = prob.values(sol.x)
+    cov, corr, cond, chi2, dof = _uncertainty(ev["J"], ev["r"], len(params))
+    se = values * np.sqrt(np.maximum(np.diag(cov), 0.0))
+    tol_b = 1e-6
+    at_bound = {}
+    for j, p in enumerate(params):
+        at_bound[p.name] = ("lower" if sol.x[j] <= xlo[j] + tol_b else
+                            "upper" if sol.x[j] >= xhi[j] - tol_b else "")
+    warnings = prob.warnings + _assess(params, values, p_start, lo, hi, corr, cond, ev["J"],
+                                       at_bound, sol.status, sol.message)
+    ov = _overrides_of(params, values)
+    finals = []                                      # the final model: no extra solve
+    for g in groups:
+        for m in g.measurements:
+            sig, src = prob.sig[id(m)]
+            finals.append(_final_entry(m, apply_overrides(g.scene, ov), ev["models"][len(finals)],
+                                       sig, src))
+    bad = [f"{e['name']}: {e['structure']['verdict']}" for e in finals
+           if e["structure"]["verdict"] != "consistent with noise"]
+    verdict = "consistent with noise" if not bad else "; ".join(bad)
+    hold = []
+    hms = _as_measurements(holdout)
+    if hms:
+        hold = _predict(_groups(base, hms), ov, quiet)
+    fitted = apply_overrides(groups[0].scene, ov)
+    fitted.name = f"{scene.name}_fit"
+    fit_ov = {k: v for k, v in (("lattice.preset", lattice),
+                                ("solver.tolerance", base.solver.tolerance)) if v is not None}
+    res = FitResult(
+        scene=fitted, params=params, values={p.name: float(v) for p, v in zip(params, values)},
+        std_error={p.name: float(s) for p, s in zip(params, se)}, start=p_start,
+        bounds={p.name: (lo[j], hi[j]) for j, p in enumerate(params)}, at_bound=at_bound,
+        covariance_log=cov, correlation=corr, condition_number=cond, chi2=chi2, dof=dof,
+        reduced_chi2=chi2 / dof, rmse=ev["rmse_m"], warnings=warnings,
+        iterations=[{k: v for k, v in it.items() if k != "x"} for it in prob.iterations],
+        evaluations=[{k: e[k] for k in ("index", "values", "ok", "wall_s")}
+                     | {"rmse_m": e.get("rmse_m"), "chi2": e.get("chi2")}
+                     for e in prob.evaluations],
+        per_measurement=finals, verdict=verdict, holdout=hold,
+        n_evaluations=len(prob.evaluations), n_solves=prob.n_solves,
+        n_member_runs=prob.n_member_runs, wall_s=time.time() - wall0, status=int(sol.status),
+        message=str(sol.message), overrides=ov, fit_overrides=fit_ov)
+    if out is not None:
+        write_fit(res, out)
+    return res
+
+
+# --------------------------------------------------------------------------- writing
+def _jsonable(x):
+    """Strict JSON: arrays as lists, numpy scalars as Python, NaN/inf as null."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
+    return cmp._jsonable(x)
+
+
+def _entry_dirname(entries):
+    seen = {}
+    names = []
+    for e in entries:
+        n = re.sub(r"[^A-Za-z0-9_.-]", "_", e["name"]) or "measurement"
+        seen[n] = seen.get(n, 0) + 1
+        names.append(n if seen[n] == 1 else f"{n}_{seen[n]}")
+    return names
+
+
+def _write_entries(root: Path, entries, title):
+    paths = []
+    for e, d in zip(entries, _entry_dirname(entries)):
+        outdir = root / d
+        outdir.mkdir(parents=True, exist_ok=True)
+        paths += cmp.plot_compare(outdir, e["t"], e["data"], e["model"], e["protocol"],
+                                  f"{title}: {e['name']}", e["sigma"] if e["weight_source"]
+                                  .startswith("sigma") else None)
+        paths += cmp.write_metrics(outdir, e["metrics"], e["structure"])
+        (outdir / "scene.toml").write_text(scene_to_toml(e["scene"]), encoding="utf-8")
+        with open(outdir / "model.csv", "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(["time_s", "data_mm", "model_mm", "residual_um", "sigma_um"])
+            for row in zip(e["t"], e["data"] * 1e3, e["model"] * 1e3 + 0.0,
+                           (e["data"] - e["model"]) * 1e6, e["sigma"] * 1e6):
+                w.writerow([f"{v:.10g}" for v in row])
+        paths += [outdir / "scene.toml", outdir / "model.csv"]
+        e["outdir"] = str(outdir)
+    return paths
+
+
+def _plot_iterations(path: Path, res: FitResult):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    its = res.iterations
+    fig, ax = plt.subplots(figsize=(6, 4), layout="constrained")
+    ax.semilogy([i["iteration"] for i in its], [i["rmse_m"] * 1e6 for i in its], "o-",
+                color="tab:red", label="RMSE, all points")
+    ev = [e for e in res.evaluations if e["ok"]]
+    noise = np.sqrt(np.mean(np.concatenate([e["sigma"] ** 2 for e in res.per_measurement])))
+    ax.axhline(noise * 1e6, color="0.4", ls="--", label=f"noise ({noise * 1e6:.3g} µm)")
+    ax.set(xlabel="iteration (accepted step)", ylabel="RMSE (µm)",
+           title=f"{res.scene.name}: {len(ev)} model evaluations, {res.wall_s:.0f} s")
+    ax.grid(alpha=0.3, which="both")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    ax.legend()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _fit_md(res: FitResult) -> str:
+    um = lambda v: f"{v * 1e6:.3g}"  # noqa: E731
+    names = [p.name for p in res.params]
+    L = [f"# Fit of {res.scene.name.removesuffix('_fit')}", "",
+         f"Weighted least squares (trf, ln p) of {len(names)} parameters on "
+         f"{len(res.per_measurement)} measurement(s), {sum(e['t'].size for e in res.per_measurement)}"
+         f" points; {res.n_evaluations} model evaluations ({res.n_solves} ensemble solves, "
+         f"{res.n_member_runs} parameter sets), {res.wall_s:.1f} s. Optimiser: {res.message}", "",
+         f"Fit runs: {', '.join(f'{k} = {v}' for k, v in res.fit_overrides.items())}. "
+         "Weights 1/sigma per measurement (see the table below).", "",
+         "## Parameters", "",
+         "| parameter | value | std error | relative | unit | start | bounds | at bound |",
+         "|---|---|---|---|---|---|---|---|"]
+    for p in res.params:
+        v, se = res.values[p.name], res.std_error[p.name]
+        lo, hi = res.bounds[p.name]
+        L.append(f"| {p.name} | {v:.6g} | {se:.3g} | {se / v:.2%} | {p.unit} | "
+                 f"{res.start[p.name]:.6g} | {lo:.3g} .. {hi:.3g} | {res.at_bound[p.name] or '-'} |")
+    L += ["", f"chi² = {res.chi2:.4g} for {res.dof} degrees of freedom, reduced chi² = "
+          f"{res.reduced_chi2:.4g} (the standard errors are scaled by it); condition number of "
+          f"J^T W J (ln p) = {res.condition_number:.3g}.", "", "## Correlation", "",
+          "| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for i, n in enumerate(names):
+        L.append(f"| {n} | " + " | ".join(f"{c:+.3f}" for c in res.correlation[i]) + " |")
+    L += ["", "## Warnings", ""] + ([f"- {w}" for w in res.warnings] or ["- none"])
+    L += ["", "## Error per iteration", "", "| iteration | evaluation | RMSE (µm) | chi² |",
+          "|---|---|---|---|"]
+    L += [f"| {i['iteration']} | {i['evaluation'] + 1} | {um(i['rmse_m'])} | {i['chi2']:.5g} |"
+          for i in res.iterations]
+    L += ["", "![error per iteration](error_per_iteration.png)", "",
+          "## Final model per measurement", "",
+          "| measurement | points | RMSE (µm) | noise (µm) | e_rel (Eq. 11) | verdict | weights |",
+          "|---|---|---|---|---|---|---|"]
+    for e in res.per_measurement:
+        m = e["metrics"]
+        L.append(f"| {e['name']} | {m['n_points']} | {um(m['rmse'])} | {um(m['noise'])} | "
+                 f"{m['e_rel']:+.4f} | {e['structure']['verdict']} | {e['weight_source']} |")
+    L += ["", f"Verdict: **{res.verdict}**."]
+    if res.holdout:
+        L += ["", "## Holdout (predicted, not fitted)", "",
+              "| measurement | RMSE (µm) | e_rel | verdict |", "|---|---|---|---|"]
+        for e in res.holdout:
+            L.append(f"| {e['name']} | {um(e['metrics']['rmse'])} | {e['metrics']['e_rel']:+.4f} "
+                     f"| {e['structure']['verdict']} |")
+    L += ["", "Files: `fitted_scene.toml` (reruns the fit: `taichi-skin run fitted_scene.toml`), "
+          "`parameters.csv`, `correlation.csv`, `fit.json`, `compare/<measurement>/` (overlay, "
+          "residual, metrics, the scene on that protocol, model.csv)"
+          + (", `holdout/<measurement>/`" if res.holdout else "") + ".", ""]
+    return "\n".join(L)
+
+
+def write_fit(res: FitResult, outdir) -> list[Path]:
+    """fitted_scene.toml, parameters.csv, correlation.csv, fit.json, fit.md,
+    error_per_iteration.png and compare/<measurement>/ (holdout/<measurement>/) outputs."""
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    p = outdir / "fitted_scene.toml"
+    p.write_text(scene_to_toml(res.scene), encoding="utf-8")
+    paths.append(p)
+    p = outdir / "parameters.csv"
+    with open(p, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["name", "value", "std_error", "relative_std_error", "unit", "start",
+                    "lower_bound", "upper_bound", "at_lower_bound", "at_upper_bound", "scene_keys"])
+        for q in res.params:
+            v, se = res.values[q.name], res.std_error[q.name]
+            lo, hi = res.bounds[q.name]
+            w.writerow([q.name, f"{v:.10g}", f"{se:.6g}", f"{se / v:.6g}", q.unit,
+                        f"{res.start[q.name]:.10g}", f"{lo:.10g}", f"{hi:.10g}",
+                        res.at_bound[q.name] == "lower", res.at_bound[q.name] == "upper",
+                        " ".join(q.keys)])
+    paths.append(p)
+    p = outdir / "correlation.csv"
+    names = [q.name for q in res.params]
+    with open(p, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(["parameter", *names])
+        for n, row in zip(names, res.correlation):
+            w.writerow([n, *(f"{c:.6f}" for c in row)])
+    paths.append(p)
+    paths += _write_entries(outdir / "compare", res.per_measurement, res.scene.name)
+    if res.holdout:
+        paths += _write_entries(outdir / "holdout", res.holdout, f"{res.scene.name} (holdout)")
+    p = outdir / "error_per_iteration.png"
+    _plot_iterations(p, res)
+    paths.append(p)
+    summary = {
+        "scene": res.scene.name, "free": names,
+        "parameters": {q.name: {"value": res.values[q.name], "std_error": res.std_error[q.name],
+                                "unit": q.unit, "start": res.start[q.name],
+                                "bounds": list(res.bounds[q.name]),
+                                "at_bound": res.at_bound[q.name], "scene_keys": list(q.keys)}
+                       for q in res.params},
+        "correlation": res.correlation, "covariance_ln_p": res.covariance_log,
+        "condition_number": res.condition_number, "chi2": res.chi2, "dof": res.dof,
+        "reduced_chi2": res.reduced_chi2, "rmse_m": res.rmse, "warnings": res.warnings,
+        "verdict": res.verdict, "iterations": res.iterations, "evaluations": res.evaluations,
+        "measurements": [{"name": e["name"], "path": e["path"], "metrics": e["metrics"],
+                          "structure": e["structure"], "weights": e["weight_source"]}
+                         for e in res.per_measurement],
+        "holdout": [{"name": e["name"], "path": e["path"], "metrics": e["metrics"],
+                     "structure": e["structure"]} for e in res.holdout],
+        "n_evaluations": res.n_evaluations, "n_solves": res.n_solves,
+        "n_member_runs": res.n_member_runs, "wall_s": res.wall_s, "status": res.status,
+        "message": res.message, "overrides": res.overrides, "fit_overrides": res.fit_overrides,
+        "units": "values in the unit column; rmse_m in m; covariance of ln p",
+    }
+    p = outdir / "fit.json"
+    p.write_text(json.dumps(_jsonable(summary), indent=2) + "\n", encoding="utf-8")
+    paths.append(p)
+    p = outdir / "fit.md"
+    p.write_text(_fit_md(res), encoding="utf-8")
+    paths.append(p)
+    return paths
+
+
+# --------------------------------------------------------------------------- trial sets
+def _expand(scene: Scene, name: str) -> tuple[str, ...]:
+    """Scene keys of a short name (`HY.X`, `all.X`, `material.X`); other keys as they are."""
+    layers = [l.name for l in scene.layers]
+    parts = name.split(".")
+    if len(parts) == 2 and parts[0] in ("all", "material"):
+        return tuple(f"layers.{l}.{parts[1]}" for l in layers)
+    if len(parts) == 2 and parts[0] in layers:
+        return (f"layers.{name}",)
+    return (name,)
+
+
+def set_overrides(scene: Scene, overrides: dict) -> dict:
+    """A parameter set with short names (`HY.E_inf_MPa`, `all.E1_MPa`) as scene overrides."""
+    return {k: v for name, v in overrides.items() for k in _expand(scene, name)}
+
+
+def evaluate_sets(scene: Scene, measurements, sets: dict[str, dict], lattice: str | None = None,
+                  quiet: bool = True, tolerance: float | None = FIT_TOLERANCE) -> list[dict]:
+    """Rank given parameter sets on measurements: by |e_rel| (the paper's Eq. 11 procedure)
+    and by RMSE. All sets of one protocol run as one ensemble.
+
+    Returns one row per set, sorted by |e_rel|: name, e_rel (pooled over all points),
+    abs_e_rel, rmse_m, rank_e_rel, rank_rmse, per_measurement {name: {e_rel, rmse_m}}, status."""
+    ms = _as_measurements(measurements)
+    base = _fit_scene(scene, lattice, tolerance)
+    names = list(sets)
+    members = [set_overrides(base, sets[n]) for n in names]
+    sums_d = {n: 0.0 for n in names}
+    sums_m = {n: 0.0 for n in names}
+    sq = {n: 0.0 for n in names}
+    npts = 0
+    per = {n: {} for n in names}
+    status = {n: "ok" for n in names}
+    for g in _groups(base, ms):
+        results = run_members(g.scene, members, quiet)   # the fit's model (tolerance too)
+        for m in g.measurements:
+            npts += m.time_s.size
+            for n, r in zip(names, results):
+                if r.status != "ok":
+                    status[n] = r.status
+                    continue
+                u = sample_model(r, m)
+                met = cmp.metrics(m.time_s, m.deflection_m, u, m.protocol or g.scene.schedule)
+                per[n][m.name] = {"e_rel": met["e_rel"], "rmse_m": met["rmse"]}
+                sums_d[n] += float(np.sum(m.deflection_m))
+                sums_m[n] += float(np.sum(u))
+                sq[n] += float(np.sum((m.deflection_m - u) ** 2))
+    rows = []
+    for n in names:
+        ok = status[n] == "ok"
+        e = (sums_d[n] - sums_m[n]) / sums_d[n] if ok and sums_d[n] else math.nan
+        rows.append({"name": n, "e_rel": e, "abs_e_rel": abs(e),
+                     "rmse_m": math.sqrt(sq[n] / npts) if ok else math.nan,
+                     "per_measurement": per[n], "status": status[n], "overrides": sets[n]})
+    key_inf = lambda v: v if math.isfinite(v) else math.inf  # noqa: E731
+    for i, r in enumerate(sorted(rows, key=lambda r: key_inf(r["rmse_m"]))):
+        r["rank_rmse"] = i + 1
+    rows.sort(key=lambda r: key_inf(r["abs_e_rel"]))
+    for i, r in enumerate(rows):
+        r["rank_e_rel"] = i + 1
+    return rows
+
+
+def format_sets(rows: list[dict], reference: dict | None = None) -> str:
+    """The evaluate_sets table as text (one line per set; `reference`: the paper's e_rel)."""
+    head = f"{'set':<14} {'e_rel':>9} {'rank':>4} {'RMSE um':>9} {'rank':>4}"
+    if reference:
+        head += f" {'paper e_rel':>11}"
+    lines = [head]
+    for r in rows:
+        line = (f"{r['name']:<14} {r['e_rel']:+9.4f} {r['rank_e_rel']:>4d} "
+                f"{r['rmse_m'] * 1e6:9.3f} {r['rank_rmse']:>4d}")
+        if reference:
+            ref = reference.get(r["name"])
+            line += f" {ref:11.4f}" if ref is not None else f" {'':>11}"
+        lines.append(line + ("" if r["status"] == "ok" else f"  {r['status']}"))
+    return "\n".join(lines)
+
+
+def _targets(path=None) -> dict:
+    import os
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover
+        import tomli as tomllib
+    cands = [Path(path)] if path else []
+    if os.environ.get("TAICHI_SKIN_PAPER_TARGETS"):
+        cands.append(Path(os.environ["TAICHI_SKIN_PAPER_TARGETS"]))
+    here = Path(__file__).resolve()
+    cands += [here.parents[2] / "shared" / "paper_targets.toml",
+              here.parents[1] / "shared" / "paper_targets.toml"]
+    for c in cands:
+        if c.is_file():
+            return tomllib.loads(c.read_text(encoding="utf-8"))
+    raise FileNotFoundError("paper_targets.toml not found (looked in "
+                            f"{', '.join(map(str, cands))}); set TAICHI_SKIN_PAPER_TARGETS")
+
+
+_PAPER_SETS = {"young": {"set2": "young_set2", "set3": "young_set3", "set5": None},
+               "elderly": {"set101": "elderly_set101", "set102": "elderly_set102",
+                           "set111": None}}
+
+
+def _paper_table(subject, path):
+    if subject not in _PAPER_SETS:
+        raise FitError(f"subject {subject!r}; allowed: {', '.join(_PAPER_SETS)}")
+    t = _targets(path)
+    mat = t["material"]
+    return {name: (mat["other_sets"][k] if k else mat[subject])
+            for name, k in _PAPER_SETS[subject].items()}, mat["common"]["nu"]
+
+
+def paper_sets(subject: str, path=None) -> dict[str, dict]:
+    """Table 1's trial sets of a subject ("young": set2, set3, set5; "elderly": set101,
+    set102, set111) as scene overrides: per-layer E_i as E_inf_MPa, one E1 and eta_d (and
+    nu = 0.45) in every layer (PHYSICS.md section 5)."""
+    table, nu = _paper_table(subject, path)
+    out = {}
+    for name, s in table.items():
+        ov = {}
+        for layer, E in s["E_MPa"].items():
+            ov[f"layers.{layer}.E_inf_MPa"] = float(E)
+            ov[f"layers.{layer}.E1_MPa"] = float(s["E1_MPa"])
+            ov[f"layers.{layer}.eta_d_MPa_s"] = float(s["eta_d_MPa_s"])
+            ov[f"layers.{layer}.nu"] = float(nu)
+        out[name] = ov
+    return out
+
+
+def paper_relative_errors(subject: str, path=None) -> dict[str, float]:
+    """The paper's relative error (Eq. 11) of each trial set of Table 1."""
+    table, _ = _paper_table(subject, path)
+    return {name: float(s["relative_error"]) for name, s in table.items()}

@@ -1,0 +1,186 @@
+"""Parameter fitting: round trip on synthetic data, joint fits of two protocols, the start at
+the truth, trial-set ranking, the written outputs and the command line.
+
+Short protocol (2 s ramp, dwell, 3 s return, adaptive steps) on the tiny lattice, 50 Hz data
+with 0.5 um white noise, the young set with eta_d raised to 2e-3 MPa s (tau_d = 1 s, a creep
+time of ~2.5 s) so that HY.E_inf, E1 and eta_d are all identifiable on it. Every model run of
+this file goes through two Simulations (one per dwell, 4 members each) that the fit module
+keeps for the process: the kernels compile twice in all.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from taichi_skin import fit as F
+from taichi_skin.measurements import (Measurement, Protocol, read_measurement, synth_noise,
+                                      write_measurement)
+from taichi_skin.scene import load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+YOUNG = ROOT / "scenes" / "young_in_vivo.toml"
+TRUTH = {"HY.E_inf_MPa": 0.002, "all.E1_MPa": 2.9e-3, "all.eta_d_MPa_s": 2e-3}
+FREE = list(TRUTH)
+NOISE_UM = 0.5
+RATE_HZ = 50.0
+RAMP, RETURN = 2.0, 3.0
+DWELL_A, DWELL_B = 1.0, 2.5
+
+
+@pytest.fixture(scope="module")
+def scene():
+    ov = {"name": "fit_test", "lattice.preset": "tiny", "schedule.ramp_s": RAMP,
+          "schedule.dwell_s": DWELL_A, "schedule.return_s": RETURN, "schedule.adaptive": True}
+    ov.update({f"layers.{l}.eta_d_MPa_s": TRUTH["all.eta_d_MPa_s"] for l in ("SC", "VE", "DE", "HY")})
+    return load_scene(YOUNG, ov)
+
+
+def _synth(tmp, scene, dwell, seed):
+    """Synthetic measurement of the true parameters on (RAMP, dwell, RETURN), written and read."""
+    t = np.arange(0.0, RAMP + dwell + RETURN + 1e-9, 1.0 / RATE_HZ)
+    proto = Protocol(RAMP, dwell, RETURN, scene.jet.flux_nl_min)
+    blank = Measurement("blank", "", t, np.zeros_like(t), protocol=proto)
+    # 1 + 3 members: the fits below reuse this Simulation and its compiled kernels
+    u = F.predict(scene, [blank], TRUTH, n_members=1 + len(FREE))[0]
+    meta = {"subject": "synthetic", "ramp_s": RAMP, "dwell_s": dwell, "return_s": RETURN,
+            "flux_nl_min": scene.jet.flux_nl_min, "notes": f"{NOISE_UM} um noise, seed {seed}"}
+    path = write_measurement(tmp / f"dwell_{dwell:g}s.csv", t, synth_noise(u, t, NOISE_UM, seed=seed),
+                             meta=meta)
+    return read_measurement(path)
+
+
+@pytest.fixture(scope="module")
+def data(scene, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fit_data")
+    return {"A": _synth(tmp, scene, DWELL_A, seed=11), "B": _synth(tmp, scene, DWELL_B, seed=12)}
+
+
+@pytest.fixture(scope="module")
+def fits_at_truth(scene, data):
+    """Fits started at the true values: dwell A alone, dwell B alone, both jointly."""
+    return {k: F.fit(scene, ms, FREE, max_iter=6)
+            for k, ms in (("A", [data["A"]]), ("B", [data["B"]]), ("AB", [data["A"], data["B"]]))}
+
+
+@pytest.fixture(scope="module")
+def fit_off(scene, data, tmp_path_factory):
+    """Round trip: the fit of dwell A from a start 30 % off, with dwell B as holdout."""
+    start = {"HY.E_inf_MPa": 1.3 * TRUTH["HY.E_inf_MPa"], "all.E1_MPa": 0.7 * TRUTH["all.E1_MPa"],
+             "all.eta_d_MPa_s": 1.3 * TRUTH["all.eta_d_MPa_s"]}
+    out = tmp_path_factory.mktemp("fit_out")
+    res = F.fit(scene, [data["A"]], FREE, start=start, max_iter=15, holdout=[data["B"]], out=out)
+    return res, out
+
+
+def test_names_units_and_paper_sets(scene):
+    p = F.resolve_free(scene, "all.E1_MPa")
+    assert p.keys == tuple(f"layers.{l}.E1_MPa" for l in ("SC", "VE", "DE", "HY"))
+    assert p.value == 2.9e-3 and p.unit == "MPa"
+    assert F.resolve_free(scene, "HY.E_inf_MPa").keys == ("layers.HY.E_inf_MPa",)
+    assert F.resolve_free(scene, "jet.peak_pressure_Pa").value == pytest.approx(7278, rel=1e-3)
+    assert F.unit_of("layers.HY.eta_d_MPa_s") == "MPa s" and F.unit_of("jet.width_mm") == "mm"
+    with pytest.raises(F.FitError, match="layers differ"):
+        F.resolve_free(scene, "all.E_inf_MPa")           # E_i differ per layer
+    with pytest.raises(F.FitError, match="shared by the ensemble"):
+        F.resolve_free(scene, "schedule.dwell_s")
+    with pytest.raises(F.FitError, match="not a layer key"):
+        F.resolve_free(scene, "HY.E_MPa")
+    young = F.paper_sets("young")
+    assert list(young) == ["set2", "set3", "set5"]
+    assert young["set3"]["layers.DE.E_inf_MPa"] == 0.04
+    assert young["set5"]["layers.SC.E1_MPa"] == 2.9e-3 and young["set5"]["layers.HY.nu"] == 0.45
+    elderly = F.paper_sets("elderly")
+    assert list(elderly) == ["set101", "set102", "set111"]
+    assert elderly["set111"]["layers.VE.eta_d_MPa_s"] == 0.02
+    assert F.paper_relative_errors("elderly")["set111"] == 0.0311
+
+
+def test_round_trip_from_30_percent_off(fit_off):
+    res, _ = fit_off
+    for name, true in TRUTH.items():
+        v, se = res.values[name], res.std_error[name]
+        assert se / v < 0.10, (name, v, se)
+        assert abs(v - true) < 2 * se, (name, v, se, true)
+    assert res.verdict == "consistent with noise", res.verdict
+    assert res.status > 0 and res.n_evaluations <= 15
+    rmse = [i["rmse_m"] for i in res.iterations]
+    assert rmse[-1] < 0.05 * rmse[0]                     # the error falls ...
+    assert rmse[-1] * 1e6 == pytest.approx(NOISE_UM, rel=0.2)   # ... to the noise
+    assert not [w for w in res.warnings if "bound" in w or "ill-conditioned" in w], res.warnings
+    # holdout: the other dwell predicted from the fitted values, down to the noise
+    assert res.holdout[0]["metrics"]["rmse"] * 1e6 == pytest.approx(NOISE_UM, rel=0.3)
+
+
+def test_outputs_rerun_the_fit(fit_off, scene):
+    res, out = fit_off
+    for f in ("fitted_scene.toml", "parameters.csv", "correlation.csv", "fit.md", "fit.json",
+              "error_per_iteration.png"):
+        assert (out / f).is_file(), f
+    again = load_scene(out / "fitted_scene.toml")
+    assert again == res.scene                           # the TOML is the fitted scene
+    assert again.layer("HY").E_inf_MPa == res.values["HY.E_inf_MPa"]
+    assert {l.E1_MPa for l in again.layers} == {res.values["all.E1_MPa"]}
+    assert again.solver.tolerance == F.FIT_TOLERANCE
+    rows = list(csv.DictReader(open(out / "parameters.csv")))
+    assert [r["name"] for r in rows] == FREE
+    assert rows[2]["unit"] == "MPa s" and float(rows[2]["std_error"]) > 0
+    corr = list(csv.reader(open(out / "correlation.csv")))
+    assert corr[0] == ["parameter", *FREE] and float(corr[1][1]) == 1.0
+    name = res.per_measurement[0]["name"]
+    for f in ("overlay.png", "residual.png", "metrics.json", "metrics.md", "scene.toml", "model.csv"):
+        assert (out / "compare" / name / f).is_file(), f
+    assert (out / "holdout" / res.holdout[0]["name"] / "overlay.png").is_file()
+    js = json.loads((out / "fit.json").read_text())
+    assert js["n_evaluations"] == res.n_evaluations and js["verdict"] == res.verdict
+    assert "Correlation" in (out / "fit.md").read_text()
+
+
+def test_joint_fit_of_two_dwells_narrows_eta_d(fits_at_truth):
+    se = {k: r.std_error["all.eta_d_MPa_s"] for k, r in fits_at_truth.items()}
+    assert se["AB"] < min(se["A"], se["B"]), se
+    joint = fits_at_truth["AB"]
+    assert joint.n_solves == 2 * joint.n_evaluations          # one ensemble per protocol
+    assert len(joint.per_measurement) == 2
+    for name, true in TRUTH.items():
+        assert abs(joint.values[name] - true) < 2.5 * joint.std_error[name], name
+
+
+def test_start_at_truth_converges_fast_to_the_noise(fits_at_truth):
+    res = fits_at_truth["A"]
+    assert res.status > 0 and res.n_evaluations <= 4, (res.n_evaluations, res.message)
+    assert res.rmse * 1e6 == pytest.approx(NOISE_UM, rel=0.2)
+    assert res.reduced_chi2 == pytest.approx(1.0, rel=0.3)   # the noise estimate weighs right
+    assert res.n_member_runs == res.n_evaluations * (1 + len(FREE))
+    for name, true in TRUTH.items():
+        assert res.values[name] == pytest.approx(true, rel=3 * res.std_error[name] / true)
+
+
+def test_evaluate_sets_ranks_the_truth_first(scene, data):
+    sets = {"truth": TRUTH, "stiffer_HY": {**TRUTH, "HY.E_inf_MPa": 0.0024},
+            "slow": {**TRUTH, "all.eta_d_MPa_s": 6e-3}}
+    rows = F.evaluate_sets(scene, [data["A"]], sets)
+    by = {r["name"]: r for r in rows}
+    assert by["truth"]["rank_rmse"] == 1 and by["truth"]["rmse_m"] * 1e6 < 0.6
+    assert by["truth"]["abs_e_rel"] < by["stiffer_HY"]["abs_e_rel"]
+    assert [r["rank_e_rel"] for r in rows] == [1, 2, 3]
+    assert by["stiffer_HY"]["e_rel"] > 0                    # a stiffer model deflects less
+    assert "truth" in F.format_sets(rows)
+
+
+def test_cli_fit(scene, data, tmp_path, capsys):
+    from taichi_skin.cli import main
+    from taichi_skin.scene import scene_to_toml
+    path = tmp_path / "scene.toml"
+    path.write_text(scene_to_toml(scene))      # the same scene: the kept Simulation is reused
+    rc = main(["fit", str(path), data["A"].path, "--free", ",".join(FREE), "--lattice", "tiny",
+               "--max-iter", "1", "--out", str(tmp_path / "out"), "--quiet"])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert all(name in text for name in FREE) and "verdict:" in text
+    assert (tmp_path / "out" / "fit.md").is_file()
+    rc = main(["fit", str(path), data["A"].path, "--free", "HY.E_MPa", "--lattice", "tiny"])
+    assert rc == 2 and "not a layer key" in capsys.readouterr().err
