@@ -46,7 +46,7 @@ def test_protocols(path):
     s = load_scene(path).schedule
     assert s.ramp_s == 9.1
     if "in_vivo" in path.stem:
-        assert (s.dwell_s, s.return_s, s.adaptive) == (1.0, 14.0, False)
+        assert (s.dwell_s, s.return_s, s.adaptive) == (1.0, 14.0, True)   # adaptive by default
     else:  # a 3600 s return is never fixed-step
         assert (s.return_s, s.dt_ramp_s, s.dt_dwell_s, s.dt_return_s) == (3600.0, 0.1, 0.001, 1.0)
         assert s.adaptive

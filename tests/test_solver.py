@@ -263,7 +263,7 @@ def test_ensemble_equals_single_runs(ensemble_runs):
     for e, s in zip(ens, singles):
         assert e.status == "ok" and s.status == "ok", (e.status, s.status)
         assert np.array_equal(e.time_s, s.time_s)
-        assert len(e.time_s) == 9
+        assert len(e.time_s) == 10   # t = 0, 4 ramp, 2 dwell, a short release step, 2 return
         assert e.phase == s.phase
         assert rel(e.deflection_m, s.deflection_m) <= 1e-10
         assert rel(e.probe_uz_m, s.probe_uz_m) <= 1e-10
