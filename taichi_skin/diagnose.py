@@ -1,0 +1,1400 @@
+"""Which physics is missing? Rank candidate effects by how much of a fitted model's residual
+they explain, confirm the best by refitting, and say it in words (PHYSICS.md section 8;
+docs/effects.md).
+
+    diagnose(scene_fitted, measurements, free=["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"])
+
+The steps, each reported:
+(i)   where the fitted base model fails: residual RMS per phase, the noise-or-structure test
+      (compare.structure_test) of the residual after a linearised re-fit of the free parameters;
+(ii)  fingerprints: one ensemble solve with the fitted base, one member per free parameter
+      (ln p + h: the Jacobian J) and, per candidate effect, members "switched on a little"
+      (its amplitude at the `typical` size and 1/4, 1/16 of it; a time-like shape parameter
+      such as tau2 scanned over the protocol's time scales). A fingerprint F = m(effect) -
+      m(base). With weights W = 1/sigma the directions of the free parameters are projected
+      out (P = I - Q Q^T, Q an orthonormal basis of W J) and the explained fraction is
+          EF = 1 - |P W r - P W F c|^2 / |P W r|^2,   c = argmin (with the physical sign),
+      so an effect only scores with what the free parameters cannot already absorb. Each
+      effect keeps its best column or adjacent pair (linearised BIC), or, better still, its
+      columns interpolated as a one-parameter family (tau2 between scan points, a nonlinear
+      amplitude between levels) and fitted on them; that fit also gives the linear estimate
+      of the effect's parameters and the free parameters' step with it;
+(iii) confirmation: the top candidates (at least 3) are added to the scene
+      ("effects" = [..., {kind, start values from the estimate}]) and refitted with fit.fit
+      (the free parameters plus the effect's), or, fast, evaluated at the estimate in one
+      ensemble solve for all (confirm_mode "linear"; the first candidate also at 8 trial
+      points along its nonlinear parameter). AIC = chi2 + 2k, BIC = chi2 + k ln N against the
+      base (Gaussian likelihood with the estimated, fixed noise; k = free parameters);
+(iv)  a verdict in words (`verdict`, a pure function of the above);
+(v)   the numerical error floor: the fitted base re-run with halved time steps, a 10x tighter
+      solver and the next finer lattice; its change after projecting out the free parameters
+      (what a re-fit cannot absorb) is the floor; a "missing physics" verdict is refused when
+      the residual RMS is below 2x the floor.
+
+`fingerprints` (the solves) and `analyse` (linear algebra only) are separate so that several
+data sets on one model reuse one ensemble solve. `diagnose_loop` adds the winner, refits and
+diagnoses again (two effects hidden at once are found in two rounds).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import compare as cmp
+from .effects.base import Param, effect_class, registry
+from .scene import Scene, load_scene, scene_to_toml
+
+# The fit module's building blocks (taichi_skin/fit.py).
+from .fit import (FIT_TOLERANCE, FitError, _as_measurements, _fit_scene, _groups, _sigma,
+                  resolve_free, run_members, sample_model)
+from . import fit as fitmod
+
+JAC_STEP = 1e-2                  # ln p step of the free-parameter Jacobian (direction only)
+LEVELS = (1.0, 0.25, 0.0625)     # "switched on a little": typical size, scaled down
+SCAN_LEVEL = 0.25                # amplitude of the shape-scan members
+SCAN_POINTS = 5
+# ln steps of the extra trials of the first candidate's nonlinear parameter (confirm "linear")
+TRIALS = (-0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2)
+MAX_LINEAR_STEP = 0.7            # a linear estimate moving a free parameter by more than x2
+                                 # (ln 2) is not evaluated in the linear confirmation
+EF_MIN = 0.5                     # an effect must explain at least half of the residual's
+                                 # part above the noise
+BIC_MIN = 10.0                   # and lower the BIC by at least this ("very strong" evidence)
+FLOOR_FACTOR = 2.0               # refuse a missing-physics verdict below 2x the floor
+FINER = {"tiny": "coarse", "coarse": "standard", "standard": "fine"}
+PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"}
+
+
+class DiagnoseError(ValueError):
+    """A diagnosis that cannot be set up (no candidates, model failing, ...)."""
+
+
+# ============================================================================ candidates
+@dataclass
+class Column:
+    """One fingerprint member: an effect switched on at given parameter values."""
+    kind: str
+    label: str
+    values: dict               # every parameter of the effect in this member
+    amp: tuple                 # the amplitude parameters varied in this column
+    level: float               # their level between off (0) and typical (1)
+    shape: dict                # shape parameters set away from typical (scan), else {}
+    member: int | None = None  # index in the ensemble (None: measurement hook, post hoc)
+    status: str = "ok"
+    curve: list | None = None  # per measurement: model - base (m)
+
+
+@dataclass
+class Candidate:
+    kind: str
+    cls: type
+    description: str
+    amp: list
+    shape: list
+    columns: list
+    pairs: list                # index pairs of columns that may be combined
+
+
+def _first_line(cls) -> str:
+    doc = (cls.__doc__ or cls.name).strip()
+    return " ".join(doc.split("\n\n")[0].split()).split(". ")[0].rstrip(".")
+
+
+def _level_value(p: Param, s: float) -> float:
+    """A parameter a fraction s of the way from off to typical (geometric for log params
+    whose off value is positive, e.g. a ratio with off = 1)."""
+    if p.log and p.off > 0 and p.typical > 0:
+        return p.off * (p.typical / p.off) ** s
+    return p.off + s * (p.typical - p.off)
+
+
+def _from_coefficient(p: Param, level_value: float, c: float) -> float:
+    """Linear estimate: the column at level_value, scaled by c."""
+    if p.log and p.off > 0 and level_value > 0:
+        return p.off * (level_value / p.off) ** c
+    return p.off + c * (level_value - p.off)
+
+
+def _one_sided(p: Param, level_value: float) -> bool:
+    """True when the parameter cannot cross its off value (c >= 0)."""
+    if level_value >= p.off:
+        return p.lower >= p.off
+    return p.upper <= p.off
+
+
+def _amplitude_params(cls) -> list[str]:
+    """Parameters that switch the effect on by themselves (others at off)."""
+    out = []
+    for k, p in cls.params.items():
+        vals = {q: (p.typical if q == k else cls.params[q].off) for q in cls.params}
+        try:
+            on = not cls([vals], None).is_off(0)
+        except Exception:                         # a user class that needs its simulation
+            on = p.typical != p.off
+        if on:
+            out.append(k)
+    return out or list(cls.params)
+
+
+def _scan_values(p: Param, durations) -> list[float]:
+    """Scan grid of a shape parameter: a time (unit s) over the protocol's time scales
+    (0.1 x the shortest ramp to 10 x the longest protocol, half-decade steps), else
+    typical / 10 and x 10; values within a factor 2 of typical are left out (covered)."""
+    if p.unit == "s" and durations:
+        lo = max(p.lower, 0.1 * min(d[0] for d in durations))
+        hi = min(p.upper, 10.0 * max(sum(d) for d in durations))
+        vals = list(lo * math.sqrt(10.0) ** np.arange(0, 40))
+        vals = [v for v in vals if v <= hi]
+    else:
+        vals = [p.typical / 10.0, p.typical * 10.0]
+        vals = [min(max(v, p.lower), p.upper) for v in vals]
+    vals = [v for v in vals if not (p.typical / 2 < v < 2 * p.typical)]
+    if len(vals) > SCAN_POINTS:
+        idx = np.round(np.linspace(0, len(vals) - 1, SCAN_POINTS)).astype(int)
+        vals = [vals[i] for i in sorted(set(idx))]
+    return [float(f"{v:.4g}") for v in vals]
+
+
+def build_candidates(kinds=None, base_dir=None, durations=(), existing=()) -> list[Candidate]:
+    """The candidate effects and their fingerprint columns (no solves).
+
+    kinds: effect kinds (built-in names or "file.py:Class"), default every built-in one;
+    durations: (ramp_s, dwell_s, return_s) per protocol, for the scan of time parameters;
+    existing: kinds already in the scene (left out: one effect of a kind per scene)."""
+    effect_class("second_maxwell")                # fills the registry
+    kinds = list(kinds) if kinds else sorted(registry)
+    out = []
+    for kind in kinds:
+        cls = effect_class(kind, base_dir)
+        if cls.name in existing or kind in existing:
+            continue
+        amp = _amplitude_params(cls)
+        shape = [k for k in cls.params if k not in amp]
+        typ = {k: p.typical for k, p in cls.params.items()}
+        off = {k: p.off for k, p in cls.params.items()}
+        cols = []
+
+        def col(label, amp_keys, s, shape_vals):
+            vals = {k: (typ[k] if k in shape else off[k]) for k in cls.params}
+            for a in amp_keys:
+                vals[a] = _level_value(cls.params[a], s)
+            vals.update(shape_vals)
+            cols.append(Column(cls.name if ":" not in kind else kind, label, vals,
+                               tuple(amp_keys), s, dict(shape_vals)))
+            return len(cols) - 1
+
+        joint = "+".join(amp)
+        for s in LEVELS:
+            col(f"{joint} at {s:g} x typical", amp, s, {})
+        pairs = []
+        if len(amp) > 1:
+            alone = [col(f"{a} alone at {SCAN_LEVEL:g} x typical", [a], SCAN_LEVEL, {})
+                     for a in amp]
+            pairs.append(tuple(alone[:2]))
+        at_scan = LEVELS.index(SCAN_LEVEL) if SCAN_LEVEL in LEVELS else None
+        for q in shape:
+            pq = cls.params[q]
+            grid = _scan_values(pq, durations)
+            idx = [col(f"{joint} at {SCAN_LEVEL:g} x typical, {q} = {v:g}", amp, SCAN_LEVEL,
+                       {q: v}) for v in grid]
+            if at_scan is not None:                 # the typical shape, same level
+                idx.append(at_scan)
+            order = sorted(idx, key=lambda i: cols[i].shape.get(q, pq.typical))
+            pairs += list(zip(order[:-1], order[1:]))
+        out.append(Candidate(cols[0].kind, cls, _first_line(cls), amp, shape, cols, pairs))
+    if not out:
+        raise DiagnoseError("no candidate effects left to test")
+    return out
+
+
+# ============================================================================ solves
+_MEMO: dict = {}
+
+
+def _solve(scene: Scene, members: list[dict], quiet=True):
+    """One ensemble solve. Members that carry effects the scene lacks are run on a Simulation
+    of their own (fit.run_members would reuse a cached Simulation without those effects);
+    identical solves are remembered for the process."""
+    key = (scene_to_toml(scene), json.dumps(members, sort_keys=True, default=str))
+    if key in _MEMO:
+        return _MEMO[key]
+    res = _run(scene, members, quiet)
+    bad = [b for b, r in enumerate(res) if r.status != "ok"]
+    if bad and len(bad) < len(members) and res[0].status == "ok":
+        # a member that fails can corrupt the others (Simulation._continuation hands every
+        # member the equilibrium of a partial load step when one member never converges):
+        # solve again with the failed members replaced by copies of the first
+        again = _run(scene, [members[0] if b in bad else m for b, m in enumerate(members)],
+                     quiet)
+        res = [res[b] if b in bad else again[b] for b in range(len(members))]
+    _MEMO[key] = res
+    while len(_MEMO) > 16:
+        _MEMO.pop(next(iter(_MEMO)))
+    return res
+
+
+def _run(scene, members, quiet):
+    if any("effects" in m for m in members):
+        from .simulate import Simulation
+        return Simulation(scene, members, quiet=quiet).run()
+    return run_members(scene, members, quiet)
+
+
+def _effect_dicts(scene: Scene) -> list[dict]:
+    """The scene's effects as override dicts, user files with absolute paths."""
+    base_dir = Path(scene.source).parent if scene.source else None
+    return [{"kind": _kind_for_scene(e.kind, base_dir), **e.params} for e in scene.effects]
+
+
+def _freeparam_members(scene, params, h=JAC_STEP):
+    out = []
+    for p in params:
+        out.append({k: p.value * math.exp(h) for k in p.keys})
+    return out
+
+
+@dataclass
+class Fingerprints:
+    """The model side of a diagnosis: base curve, Jacobian and effect columns per measurement."""
+    scene: Scene                # the fitted base (with the solves' tolerance / lattice)
+    free: list
+    params: list                # fit.FreeParam of each free name
+    candidates: list
+    measurements: list          # the Measurement objects (times and protocols used)
+    base: list                  # per measurement: base model at the measured times (m)
+    jac: list                   # per measurement: (n_t, n_free) d model / d ln p (m)
+    n_members: int
+    wall_s: float
+    failed: list = field(default_factory=list)
+    extra: list = field(default_factory=list)   # per protocol: RunResults of extra_members
+
+
+def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None,
+                 quiet=True, tolerance=FIT_TOLERANCE, extra_members=None) -> Fingerprints:
+    """One ensemble solve per protocol: the fitted base, its free-parameter perturbations and
+    every candidate column (measurement-hook effects are applied to the base curve after the
+    run: they only transform it). extra_members (override dicts) are solved along and
+    returned in `extra` (synthetic truths for tests and demos: one solve instead of two)."""
+    t0 = time.time()
+    scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
+    ms = _as_measurements(measurements)
+    if not ms:
+        raise DiagnoseError("no measurements to diagnose")
+    base = _fit_scene(scene, lattice, tolerance)
+    params = [resolve_free(base, n) for n in free]
+    durations = [((m.protocol or base.schedule).ramp_s, (m.protocol or base.schedule).dwell_s,
+                  (m.protocol or base.schedule).return_s) for m in ms]
+    base_dir = Path(scene.source).parent if scene.source else None
+    existing = {effect_class(e.kind, base_dir).name for e in scene.effects}
+    cands = candidates if (candidates and isinstance(candidates[0], Candidate)) else \
+        build_candidates(candidates, base_dir, durations, existing)
+    have = _effect_dicts(base)
+    members = [{}] + _freeparam_members(base, params)
+    for c in cands:
+        for col in c.columns:
+            col.curve, col.status, col.member = [], "ok", None
+            if c.cls.hook != "measurement":
+                col.member = len(members)
+                members.append({"effects": have + [{"kind": _kind_for_scene(c.kind, base_dir),
+                                                    **col.values}]})
+    n_own = len(members)
+    members += [dict(m) for m in (extra_members or [])]
+    failed, extra, per_m = [], [], {}
+    for g in _groups(base, ms):
+        res = _solve(g.scene, members, quiet)
+        extra.append(res[n_own:])
+        if res[0].status != "ok":
+            raise DiagnoseError(f"the fitted base model fails on the protocol of "
+                                f"{g.measurements[0].name}: {res[0].status}")
+        failed += [(b, r.status) for b, r in enumerate(res[:n_own]) if r.status != "ok"]
+        for m in g.measurements:
+            u0 = sample_model(res[0], m)
+            J = [((sample_model(res[1 + j], m) if res[1 + j].status == "ok" else u0) - u0)
+                 / JAC_STEP for j in range(len(params))]
+            per_m[id(m)] = (u0, np.column_stack(J) if J else np.zeros((u0.size, 0)))
+            for c in cands:
+                for col in c.columns:
+                    if col.member is None:
+                        curve = _observe_post_hoc(c.cls, col.values, res[0], g.scene, m)
+                    elif res[col.member].status != "ok":
+                        col.status = res[col.member].status
+                        curve = np.zeros_like(u0)
+                    else:
+                        curve = sample_model(res[col.member], m) - u0
+                    col.curve.append((id(m), curve))
+    for c in cands:                              # measurement order
+        for col in c.columns:
+            got = dict(col.curve)
+            col.curve = [got[id(m)] for m in ms]
+    return Fingerprints(base, list(free), params, cands, ms, [per_m[id(m)][0] for m in ms],
+                        [per_m[id(m)][1] for m in ms], n_own, time.time() - t0, failed, extra)
+
+
+def _kind_for_scene(kind: str, base_dir) -> str:
+    """A user effect "file.py:Class" with an absolute path (members lose the scene's folder)."""
+    if ":" in kind:
+        file, cls = kind.rsplit(":", 1)
+        path = Path(file)
+        if not path.is_absolute() and base_dir is not None:
+            path = Path(base_dir) / path
+        return f"{path.resolve()}:{cls}"
+    return kind
+
+
+class _SimView:
+    """What a measurement-hook effect sees of the simulation when applied after the run."""
+
+    def __init__(self, scene):
+        self.base, self.scenes, self.B = scene, [scene], 1
+
+
+def _observe_post_hoc(cls, values, res, scene, m):
+    """A measurement effect applied to the base run (exact: it only transforms the curve)."""
+    e = cls([values], _SimView(scene))
+    obs = e.observe(res.time_s, res.deflection_m, scene.schedule, 0)
+    t, u = res.time_s, np.asarray(obs, float)
+    if m.time_s[0] < t[0]:
+        t, u = np.r_[m.time_s[0], t], np.r_[0.0, u]
+    from .measurements import resample_model
+    return resample_model(t, u, m.time_s) - sample_model(res, m)
+
+
+# ============================================================================ analysis
+def _stack(lst):
+    return np.concatenate(lst) if lst else np.zeros(0)
+
+
+def _projector(Jw):
+    """Orthonormal basis Q of the column space of W J (rank-revealing)."""
+    if Jw.shape[1] == 0:
+        return np.zeros((Jw.shape[0], 0))
+    U, s, _ = np.linalg.svd(Jw, full_matrices=False)
+    keep = s > 1e-10 * max(s[0], 1e-300)
+    return U[:, keep]
+
+
+def _perp(Q, x):
+    return x - Q @ (Q.T @ x) if Q.shape[1] else x.copy()
+
+
+def _bounded_lstsq(A, b, lower):
+    """min |A c - b| with c_j >= 0 where lower[j] (the physical sign), else free."""
+    from scipy.optimize import lsq_linear
+    if A.shape[1] == 0:
+        return np.zeros(0)
+    lo = np.where(lower, 0.0, -np.inf)
+    if not np.any(lower):
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+    return lsq_linear(A, b, bounds=(lo, np.full(A.shape[1], np.inf)), method="bvls").x
+
+
+def _structure(ms, resid, fp):
+    out = []
+    for m, r in zip(ms, resid):
+        proto = m.protocol or fp.scene.schedule
+        st = cmp.structure_test(r, m.time_s, cmp.phase_of(m.time_s, proto))
+        met = cmp.metrics(m.time_s, m.deflection_m, m.deflection_m - r, proto, m.sigma_m)
+        out.append({"name": m.name, "structure": st, "metrics": met})
+    return out
+
+
+def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
+    """Rank the candidates against the data (linear algebra on the fingerprints, no solves).
+
+    measurements: data on the same times and protocols as the fingerprints' (default theirs).
+    Per candidate: `explained` (EF, the fraction of the residual after projection),
+    `explained_excess` (the fraction of its part above the noise: chi2 - (N - n_free)),
+    the chosen columns and coefficients, `estimate` (effect parameters, linear) with
+    `estimate_se`, the predicted RMSE, the linearised Delta BIC and `nonlinearity`.
+    """
+    ms = _as_measurements(measurements) if measurements is not None else fp.measurements
+    if len(ms) != len(fp.measurements) or any(
+            a.time_s.shape != b.time_s.shape or not np.allclose(a.time_s, b.time_s)
+            for a, b in zip(ms, fp.measurements)):
+        raise DiagnoseError("the data must be sampled at the fingerprints' times (same "
+                            "measurements, other values); run fingerprints() for new times")
+    s = _stack([_sigma(m)[0] for m in ms])
+    d = _stack([m.deflection_m for m in ms])
+    m0 = _stack(fp.base)
+    J = np.vstack(fp.jac) if fp.jac else np.zeros((d.size, 0))
+    N, p = d.size, J.shape[1]
+    r = d - m0
+    rw = r / s
+    Jw = J / s[:, None]
+    Q = _projector(Jw)
+    rp = _perp(Q, rw)                          # weighted residual of the linearised base refit
+    dtheta = np.linalg.lstsq(Jw, rw, rcond=None)[0] if p else np.zeros(0)
+    r_lin = r - J @ dtheta if p else r.copy()
+    chi2_actual, chi2_lin = float(rw @ rw), float(rp @ rp)
+    excess = chi2_lin - (N - Q.shape[1])        # chi2 above what white noise would leave
+    splits = np.cumsum([m.time_s.size for m in ms])[:-1]
+    resid_lin = np.split(r_lin, splits)
+    per = _structure(ms, resid_lin, fp)
+    systematic = any(not e["structure"]["verdict"].startswith("consistent") for e in per)
+    rows = []
+    for c in fp.candidates:
+        row = _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits)
+        row.setdefault("kind", c.kind)
+        row.setdefault("description", c.description)
+        rows.append(row)
+    rows.sort(key=lambda row: -row["explained"])
+    for i, row in enumerate(rows):
+        row["rank"] = i + 1
+    return {"n_points": N, "noise_m": float(np.sqrt(np.mean(s ** 2))),
+            "chi2_actual": chi2_actual, "chi2_lin": chi2_lin, "chi2_excess": excess,
+            "rmse_actual_m": float(np.sqrt(np.mean(r ** 2))),
+            "rmse_lin_m": float(np.sqrt(np.mean(r_lin ** 2))),
+            "dtheta_ln": dtheta.tolist(), "residual_lin": resid_lin,
+            "residual_actual": np.split(r, splits), "per_measurement": per,
+            "systematic": systematic, "ranking": rows, "top": [x["kind"] for x in rows[:top]],
+            "free": list(fp.free), "sigma": np.split(s, splits),
+            "data_m": [m.deflection_m for m in ms]}
+
+
+def _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits) -> dict:
+    """The best column (or pair) of one candidate by linearised BIC, and what it predicts."""
+    cols = [col for col in c.columns if col.status == "ok"]
+    if not cols:
+        return {"explained": 0.0, "explained_excess": 0.0,
+                "status": "every fingerprint run failed: " + c.columns[0].status}
+    Fw = {id(col): _stack(col.curve) / s for col in cols}
+    Fp = {k: _perp(Q, v) for k, v in Fw.items()}
+    combos = [[col] for col in cols if np.any(Fp[id(col)])]
+    for i, j in c.pairs:
+        a, b = c.columns[i], c.columns[j]
+        if a.status == "ok" and b.status == "ok":
+            fa, fb = Fp[id(a)], Fp[id(b)]
+            na, nb = np.linalg.norm(fa), np.linalg.norm(fb)
+            if na > 0 and nb > 0 and abs(fa @ fb) / (na * nb) < 0.995:   # not collinear
+                combos.append([a, b])
+    if not combos:
+        return {"explained": 0.0, "explained_excess": 0.0,
+                "status": "switching it on does not change the model"}
+    best, singles, fits = None, [], {}
+    for combo in combos:
+        A = np.column_stack([Fp[id(col)] for col in combo])
+        lower = np.array([all(_one_sided(c.cls.params[k], col.values[k]) for k in col.amp)
+                          for col in combo])
+        coef = _bounded_lstsq(A, rp, lower)
+        e = rp - A @ coef
+        chi2 = float(e @ e)
+        ef = 1.0 - chi2 / chi2_lin if chi2_lin > 0 else 0.0
+        item = {"combo": combo, "coef": coef, "chi2": chi2, "explained": ef,
+                "bic_lin": chi2 + len(combo) * math.log(N), "A": A}
+        if len(combo) == 1:
+            singles.append({"column": combo[0].label, "explained": ef, "coef": float(coef[0])})
+            fits[id(combo[0])] = (chi2, float(coef[0]))
+        if best is None or item["bic_lin"] < best["bic_lin"]:
+            best = item
+    combo, coef = best["combo"], best["coef"]
+    Fc = np.column_stack([Fw[id(col)] for col in combo])
+    beta_J = (np.linalg.lstsq(Jw, rw - Fc @ coef, rcond=None)[0] if Jw.shape[1]
+              else np.zeros(0))
+    e_w = rw - Jw @ beta_J - Fc @ coef
+    A_full = np.column_stack([Jw, Fc])
+    dof = max(N - A_full.shape[1], 1)
+    cov_c = (np.linalg.pinv(A_full.T @ A_full) * float(e_w @ e_w) / dof)[-len(combo):,
+                                                                        -len(combo):]
+    est = _estimate(c, combo, coef)
+    se = _estimate_se(c, combo, coef, cov_c, est)
+    fam = _family_fit(c, Fp, rp, Fw)
+    ef, chi2_best, how = best["explained"], best["chi2"], "columns"
+    if fam is not None:
+        for k, v in fam["estimate"].items():     # keep the columns' relative uncertainty
+            if k in se and est.get(k) and math.isfinite(se[k]):
+                se[k] = abs(se[k] * v / est[k])
+        est = fam["estimate"]                    # and the free parameters' step with it
+        if Jw.shape[1]:
+            beta_J = np.linalg.lstsq(Jw, rw - fam["column_w"], rcond=None)[0]
+        ef_fam = 1.0 - fam["chi2"] / chi2_lin if chi2_lin > 0 else 0.0
+        if ef_fam > ef and fam["chi2"] + 2 * math.log(N) < best["bic_lin"]:
+            ef, chi2_best, how = ef_fam, fam["chi2"], f"interpolated in {fam['param']}"
+            e_w = fam["residual"]                # = rw - Jw beta - F c at the optimum beta
+    gain = chi2_lin - chi2_best
+    in_range = bool(np.all(np.abs(beta_J) <= MAX_LINEAR_STEP)) and all(
+        c.cls.params[k].lower <= v <= c.cls.params[k].upper for k, v in est.items()
+        if v != c.cls.params[k].off)
+    return {"kind": c.kind, "description": c.description, "explained": ef, "fit": how,
+            "linear_in_range": in_range,
+            "explained_excess": (float(min(gain / excess, 1.0)) if excess > 0 else 0.0),
+            "columns": [col.label for col in combo], "coef": coef.tolist(), "k": len(combo),
+            "delta_bic_lin": best["bic_lin"] - chi2_lin,
+            "rmse_pred_m": float(np.sqrt(np.mean((e_w * s) ** 2))),
+            "estimate": est, "estimate_se": se, "singles": singles,
+            "dtheta_ln": beta_J.tolist(), "nonlinearity": _nonlinearity(c, Fp),
+            "explained_curve_m": np.split(s * (rp - e_w), splits), "status": "ok",
+            "trials": [{"estimate": est_t, "dtheta_ln": (np.linalg.lstsq(
+                Jw, rw - col_t, rcond=None)[0].tolist() if Jw.shape[1] else [])}
+                for est_t, col_t in (fam["trials"] if fam is not None else [])]}
+
+
+def _estimate(c: Candidate, combo, coef) -> dict:
+    """Effect parameter values from the coefficients of the chosen columns (linear).
+
+    One column: each amplitude parameter scaled from its level by c, shape values as in the
+    column. Two scan points of a shape parameter q: amplitude from c1 + c2, q from the
+    coefficient-weighted geometric mean. Two single-parameter columns: each on its own."""
+    vals = dict(combo[0].values)
+    coef = np.asarray(coef, float)
+    qs = set(combo[0].shape) | (set(combo[1].shape) if len(combo) > 1 else set())
+    if len(combo) == 2 and combo[0].amp == combo[1].amp and qs:
+        q = next(iter(qs))
+        v = [col.shape.get(q, c.cls.params[q].typical) for col in combo]
+        w = np.maximum(coef, 0.0)
+        tot = float(w.sum())
+        if tot > 0:
+            vals[q] = float(math.exp(sum(wi * math.log(vi) for wi, vi in zip(w, v)) / tot))
+        for a in combo[0].amp:
+            vals[a] = _from_coefficient(c.cls.params[a], combo[0].values[a], tot)
+    else:
+        for col, cf in zip(combo, coef):
+            for a in col.amp:
+                vals[a] = _from_coefficient(c.cls.params[a], col.values[a], float(cf))
+            vals.update(col.shape)
+    return {k: float(v) for k, v in vals.items()}
+
+
+def _family(c: Candidate, Fp) -> tuple:
+    """The candidate's columns that sample one nonlinear family, as (parameter, nodes):
+    the scan of a shape parameter at SCAN_LEVEL, else the levels of a single amplitude
+    parameter. nodes: [(ln value, projected weighted column, column)], sorted."""
+    if c.shape:
+        q = c.shape[0]
+        p = c.cls.params[q]
+        fam = [col for col in c.columns if id(col) in Fp and col.level == SCAN_LEVEL
+               and col.amp == tuple(c.amp) and set(col.shape) <= {q}]
+        nodes = sorted(((math.log(col.shape.get(q, p.typical)), Fp[id(col)], col)
+                        for col in fam), key=lambda x: x[0])
+        return q, nodes
+    if len(c.amp) == 1:
+        a = c.amp[0]
+        p = c.cls.params[a]
+        fam = [col for col in c.columns if id(col) in Fp and not col.shape
+               and col.amp == (a,) and col.values[a] > 0]
+        if p.log and p.off == 0:
+            nodes = sorted(((math.log(col.values[a]), Fp[id(col)], col) for col in fam),
+                           key=lambda x: x[0])
+            return a, nodes
+    return None, []
+
+
+def _interp_family(nodes, x):
+    """Piecewise-quadratic (Lagrange, the 3 nearest nodes) interpolation in x; beyond the
+    nodes the end node's vector."""
+    xs = [n[0] for n in nodes]
+    if x <= xs[0]:
+        return nodes[0][1]
+    if x >= xs[-1]:
+        return nodes[-1][1]
+    i = int(np.clip(np.searchsorted(xs, x), 1, len(xs) - 2))
+    (x0, g0, _), (x1, g1, _), (x2, g2, _) = nodes[i - 1:i + 2]
+    l0 = (x - x1) * (x - x2) / ((x0 - x1) * (x0 - x2))
+    l1 = (x - x0) * (x - x2) / ((x1 - x0) * (x1 - x2))
+    l2 = (x - x0) * (x - x1) / ((x2 - x0) * (x2 - x1))
+    return l0 * g0 + l1 * g1 + l2 * g2
+
+
+def _family_fit(c: Candidate, Fp, rp, Fw=None) -> dict | None:
+    """A nonlinear one-parameter fit on the fingerprints themselves (no solve).
+
+    Shape family (tau2 at SCAN_LEVEL): min over (A >= 0, x = ln q) of |rp - A G(x)|, G the
+    columns interpolated in x. Amplitude family (the levels of one parameter a): the model is
+    a H(ln a) with H = column / level value interpolated (constant for an effect linear in a,
+    so the minimum is then the linear estimate), min over ln a, a factor 4 beyond the
+    levels allowed. Returns the estimate, its chi2 and the parameter, or None."""
+    q, nodes = _family(c, Fp)
+    if q is None or len(nodes) < 3:
+        return None
+    shape = q in c.shape
+    if not shape:                                   # per unit of the parameter
+        nodes = [(x, g / math.exp(x), col) for x, g, col in nodes]
+
+    def chi(x):
+        G = _interp_family(nodes, x)
+        if shape:
+            gg = float(G @ G)
+            A = max(float(rp @ G) / gg, 0.0) if gg > 0 else 0.0
+        else:
+            A = math.exp(x)
+        e = rp - A * G
+        return float(e @ e), A
+
+    lo, hi = nodes[0][0], nodes[-1][0]
+    if not shape:
+        lo, hi = lo - math.log(4.0), hi + math.log(4.0)
+    grid = np.linspace(lo, hi, 201)
+    vals = [chi(x)[0] for x in grid]
+    k = int(np.argmin(vals))
+    a_, b_ = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    for _ in range(40):                                  # golden section
+        x1, x2 = b_ - g * (b_ - a_), a_ + g * (b_ - a_)
+        if chi(x1)[0] < chi(x2)[0]:
+            b_ = x2
+        else:
+            a_ = x1
+    xs = 0.5 * (a_ + b_)
+    if not shape and min(xs - lo, hi - xs) < 1e-3:
+        return None            # the amplitude wants to leave the levels: the linear estimate
+    col = nodes[0][2]
+
+    def estimate_at(x):
+        A = chi(x)[1]
+        est = dict(col.values)
+        est[q] = float(math.exp(x))
+        if shape:
+            for a in c.amp:
+                est[a] = _from_coefficient(c.cls.params[a], col.values[a], A)
+        return {k_: float(v) for k_, v in est.items()}
+
+    chi2, A = chi(xs)
+    e = rp - A * _interp_family(nodes, xs)
+    out = {"estimate": estimate_at(xs), "chi2": chi2, "x": float(math.exp(xs)), "param": q,
+           "residual": e, "trials": []}
+    if Fw is not None:                    # the same interpolation, not projected
+        unp = [(x, Fw[id(col)] / (1.0 if shape else math.exp(x)), col) for x, _, col in nodes]
+        col_at = lambda x: chi(x)[1] * _interp_family(unp, x)  # noqa: E731
+        out["column_w"] = col_at(xs)
+        out["trials"] = [(estimate_at(xs + d), col_at(xs + d)) for d in TRIALS]
+    return out
+
+
+def _estimate_se(c: Candidate, combo, coef, cov_c, est) -> dict:
+    """Standard errors of the estimated parameters: the coefficients' covariance propagated
+    through _estimate (numerical derivative). Parameters the columns do not estimate
+    (a shape at a single scan point) get nan."""
+    coef = np.asarray(coef, float)
+    keys = list(est)
+    G = np.zeros((len(keys), coef.size))
+    for j in range(coef.size):
+        h = 1e-6 * max(abs(coef[j]), 1e-3)
+        cp = coef.copy()
+        cp[j] += h
+        e2 = _estimate(c, combo, cp)
+        G[:, j] = [(e2[k] - est[k]) / h for k in keys]
+    var = np.einsum("ij,jk,ik->i", G, cov_c, G)
+    out = {}
+    for i, k in enumerate(keys):
+        out[k] = float(math.sqrt(max(var[i], 0.0))) if np.any(G[i]) else math.nan
+    return out
+
+
+def _nonlinearity(c: Candidate, Fp) -> list:
+    """|F(s1) - (s1/s2) F(s2)| / |F(s1)| between consecutive levels of the joint column."""
+    out = []
+    lev = [col for col in c.columns if not col.shape and col.amp == tuple(c.amp)
+           and col.status == "ok"]
+    for a, b in zip(lev[:-1], lev[1:]):
+        fa, fb = Fp.get(id(a)), Fp.get(id(b))
+        if fa is None or fb is None or not np.any(fa):
+            continue
+        out.append({"levels": (a.level, b.level),
+                    "eta": float(np.linalg.norm(fa - (a.level / b.level) * fb) /
+                                 np.linalg.norm(fa))})
+    return out
+
+
+# ============================================================================ floor
+def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=True) -> dict:
+    """Re-run the fitted base with halved steps, a 10x tighter tolerance, the next finer
+    lattice; per variant the max and RMS change of the model at the measured times and the
+    RMS change after projecting out the free parameters (what a re-fit cannot absorb)."""
+    ms = fp.measurements
+    sig = _stack([_sigma(m)[0] for m in ms])
+    J = np.vstack(fp.jac) if fp.jac else np.zeros((sig.size, 0))
+    Q = _projector(J / sig[:, None])
+    base = _stack(fp.base)
+    out = {"variants": {}, "which": list(which)}
+    sc = fp.scene
+    for v in which:
+        ov = {}
+        if v == "steps":
+            s = sc.schedule
+            if s.adaptive:
+                ov["schedule.adaptive_tol"] = s.adaptive_tol / 4
+                label = f"adaptive_tol {s.adaptive_tol:g} -> {s.adaptive_tol / 4:g}"
+            else:
+                ov.update({"schedule.dt_ramp_s": s.dt_ramp_s / 2,
+                           "schedule.dt_dwell_s": s.dt_dwell_s / 2,
+                           "schedule.dt_return_s": s.dt_return_s / 2})
+                if s.return_growth > 1:
+                    ov["schedule.return_growth"] = math.sqrt(s.return_growth)
+                    ov["schedule.dt_return_first_s"] = (s.dt_return_first_s or
+                                                        10 * s.dt_dwell_s) / 2
+                label = "fixed steps halved"
+        elif v == "solver":           # both stopping rules: relative and the absolute floor
+            ov["solver.tolerance"] = sc.solver.tolerance / 10
+            ov["solver.residual_floor_N"] = sc.solver.residual_floor_N / 10
+            label = (f"solver tolerance {sc.solver.tolerance:g} -> {sc.solver.tolerance / 10:g}"
+                     f", floor {sc.solver.residual_floor_N:g} -> "
+                     f"{sc.solver.residual_floor_N / 10:g} N")
+        elif v == "lattice":
+            nxt = FINER.get(sc.lattice.preset)
+            if nxt is None:
+                out["variants"][v] = {"label": f"no finer preset than {sc.lattice.preset}"}
+                continue
+            ov["lattice.preset"] = nxt
+            label = f"lattice {sc.lattice.preset} -> {nxt}"
+        else:
+            raise DiagnoseError(f"error floor variant {v!r}; allowed: steps, solver, lattice")
+        from .simulate import apply_overrides
+        t0 = time.time()
+        variant = apply_overrides(sc, ov)
+        curves = []
+        for g in _groups(variant, ms):
+            res = _solve(g.scene, [{}, {}], quiet)[0]
+            if res.status != "ok":
+                raise DiagnoseError(f"error floor ({label}): the run failed: {res.status}")
+            for m in g.measurements:
+                curves.append((m, sample_model(res, m)))
+        order = {id(m): i for i, m in enumerate(ms)}
+        curves.sort(key=lambda x: order[id(x[0])])
+        dm = _stack([c for _, c in curves]) - base
+        dp = _perp(Q, dm / sig) * sig
+        out["variants"][v] = {"label": label, "max_abs_m": float(np.max(np.abs(dm))),
+                              "rms_m": float(np.sqrt(np.mean(dm ** 2))),
+                              "rms_after_refit_m": float(np.sqrt(np.mean(dp ** 2))),
+                              "change_m": dm, "wall_s": time.time() - t0}
+    vals = [x["rms_after_refit_m"] for x in out["variants"].values() if "rms_m" in x]
+    out["floor_m"] = float(math.sqrt(sum(v * v for v in vals))) if vals else 0.0
+    out["floor_raw_max_m"] = max((x["max_abs_m"] for x in out["variants"].values()
+                                  if "rms_m" in x), default=0.0)
+    return out
+
+
+# ============================================================================ confirmation
+def _aic_bic(chi2, k, N):
+    return chi2 + 2 * k, chi2 + k * math.log(N)
+
+
+def _effect_free_params(c: Candidate, row) -> list[str]:
+    """Effect parameters to free in the refit: its amplitudes and (estimated from the scan)
+    its shape parameters; positive ones only (the fit works in ln p), the rest stay at the
+    estimate."""
+    names = list(c.amp) + list(c.shape)
+    return [n for n in names if row["estimate"].get(n, 0) > 0
+            and row["estimate"][n] != c.cls.params[n].off]
+
+
+def _start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
+    """Start at the linear estimate (inside the effect's bounds), bounds the effect's."""
+    start, bounds = {}, {}
+    for k in names:
+        p = c.cls.params[k]
+        v = row["estimate"][k]
+        lo, hi = max(p.lower, 1e-300), p.upper
+        if not (math.isfinite(v) and v > 0 and v != p.off):
+            v = _level_value(p, LEVELS[-1])
+        v = min(max(v, lo * 1.05), hi / 1.05)
+        start[k], bounds[k] = v, (lo, hi)
+    return start, bounds
+
+
+def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
+            quiet=True, kinds=None) -> list:
+    """The model with each of the top candidates added, against the base (AIC, BIC).
+
+    mode "fit": fit.fit refits the free parameters plus the effect's (start: the linear
+    estimate; bounds: the effect's). mode "linear": one ensemble solve evaluates every top
+    candidate at its linearised estimate (free parameters stepped too) and the base at its
+    linearised refit; standard errors are the linear ones. `ana` may be a list of analyses of
+    data on the same fingerprints (mode "linear": one solve for all; a list of lists back).
+    kinds: confirm these candidates instead of the top ones."""
+    if mode == "linear":
+        many = isinstance(ana, (list, tuple))
+        out = _confirm_linear(fp, list(ana) if many else [ana], top, quiet, kinds)
+        return out if many else out[0]
+    if mode != "fit":
+        raise DiagnoseError(f"confirm mode {mode!r}; allowed: fit, linear, none")
+    from .simulate import apply_overrides
+    ms, N, k0 = fp.measurements, ana["n_points"], len(fp.free)
+    cands = {c.kind: c for c in fp.candidates}
+    base_dir = Path(fp.scene.source).parent if fp.scene.source else None
+    aic0, bic0 = _aic_bic(ana["chi2_actual"], k0, N)
+    out = []
+    for row in _chosen(ana, top, kinds):
+        c = cands[row["kind"]]
+        names = _effect_free_params(c, row)
+        start_v, bnds = _start_and_bounds(c, row, names)
+        vals = _clip_values(c, row["estimate"])
+        vals.update(start_v)
+        i = len(fp.scene.effects)
+        spec = {"kind": _kind_for_scene(c.kind, base_dir), **vals}
+        # start: the free parameters and the effect at the joint linear estimate
+        ov = _ov_at(fp.params, row["dtheta_ln"])
+        ov["effects"] = _effect_dicts(fp.scene) + [spec]
+        sc = apply_overrides(fp.scene, ov)
+        sc.name, sc.source = fp.scene.name, fp.scene.source
+        free2 = list(fp.free) + [f"effects.{i}.{k}" for k in names]
+        entry = {"kind": row["kind"], "mode": "fit", "free_added": names,
+                 "base_chi2": ana["chi2_actual"], "base_rmse_m": ana["rmse_actual_m"],
+                 "units": {k: c.cls.params[k].unit for k in names}, "start": start_v}
+        try:
+            fr = fitmod.fit(sc, ms, free2, start={f"effects.{i}.{k}": v for k, v in
+                                                  start_v.items()},
+                            bounds={f"effects.{i}.{k}": b for k, b in bnds.items()},
+                            lattice=lattice, max_iter=max_iter, quiet=quiet,
+                            tolerance=fp.scene.solver.tolerance)
+        except (FitError, ValueError) as exc:
+            entry.update(status=f"refit failed: {exc}", rmse_m=math.nan)
+            out.append(entry)
+            continue
+        k = len(free2)
+        aic, bic = _aic_bic(fr.chi2, k, N)
+        entry.update(status="ok", chi2=fr.chi2, rmse_m=fr.rmse, k=k, delta_aic=aic - aic0,
+                     delta_bic=bic - bic0,
+                     values={q: fr.values[f"effects.{i}.{q}"] for q in names},
+                     std_error={q: fr.std_error[f"effects.{i}.{q}"] for q in names},
+                     free_values=dict(fr.values), warnings=list(fr.warnings),
+                     residual=[e["data"] - e["model"] for e in fr.per_measurement],
+                     fit=fr, free=free2, n_evaluations=fr.n_evaluations)
+        out.append(entry)
+    return out
+
+
+def _chosen(ana, top, kinds=None) -> list:
+    ok = [r for r in ana["ranking"] if r.get("status") == "ok"]
+    if kinds:
+        return [r for r in ok if r["kind"] in kinds]
+    return ok[:max(top, 1)]
+
+
+def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> list:
+    ms = fp.measurements
+    cands = {c.kind: c for c in fp.candidates}
+    base_dir = Path(fp.scene.source).parent if fp.scene.source else None
+    members, meta, out_of_range = [], [], []
+    for a, ana in enumerate(anas):
+        members.append(_ov_at(fp.params, ana["dtheta_ln"]))
+        meta.append((a, None, None))
+        for j, row in enumerate(_chosen(ana, top, kinds)):
+            c = cands[row["kind"]]
+            if not row.get("linear_in_range", True):
+                out_of_range.append((a, row))
+                continue
+            points = [(row["estimate"], row["dtheta_ln"])]
+            if j == 0:                    # the first: trials along its nonlinear parameter
+                points += [(t["estimate"], t["dtheta_ln"]) for t in row.get("trials", [])]
+            for est, dth in points:
+                spec = {"kind": _kind_for_scene(c.kind, base_dir), **_clip_values(c, est)}
+                m = _ov_at(fp.params, dth)
+                m["effects"] = _effect_dicts(fp.scene) + [spec]
+                members.append(m)
+                meta.append((a, row, est))
+    curves = [[] for _ in members]
+    for g in _groups(fp.scene, ms):
+        res = _solve(g.scene, members, quiet)
+        for i, rr in enumerate(res):
+            for m in g.measurements:
+                curves[i].append((id(m), sample_model(rr, m) if rr.status == "ok" else None,
+                                  rr.status))
+    sig = [_sigma(m)[0] for m in ms]
+    out = [[] for _ in anas]
+    base_of, best_of = {}, {}
+    for i, (a, row, est) in enumerate(meta):
+        ana = anas[a]
+        got = {k: (u, st) for k, u, st in curves[i]}
+        us = [got[id(m)][0] for m in ms]
+        if any(u is None for u in us):
+            chi = None
+        else:
+            rs = [d - u for d, u in zip(ana["data_m"], us)]
+            rw = _stack([r / sg for r, sg in zip(rs, sig)])
+            chi = (float(rw @ rw), float(np.sqrt(np.mean(_stack(rs) ** 2))), rs)
+        if row is None:
+            base_of[a] = chi or (ana["chi2_actual"], ana["rmse_actual_m"],
+                                 ana["residual_actual"])
+            continue
+        key = (a, row["kind"])
+        status = next((st for _, st in got.values() if st != "ok"), "ok")
+        n_tried = best_of.get(key, (None, None, None, 0))[3] + 1
+        prev = best_of.get(key)
+        if prev is None or (chi is not None and (prev[0] is None or chi[0] < prev[0][0])):
+            best_of[key] = (chi, est, (i, status), n_tried)
+        else:
+            best_of[key] = (*prev[:3], n_tried)
+    for (a, kind), (chi, est, (i, status), n_tried) in best_of.items():
+        ana = anas[a]
+        row = next(r for r in ana["ranking"] if r["kind"] == kind)
+        c = cands[kind]
+        names = _effect_free_params(c, row)
+        b = base_of[a]
+        N, k0 = ana["n_points"], len(fp.free)
+        entry = {"kind": kind, "mode": "linear", "free_added": names,
+                 "values": {k: est[k] for k in names},
+                 "std_error": {k: row["estimate_se"].get(k, math.nan) for k in names},
+                 "units": {k: c.cls.params[k].unit for k in names},
+                 "base_chi2": b[0], "base_rmse_m": b[1], "points_tried": n_tried}
+        if chi is None:
+            entry.update(status=f"the model with this effect failed: {status}", rmse_m=math.nan)
+        else:
+            k = k0 + len(names)
+            aic0, bic0 = _aic_bic(b[0], k0, N)
+            aic, bic = _aic_bic(chi[0], k, N)
+            entry.update(status="ok", chi2=chi[0], rmse_m=chi[1], k=k, delta_aic=aic - aic0,
+                         delta_bic=bic - bic0, residual=chi[2], scene_overrides=members[i])
+        out[a].append(entry)
+    for a, row in out_of_range:
+        c = cands[row["kind"]]
+        names = _effect_free_params(c, row)
+        out[a].append({"kind": row["kind"], "mode": "linear", "free_added": names,
+                       "values": {k: row["estimate"][k] for k in names},
+                       "std_error": {k: math.nan for k in names},
+                       "units": {k: c.cls.params[k].unit for k in names},
+                       "base_chi2": base_of[a][0], "base_rmse_m": base_of[a][1],
+                       "status": "linear estimate out of range (a refit is needed)",
+                       "rmse_m": math.nan, "points_tried": 0})
+    for a in range(len(out)):
+        rank = {r["kind"]: i for i, r in enumerate(anas[a]["ranking"])}
+        out[a].sort(key=lambda e: rank.get(e["kind"], 99))
+    return out
+
+
+def _ov_at(params, dtheta_ln) -> dict:
+    return {k: p.value * math.exp(float(d)) for p, d in zip(params, dtheta_ln) for k in p.keys}
+
+
+def _clip_values(c: Candidate, vals: dict) -> dict:
+    out = {}
+    for k, v in vals.items():
+        p = c.cls.params[k]
+        if v == p.off:
+            out[k] = float(v)
+            continue
+        out[k] = float(min(max(v, p.lower), p.upper)) if (v - p.off) * (p.typical - p.off) > 0 \
+            or p.lower < p.off else float(p.off)
+    return out
+
+
+# ============================================================================ verdict
+def _fmt_param(k, v, se, unit):
+    u = f" {unit}" if unit and unit != "-" else ""
+    if se is None or not math.isfinite(se):
+        return f"{k} = {v:.4g}{u} (fixed at a scan point)"
+    return f"{k} = {v:.4g} +- {se:.2g}{u}"
+
+
+def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = None) -> dict:
+    """The diagnosis in words and a code: "no_effect_needed", "missing_physics",
+    "unexplained", "below_floor" (a pure function of the analysis, confirmations and floor).
+
+    - the residual passes the structure test: no effect needed;
+    - its RMS is below FLOOR_FACTOR x the numerical floor: refused (refine the numerics);
+    - the best candidate explains < EF_MIN of the residual's part above the noise, or no
+      candidate lowers the BIC (linearised, and in the confirmation when it ran): at the
+      noise level (chi2 per point within 3 standard deviations of 1) no effect needed, else
+      unexplained (the signature is drawn);
+    - else the confirmed candidate with the lowest BIC is named, with its refit."""
+    N = ana["n_points"]
+    noise = ana["noise_m"]
+    um = lambda x: f"{x * 1e6:.2f} um"  # noqa: E731
+    worst = max(ana["per_measurement"], key=lambda e: e["structure"].get("rms", 0) / max(
+        e["structure"].get("noise", 0) or 1e-300, 1e-300))
+    st = worst["structure"]
+    phases = st.get("rms_over_noise_phase", {})
+    phase = max(phases, key=phases.get) if phases else None
+    chi2n = ana["chi2_lin"] / max(N, 1)
+    band = 1.0 + 3.0 * math.sqrt(2.0 / max(N, 1))
+    ranking = [r for r in ana["ranking"] if r.get("status") == "ok"]
+    best = ranking[0] if ranking else None
+    where = (f"The misfit is systematic in the {PHASE_WORDS.get(phase, phase)} "
+             f"(lag-1 autocorrelation {st['lag1_autocorr']:.2f}; residual RMS "
+             f"{um(ana['rmse_lin_m'])} against a noise of {um(noise)}).")
+    if not ana["systematic"]:
+        return {"code": "no_effect_needed",
+                "text": f"No effect needed: the residual of the fitted base model is consistent "
+                        f"with noise (RMS {um(ana['rmse_lin_m'])}, noise {um(noise)}, chi2 per "
+                        f"point {chi2n:.2f}; Ljung-Box p {st['ljung_box_p']:.2g}, runs z "
+                        f"{st['runs_z']:.2f})."}
+    if floor is not None and ana["rmse_lin_m"] < FLOOR_FACTOR * floor["floor_m"]:
+        return {"code": "below_floor",
+                "text": f"{where} But it is below {FLOOR_FACTOR:g}x the numerical error floor "
+                        f"({um(floor['floor_m'])}: the model's own change with finer steps, "
+                        "tolerance and lattice that a re-fit cannot absorb): refine the "
+                        "numerics before attributing it to missing physics."}
+    explains = best is not None and best["explained_excess"] >= EF_MIN and \
+        best["delta_bic_lin"] < -BIC_MIN
+    confirmed = [cf for cf in (confirmations or []) if cf.get("status") == "ok"
+                 and cf["delta_bic"] < -BIC_MIN]
+    if not explains or (confirmations is not None and not confirmed):
+        if chi2n <= band:
+            return {"code": "no_effect_needed",
+                    "text": f"No effect needed: the residual is at the noise level (chi2 per "
+                            f"point {chi2n:.3f} <= {band:.3f}; RMS {um(ana['rmse_lin_m'])}, "
+                            f"noise {um(noise)}); what the structure test flags "
+                            f"({', '.join(st.get('rejected_by', []))}) no candidate explains "
+                            f"(best: {best['kind'] if best else '-'}, "
+                            f"{(best or {}).get('explained_excess', 0):.0%} of the excess)."}
+        if best is None:
+            why = "no candidate changes the model"
+        else:
+            why = (f"the best, {best['kind']}, explains {best['explained']:.0%} of the "
+                   f"residual, {best['explained_excess']:.0%} of its part above the noise")
+            if explains:
+                why += ", but no refit lowers the BIC"
+        return {"code": "unexplained",
+                "text": f"{where} No candidate explains it ({why}). The unexplained signature "
+                        "(the residual after re-fitting the free parameters and removing the "
+                        "best candidate) is drawn in unexplained.png: a new effect must "
+                        "produce that shape."}
+    win = min(confirmed, key=lambda cf: cf["delta_bic"]) if confirmed else None
+    row = next(r for r in ranking if r["kind"] == (win["kind"] if win else best["kind"]))
+    text = (f"{where} Most likely missing: {row['description'][0].lower()}"
+            f"{row['description'][1:]} ({row['kind']}); it explains {row['explained']:.0%} "
+            f"of the residual")
+    if win is not None:
+        pars = "; ".join(_fmt_param(k, win["values"][k], win["std_error"].get(k),
+                                    win["units"].get(k)) for k in win["free_added"])
+        how = "refit" if win["mode"] == "fit" else "linearised refit"
+        text += (f"; {how} RMSE {um(win['base_rmse_m'])} -> {um(win['rmse_m'])} against a "
+                 f"noise of {um(noise)} (Delta BIC {win['delta_bic']:+.4g}); {pars}.")
+        if row["kind"] != best["kind"]:
+            text += (f" (First by explained fraction: {best['kind']}, "
+                     f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
+    else:
+        text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
+                 "confirmed by a refit).")
+    return {"code": "missing_physics", "text": text, "winner": row["kind"]}
+
+
+# ============================================================================ driver
+@dataclass
+class DiagnoseResult:
+    verdict: str
+    code: str
+    winner: str | None
+    analysis: dict
+    confirmations: list
+    floor: dict | None
+    fingerprints: Fingerprints
+    report: Path | None
+    ladder: list                          # (label, RMSE m)
+    wall_s: float
+    scene_with_winner: Scene | None = None
+    free_with_winner: list | None = None
+
+    @property
+    def ranking(self) -> list:
+        return self.analysis["ranking"]
+
+
+def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=None, top=3,
+             confirm_mode="fit", floor=True, lattice=None, max_iter=12, quiet=True,
+             fp: Fingerprints | None = None, ladder=None) -> DiagnoseResult:
+    """Diagnose the misfit of a fitted base model (module docstring: steps i-v).
+
+    scene_fitted: Scene or path (its parameters are the fit's); measurements: Measurement
+    objects or CSV paths; free: the fitted parameter names (fit.resolve_free); candidates:
+    effect kinds (default every built-in one); out: folder of report.md (default
+    outputs/<scene>/diagnose); top: candidates confirmed (at least 3 where there are 3);
+    confirm_mode: "fit" (fit.fit refits), "linear" (one solve at the linear estimates) or
+    "none"; floor: True (steps, solver, lattice), False, or a tuple of those names;
+    lattice: preset for the solves (default the scene's); fp: fingerprints to reuse (same
+    scene, free parameters and measurement times); ladder: the error ladder so far."""
+    t0 = time.time()
+    scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
+    if lattice:
+        from .simulate import apply_overrides
+        scene = apply_overrides(scene, {"lattice.preset": lattice})
+    ms = _as_measurements(measurements)
+    if fp is None:
+        fp = fingerprints(scene, ms, free, candidates, None, quiet)
+    ana = analyse(fp, ms, top)
+    fl = None
+    if floor:
+        which = ("steps", "solver", "lattice") if floor is True else tuple(floor)
+        fl = error_floor(fp, which, quiet)
+    confs = None
+    pre = verdict(ana, None, fl)           # would the linear analysis name an effect?
+    if pre["code"] == "missing_physics" and confirm_mode not in (None, "none"):
+        confs = confirm(fp, ana, max(top, min(3, len(fp.candidates))), confirm_mode, None,
+                        max_iter, quiet)
+    v = verdict(ana, confs, fl)
+    here = "base" + "".join(f" + {e.kind}" for e in fp.scene.effects)
+    lad = list(ladder) if ladder else [(here, ana["rmse_actual_m"])]
+    winner_conf = None
+    if v["code"] == "missing_physics" and confs:
+        winner_conf = next((c for c in confs if c["kind"] == v["winner"]
+                            and c.get("status") == "ok"), None)
+        if winner_conf is not None:
+            lad.append((f"{here} + {v['winner']}", winner_conf["rmse_m"]))
+    res = DiagnoseResult(v["text"], v["code"], v.get("winner"), ana, confs or [], fl, fp,
+                         None, lad, 0.0)
+    if winner_conf is not None:
+        res.scene_with_winner, res.free_with_winner = _scene_with(fp, winner_conf)
+    res.wall_s = time.time() - t0
+    outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name / "diagnose"
+    res.report = write_report(res, outdir)
+    return res
+
+
+def _scene_with(fp: Fingerprints, conf: dict):
+    """The scene with the confirmed effect added at its refitted (or linear) values, and the
+    free names extended by the effect's."""
+    from .simulate import apply_overrides
+    if conf["mode"] == "fit":
+        sc = copy.deepcopy(conf["fit"].scene)
+        sc.name = fp.scene.name
+        return sc, list(conf["free"])
+    sc = apply_overrides(fp.scene, dict(conf["scene_overrides"]))
+    i = len(fp.scene.effects)
+    return sc, list(fp.free) + [f"effects.{i}.{k}" for k in conf["free_added"]]
+
+
+def diagnose_loop(scene, measurements, free: list[str], rounds=2, candidates=None, out=None,
+                  fit_base=True, confirm_mode="fit", floor=False, lattice=None, max_iter=12,
+                  quiet=True) -> list[DiagnoseResult]:
+    """Diagnose, add the winning effect, refit, diagnose again (up to `rounds`); stops when no
+    effect is needed or none explains the rest. fit_base: fit the free parameters first
+    (else the scene is taken as fitted). Reports in out/round<k>/, the ladder in out/."""
+    from .simulate import apply_overrides
+    sc = scene if isinstance(scene, Scene) else load_scene(scene)
+    if lattice:
+        sc = apply_overrides(sc, {"lattice.preset": lattice})
+    ms = _as_measurements(measurements)
+    free = list(free)
+    ladder = []
+    if fit_base:
+        fr = fitmod.fit(sc, ms, free, max_iter=max_iter, quiet=quiet)
+        if fr.iterations:
+            ladder.append(("start", fr.iterations[0]["rmse_m"]))
+        ladder.append(("base fitted", fr.rmse))
+        sc = apply_overrides(sc, fr.overrides)
+    results = []
+    root = Path(out) if out else Path(sc.outputs.directory) / sc.name / "diagnose"
+    for k in range(rounds):
+        res = diagnose(sc, ms, free, candidates, root / f"round{k + 1}",
+                       confirm_mode=confirm_mode, floor=floor if k == 0 else False,
+                       max_iter=max_iter, quiet=quiet, ladder=ladder or None)
+        results.append(res)
+        ladder = res.ladder
+        if res.code != "missing_physics" or res.scene_with_winner is None:
+            break
+        sc, free = res.scene_with_winner, res.free_with_winner
+    _write_ladder(root / "ladder.png", ladder, results[-1].analysis["noise_m"],
+                  results[-1].floor)
+    return results
+
+
+# ============================================================================ report
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _write_residual(path, res: DiagnoseResult, n_best=3):
+    plt = _plt()
+    ana = res.analysis
+    ms = res.fingerprints.measurements
+    fig, axes = plt.subplots(len(ms), 1, figsize=(8, 3.4 * len(ms)), layout="constrained",
+                             squeeze=False)
+    rows = [r for r in ana["ranking"] if r.get("status") == "ok"][:n_best]
+    for i, (ax, m) in enumerate(zip(axes[:, 0], ms)):
+        proto = m.protocol or res.fingerprints.scene.schedule
+        cmp._shade_phases(ax, m.time_s, proto)
+        r = ana["residual_lin"][i]
+        ax.plot(m.time_s, r * 1e6, ".", ms=2, color="0.35", label="residual (base refitted)")
+        for j, row in enumerate(rows):
+            ax.plot(m.time_s, row["explained_curve_m"][i] * 1e6, "-", lw=1.5,
+                    color=f"C{j + 1}", label=f"{row['kind']} ({row['explained']:.0%})")
+        noise = ana["noise_m"] * 1e6
+        ax.axhspan(-noise, noise, color="0.6", alpha=0.3, lw=0)
+        ax.set(xlabel="time (s)", ylabel="residual (µm)", xlim=(m.time_s[0], m.time_s[-1]))
+        ax.set_title(f"{m.name}: residual and the best fingerprints (scaled by their fit)",
+                     pad=16, fontsize=10)
+        ax.legend(fontsize=8, loc="best")
+        ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _write_unexplained(path, res: DiagnoseResult):
+    plt = _plt()
+    ana = res.analysis
+    ms = res.fingerprints.measurements
+    best = next((r for r in ana["ranking"] if r.get("status") == "ok"), None)
+    fig, axes = plt.subplots(len(ms), 1, figsize=(8, 3.2 * len(ms)), layout="constrained",
+                             squeeze=False)
+    for i, (ax, m) in enumerate(zip(axes[:, 0], ms)):
+        cmp._shade_phases(ax, m.time_s, m.protocol or res.fingerprints.scene.schedule)
+        r = ana["residual_lin"][i]
+        rest = r - (best["explained_curve_m"][i] if best else 0.0)
+        w = max(5, min(51, m.time_s.size // 50) | 1)
+        sm = np.convolve(rest, np.ones(w) / w, mode="same")
+        ax.plot(m.time_s, rest * 1e6, ".", ms=2, color="0.6", label="unexplained")
+        ax.plot(m.time_s, sm * 1e6, "-", color="tab:red", lw=1.5, label=f"moving mean ({w})")
+        ax.set(xlabel="time (s)", ylabel="µm", title=f"{m.name}: unexplained signature")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _write_bars(path, res: DiagnoseResult):
+    plt = _plt()
+    rows = res.analysis["ranking"]
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(rows) + 1.4), layout="constrained")
+    y = np.arange(len(rows))[::-1]
+    ef = [max(r["explained"], 0.0) * 100 for r in rows]
+    ax.barh(y, ef, color=["tab:red" if i == 0 else "tab:blue" for i in range(len(rows))])
+    ax.set_yticks(y, [r["kind"] for r in rows])
+    ax.axvline(EF_MIN * 100, color="0.4", ls="--", lw=1, label=f"{EF_MIN:.0%}")
+    for yi, v in zip(y, ef):
+        ax.text(min(v + 1, 95), yi, f"{v:.1f} %", va="center", fontsize=8)
+    ax.set(xlim=(0, 100), xlabel="explained fraction of the residual (%), free parameters "
+           "projected out")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _write_ladder(path, ladder, noise, floor):
+    plt = _plt()
+    items = [(lab, v) for lab, v in ladder if v is not None and math.isfinite(v)]
+    fig, ax = plt.subplots(figsize=(6, 4), layout="constrained")
+    x = np.arange(len(items))
+    ax.semilogy(x, [v * 1e6 for _, v in items], "o-", color="tab:red", label="RMSE")
+    ax.axhline(noise * 1e6, color="0.3", ls="--", label=f"noise ({noise * 1e6:.3g} µm)")
+    if floor is not None and floor.get("floor_m", 0) > 0:
+        ax.axhline(floor["floor_m"] * 1e6, color="tab:purple", ls=":",
+                   label=f"numerical floor ({floor['floor_m'] * 1e6:.3g} µm)")
+    ax.set_xticks(x, [lab for lab, _ in items], rotation=15)
+    ax.set(ylabel="RMSE (µm)", title="error ladder")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _um(x):
+    return "-" if x is None or not math.isfinite(x) else f"{x * 1e6:.3g}"
+
+
+def write_report(res: DiagnoseResult, outdir) -> Path:
+    """report.md, residual.png, explained.png, ladder.png (unexplained.png) and
+    diagnose.json in outdir."""
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    ana, fp = res.analysis, res.fingerprints
+    _write_residual(outdir / "residual.png", res)
+    _write_bars(outdir / "explained.png", res)
+    _write_ladder(outdir / "ladder.png", res.ladder, ana["noise_m"], res.floor)
+    if res.code == "unexplained":
+        _write_unexplained(outdir / "unexplained.png", res)
+    L = [f"# Diagnosis of {fp.scene.name}", "", f"**{res.verdict}**", "",
+         f"Free parameters: {', '.join(fp.free) or '-'}; {len(fp.measurements)} measurement(s), "
+         f"{ana['n_points']} points; one ensemble solve of {fp.n_members} members per protocol "
+         f"({fp.wall_s:.0f} s); {res.wall_s:.0f} s in all.", "",
+         "## (i) Where the fitted base model fails", "",
+         "| measurement | RMSE (µm) | ramp | dwell | return | noise (µm) | lag-1 | runs z | "
+         "Ljung-Box p | verdict |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in ana["per_measurement"]:
+        m, st = e["metrics"], e["structure"]
+        ph = m["rmse_phase"]
+        L.append(f"| {e['name']} | {_um(m['rmse'])} | {_um(ph.get('ramp'))} | "
+                 f"{_um(ph.get('dwell'))} | {_um(ph.get('return'))} | {_um(m['noise'])} | "
+                 f"{st['lag1_autocorr']:.3f} | {st['runs_z']:.2f} | {st['ljung_box_p']:.2g} | "
+                 f"{st['verdict']} |")
+    L += ["", f"Residual after a linearised re-fit of the free parameters (used above): RMSE "
+          f"{_um(ana['rmse_lin_m'])} µm; of the model as given: {_um(ana['rmse_actual_m'])} µm "
+          f"(chi2 {ana['chi2_actual']:.4g} -> {ana['chi2_lin']:.4g})."
+          + (" The given parameters are not at the least-squares minimum." if
+             ana["chi2_actual"] > 1.05 * ana["chi2_lin"] + 10 else ""), "",
+          "## (ii) Candidate effects ranked by the fraction of the residual they explain", "",
+          "Fingerprint = model(effect on a little) - model(base), with the free parameters' "
+          "directions projected out (weights 1/noise); explained fraction EF = "
+          "1 - |r - F c|^2 / |r|^2 after projection.", "",
+          "| rank | effect | EF | EF of the excess over noise | columns used | predicted RMSE "
+          "(µm) | ΔBIC (linear) | linear estimate | nonlinearity |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for r in ana["ranking"]:
+        if r.get("status") != "ok":
+            L.append(f"| {r['rank']} | {r['kind']} | 0 | 0 | {r['status']} | | | | |")
+            continue
+        est = ", ".join(f"{k} = {v:.3g}" for k, v in r["estimate"].items())
+        nl = ", ".join(f"{x['eta']:.2f}" for x in r["nonlinearity"])
+        L.append(f"| {r['rank']} | {r['kind']} | {r['explained']:.1%} | "
+                 f"{r['explained_excess']:.1%} | {'; '.join(r['columns'])} | "
+                 f"{_um(r['rmse_pred_m'])} | {r['delta_bic_lin']:+.4g} | {est} | {nl} |")
+    L += ["", f"chi2 of the linearised base refit {ana['chi2_lin']:.5g} for {ana['n_points']} "
+          f"points: {ana['chi2_excess']:.5g} above what white noise leaves (N - n_free). "
+          "Nonlinearity: |F(s) - (s/s') F(s')| / |F(s)| between the levels 1, 1/4, 1/16 of the "
+          "typical size."]
+    L += ["", "![explained fractions](explained.png)", "",
+          "![residual and fingerprints](residual.png)", ""]
+    L += ["## (iii) Confirmation by refitting", ""]
+    if res.confirmations:
+        L += ["| effect | mode | RMSE (µm) base -> with it | ΔAIC | ΔBIC | parameters | status |",
+              "|---|---|---|---|---|---|---|"]
+        for c in res.confirmations:
+            pars = "; ".join(f"{k} = {c['values'][k]:.4g} +- {c['std_error'][k]:.2g} "
+                             f"{c['units'][k]}" for k in c.get("free_added", [])
+                             if k in c.get("values", {}))
+            L.append(f"| {c['kind']} | {c['mode']} | {_um(c['base_rmse_m'])} -> "
+                     f"{_um(c.get('rmse_m'))} | {c.get('delta_aic', math.nan):+.4g} | "
+                     f"{c.get('delta_bic', math.nan):+.4g} | {pars} | {c['status']} |")
+        L += ["", "AIC = chi2 + 2k, BIC = chi2 + k ln N with the noise fixed at its estimate "
+              "(Gaussian likelihood; k = number of free parameters); negative Δ favours the "
+              "effect."]
+    else:
+        L.append("Not run (no systematic misfit, below the floor, no candidate above "
+                 f"{EF_MIN:.0%}, or confirm_mode none).")
+    L += ["", "## (v) Numerical error floor", ""]
+    if res.floor:
+        L += ["| check | max change (µm) | RMS change (µm) | RMS after re-fit (µm) |",
+              "|---|---|---|---|"]
+        for v in res.floor["variants"].values():
+            if "rms_m" not in v:
+                L.append(f"| {v['label']} | | | |")
+                continue
+            L.append(f"| {v['label']} | {_um(v['max_abs_m'])} | {_um(v['rms_m'])} | "
+                     f"{_um(v['rms_after_refit_m'])} |")
+        L += ["", f"Floor (root sum of squares of the after-re-fit changes): "
+              f"{_um(res.floor['floor_m'])} µm, noise {_um(ana['noise_m'])} µm, residual RMS "
+              f"{_um(ana['rmse_lin_m'])} µm; a missing-physics verdict needs the residual above "
+              f"{FLOOR_FACTOR:g}x the floor."]
+    else:
+        L.append("Skipped (floor=False / --no-floor).")
+    L += ["", "## Error ladder", "", "| model | RMSE (µm) |", "|---|---|"]
+    L += [f"| {lab} | {_um(v)} |" for lab, v in res.ladder]
+    L += ["", "![error ladder](ladder.png)", ""]
+    if res.code == "unexplained":
+        L += ["![unexplained signature](unexplained.png)", ""]
+    p = outdir / "report.md"
+    p.write_text("\n".join(L) + "\n", encoding="utf-8")
+    summary = {"verdict": res.verdict, "code": res.code, "winner": res.winner,
+               "free": fp.free, "noise_m": ana["noise_m"], "rmse_actual_m": ana["rmse_actual_m"],
+               "rmse_lin_m": ana["rmse_lin_m"], "n_points": ana["n_points"],
+               "ranking": [{k: v for k, v in r.items() if k not in ("explained_curve_m",)}
+                           for r in ana["ranking"]],
+               "confirmations": [{k: v for k, v in c.items()
+                                  if k not in ("residual", "fit", "scene_overrides")}
+                                 for c in res.confirmations],
+               "floor": None if res.floor is None else
+               {"floor_m": res.floor["floor_m"],
+                "variants": {k: {kk: vv for kk, vv in v.items() if kk != "change_m"}
+                             for k, v in res.floor["variants"].items()}},
+               "ladder": res.ladder, "structure": [e["structure"] for e in
+                                                   ana["per_measurement"]]}
+    (outdir / "diagnose.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n",
+                                          encoding="utf-8")
+    return p
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return cmp._jsonable(x)
