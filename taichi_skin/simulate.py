@@ -28,6 +28,7 @@ _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
 
 # scene keys that change the lattice or the load pattern: equal in every ensemble member
 _SHARED = ("size_mm", "lattice", "probes")
+GROUP_RATIO = 1.5        # members with moduli within this factor share one preconditioner
 
 
 @dataclass
@@ -138,7 +139,7 @@ class Simulation:
         terms = [t for t in (e.term() for e in self.effects if e.hook == "stress") if t is not None]
         self.k = kmod.build_kernels(self.lattice, self.B, len(scene.layers), self.arch,
                                     self.precision, small_strain=sv.kinematics == "small",
-                                    terms=terms)
+                                    terms=terms, owner=self)
         self.info = {"lattice": self.lattice.describe(), "cells": self.lattice.n_cells,
                      "dofs": self.lattice.n_dofs, "members": self.B, "arch": self.arch,
                      "precision": self.precision, "preconditioner": sv.preconditioner}
@@ -216,15 +217,32 @@ class Simulation:
                 K, _ = stiffness.assemble(self.lattice, Ge[b][lay], Ke[b][lay], cache, u[b], S)
             return stiffness.apply_dirichlet(K, fixed)
 
-        A0 = tangent(0)
-        M = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed)
-        rhs = (self.g[0] * self.free).reshape(-1, 1)
-        l0, h0 = precondition.lanczos_extremes(A0, M, rhs, iters=40)
-        lo, hi = np.full(self.B, l0[0]), np.full(self.B, h0[0])
-        for b in range(1, self.B):                # members with other moduli: own estimate
-            if np.max(np.abs(Ge[b] / Ge[0] - 1)) > 0.05 or np.max(np.abs(Ke[b] / Ke[0] - 1)) > 0.05:
-                lb, hb = precondition.lanczos_extremes(tangent(b), M, rhs, iters=40)
-                lo[b], hi[b] = lb[0], hb[0]
+        # members whose effective moduli are within a factor GROUP_RATIO of a group's first
+        # member share its preconditioner (kappa grows at most by that factor); others get one
+        reps, group_of, precs = [], np.zeros(self.B, int), []
+        for b in range(self.B):
+            g = next((i for i, r in enumerate(reps)
+                      if max(np.max(np.abs(np.log(Ge[b] / Ge[r]))),
+                             np.max(np.abs(np.log(Ke[b] / Ke[r])))) < math.log(GROUP_RATIO)), None)
+            if g is None:
+                reps.append(b)
+                g = len(reps) - 1
+            group_of[b] = g
+        lo, hi = np.zeros(self.B), np.zeros(self.B)
+        for g, r in enumerate(reps):
+            A0 = tangent(r)
+            Mg = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed)
+            precs.append(Mg)
+            rhs = (self.g[r] * self.free).reshape(-1, 1)
+            l0, h0 = precondition.lanczos_extremes(A0, Mg, rhs, iters=40)
+            for b in np.flatnonzero(group_of == g):   # members with other moduli: own estimate
+                if b == r or (np.max(np.abs(Ge[b] / Ge[r] - 1)) <= 0.05
+                              and np.max(np.abs(Ke[b] / Ke[r] - 1)) <= 0.05):
+                    lo[b], hi[b] = l0[0], h0[0]
+                else:
+                    lb, hb = precondition.lanczos_extremes(tangent(b), Mg, rhs, iters=40)
+                    lo[b], hi[b] = lb[0], hb[0]
+        M = precs[0] if len(precs) == 1 else precondition.PerMember(precs, group_of)
         sv = self.base.solver
         if self.dr is None:
             floor = sv.residual_floor_N
@@ -246,6 +264,21 @@ class Simulation:
              "levels": getattr(M, "describe", lambda: "")()})
 
     # ---- outputs -----------------------------------------------------------------------
+    def _surface_traction(self, szz, fext, u):
+        """sigma_zz of a probe on the loaded top surface is its boundary value, minus the jet
+        pressure on the axis (PHYSICS.md 2-3): the cell mean of the 5 um top cell is a value
+        inside the stratum corneum, polluted by its bending stresses on coarse cells."""
+        on_top = np.isclose(np.asarray(self.base.probes.depth_mm, float), 0.0)
+        if not on_top.any():
+            return
+        fn = self._load_fn(fext)
+        f = fn(u) if fn is not None else fext
+        top = self.lattice.top_node
+        # the dead Gaussian pattern g carries the pressure shape: axis pressure = amp * p(r=0)
+        g = self.g[:, top, 2]
+        amp = np.where(g != 0, f[:, top, 2] / np.where(g != 0, g, 1.0), 0.0)
+        szz[:, on_top] = -amp[:, None]
+
     def probe_values(self):
         """u_z and sigma_zz at the probe nodes for every member: (B, n_probes) each."""
         self.k.cauchy()
@@ -320,6 +353,7 @@ class Simulation:
                 if B == 1 and not alive[0]:
                     raise ConvergenceError(status[0])
                 uz, szz, ufull, sig = self.probe_values()      # the accepted (trial) state
+                self._surface_traction(szz, fext, u_new)
                 self.k.commit()
                 self._fext_prev = fext
                 self._check_tangent(st, jump=not stepper.smooth(t, t_new))

@@ -18,6 +18,9 @@ Extra stress terms (effects) plug in through `terms`: objects with @ti.func meth
 """
 
 
+import gc
+import weakref
+
 import numpy as np
 
 from ..lattice import HEX_CORNERS
@@ -43,13 +46,33 @@ def shape_gradients_ref() -> np.ndarray:
 
 
 def build_kernels(lattice, batch: int = 1, n_layers: int | None = None, arch="cpu",
-                  precision="f64", small_strain: bool = False, terms=()):
-    """Create the kernel object for one lattice shape (compiled once, reused every step)."""
+                  precision="f64", small_strain: bool = False, terms=(), owner=None):
+    """The kernel object for one lattice shape: compiled once per (shape, members, layers,
+    kinematics, precision) and reused by later simulations of the same shape (a fit or a
+    study builds many), unless its previous owner is still alive. Effect terms carry their
+    own fields, so kernels with terms are never shared; nor are kernels without an owner."""
     ti, real = init(arch, precision)
-    return _make_class(ti, real)(lattice, batch, n_layers or len(lattice.layer_names),
-                                 small_strain, list(terms))
+    L = n_layers or len(lattice.layer_names)
+    cls = _make_class(ti, real)
+    if terms or owner is None:
+        return cls(lattice, batch, L, small_strain, list(terms))
+    key = (real, lattice.n_nodes, lattice.n_cells, batch, L, bool(small_strain))
+    pool = _POOL.setdefault(key, [])
+    for attempt in range(2):
+        for k in pool:
+            if k.owner() is None:
+                k.load_lattice(lattice)
+                k.reset_state()
+                k.claim(owner)
+                return k
+        gc.collect()                     # owners kept alive only by reference cycles
+    k = cls(lattice, batch, L, small_strain, [])
+    k.claim(owner)
+    pool.append(k)
+    return k
 
 
+_POOL = {}
 _CLASS = {}
 
 
@@ -124,13 +147,21 @@ def _make_class(ti, real):
             self.sig = ti.Vector.field(6, real, (B, C))          # cell-mean Cauchy stress
             self.dq2 = ti.field(real, B)     # sum |Q(n+1) - Q(n)|^2 dV: adaptive time steps
             self.q2 = ti.field(real, B)      # sum |Q(n+1)|^2 dV
+            self.owner = None
+            self.load_lattice(lattice)
+            self.dNdxi.from_numpy(shape_gradients_ref())
+
+        # ---- host helpers --------------------------------------------------------------
+        def load_lattice(self, lattice):
+            """Geometry and layer map of a lattice of this shape (thicknesses may differ)."""
             self.X.from_numpy(lattice.points.astype(np.float64))
             self.hexes.from_numpy(lattice.hexes.astype(np.int32))
             self.layer.from_numpy(lattice.cell_layer_id.astype(np.int32))
-            self.dNdxi.from_numpy(shape_gradients_ref())
             self.active.fill(1)
 
-        # ---- host helpers --------------------------------------------------------------
+        def claim(self, owner):
+            self.owner = weakref.ref(owner)
+
         def set_layer_params(self, name, values):
             """values: (B, n_layers) array."""
             getattr(self, name).from_numpy(np.ascontiguousarray(values, dtype=np.float64))

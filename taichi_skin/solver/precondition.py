@@ -161,6 +161,33 @@ class Multigrid:
         return " -> ".join(str(lev.A.shape[0]) for lev in self.levels) + " dofs"
 
 
+class PerMember:
+    """One preconditioner per group of ensemble members whose moduli differ too much to share
+    one (a homogeneous slab beside a layered skin); `apply_members(R, idx)` routes the columns
+    of the members idx to their group's preconditioner."""
+    name = "per-member"
+
+    def __init__(self, precs, group_of):
+        self.precs, self.group_of = precs, np.asarray(group_of)
+
+    def apply_members(self, R, idx):
+        Z = np.empty_like(R)
+        groups = self.group_of[idx]
+        for g in np.unique(groups):
+            cols = np.flatnonzero(groups == g)
+            Z[:, cols] = self.precs[g].apply(R[:, cols])
+        return Z
+
+    def apply(self, R):
+        if R.shape[1] != self.group_of.size:
+            raise ValueError("PerMember.apply: one column per member expected")
+        return self.apply_members(R, np.arange(R.shape[1]))
+
+    def describe(self):
+        return f"{len(self.precs)} groups: " + "; ".join(
+            getattr(M, "describe", lambda: M.name)() for M in self.precs)
+
+
 def build(name, A, lattice, fixed):
     if name == "diagonal":
         return Diagonal(A)

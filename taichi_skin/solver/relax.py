@@ -146,7 +146,9 @@ class DynamicRelaxation:
             idx = np.flatnonzero(act & ~skip)
             if idx.size == 0:
                 continue
-            Z = self.M.apply(r[idx].reshape(idx.size, -1).T).T.reshape(idx.size, -1, 3)
+            R = r[idx].reshape(idx.size, -1).T
+            Z = (self.M.apply_members(R, idx) if hasattr(self.M, "apply_members") else
+                 self.M.apply(R)).T.reshape(idx.size, -1, 3)
             for j, b in enumerate(idx):
                 alpha, beta = self.momentum(b)
                 v[b] = beta * v[b] + alpha * Z[j] * self.free[0]
