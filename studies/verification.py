@@ -257,7 +257,7 @@ def exact_load(t, sched, n=4000):
 
 def interp_history(t_out, tt, uu, rel):
     """Sample a history with a jump at `rel` (repeated time) at times t_out."""
-    i = np.searchsorted(tt, rel, side="right")          # first index of the post-jump branch
+    i = np.searchsorted(tt, rel, side="right") - 1      # the repeated time, post-jump copy
     out = np.interp(t_out, tt[i:], uu[i:])
     before = t_out <= rel + 1e-12
     out[before] = np.interp(t_out[before], tt[:i], uu[:i])
@@ -595,7 +595,8 @@ def part_c_felupe(lattices):
 
 
 def reference_dir():
-    for p in (os.environ.get("TAICHI_SKIN_REFERENCE"), ROOT / "shared" / "reference",
+    for p in (os.environ.get("TAICHI_SKIN_REFERENCE"), ROOT / "taichi_skin" / "data" / "reference",
+              ROOT / "shared" / "reference",
               ROOT.parent / "shared" / "reference"):
         if p and (Path(p) / "felupe_axisym_young_dwell_1s.csv").is_file():
             return Path(p)
