@@ -827,9 +827,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
         i = len(fp.scene.effects)
         spec = {"kind": _kind_for_scene(c.kind, base_dir), **vals}
         # start: the free parameters and the effect at the joint linear estimate
-        ov = _ov_at(fp.params, row["dtheta_ln"])
-        ov["effects"] = _effect_dicts(fp.scene) + [spec]
-        sc = apply_overrides(fp.scene, ov)
+        sc = apply_overrides(fp.scene, _with_effect(fp, row["dtheta_ln"], spec))
         sc.name, sc.source = fp.scene.name, fp.scene.source
         free2 = list(fp.free) + [f"effects.{i}.{k}" for k in names]
         entry = {"kind": row["kind"], "mode": "fit", "free_added": names,
@@ -883,9 +881,7 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
                 points += [(t["estimate"], t["dtheta_ln"]) for t in row.get("trials", [])]
             for est, dth in points:
                 spec = {"kind": _kind_for_scene(c.kind, base_dir), **_clip_values(c, est)}
-                m = _ov_at(fp.params, dth)
-                m["effects"] = _effect_dicts(fp.scene) + [spec]
-                members.append(m)
+                members.append(_with_effect(fp, dth, spec))
                 meta.append((a, row, est))
     curves = [[] for _ in members]
     for g in _groups(fp.scene, ms):
@@ -954,6 +950,19 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
         rank = {r["kind"]: i for i, r in enumerate(anas[a]["ranking"])}
         out[a].sort(key=lambda e: rank.get(e["kind"], 99))
     return out
+
+
+def _with_effect(fp: Fingerprints, dtheta_ln, spec) -> dict:
+    """Overrides: the free parameters stepped by dtheta_ln and the effect `spec` appended to
+    the scene's effects (a stepped free effect parameter goes into its effect's entry: the
+    whole "effects" list replaces the scene's)."""
+    ov = _ov_at(fp.params, dtheta_ln)
+    effs = _effect_dicts(fp.scene)
+    for k in [k for k in ov if k.startswith("effects.")]:
+        _, i, q = k.split(".", 2)
+        effs[int(i)][q] = ov.pop(k)
+    ov["effects"] = effs + [spec]
+    return ov
 
 
 def _ov_at(params, dtheta_ln) -> dict:
@@ -1208,7 +1217,8 @@ def _write_residual(path, res: DiagnoseResult, n_best=3):
         noise = ana["noise_m"] * 1e6
         ax.axhspan(-noise, noise, color="0.6", alpha=0.3, lw=0)
         ax.set(xlabel="time (s)", ylabel="residual (µm)", xlim=(m.time_s[0], m.time_s[-1]))
-        ax.set_title(f"{m.name}: residual and the best fingerprints (scaled by their fit)",
+        name = ana["per_measurement"][i]["name"]
+        ax.set_title(f"{name}: residual and the best fingerprints (scaled by their fit)",
                      pad=16, fontsize=10)
         ax.legend(fontsize=8, loc="best")
         ax.grid(alpha=0.3)
@@ -1231,7 +1241,9 @@ def _write_unexplained(path, res: DiagnoseResult):
         sm = np.convolve(rest, np.ones(w) / w, mode="same")
         ax.plot(m.time_s, rest * 1e6, ".", ms=2, color="0.6", label="unexplained")
         ax.plot(m.time_s, sm * 1e6, "-", color="tab:red", lw=1.5, label=f"moving mean ({w})")
-        ax.set(xlabel="time (s)", ylabel="µm", title=f"{m.name}: unexplained signature")
+        ax.set(xlabel="time (s)", ylabel="µm")
+        ax.set_title(f"{ana['per_measurement'][i]['name']}: unexplained signature (residual "
+                     "after the free parameters and the best candidate)", pad=16, fontsize=10)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
@@ -1248,7 +1260,9 @@ def _write_bars(path, res: DiagnoseResult):
     ax.set_yticks(y, [r["kind"] for r in rows])
     ax.axvline(EF_MIN * 100, color="0.4", ls="--", lw=1, label=f"{EF_MIN:.0%}")
     for yi, v in zip(y, ef):
-        ax.text(min(v + 1, 95), yi, f"{v:.1f} %", va="center", fontsize=8)
+        inside = v > 85
+        ax.text(v - 1 if inside else v + 1, yi, f"{v:.1f} %", va="center", fontsize=8,
+                ha="right" if inside else "left", color="white" if inside else "black")
     ax.set(xlim=(0, 100), xlabel="explained fraction of the residual (%), free parameters "
            "projected out")
     ax.legend(fontsize=8, loc="lower right")
@@ -1313,17 +1327,17 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
           "Fingerprint = model(effect on a little) - model(base), with the free parameters' "
           "directions projected out (weights 1/noise); explained fraction EF = "
           "1 - |r - F c|^2 / |r|^2 after projection.", "",
-          "| rank | effect | EF | EF of the excess over noise | columns used | predicted RMSE "
-          "(µm) | ΔBIC (linear) | linear estimate | nonlinearity |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "| rank | effect | EF | EF of the excess over noise | columns used | fit | predicted "
+          "RMSE (µm) | ΔBIC (linear) | linear estimate | nonlinearity |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in ana["ranking"]:
         if r.get("status") != "ok":
-            L.append(f"| {r['rank']} | {r['kind']} | 0 | 0 | {r['status']} | | | | |")
+            L.append(f"| {r['rank']} | {r['kind']} | 0 | 0 | {r['status']} | | | | | |")
             continue
         est = ", ".join(f"{k} = {v:.3g}" for k, v in r["estimate"].items())
         nl = ", ".join(f"{x['eta']:.2f}" for x in r["nonlinearity"])
         L.append(f"| {r['rank']} | {r['kind']} | {r['explained']:.1%} | "
-                 f"{r['explained_excess']:.1%} | {'; '.join(r['columns'])} | "
+                 f"{r['explained_excess']:.1%} | {'; '.join(r['columns'])} | {r['fit']} | "
                  f"{_um(r['rmse_pred_m'])} | {r['delta_bic_lin']:+.4g} | {est} | {nl} |")
     L += ["", f"chi2 of the linearised base refit {ana['chi2_lin']:.5g} for {ana['n_points']} "
           f"points: {ana['chi2_excess']:.5g} above what white noise leaves (N - n_free). "

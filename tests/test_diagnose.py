@@ -1,0 +1,316 @@
+"""The missing-physics diagnosis, blind, on synthetic data (docs/effects.md).
+
+Young subject, tiny lattice, a short fixed-step protocol (2 s ramp, 1 s dwell, 3 s return),
+100 Hz, 0.5 um white noise; free parameters HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s. Each
+data set is the model with one effect hidden in it at a realistic size (its RMS change of the
+curve >= 5x the noise). The diagnosis does not know which: it ranks all seven built-in
+effects. Asserted per hidden effect: the base residual is flagged systematic, the top-ranked
+effect is the hidden one, and with it added (free parameters and effect parameter at the
+linearised estimate, one model run) the RMSE is <= 1.3x the noise. Control: the model without
+a hidden effect gives "no effect needed" for 5 noise seeds.
+
+Cost: the model is the same for every data set, so one ensemble solve (base, 3 Jacobian
+members, 25 effect columns, and the hidden truths as extra members) serves them all, and one
+more solve confirms the top 3 candidates of every case at once (confirm_mode "linear": each
+evaluated at its linearised estimate, the first also at 8 trial points along its nonlinear
+parameter). The base is diagnosed at the true base parameters (the linearisation point of a
+fit: the diagnosis re-fits the free parameters linearly itself). fit.py refits, the whole
+blind pipeline with a base fit and the error floor, the other four effects and two effects
+at once are in the slow matrix (pytest -m slow).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+YOUNG = ROOT / "scenes" / "young_in_vivo.toml"
+
+RAMP, DWELL, RETURN = 2.0, 1.0, 3.0
+SHORT = {"lattice.preset": "tiny", "schedule.ramp_s": RAMP, "schedule.dwell_s": DWELL,
+         "schedule.return_s": RETURN, "schedule.adaptive": False, "schedule.dt_ramp_s": 0.2,
+         "schedule.dt_dwell_s": 0.25, "schedule.return_growth": 1.35,
+         "schedule.dt_return_first_s": 0.01}
+FREE = ["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
+NOISE = 0.5e-6
+T = np.round(np.arange(0.0, RAMP + DWELL + RETURN + 1e-9, 0.01), 10)
+# realistic sizes, away from the fingerprints' own levels and scan points
+HIDDEN = {"second_maxwell": {"E2_MPa": 3e-4, "tau2_s": 3.0},
+          "standoff_jet": {"n": 1.0},
+          "valve_lag": {"tau_valve_s": 0.03}}
+SLOW_HIDDEN = {"strain_stiffening": {"beta": 6.0},
+               "pretension": {"sigma_x_kPa": 4.0, "sigma_y_kPa": 4.0},
+               "volumetric_creep": {"tau_v_ratio": 6.0},
+               "incomplete_recovery": {"flow_um_per_s": 3.0}}
+
+
+def _scene():
+    import taichi_skin
+    return taichi_skin.load_scene(YOUNG, SHORT)
+
+
+def _meas(u, seed, name):
+    from taichi_skin.measurements import Measurement, Protocol, synth_noise
+    return Measurement(name, f"<synthetic {name}>", T.copy(), synth_noise(u, T, NOISE * 1e6,
+                                                                         0.0, seed),
+                       protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
+
+
+def _truths(fp, names):
+    return {n: np.interp(T, r.time_s, r.deflection_m) for n, r in zip(names, fp.extra[0])}
+
+
+@pytest.fixture(scope="module")
+def model():
+    """Fingerprints of the base model (all seven candidates) with the truths solved along."""
+    from taichi_skin import diagnose as dg
+    template = _meas(np.zeros_like(T), 0, "template")
+    extra = [{}] + [{"effects": [{"kind": k, **v}]} for k, v in HIDDEN.items()]
+    fp = dg.fingerprints(_scene(), [template], FREE, extra_members=extra)
+    assert all(r.status == "ok" for r in fp.extra[0])
+    return fp, _truths(fp, ["none", *HIDDEN])
+
+
+@pytest.fixture(scope="module")
+def cases(model):
+    """Each hidden effect's data, its analysis, and (one solve for all) the confirmations."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    data, anas = {}, {}
+    for i, kind in enumerate(HIDDEN):
+        data[kind] = _meas(truths[kind], 11 + i, kind)
+        anas[kind] = dg.analyse(fp, [data[kind]])
+    confs = dg.confirm(fp, [anas[k] for k in HIDDEN], top=3, mode="linear")
+    return {k: (data[k], anas[k], c) for k, c in zip(HIDDEN, confs)}
+
+
+def test_hidden_sizes_are_realistic(model):
+    """>= 5x the noise in RMS, and not a scaled copy of the base curve."""
+    _, truths = model
+    for kind in HIDDEN:
+        d = truths[kind] - truths["none"]
+        assert np.sqrt(np.mean(d ** 2)) >= 5 * NOISE, kind
+        assert np.sqrt(np.mean(d ** 2)) <= 0.05 * truths["none"].max(), kind
+
+
+@pytest.mark.parametrize("kind", HIDDEN)
+def test_hidden_effect_found(cases, kind):
+    from taichi_skin import diagnose as dg
+    m, ana, confs = cases[kind]
+    assert ana["systematic"], ana["per_measurement"][0]["structure"]
+    ranking = ana["ranking"]
+    assert ranking[0]["kind"] == kind, [(r["kind"], round(r["explained"], 4)) for r in ranking]
+    assert ranking[0]["explained"] > 0.9
+    assert len(confs) >= 3
+    v = dg.verdict(ana, confs)
+    assert v["code"] == "missing_physics" and v["winner"] == kind, v["text"]
+    win = next(c for c in confs if c["kind"] == kind)
+    assert win["rmse_m"] <= 1.3 * NOISE, (win["rmse_m"], win["values"])
+    assert win["delta_bic"] < -100
+    others = [c for c in confs if c["kind"] != kind and c["status"] == "ok"]
+    assert all(c["delta_bic"] > win["delta_bic"] for c in others)
+    # the effect's parameters come back near the truth
+    for k, v_true in HIDDEN[kind].items():
+        if k in win["values"]:
+            assert win["values"][k] == pytest.approx(v_true, rel=0.2), (k, win["values"])
+
+
+def test_no_hidden_effect_no_effect_needed(model):
+    """Five noise seeds on the base model: "no effect needed" (the fingerprints reused)."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    for seed in range(5):
+        ana = dg.analyse(fp, [_meas(truths["none"], 100 + seed, f"noise_{seed}")])
+        v = dg.verdict(ana)
+        assert v["code"] == "no_effect_needed", (seed, v["text"])
+        assert ana["rmse_lin_m"] < 1.1 * NOISE
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", HIDDEN)
+def test_hidden_effect_refit_with_fit(model, cases, kind):
+    """The winner refitted with fit.fit (free parameters + the effect's) from the linear
+    estimate: RMSE at the noise, the parameters at the truth."""
+    from taichi_skin import diagnose as dg
+    m, ana, _ = cases[kind]
+    conf = dg.confirm(model[0], ana, mode="fit", kinds=[kind], max_iter=6)[0]
+    assert conf["status"] == "ok", conf["status"]
+    assert conf["rmse_m"] <= 1.1 * NOISE
+    assert conf["delta_bic"] < -100
+    for k, v_true in HIDDEN[kind].items():
+        assert conf["values"][k] == pytest.approx(v_true, rel=0.05), conf["values"]
+
+
+def test_report_files_and_words(model, tmp_path):
+    """diagnose() end to end on the fingerprints (no new solve: confirmation off): the report,
+    its pictures and the verdict sentence."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    m = _meas(truths["valve_lag"], 5, "valve_data")
+    res = dg.diagnose(fp.scene, [m], FREE, fp=fp, confirm_mode="none", floor=False,
+                      out=tmp_path / "diag")
+    assert res.code == "missing_physics" and res.winner == "valve_lag"
+    assert "free return" in res.verdict and "valve lag" in res.verdict.lower()
+    assert "explains" in res.verdict and "noise" in res.verdict
+    for f in ("report.md", "residual.png", "explained.png", "ladder.png", "diagnose.json"):
+        assert (tmp_path / "diag" / f).stat().st_size > 0, f
+    text = (tmp_path / "diag" / "report.md").read_text()
+    assert "valve_lag" in text and "(v) Numerical error floor" in text
+
+
+def test_verdict_rules_pure():
+    """The verdict's refusal and fallback rules on a hand-made analysis."""
+    from taichi_skin import diagnose as dg
+    st = {"verdict": "systematic misfit, strongest in the return phase", "lag1_autocorr": 0.97,
+          "rms": 8e-6, "noise": 0.5e-6, "rms_over_noise_phase": {"ramp": 2, "return": 16},
+          "ljung_box_p": 0.0, "runs_z": -20.0, "rejected_by": ["Ljung-Box", "runs"]}
+    row = {"kind": "second_maxwell", "description": "A second, slower Maxwell branch",
+           "explained": 0.94, "explained_excess": 0.99, "delta_bic_lin": -5000.0,
+           "rmse_pred_m": 0.52e-6, "status": "ok"}
+    ana = {"n_points": 600, "noise_m": 0.5e-6, "chi2_lin": 600 * 256.0, "rmse_lin_m": 8e-6,
+           "systematic": True, "per_measurement": [{"structure": st}], "ranking": [row]}
+    assert dg.verdict(ana)["code"] == "missing_physics"
+    v = dg.verdict(ana, None, {"floor_m": 5e-6})
+    assert v["code"] == "below_floor" and "floor" in v["text"]
+    conf = [{"kind": "second_maxwell", "status": "ok", "delta_bic": -4000.0, "mode": "fit",
+             "rmse_m": 0.52e-6, "base_rmse_m": 7.9e-6, "free_added": ["tau2_s"],
+             "values": {"tau2_s": 210.0}, "std_error": {"tau2_s": 15.0},
+             "units": {"tau2_s": "s"}}]
+    v = dg.verdict(ana, conf)
+    assert "7.90 um -> 0.52 um" in v["text"] and "tau2_s = 210 +- 15 s" in v["text"]
+    assert dg.verdict(ana, [dict(conf[0], delta_bic=+3.0)])["code"] == "unexplained"
+    weak = dict(ana, ranking=[dict(row, explained=0.3, explained_excess=0.3)])
+    assert dg.verdict(weak)["code"] == "unexplained"
+    assert dg.verdict(dict(ana, systematic=False))["code"] == "no_effect_needed"
+
+
+def test_candidate_columns():
+    """Every built-in effect gets columns at 1, 1/4, 1/16 of its typical size; a time-like
+    shape parameter (tau2) is scanned over the protocol's time scales; amplitude params are
+    those that switch the effect on by themselves."""
+    from taichi_skin import diagnose as dg
+    cands = {c.kind: c for c in dg.build_candidates(None, None, [(RAMP, DWELL, RETURN)])}
+    assert len(cands) == 7
+    sm = cands["second_maxwell"]
+    assert sm.amp == ["E2_MPa"] and sm.shape == ["tau2_s"]
+    taus = sorted(col.shape["tau2_s"] for col in sm.columns if col.shape)
+    assert taus[0] <= 0.3 and taus[-1] >= 20 and len(taus) == 5
+    assert cands["pretension"].amp == ["sigma_x_kPa", "sigma_y_kPa"]
+    for c in cands.values():
+        levels = sorted({col.level for col in c.columns if not col.shape and len(col.amp) ==
+                         len(c.amp)})
+        assert levels == [0.0625, 0.25, 1.0], c.kind
+
+
+def test_cli_one_line_error(tmp_path, capsys):
+    """taichi-skin diagnose with an unknown free parameter: one line, exit 2 (no solve)."""
+    from taichi_skin.cli import main
+    from taichi_skin.measurements import write_measurement
+    p = write_measurement(tmp_path / "d.csv", T, np.zeros_like(T) + 1e-6,
+                          meta={"ramp_s": RAMP, "dwell_s": DWELL, "return_s": RETURN})
+    rc = main(["diagnose", str(YOUNG), str(p), "--free", "HY.E_nope_MPa", "--lattice", "tiny",
+               "--no-floor", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "HY.E_nope_MPa" in err, err
+
+
+# ------------------------------------------------------------------- the slow matrix
+@pytest.fixture(scope="module")
+def model_all():
+    from taichi_skin import diagnose as dg
+    template = _meas(np.zeros_like(T), 0, "template")
+    hidden = {**HIDDEN, **SLOW_HIDDEN}
+    extra = [{}] + [{"effects": [{"kind": k, **v}]} for k, v in hidden.items()]
+    extra.append({"effects": [{"kind": "second_maxwell", **HIDDEN["second_maxwell"]},
+                              {"kind": "valve_lag", **HIDDEN["valve_lag"]}]})
+    fp = dg.fingerprints(_scene(), [template], FREE, extra_members=extra)
+    return fp, _truths(fp, ["none", *hidden, "two"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", [*HIDDEN, *SLOW_HIDDEN])
+def test_matrix_all_seven(model_all, kind, capsys):
+    """Each of the seven effects hidden: flagged, ranked, confirmed (linear). Printed: the
+    ranking, for the record of which effects the short protocol can tell apart."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model_all
+    m = _meas(truths[kind], 21, kind)
+    ana = dg.analyse(fp, [m])
+    confs = dg.confirm(fp, ana, top=3, mode="linear")
+    v = dg.verdict(ana, confs)
+    raw = np.sqrt(np.mean((truths[kind] - truths["none"]) ** 2))
+    with capsys.disabled():
+        print(f"\n[{kind}] raw RMS {raw * 1e6:.2f} um, after linear base refit "
+              f"{ana['rmse_lin_m'] * 1e6:.2f} um; verdict {v['code']} {v.get('winner')}")
+        for r in ana["ranking"][:4]:
+            print(f"   {r['rank']}. {r['kind']:20s} EF {r['explained']:.4f}")
+        for c in confs:
+            print(f"   confirm {c['kind']:20s} RMSE {c.get('rmse_m', math.nan) * 1e6:.3f} um "
+                  f"dBIC {c.get('delta_bic', math.nan):+.1f} {c.get('values')}")
+    assert raw >= 5 * NOISE
+    assert ana["systematic"] or ana["rmse_lin_m"] < 1.1 * NOISE   # absorbed by the refit
+    if ana["rmse_lin_m"] >= 2 * NOISE:
+        assert kind in [r["kind"] for r in ana["ranking"][:2]]
+
+
+@pytest.mark.slow
+def test_two_effects_in_two_rounds(model_all, tmp_path):
+    """second_maxwell and valve_lag hidden at once: diagnose_loop finds both (linear refits)."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model_all
+    m = _meas(truths["two"], 31, "two_effects")
+    res = dg.diagnose_loop(fp.scene, [m], FREE, rounds=2, fit_base=False,
+                           confirm_mode="linear", out=tmp_path / "loop")
+    found = [r.winner for r in res]
+    assert set(found) == {"second_maxwell", "valve_lag"}, [r.verdict for r in res]
+    assert res[-1].ladder[-1][1] <= 1.3 * NOISE, res[-1].ladder
+    assert (tmp_path / "loop" / "ladder.png").exists()
+
+
+@pytest.mark.slow
+def test_blind_pipeline_with_fit(tmp_path):
+    """The whole pipeline: synthetic data with a hidden valve lag, fit.fit of the base, then
+    diagnose with fit.py refits of the top 3 and the error floor (steps and solver)."""
+    from taichi_skin import diagnose as dg
+    from taichi_skin.fit import fit
+    from taichi_skin.simulate import Simulation, apply_overrides
+    scene = _scene()
+    truth = Simulation(scene, [{}, {"effects": [{"kind": "valve_lag", **HIDDEN["valve_lag"]}]}],
+                       quiet=True).run()[1]
+    m = _meas(np.interp(T, truth.time_s, truth.deflection_m), 41, "valve_blind")
+    start = apply_overrides(scene, {"layers.HY.E_inf_MPa": 0.0022})    # not the truth
+    fr = fit(start, [m], FREE, max_iter=8)
+    fitted = apply_overrides(start, fr.overrides)
+    res = dg.diagnose(fitted, [m], FREE, out=tmp_path / "blind", confirm_mode="fit",
+                      floor=("steps", "solver"), max_iter=8)
+    assert res.code == "missing_physics" and res.winner == "valve_lag", res.verdict
+    win = next(c for c in res.confirmations if c["kind"] == "valve_lag")
+    assert win["rmse_m"] <= 1.3 * NOISE
+    assert res.floor["floor_m"] < 0.5 * NOISE
+    assert len(res.confirmations) >= 3
+
+
+@pytest.mark.slow
+def test_cli_diagnose(tmp_path, capsys):
+    from taichi_skin.cli import main
+    from taichi_skin.measurements import write_measurement
+    from taichi_skin.simulate import Simulation
+    truth = Simulation(_scene(), [{}, {"effects": [{"kind": "valve_lag",
+                                                     **HIDDEN["valve_lag"]}]}],
+                       quiet=True).run()[1]
+    u = np.interp(T, truth.time_s, truth.deflection_m)
+    from taichi_skin.measurements import synth_noise
+    p = write_measurement(tmp_path / "valve.csv", T, synth_noise(u, T, 0.5, 0.0, 3),
+                          meta={"ramp_s": RAMP, "dwell_s": DWELL, "return_s": RETURN,
+                                "flux_nl_min": 20.0})
+    scene_file = tmp_path / "scene.toml"
+    from taichi_skin.scene import scene_to_toml
+    scene_file.write_text(scene_to_toml(_scene()), encoding="utf-8")
+    rc = main(["diagnose", str(scene_file), str(p), "--free", *FREE, "--no-floor",
+               "--confirm", "linear", "--out", str(tmp_path / "d"), "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "valve_lag" in out and "report" in out, out
+    assert (tmp_path / "d" / "report.md").exists()
