@@ -930,7 +930,8 @@ def _targets(path=None) -> dict:
     if os.environ.get("TAICHI_SKIN_PAPER_TARGETS"):
         cands.append(Path(os.environ["TAICHI_SKIN_PAPER_TARGETS"]))
     here = Path(__file__).resolve()
-    cands += [here.parents[2] / "shared" / "paper_targets.toml",
+    cands += [here.parent / "data" / "paper_targets.toml",      # a copy shipped with the package
+              here.parents[2] / "shared" / "paper_targets.toml",
               here.parents[1] / "shared" / "paper_targets.toml"]
     for c in cands:
         if c.is_file():
