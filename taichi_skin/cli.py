@@ -209,6 +209,15 @@ def cmd_diagnose(args):
     return 0
 
 
+def cmd_study(args):
+    from .study import DWELLS, run_dwell_study
+    res = run_dwell_study(lattice=args.lattice, out=args.out, do_variants=not args.no_variants,
+                          dwells=args.dwells or DWELLS, variant_dwells=args.variant_dwells,
+                          fresh=args.fresh, quiet=args.quiet)
+    print(f"dwell study ({args.lattice}): report {args.out}/report.md, {res['wall_s']:.0f} s")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="taichi-skin", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -285,6 +294,18 @@ def build_parser():
                    help="skip the numerical error floor (finer steps, tolerance, lattice)")
     q.add_argument("--out", help="report folder (default outputs/<scene>/diagnose)")
     q.set_defaults(func=cmd_diagnose)
+    q = sub.add_parser("study", help="the paper's dwell-time study (report with figures)")
+    q.add_argument("which", choices=("dwell",))
+    q.add_argument("--lattice", choices=("tiny", "coarse", "standard", "fine"),
+                   default="standard", help="standard (default) or coarse for a quick version")
+    q.add_argument("--out", default="outputs/dwell_study")
+    q.add_argument("--dwells", type=float, nargs="+", help="subset of 0.1 0.5 1 2 100")
+    q.add_argument("--variant-dwells", type=float, nargs="+",
+                   help="dwells at which the open modelling choices are tried (default: all)")
+    q.add_argument("--no-variants", action="store_true", help="skip the open choices")
+    q.add_argument("--fresh", action="store_true", help="redo runs already on disk")
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(func=cmd_study)
     return p
 
 

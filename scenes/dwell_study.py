@@ -1,0 +1,12 @@
+"""The paper's dwell-time study: ten creep tests, two in vivo protocols, the open modelling
+choices, and outputs/dwell_study/report.md with its figures (docs/study.md).
+
+    python scenes/dwell_study.py                    # standard lattice
+    python scenes/dwell_study.py --lattice coarse   # the quick version
+"""
+import sys
+
+from taichi_skin.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["study", "dwell", *sys.argv[1:]]))
