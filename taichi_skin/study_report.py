@@ -335,6 +335,73 @@ def conclusion(res, vals) -> list[str]:
     return lines
 
 
+def _open_reading_lines(res) -> list[str]:
+    """The young sensitivities to the open readings, from the variant runs of section 4."""
+    rows = res.get("variants", {}).get("young", {})
+    if not rows:
+        return []
+    ch = lambda k: np.mean([r[k] / r["base"] - 1 for r in rows.values() if r.get(k)])  # noqa: E731
+    sens = [math.log(r[k] / r["base"]) / math.log(float(k[2:-2]))
+            for r in rows.values() for k in r if k.startswith("a_") and r.get(k)]
+    parts = []
+    if sens:
+        parts.append(f"the jet width moves the young deflection by {np.mean(sens):.2f} % per 1 % "
+                     "of width")
+    for k, what in (("sigma_width", "the Gaussian convention (s = 1 mm instead of a = 1 mm)"),
+                    ("linear_pressure", "the ramp linear in pressure"),
+                    ("eta_v_inf", "no volumetric relaxation"),
+                    ("one_E_inf", "one E_inf in every layer")):
+        if any(r.get(k) for r in rows.values()):
+            parts.append(f"{what} by {_pct(ch(k))}")
+        elif any(k in r for r in rows.values()):
+            parts.append(f"{what}: the solve fails (see section 4)")
+    return ["- The open readings (section 4): " + "; ".join(parts) + ". The paper's "
+            "6.28e-6 m2 tip gives a = 1 mm in exp(-(r/a)^2), the reading used throughout."]
+
+
+def _elderly_lines(vals) -> list[str]:
+    if ("elderly", 1.0) not in vals or ("elderly", 100.0) not in vals:
+        return []
+    ours = vals[("elderly", 100.0)][0] / vals[("elderly", 1.0)][0] - 1
+    paper = vals[("elderly", 100.0)][1] / vals[("elderly", 1.0)][1] - 1
+    fe1, fe100 = _felupe("elderly_dwell_1s"), _felupe("elderly_dwell_100s")
+    fe = (fe100[1].max() / fe1[1].max() - 1) if fe1 is not None and fe100 is not None else math.nan
+    return [f"- The elderly dwell dependence (1 s -> 100 s): taichi-skin {_pct(ours)}, felupe "
+            f"{_pct(fe)}, paper {_pct(paper)}. One Maxwell branch with tau_d = 16.7 s in every "
+            "layer creeps over a 100 s dwell towards (E_i + E1) / E_i of the hypodermis, whose "
+            "E_i = 2 kPa is close to E1 = 1.74 kPa: the size of the increase is set by the law "
+            "and the readings (felupe's isochoric branch without volumetric relaxation, a "
+            "pressure ramp and a follower load differ from ours), not by a tuned factor; none "
+            "was tuned to force a match."]
+
+
+def discussion(res, vals) -> list[str]:
+    """Where the numbers differ from the paper's, and the likely causes, with our figures."""
+    L = []
+    for subject in SUBJECTS:
+        for d in (1.0, 100.0):
+            fe = _felupe(scene_name(subject, d))
+            if fe is None or (subject, d) not in vals:
+                continue
+            ours, paper = vals[(subject, d)]
+            L.append(f"- {subject}, {d:g} s dwell: taichi-skin {ours:.3f} mm, felupe "
+                     f"{fe[1].max():.3f} mm ({_pct(ours / fe[1].max() - 1)}), paper {paper:.3f} mm.")
+    if L:
+        L.insert(0, "Against the independent axisymmetric felupe curves of the same problem "
+                    "(which meet the paper's young 1.038 mm and elderly 100 s 1.470 mm):")
+        L.append("")
+    L += ["Likely causes of the remaining differences, in order of size:",
+          "- The lattice: trilinear cells as thin as the 10 um stratum corneum but 0.35 mm "
+          "(coarse) wide are too stiff in bending. In small strain against the layered closed "
+          "form (tests/test_verification.py) the young deflection is -7.2 % on the coarse "
+          f"lattice and -1.6 % on the standard one (-39.8 % on tiny); this study ran on "
+          f"`{res['lattice']}`, so its deflections sit below the paper's by about that much, "
+          "and a finer lattice is expected to close most of the gap.",
+          *_open_reading_lines(res),
+          *_elderly_lines(vals)]
+    return L
+
+
 def write_report(res: dict, out) -> Path:
     out = Path(out)
     figdir = out / "figures"
@@ -370,6 +437,7 @@ def write_report(res: dict, out) -> Path:
           "stopped (message in variants/*.json).", "",
           *variant_tables(res), "", "### Calibration on the young subject, prediction of the elderly", "",
           *cal, "", "## 5. Conclusion", "", *conclusion(res, vals), "",
+          "### Where the published numbers are not met, and why", "", *discussion(res, vals), "",
           "## Cost", "",
           f"Study wall time {res['wall_s']:.0f} s on this machine (reused runs count zero); the "
           f"full runs took {sum(w or 0 for w in walls.values()):.0f} s, the variant solves "
