@@ -165,6 +165,10 @@ def variant_tables(res) -> list[str]:
         if "0_1s" in tags and "100s" in tags:
             ratio = f" {_pct(tg[subject]['dwell_100_s'] / tg[subject]['dwell_0_1_s'] - 1)} |"
         lines.append("| paper | " + " | ".join(f"{p:.3f}" for p in paper) + " |" + ratio)
+        for t in tags:
+            for key, st in rows[t].get("status", {}).items():
+                if st != "ok":
+                    lines.append(f"\n{key}, {t.replace('_', '.')[:-1]} s: {st}")
     return lines
 
 
@@ -291,6 +295,7 @@ def fig_cycles_probes(res, out, figdir) -> Path | None:
             if i == 0 and j == 0:
                 ax.legend(frameon=False, fontsize=7)
     fig.suptitle("Cycles at the seven probes, 1 s and 100 s dwells (cf. Fig. 12)")
+    fig.subplots_adjust(hspace=0.35)
     p = figdir / "fig12_probe_cycles.png"
     fig.savefig(p)
     plt.close(fig)
