@@ -133,6 +133,7 @@ def test_sc_small_strain_standard_lattice():
     assert abs(_sc_small("standard") / _layered_closed_form() - 1) < 0.025
 
 
+@pytest.mark.slow      # 260 s on 2 cores (coarse, large strain, 5 load steps, 2 members)
 def test_sc_large_deflection(coarse_small, coarse_large):
     """The SC's 14 MPa film stiffens the large-deflection response (membrane action):
     large strain deflects less than small strain with the SC, and removing the SC matters
