@@ -17,7 +17,7 @@ The open choices (docs/study.md):
 Each is run alone for the dwells ``variant_dwells`` (ramp + dwell + a 1 s return: the maximum
 deflection is reached at the end of the dwell). The calibration then fixes the open choices on
 the young subject alone (the width interpolated to its 1.038 mm) and predicts the elderly
-subject's deflections and Table 2 ratio with full runs (``calibrate``).
+subject's five deflections and Table 2 ratio with full runs (``calibrate``).
 """
 from __future__ import annotations
 
@@ -200,8 +200,9 @@ def scan_widths(res: dict, dwell: float) -> tuple:
 
 
 def calibration_dwells(dwells, variant_dwells):
-    """The elderly prediction: the variant dwells, plus 1 s and 100 s for the Table 2 ratio."""
-    return sorted({*variant_dwells, *(d for d in (1.0, 100.0) if d in dwells)})
+    """The elderly prediction: every dwell of the study (its five deflections; 1 s and 100 s
+    also give the Table 2 ratio)."""
+    return sorted(dwells)
 
 
 def run_dwell_study(lattice: str = "standard", out: str | Path = "outputs/dwell_study",
