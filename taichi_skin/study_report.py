@@ -211,6 +211,12 @@ def calibration_section(res) -> list[str]:
 
 
 # ============================================================================ figures
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def fig_loading(res, out, figdir) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
     for c, d in zip(DWELL_COLOURS, res["dwells"]):
@@ -223,10 +229,7 @@ def fig_loading(res, out, figdir) -> Path:
     ax.set_ylabel("peak jet pressure p0 (Pa)")
     ax.set_title("Loading of the five numerical creep tests (cf. the paper's Fig. 3)")
     ax.legend(frameon=False)
-    p = figdir / "fig3_loading.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return _save(fig, figdir / "fig3_loading.png")
 
 
 def fig_deflection(res, out, figdir) -> Path:
@@ -254,10 +257,7 @@ def fig_deflection(res, out, figdir) -> Path:
     axs[2].set_ylabel("deflection (mm)")
     axs[2].legend(frameon=False)
     fig.suptitle("Deflection against time (cf. the paper's Fig. 7)")
-    p = figdir / "fig7_deflection.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return _save(fig, figdir / "fig7_deflection.png")
 
 
 def fig_cycles_top(res, out, figdir) -> Path:
@@ -273,10 +273,7 @@ def fig_cycles_top(res, out, figdir) -> Path:
         ax.set_ylabel("-sigma_zz (kPa)")
         ax.legend(title="dwell", frameon=False)
     fig.suptitle("sigma_zz-deflection cycles of the top probe for the five dwells (cf. Fig. 11)")
-    p = figdir / "fig11_top_cycles.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return _save(fig, figdir / "fig11_top_cycles.png")
 
 
 def fig_cycles_probes(res, out, figdir) -> Path | None:
@@ -296,10 +293,7 @@ def fig_cycles_probes(res, out, figdir) -> Path | None:
                 ax.legend(frameon=False, fontsize=7)
     fig.suptitle("Cycles at the seven probes, 1 s and 100 s dwells (cf. Fig. 12)")
     fig.subplots_adjust(hspace=0.35)
-    p = figdir / "fig12_probe_cycles.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return _save(fig, figdir / "fig12_probe_cycles.png")
 
 
 def fig10_pictures(res, out, figdir) -> list[tuple[str, Path]]:
