@@ -45,6 +45,7 @@ class DynamicRelaxation:
         self.hi = np.array(spectrum[1], dtype=float)
         self.tol, self.floor, self.max_it = tol, floor, max_iterations
         self.total_iterations = 0
+        self.stall = 60      # iterations without a 1 % fall of the residual: unstable
 
     def estimate_lmax(self, u, iters=12):
         """Largest eigenvalue of M^-1 J(u) for every member by power iteration, J the true
@@ -95,6 +96,7 @@ class DynamicRelaxation:
         it = np.zeros(B, dtype=int)
         res = np.full(B, np.inf)
         best = np.full(B, np.inf)
+        since_best = np.zeros(B, dtype=int)     # iterations since the residual last fell 1 %
         restarts = np.zeros(B, dtype=int)
         conv = np.zeros(B, dtype=bool)
         msgs = []
@@ -120,19 +122,29 @@ class DynamicRelaxation:
             skip = np.zeros(B, dtype=bool)
             for b in np.flatnonzero(act):
                 res[b] = rn[b]
-                diverged = not np.isfinite(rn[b]) or bad[b] > 0 or rn[b] > 1e3 * max(best[b], target[b])
+                # a mode past the stability limit either grows or, the tangent softening with
+                # its amplitude, settles into a period-2 limit cycle: the residual stalls
+                stalled = since_best[b] > self.stall
+                diverged = (not np.isfinite(rn[b]) or bad[b] > 0 or stalled
+                            or rn[b] > 1e3 * max(best[b], target[b]))
                 if diverged and restarts[b] < 6:
                     restarts[b] += 1
                     self.hi[b] *= 1.5                       # the tangent was stiffer: safer step
                     u[b], v[b] = u0[b], 0.0
                     best[b] = np.inf
+                    since_best[b] = 0
                     skip[b] = True
                     continue
                 if diverged:
                     act[b] = False
-                    msgs.append((b, "diverged" + (f" (inverted cell {bad[b] - 1})" if bad[b] else "")))
+                    why = (f" (inverted cell {bad[b] - 1})" if bad[b] else
+                           " (residual stalled: oscillation)" if stalled else "")
+                    msgs.append((b, "diverged" + why))
                     continue
-                best[b] = min(best[b], rn[b])
+                if rn[b] < 0.99 * best[b]:
+                    best[b], since_best[b] = rn[b], 0
+                else:
+                    since_best[b] += 1
                 if rn[b] <= target[b]:
                     act[b], conv[b] = False, True
                 elif it[b] >= self.max_it:
