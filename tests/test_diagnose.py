@@ -16,11 +16,13 @@ evaluated at its linearised estimate, the first also at 8 trial points along its
 parameter). The base is diagnosed at the true base parameters (the linearisation point of a
 fit: the diagnosis re-fits the free parameters linearly itself). fit.py refits, the whole
 blind pipeline with a base fit and the error floor, the other four effects and two effects
-at once are in the slow matrix (pytest -m slow).
+at once are in the slow matrix (pytest -m slow), on the coarse lattice
+(TAICHI_SKIN_SLOW_LATTICE overrides it).
 """
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -47,9 +49,14 @@ SLOW_HIDDEN = {"strain_stiffening": {"beta": 6.0},
                "incomplete_recovery": {"flow_um_per_s": 3.0}}
 
 
-def _scene():
+# the slow matrix runs on the coarse lattice (the issue's "coarse-lattice scene"); the fast
+# tests on the tiny one, to keep the suite within its budget
+SLOW_LATTICE = os.environ.get("TAICHI_SKIN_SLOW_LATTICE", "coarse")
+
+
+def _scene(lattice="tiny"):
     import taichi_skin
-    return taichi_skin.load_scene(YOUNG, SHORT)
+    return taichi_skin.load_scene(YOUNG, {**SHORT, "lattice.preset": lattice})
 
 
 def _meas(u, seed, name):
@@ -226,7 +233,7 @@ def model_all():
     extra = [{}] + [{"effects": [{"kind": k, **v}]} for k, v in hidden.items()]
     extra.append({"effects": [{"kind": "second_maxwell", **HIDDEN["second_maxwell"]},
                               {"kind": "valve_lag", **HIDDEN["valve_lag"]}]})
-    fp = dg.fingerprints(_scene(), [template], FREE, extra_members=extra)
+    fp = dg.fingerprints(_scene(SLOW_LATTICE), [template], FREE, extra_members=extra)
     return fp, _truths(fp, ["none", *hidden, "two"])
 
 
@@ -252,8 +259,12 @@ def test_matrix_all_seven(model_all, kind, capsys):
                   f"dBIC {c.get('delta_bic', math.nan):+.1f} {c.get('values')}")
     assert raw >= 5 * NOISE
     assert ana["systematic"] or ana["rmse_lin_m"] < 1.1 * NOISE   # absorbed by the refit
-    if ana["rmse_lin_m"] >= 2 * NOISE:
-        assert kind in [r["kind"] for r in ana["ranking"][:2]]
+    if ana["rmse_lin_m"] >= 2 * NOISE:        # what the base cannot absorb must be found
+        assert ana["systematic"]
+        assert ana["ranking"][0]["kind"] == kind
+        assert v["code"] == "missing_physics" and v["winner"] == kind, v["text"]
+        win = next(c for c in confs if c["kind"] == kind)
+        assert win["rmse_m"] <= 1.3 * NOISE, (win["rmse_m"], win["values"])
 
 
 @pytest.mark.slow
@@ -277,7 +288,7 @@ def test_blind_pipeline_with_fit(tmp_path):
     from taichi_skin import diagnose as dg
     from taichi_skin.fit import fit
     from taichi_skin.simulate import Simulation, apply_overrides
-    scene = _scene()
+    scene = _scene(SLOW_LATTICE)
     truth = Simulation(scene, [{}, {"effects": [{"kind": "valve_lag", **HIDDEN["valve_lag"]}]}],
                        quiet=True).run()[1]
     m = _meas(np.interp(T, truth.time_s, truth.deflection_m), 41, "valve_blind")

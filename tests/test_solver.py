@@ -314,3 +314,59 @@ def test_preconditioners_agree_on_deflection_history(ensemble_runs, young_short,
     assert all(r.status == "ok" for r in runs.values())
     assert rel(runs["diagonal_mild"].deflection_m, runs["multigrid_mild"].deflection_m) <= 1e-6
     assert runs["multigrid_mild"].deflection_m.max() > 0
+
+
+class _Field:
+    def __init__(self, v):
+        self.v = np.array(v)
+
+    def from_numpy(self, a):
+        self.v = np.array(a)
+
+    def to_numpy(self):
+        return self.v.copy()
+
+    def fill(self, x):
+        self.v[...] = x
+
+
+class _SofteningSpring:
+    """Stand-in for the kernels: f_int(u) = k(u) u, k = 10 at small amplitude softening to 1,
+    the way a mode of the stretched stratum corneum past the stability limit behaves."""
+    np_real = np.float64
+
+    def __init__(self):
+        self.active, self.bad_cell = _Field(np.ones(1, np.int32)), _Field(np.zeros(1, np.int32))
+        self.u, self.f = _Field(np.zeros((1, 1, 3))), _Field(np.zeros((1, 1, 3)))
+
+    def internal_force_nd(self, u, f):
+        f[...] = (1.0 + 9.0 / (1.0 + (u / 0.05) ** 2)) * u
+
+    def internal_force(self):
+        self.internal_force_nd(self.u.v, self.f.v)
+
+
+class _Identity:
+    def apply(self, R):
+        return R
+
+
+@pytest.mark.parametrize("stall", [60, None])
+def test_stalled_limit_cycle_restarts_with_larger_lmax(stall):
+    """l_max underestimated 10x on a softening spring: the iteration settles into a period-2
+    limit cycle that neither grows nor turns NaN. The stall test restarts it with a larger
+    l_max and it converges; without the stall test it runs out of iterations."""
+    from taichi_skin.solver.relax import DynamicRelaxation
+    dr = DynamicRelaxation(_SofteningSpring(), np.ones((1, 3), bool), _Identity(),
+                           ([0.9], [1.0]), tol=1e-8, floor=1e-14,
+                           max_iterations=3000)
+    if stall is None:
+        dr.stall = 10 ** 9
+    u, st = dr.solve(np.zeros((1, 1, 3)), np.full((1, 1, 3), 1e-3))
+    if stall is None:
+        assert not st.converged[0] and "no convergence" in st.messages[0][1]
+    else:
+        assert st.converged[0] and st.restarts[0] >= 1
+        f = np.zeros_like(u)
+        dr.k.internal_force_nd(u, f)
+        np.testing.assert_allclose(f[0, 0], 1e-3, rtol=1e-7)      # equilibrium reached

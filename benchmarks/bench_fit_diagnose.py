@@ -1,0 +1,90 @@
+"""Fit and diagnosis benchmark: prints the figures of the fit and missing-physics issues.
+
+    python benchmarks/bench_fit_diagnose.py [--lattice coarse] [--hidden second_maxwell]
+                                            [--skip-diagnose]
+
+One synthetic measurement of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 s return,
+24.1 s) with an effect hidden in it, 100 Hz, 0.5 um white noise. Then, timed:
+  1. fit of the base Zener model (HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s) from a start
+     off the truth: wall time, model evaluations, RMSE against the noise;
+  2. diagnose over the 7 built-in candidates with fit.py refits of the top 3 (no error
+     floor): wall time, the ranking, the verdict.
+Writes outputs/benchmarks/fit_diagnose.json. Not a test: the figures go in the issue notes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = ROOT / "scenes" / "young_in_vivo.toml"
+FREE = ["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
+HIDDEN = {"second_maxwell": {"E2_MPa": 3e-4, "tau2_s": 5.0},
+          "valve_lag": {"tau_valve_s": 0.05},
+          "incomplete_recovery": {"flow_um_per_s": 3.0}}
+START = {"layers.HY.E_inf_MPa": 0.0023, "layers.SC.E1_MPa": 0.0033, "layers.VE.E1_MPa": 0.0033,
+         "layers.DE.E1_MPa": 0.0033, "layers.HY.E1_MPa": 0.0033}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--lattice", default="coarse")
+    ap.add_argument("--hidden", default="second_maxwell", choices=sorted(HIDDEN))
+    ap.add_argument("--noise-um", type=float, default=0.5)
+    ap.add_argument("--max-iter", type=int, default=12)
+    ap.add_argument("--skip-diagnose", action="store_true")
+    ap.add_argument("--json", default=str(ROOT / "outputs" / "benchmarks" / "fit_diagnose.json"))
+    args = ap.parse_args()
+    import taichi_skin
+    from taichi_skin import diagnose as dg
+    from taichi_skin.fit import fit
+    from taichi_skin.measurements import Measurement, Protocol, synth_noise
+    from taichi_skin.simulate import Simulation, apply_overrides
+
+    scene = taichi_skin.load_scene(SCENE, {"lattice.preset": args.lattice})
+    sch = scene.schedule
+    out = {"lattice": args.lattice, "hidden": {args.hidden: HIDDEN[args.hidden]},
+           "noise_um": args.noise_um}
+    t0 = time.time()
+    truth = Simulation(scene, [{"effects": [{"kind": args.hidden, **HIDDEN[args.hidden]}]}],
+                       quiet=True).run()[0]
+    out["synth_wall_s"] = time.time() - t0
+    t = np.round(np.arange(0.0, sch.total_s + 1e-9, 0.01), 10)
+    u = synth_noise(np.interp(t, truth.time_s, truth.deflection_m), t, args.noise_um, 0.0, 1)
+    m = Measurement(f"hidden_{args.hidden}", "<synthetic>", t, u,
+                    protocol=Protocol(sch.ramp_s, sch.dwell_s, sch.return_s, 20.0))
+    print(f"synthetic data: {t.size} samples, hidden {args.hidden} {HIDDEN[args.hidden]}, "
+          f"{out['synth_wall_s']:.0f} s", flush=True)
+
+    t0 = time.time()
+    start = apply_overrides(scene, START)
+    fr = fit(start, [m], FREE, max_iter=args.max_iter)
+    out["fit"] = dict(wall_s=time.time() - t0, evaluations=fr.n_evaluations,
+                      member_runs=fr.n_member_runs, rmse_um=float(fr.rmse * 1e6),
+                      status=fr.message, values=fr.values)
+    print(f"fit (base, {len(FREE)} free): {out['fit']['wall_s']:.0f} s, "
+          f"{out['fit']['evaluations']} evaluations, RMSE {out['fit']['rmse_um']:.3f} um "
+          f"(noise {args.noise_um} um), {fr.n_member_runs} member runs; {fr.message}", flush=True)
+
+    if not args.skip_diagnose:
+        t0 = time.time()
+        fitted = apply_overrides(start, fr.overrides)
+        res = dg.diagnose(fitted, [m], FREE, confirm_mode="fit", floor=False,
+                          out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8)
+        out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,
+                               verdict=res.verdict,
+                               ranking=[(r["kind"], r["explained"]) for r in res.ranking],
+                               ladder=[(lab, v * 1e6) for lab, v in res.ladder])
+        print(f"diagnose (7 candidates, top 3 refitted): {out['diagnose']['wall_s']:.0f} s; "
+              f"winner {res.winner}\n  {res.verdict}", flush=True)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
