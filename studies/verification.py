@@ -47,7 +47,7 @@ from taichi_skin import analytic, jet, zener  # noqa: E402
 from taichi_skin.records import hysteresis_area  # noqa: E402
 
 SCENE = ROOT / "scenes" / "young_in_vivo.toml"
-OUT = ROOT / "outputs" / "verification"
+OUT = Path(os.environ.get("TAICHI_SKIN_VERIFICATION_OUT", ROOT / "outputs" / "verification"))
 DOC = ROOT / "docs" / "verification.md"
 LAYERS = ("SC", "VE", "DE", "HY")
 THICK_MM = (0.01, 0.1, 1.0, 10.0)
@@ -855,8 +855,10 @@ def tables(R):
                      round(100 * (an["with SC"] / an["SC = VE"] - 1), 2)])
         T["d"] = (["young, relaxed, 7277 Pa", "small strain (mm)", "large strain (mm)",
                    "large/small - 1 (%)", "closed form, laterally infinite (mm)"], rows)
-    if "e" in R:
-        e = R["e"]
+    for key in ("e", "e_static"):
+        if key not in R:
+            continue
+        e = R[key]
         rows = [[r["preset"], r["lattice"], round(r["max_mm"], 5), round(r["hysteresis_top_Pa_m"], 5),
                  r["steps"], r["dr_iterations"], round(r["wall_s"], 0)] for r in e["rows"]]
         if "extrapolated_max_mm" in e:
@@ -865,7 +867,7 @@ def tables(R):
                          "", "", ""])
             rows.append(["Richardson p = 2", "", round(e["extrapolated_p2_max_mm"], 5),
                          round(e["extrapolated_p2_hysteresis_top_Pa_m"], 5), "", "", ""])
-        T["e"] = (["lattice", "size", "max deflection (mm)", "hysteresis top probe (Pa m)", "steps",
+        T[key] = (["lattice", "size", "max deflection (mm)", "hysteresis top probe (Pa m)", "steps",
                    "DR iterations", "run (s)"], rows)
     return T
 
@@ -955,8 +957,10 @@ def plots(R):
             fig.savefig(OUT / "c_reference.png", dpi=120)
             plt.close(fig)
             figs["c_reference"] = "c_reference.png"
-    if "e" in R and len(R["e"]["rows"]) >= 2:
-        e = R["e"]
+    for key in ("e", "e_static"):
+        if key not in R or len(R[key]["rows"]) < 2:
+            continue
+        e = R[key]
         fig, ax = plt.subplots(1, 2, figsize=(10, 4))
         h = np.array([r["cells"] ** (-1 / 3) for r in e["rows"]])
         for i, key in enumerate(("max_mm", "hysteresis_top_Pa_m")):
@@ -971,9 +975,9 @@ def plots(R):
             ax[i].legend(fontsize=8)
         fig.suptitle(f"(e) lattice convergence, young {e['protocol']}")
         fig.tight_layout()
-        fig.savefig(OUT / "e_convergence.png", dpi=120)
+        fig.savefig(OUT / f"{key}_convergence.png", dpi=120)
         plt.close(fig)
-        figs["e"] = "e_convergence.png"
+        figs[key] = f"{key}_convergence.png"
     return figs
 
 
@@ -1147,25 +1151,31 @@ def write_doc(R, figs):
         L.append(f"Lattice: {R['d']['lattice']} (`{R['d']['preset']}`).\n")
 
     L.append("## (e) Lattice convergence\n")
-    if "e" in T:
-        e = R["e"]
+    for key in ("e", "e_static"):
+        if key not in T:
+            continue
+        e = R[key]
+        what = ("the in vivo protocol of `scenes/young_in_vivo.toml` (9.1 s linear-flux "
+                "ramp, 1 s dwell, 14 s return, adaptive steps)" if e["protocol"] == "in vivo" else
+                "the relaxed elastic problem (E_inf + E1 in every layer, the long-dwell limit), "
+                "7277 Pa in 5 load increments, large strain (no hysteresis: its column is ~0)")
+        L.append(f"### {e['protocol']}\n")
         L.append(
-            f"Young set, {e['protocol']} protocol of `scenes/young_in_vivo.toml` (9.1 s linear-flux "
-            "ramp, 1 s dwell, 14 s return, adaptive steps), on the presets coarse, standard and fine. "
+            f"Young set, {what}, on the presets {', '.join(r['preset'] for r in e['rows'])}. "
             "Max deflection of the top centre, and the hysteresis area of the top probe, "
             "`records.hysteresis_area(deflection, -sigma_zz)`. The presets are not a uniform "
             "refinement, so h = cells^(-1/3) and the observed order p solves "
             "(f1 - f2)/(f2 - f3) = (h1^p - h2^p)/(h2^p - h3^p); Richardson: "
             "f_inf = f3 + (f3 - f2)/((h2/h3)^p - 1) (p = 2 when the observed p is outside [0.5, 4]).\n")
-        L.append(md_table(*T["e"]) + "\n")
+        L.append(md_table(*T[key]) + "\n")
         if "standard_rel_to_extrapolated" in e and e["standard_rel_to_extrapolated"] is not None:
             s = e["standard_rel_to_extrapolated"]
             L.append(f"Observed orders: max deflection {e['order_max_mm']:.2f}, hysteresis "
                      f"{e['order_hysteresis_top_Pa_m']:.2f}. The standard lattice is "
                      f"{_pct(s)} from the extrapolated max deflection: "
                      f"{'within' if abs(s) <= 0.01 else 'NOT within'} 1 %.\n")
-        if "e" in figs:
-            L.append(f"![(e) convergence](../outputs/verification/{figs['e']})\n")
+        if key in figs:
+            L.append(f"![(e) convergence](../outputs/verification/{figs[key]})\n")
     if R.get("notes"):
         L.append("## Findings\n")
         L += [f"- {n}" for n in R["notes"]]
@@ -1193,6 +1203,12 @@ def main(argv=None):
     ap.add_argument("--parts", default="a,b,c,d,e", help="comma-separated subset of a,b,c,d,e")
     ap.add_argument("--doc-only", action="store_true", help="rewrite the doc from results.json")
     ap.add_argument("--e-protocol", default="in vivo", choices=("in vivo", "relaxed static"))
+    ap.add_argument("--reference-presets", default=None,
+                    help="lattices of the felupe reference-curve runs of (c), comma-separated "
+                         "(default: coarse with --quick, else coarse,standard)")
+    ap.add_argument("--e-presets", default=None,
+                    help="lattices of (e), comma-separated (default: tiny,coarse,standard with "
+                         "--quick, else coarse,standard,fine)")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     rpath = OUT / "results.json"
@@ -1214,14 +1230,17 @@ def main(argv=None):
                 lats.append(("medium", family(2)))
             R["c"] = dict(felupe=part_c_felupe(lats))
             log("(c) against the felupe axisymmetric reference curves")
-            R["c"]["reference"] = part_c_reference(["coarse"] if quick else ["coarse", "standard"])
+            refp = (args.reference_presets.split(",") if args.reference_presets else
+                    ["coarse"] if quick else ["coarse", "standard"])
+            R["c"]["reference"] = part_c_reference(refp)
         if "d" in parts:
             log("(d) SC in large deflection")
             R["d"] = part_d("coarse" if quick else "standard")
         if "e" in parts:
             log("(e) lattice convergence")
-            R["e"] = part_e(("tiny", "coarse", "standard") if quick else ("coarse", "standard", "fine"),
-                            args.e_protocol)
+            ep = (tuple(args.e_presets.split(",")) if args.e_presets else
+                  ("tiny", "coarse", "standard") if quick else ("coarse", "standard", "fine"))
+            R["e" if args.e_protocol == "in vivo" else "e_static"] = part_e(ep, args.e_protocol)
         import taichi
         R["meta"] = dict(date=time.strftime("%Y-%m-%d %H:%M"), mode="quick" if quick else "full",
                          parts=sorted(set(parts) | set(R.get("meta", {}).get("parts", []))),

@@ -138,7 +138,8 @@ def cmd_fit(args):
         out = Path(args.out) if args.out else Path(scene.outputs.directory) / f"{scene.name}_fit"
         res = fit(scene, args.data, free, start=start or None, bounds=bounds or None,
                   lattice=None, max_iter=args.max_iter, holdout=args.holdout, out=out,
-                  quiet=args.quiet)
+                  quiet=args.quiet,
+                  check_lattice=None if args.check_lattice == "none" else args.check_lattice)
     except FitError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -150,6 +151,11 @@ def cmd_fit(args):
     for e in res.holdout:
         print(f"holdout {e['name']}: RMSE {e['metrics']['rmse'] * 1e6:.3f} um, "
               f"e_rel {e['metrics']['e_rel']:+.4f}; {e['structure']['verdict']}")
+    if res.check:
+        for r in res.check["rows"]:
+            print(f"check on the {res.check['lattice']} lattice, {r['name']}: RMSE "
+                  f"{r['rmse_m'] * 1e6:.3f} um (fit lattice {r['rmse_fit_lattice_m'] * 1e6:.3f} "
+                  f"um), max deflection {r['max_deflection_change']:+.2%}")
     for w in res.warnings:
         print(f"warning: {w}")
     print(f"verdict: {res.verdict}; reduced chi2 {res.reduced_chi2:.3g}; {res.n_evaluations} "
@@ -268,6 +274,10 @@ def build_parser():
     q.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scene key, e.g. --set solver.preconditioner=line")
     q.add_argument("--max-iter", type=int, default=20, help="most model evaluations (20)")
+    q.add_argument("--check-lattice", default="standard",
+                   choices=("none", "coarse", "standard", "fine"),
+                   help="rerun the fitted set once on this finer lattice (default standard; "
+                        "none to skip)")
     q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
     q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
     q.set_defaults(func=cmd_fit)

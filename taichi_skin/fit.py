@@ -337,6 +337,7 @@ class FitResult:
     message: str
     overrides: dict[str, float]        # fitted values as scene override keys
     fit_overrides: dict = field(default_factory=dict)  # lattice / tolerance used by the fit
+    check: dict | None = None          # the fitted set rerun on a finer lattice (check_lattice)
 
     @property
     def holdout_rmse(self) -> float | None:
@@ -568,7 +569,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         bounds: dict | None = None, lattice: str | None = None, max_iter: int = 20,
         holdout=None, out=None, quiet: bool = True, tolerance: float | None = FIT_TOLERANCE,
         step: float = FD_STEP, ftol: float = 1e-4, xtol: float = 1e-4,
-        gtol: float = 1e-8) -> FitResult:
+        gtol: float = 1e-8, check_lattice: str | None = None) -> FitResult:
     """Weighted least squares of `free` parameters on measurements (jointly), trf in ln p.
 
     scene: the model (a Scene); measurements: Measurement objects or CSV paths; free: names
@@ -576,7 +577,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     in the parameter's unit (None for open; default start/100 .. start*100); lattice: preset
     for the fit's runs (default: the scene's); max_iter: the most model evaluations (one
     ensemble solve per protocol each); holdout: measurements predicted, not fitted; out: a
-    folder for write_fit; tolerance: the DR tolerance of the fit's solves (at least this tight).
+    folder for write_fit; tolerance: the DR tolerance of the fit's solves (at least this tight);
+    check_lattice: a finer preset on which the fitted set is rerun once (lattice_check).
     """
     from scipy.optimize import least_squares
 
@@ -657,9 +659,35 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         n_evaluations=len(prob.evaluations), n_solves=prob.n_solves,
         n_member_runs=prob.n_member_runs, wall_s=time.time() - wall0, status=int(sol.status),
         message=str(sol.message), overrides=ov, fit_overrides=fit_ov)
+    if check_lattice and check_lattice != base.lattice.preset:
+        res.check = lattice_check(scene, ms, ov, check_lattice, finals, tolerance, quiet)
+        res.warnings += res.check["warnings"]
     if out is not None:
         write_fit(res, out)
     return res
+
+
+def lattice_check(scene: Scene, ms, overrides: dict, lattice: str, finals, tolerance, quiet):
+    """The fitted set rerun on a finer lattice: how much of the misfit is discretisation.
+    A fit lattice whose own error exceeds the misfit (or the noise) is flagged: the values
+    then carry a lattice bias; refit on the finer lattice."""
+    t0 = time.time()
+    entries = _predict(_groups(_fit_scene(scene, lattice, tolerance), ms), overrides, quiet)
+    rows, warn = [], []
+    for e, f in zip(entries, finals):
+        shift = e["model"] - f["model"]
+        d_shift = float(np.sqrt(np.mean(shift ** 2)))
+        peak = float(np.max(np.abs(f["model"])))
+        rows.append({"name": e["name"], "rmse_m": e["metrics"]["rmse"],
+                     "rmse_fit_lattice_m": f["metrics"]["rmse"], "model_shift_rms_m": d_shift,
+                     "max_deflection_change": float(np.max(np.abs(e["model"]))) / peak - 1.0
+                     if peak > 0 else 0.0, "noise_m": f["metrics"]["noise"]})
+        if d_shift > max(f["metrics"]["rmse"], f["metrics"]["noise"]):
+            warn.append(f"{e['name']}: the {lattice} lattice moves the fitted curve by "
+                        f"{d_shift * 1e6:.3g} um RMS, more than the misfit "
+                        f"({f['metrics']['rmse'] * 1e6:.3g} um): the fitted values carry a "
+                        f"lattice bias; refit with --lattice {lattice}")
+    return {"lattice": lattice, "rows": rows, "warnings": warn, "wall_s": time.time() - t0}
 
 
 # --------------------------------------------------------------------------- writing
@@ -761,6 +789,15 @@ def _fit_md(res: FitResult) -> str:
         L.append(f"| {e['name']} | {m['n_points']} | {um(m['rmse'])} | {um(m['noise'])} | "
                  f"{m['e_rel']:+.4f} | {e['structure']['verdict']} | {e['weight_source']} |")
     L += ["", f"Verdict: **{res.verdict}**."]
+    if res.check:
+        c = res.check
+        L += ["", f"## Check on the {c['lattice']} lattice", "",
+              f"The fitted set rerun once on the {c['lattice']} lattice ({c['wall_s']:.0f} s):",
+              "", "| measurement | RMSE fit lattice (µm) | RMSE check lattice (µm) | "
+              "curve shift RMS (µm) | max deflection change |", "|---|---|---|---|---|"]
+        for r in c["rows"]:
+            L.append(f"| {r['name']} | {um(r['rmse_fit_lattice_m'])} | {um(r['rmse_m'])} | "
+                     f"{um(r['model_shift_rms_m'])} | {r['max_deflection_change']:+.2%} |")
     if res.holdout:
         L += ["", "## Holdout (predicted, not fitted)", "",
               "| measurement | RMSE (µm) | e_rel | verdict |", "|---|---|---|---|"]
@@ -829,6 +866,7 @@ def write_fit(res: FitResult, outdir) -> list[Path]:
         "n_evaluations": res.n_evaluations, "n_solves": res.n_solves,
         "n_member_runs": res.n_member_runs, "wall_s": res.wall_s, "status": res.status,
         "message": res.message, "overrides": res.overrides, "fit_overrides": res.fit_overrides,
+        "lattice_check": res.check,
         "units": "values in the unit column; rmse_m in m; covariance of ln p",
     }
     p = outdir / "fit.json"

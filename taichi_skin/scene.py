@@ -769,6 +769,21 @@ def _dataclass_items(obj):
     return [(f.name, getattr(obj, f.name)) for f in fields(obj)]
 
 
+def _lattice_items(lat: LatticeSpec):
+    """The [lattice] keys that differ from the preset's own values: a written scene then
+    follows a later `lattice.preset` override (a finer check, the error floor) instead of
+    pinning the old preset's cells; keys set apart from the preset stay explicit."""
+    base = LATTICE_PRESETS.get(lat.preset)
+    if base is None:                                     # custom: every key
+        return _dataclass_items(lat)
+    items = [("preset", lat.preset)]
+    for k, v in _dataclass_items(lat):
+        ref = lat.nx if k == "ny" else base.get(k)     # ny defaults to nx
+        if k != "preset" and v != ref:
+            items.append((k, v))
+    return items
+
+
 def scene_to_toml(scene: Scene) -> str:
     """The scene as a complete, self-contained TOML file (no extends) that loads back equal."""
     s = scene
@@ -779,7 +794,7 @@ def scene_to_toml(scene: Scene) -> str:
     for l in s.layers:
         lines += _toml_table(f"[layers.{_toml_key(l.name)}]",
                              [(k, v) for k, v in _dataclass_items(l) if k not in ("name", "cells")])
-    lines += _toml_table("[lattice]", _dataclass_items(s.lattice))
+    lines += _toml_table("[lattice]", _lattice_items(s.lattice))
     for header, obj in (("[jet]", s.jet), ("[schedule]", s.schedule), ("[probes]", s.probes),
                         ("[outputs]", s.outputs), ("[solver]", s.solver)):
         lines += _toml_table(header, _dataclass_items(obj))

@@ -177,10 +177,18 @@ def test_cli_fit(scene, data, tmp_path, capsys):
     path = tmp_path / "scene.toml"
     path.write_text(scene_to_toml(scene))      # the same scene: the kept Simulation is reused
     rc = main(["fit", str(path), data["A"].path, "--free", ",".join(FREE), "--lattice", "tiny",
-               "--max-iter", "1", "--out", str(tmp_path / "out"), "--quiet"])
+               "--max-iter", "1", "--check-lattice", "coarse", "--out", str(tmp_path / "out"),
+               "--quiet"])
     text = capsys.readouterr().out
     assert rc == 0
     assert all(name in text for name in FREE) and "verdict:" in text
     assert (tmp_path / "out" / "fit.md").is_file()
+    # the final check on a finer lattice: the tiny lattice is far too stiff in SC bending
+    # (-40 % on the small-strain deflection), so the check must flag a lattice bias
+    assert "check on the coarse lattice" in text and "lattice bias" in text, text
+    md = (tmp_path / "out" / "fit.md").read_text()
+    assert "## Check on the coarse lattice" in md
+    check = json.loads((tmp_path / "out" / "fit.json").read_text())["lattice_check"]
+    assert check["rows"][0]["max_deflection_change"] > 0.1
     rc = main(["fit", str(path), data["A"].path, "--free", "HY.E_MPa", "--lattice", "tiny"])
     assert rc == 2 and "not a layer key" in capsys.readouterr().err

@@ -279,3 +279,22 @@ def test_scene_module_does_not_import_taichi():
     assert "taichi" not in imported and imported <= {"copy", "json", "math", "re", "types",
                                                      "typing", "dataclasses", "pathlib",
                                                      "numpy", "tomllib", "tomli"}
+
+
+def test_preset_override_after_round_trip():
+    """A scene written out and overridden with another preset gets that preset's cells (the
+    fit's finer-lattice check and the diagnosis's error floor rely on it); keys set apart
+    from the preset stay."""
+    import tomllib
+    from taichi_skin.simulate import apply_overrides
+    young = Path(__file__).resolve().parents[1] / "scenes" / "young_in_vivo.toml"
+    tiny = load_scene(young, {"lattice.preset": "tiny"})
+    coarse = apply_overrides(tiny, {"lattice.preset": "coarse"})
+    want = LATTICE_PRESETS["coarse"]
+    assert (coarse.lattice.nx, coarse.lattice.dx0_mm, coarse.lattice.cells_z) == \
+        (want["nx"], want["dx0_mm"], want["cells_z"])
+    own = apply_overrides(load_scene(young, {"lattice.preset": "tiny", "lattice.nx": 5}),
+                          {"lattice.preset": "coarse"})
+    assert own.lattice.nx == 5 and own.lattice.ny == 5 and own.lattice.dx0_mm == want["dx0_mm"]
+    again = load_scene(tomllib.loads(scene_to_toml(tiny)))
+    assert again.lattice == tiny.lattice

@@ -79,7 +79,8 @@ class DynamicRelaxation:
         """f_ext - f_int(u) on the free dofs for all members (inactive ones untouched)."""
         f = self._f
         self.k.internal_force_nd(np.ascontiguousarray(u, dtype=self.k.np_real), f)
-        r = (fext - f) * self.free
+        with np.errstate(invalid="ignore"):          # a NaN member restarts (solve)
+            r = (fext - f) * self.free
         return r
 
     def solve(self, u0, fext, members=None, load_fn=None):
