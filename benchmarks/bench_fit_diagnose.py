@@ -3,12 +3,14 @@
     python benchmarks/bench_fit_diagnose.py [--lattice coarse] [--hidden second_maxwell]
                                             [--skip-diagnose]
 
-One synthetic measurement of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 s return,
-24.1 s) with an effect hidden in it, 100 Hz, 0.5 um white noise. Then, timed:
-  1. fit of the base Zener model (HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s) from a start
-     off the truth: wall time, model evaluations, RMSE against the noise;
-  2. diagnose over the 7 built-in candidates with fit.py refits of the top 3 (no error
-     floor): wall time, the ranking, the verdict.
+Synthetic measurements of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 s return,
+24.1 s), 100 Hz, 0.5 um white noise. Timed:
+  1. the fit issue's benchmark: 4 free parameters (HY.E_inf_MPa, DE.E_inf_MPa, all.E1_MPa,
+     all.eta_d_MPa_s) fitted to the base model's curve from a start 30 % off: wall time,
+     model evaluations, time per batched evaluation (5 members), RMSE against the noise;
+  2. the diagnosis benchmark: a curve with an effect hidden in it (--hidden), the base
+     (HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s) fitted, then diagnosed over the 7 built-in
+     candidates with fit.py refits of the top 3 (no error floor): wall time, ranking, verdict.
 Writes outputs/benchmarks/fit_diagnose.json. Not a test: the figures go in the issue notes.
 """
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 SCENE = ROOT / "scenes" / "young_in_vivo.toml"
 FREE = ["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
+FREE4 = ["HY.E_inf_MPa", "DE.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
 HIDDEN = {"second_maxwell": {"E2_MPa": 3e-4, "tau2_s": 5.0},
           "valve_lag": {"tau_valve_s": 0.05},
           "incomplete_recovery": {"flow_um_per_s": 3.0}}
@@ -37,6 +40,7 @@ def main():
     ap.add_argument("--noise-um", type=float, default=0.5)
     ap.add_argument("--max-iter", type=int, default=12)
     ap.add_argument("--skip-diagnose", action="store_true")
+    ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--json", default=str(ROOT / "outputs" / "benchmarks" / "fit_diagnose.json"))
     args = ap.parse_args()
     import taichi_skin
@@ -49,30 +53,44 @@ def main():
     sch = scene.schedule
     out = {"lattice": args.lattice, "hidden": {args.hidden: HIDDEN[args.hidden]},
            "noise_um": args.noise_um}
-    t0 = time.time()
-    truth = Simulation(scene, [{"effects": [{"kind": args.hidden, **HIDDEN[args.hidden]}]}],
-                       quiet=True).run()[0]
-    out["synth_wall_s"] = time.time() - t0
-    t = np.round(np.arange(0.0, sch.total_s + 1e-9, 0.01), 10)
-    u = synth_noise(np.interp(t, truth.time_s, truth.deflection_m), t, args.noise_um, 0.0, 1)
-    m = Measurement(f"hidden_{args.hidden}", "<synthetic>", t, u,
-                    protocol=Protocol(sch.ramp_s, sch.dwell_s, sch.return_s, 20.0))
-    print(f"synthetic data: {t.size} samples, hidden {args.hidden} {HIDDEN[args.hidden]}, "
-          f"{out['synth_wall_s']:.0f} s", flush=True)
 
-    t0 = time.time()
-    start = apply_overrides(scene, START)
-    fr = fit(start, [m], FREE, max_iter=args.max_iter)
-    out["fit"] = dict(wall_s=time.time() - t0, evaluations=fr.n_evaluations,
-                      member_runs=fr.n_member_runs, rmse_um=float(fr.rmse * 1e6),
-                      status=fr.message, values=fr.values)
-    print(f"fit (base, {len(FREE)} free): {out['fit']['wall_s']:.0f} s, "
-          f"{out['fit']['evaluations']} evaluations, RMSE {out['fit']['rmse_um']:.3f} um "
-          f"(noise {args.noise_um} um), {fr.n_member_runs} member runs; {fr.message}", flush=True)
+    def measurement(effects, name):
+        t0 = time.time()
+        truth = Simulation(scene, [{"effects": effects}], quiet=True).run()[0]
+        t = np.round(np.arange(0.0, sch.total_s + 1e-9, 0.01), 10)
+        u = synth_noise(np.interp(t, truth.time_s, truth.deflection_m), t, args.noise_um, 0.0, 1)
+        m = Measurement(name, "<synthetic>", t, u,
+                        protocol=Protocol(sch.ramp_s, sch.dwell_s, sch.return_s, 20.0))
+        print(f"synthetic {name}: {t.size} samples, {time.time() - t0:.0f} s", flush=True)
+        return m
+
+    if not args.skip_fit:
+        m0 = measurement([], "base")
+        truth = {"HY.E_inf_MPa": 0.002, "DE.E_inf_MPa": 0.038, "all.E1_MPa": 2.9e-3,
+                 "all.eta_d_MPa_s": 3e-4}
+        start = {k: v * f for (k, v), f in zip(truth.items(), (1.3, 0.7, 1.3, 0.7))}
+        t0 = time.time()
+        fr = fit(scene, [m0], FREE4, start=start, max_iter=args.max_iter)
+        wall = time.time() - t0
+        out["fit"] = dict(free=FREE4, wall_s=wall, evaluations=fr.n_evaluations,
+                          member_runs=fr.n_member_runs, s_per_evaluation=wall / fr.n_evaluations,
+                          rmse_um=float(fr.rmse * 1e6), message=fr.message, values=fr.values,
+                          truth=truth)
+        print(f"fit (4 free, start 30 % off): {wall:.0f} s, {fr.n_evaluations} evaluations "
+              f"({wall / fr.n_evaluations:.0f} s each, 5 members), RMSE {fr.rmse * 1e6:.3f} um "
+              f"(noise {args.noise_um} um); {fr.message}\n  values {fr.values}", flush=True)
 
     if not args.skip_diagnose:
+        m = measurement([{"kind": args.hidden, **HIDDEN[args.hidden]}], f"hidden_{args.hidden}")
         t0 = time.time()
-        fitted = apply_overrides(start, fr.overrides)
+        start = apply_overrides(scene, START)
+        fb = fit(start, [m], FREE, max_iter=args.max_iter)
+        out["base_fit"] = dict(wall_s=time.time() - t0, evaluations=fb.n_evaluations,
+                               rmse_um=float(fb.rmse * 1e6))
+        print(f"base fit of the hidden-effect curve: {out['base_fit']['wall_s']:.0f} s, RMSE "
+              f"{fb.rmse * 1e6:.3f} um", flush=True)
+        t0 = time.time()
+        fitted = apply_overrides(start, fb.overrides)
         res = dg.diagnose(fitted, [m], FREE, confirm_mode="fit", floor=False,
                           out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8)
         out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,

@@ -583,7 +583,12 @@ def part_c_felupe(lattices):
         for s in SUBJECTS:
             E = SUBJECTS[s]["E"]
             for law in ("hencky", "neo-hooke"):
-                r = felupe_solve(lat, E, P0, law, nsteps=5)
+                try:
+                    r = felupe_solve(lat, E, P0, law, nsteps=5)
+                except Exception as exc:           # felupe's Newton: retry in finer increments
+                    log(f"  (c) {spec_name} {s} felupe {law}: {type(exc).__name__} in 5 "
+                        "increments; retrying in 20")
+                    r = felupe_solve(lat, E, P0, law, nsteps=20, maxiter=60)
                 rs = felupe_solve(lat, E, P0 / SMALL_LOAD, law, nsteps=1, tol=1e-7)
                 ent["felupe"][f"{s}/{law}"] = dict(full=r, small_load=rs)
                 log(f"  (c) {spec_name} {s} felupe {law}: {1e3 * r['deflection_m']:.5f} mm "
@@ -622,11 +627,33 @@ def reference_overrides(preset, dwell, eta_v=ETA_V_ISOCHORIC):
             **subject_moduli("young", eta_v=eta_v)}
 
 
-def curve_rms(t_ref, d_ref, t, d, t_max=None):
-    """RMS of (ours - reference) on the reference's times (ours interpolated), and its max."""
+def curve_rms(t_ref, d_ref, t, d, t_max=None, phase=None):
+    """RMS of (ours - reference) on the reference's times (ours interpolated), and its max.
+    The reference's "unload" rows (felupe's sub-increments of the instantaneous release, all
+    at the release time) are a load path, not a time history: left out."""
     k = np.ones_like(t_ref, dtype=bool) if t_max is None else t_ref <= t_max
+    if phase is not None:
+        k &= np.array([p != "unload" for p in phase])
     diff = np.interp(t_ref[k], t, d) - d_ref[k]
     return float(np.sqrt(np.mean(diff ** 2))), float(np.max(np.abs(diff)))
+
+
+def reference_metrics(row, ref):
+    """Our stored curve (row t, d_mm) against the reference: RMS, max |diff|, to 60 s after
+    the release, relative max deflection (recomputed from the stored curves by --doc-only)."""
+    t, d_mm = np.asarray(row["t"]), np.asarray(row["d_mm"])
+    rms, mx = curve_rms(ref["t"], ref["d_mm"], t, d_mm, phase=ref["phase"])
+    rms60, _ = curve_rms(ref["t"], ref["d_mm"], t, d_mm, 9.1 + row["dwell_s"] + 60, ref["phase"])
+    row.update(ref_max_mm=float(ref["d_mm"].max()), rms_mm=rms, max_abs_diff_mm=mx,
+               rms_to_60s_after_release_mm=rms60, max_rel=float(d_mm.max() / ref["d_mm"].max() - 1))
+
+
+def refresh_reference_metrics(R):
+    rows = R.get("c", {}).get("reference", {}).get("rows", [])
+    for row in rows:
+        ref = read_reference(f"{row['subject']}_dwell_{row['dwell_s']:g}s")
+        if ref is not None and "t" in row:
+            reference_metrics(row, ref)
 
 
 def part_c_reference(presets, dwells=(1.0, 100.0), variants=("isochoric", "K1 unrelaxed")):
@@ -653,11 +680,7 @@ def part_c_reference(presets, dwells=(1.0, 100.0), variants=("isochoric", "K1 un
                                variant=var, max_mm=float(d_mm.max()), wall_s=wall,
                                steps=int(len(r.time_s) - 1), t=r.time_s.tolist(), d_mm=d_mm.tolist())
                     if ref is not None:
-                        rms, mx = curve_rms(ref["t"], ref["d_mm"], r.time_s, d_mm)
-                        rms60, _ = curve_rms(ref["t"], ref["d_mm"], r.time_s, d_mm, 9.1 + dwell + 60)
-                        row.update(ref_max_mm=float(ref["d_mm"].max()), rms_mm=rms, max_abs_diff_mm=mx,
-                                   rms_to_60s_after_release_mm=rms60,
-                                   max_rel=float(d_mm.max() / ref["d_mm"].max() - 1))
+                        reference_metrics(row, ref)
                     rows.append(row)
                     log(f"  (c) ref {preset} {name} {var}: max {row['max_mm']:.4f} mm "
                         f"(reference {row.get('ref_max_mm', float('nan')):.4f}), "
@@ -1126,8 +1149,8 @@ def write_doc(R, figs):
         "tau = eta_d/(2 G1), no volumetric Maxwell stress, pressure ramp linear in time to 7277 Pa "
         "over 9.1 s, follower pressure, free return to 3600 s. Ours: the quarter box, "
         "`ramp_shape = \"linear_pressure\"`, `peak_pressure_Pa = 7277`, adaptive steps, and a dead "
-        "load (taichi-skin has no follower load: the reference README expects a dead load to "
-        "give about 1.5 % more). \"No volumetric Maxwell stress\" is tau_v -> 0, spelled "
+        "load (`jet.follower = false`, the paper's choice; the reference's follower pressure is one "
+        "more difference beside the ~1 % its README gives for the geometry). \"No volumetric Maxwell stress\" is tau_v -> 0, spelled "
         f"`eta_v_MPa_s = {ETA_V_ISOCHORIC:g}` (tau_v ~ 1e-11 s): the Maxwell bulk stress relaxes "
         "within every step. `eta_v_MPa_s = inf` is the opposite (the Maxwell bulk modulus K1 "
         "never relaxes, an extra elastic bulk stiffness); it is run for the 1 s dwell as the "
@@ -1157,8 +1180,11 @@ def write_doc(R, figs):
         e = R[key]
         what = ("the in vivo protocol of `scenes/young_in_vivo.toml` (9.1 s linear-flux "
                 "ramp, 1 s dwell, 14 s return, adaptive steps)" if e["protocol"] == "in vivo" else
-                "the relaxed elastic problem (E_inf + E1 in every layer, the long-dwell limit), "
-                "7277 Pa in 5 load increments, large strain (no hysteresis: its column is ~0)")
+                "the relaxed elastic problem (the long-term moduli E_inf per layer, E1 = 0: the "
+                "long-dwell limit), "
+                "7277 Pa in 5 load increments, large strain; there is no return, so the "
+                "hysteresis column is the area under the open loading path, not a cycle: "
+                "read it only for its convergence")
         L.append(f"### {e['protocol']}\n")
         L.append(
             f"Young set, {what}, on the presets {', '.join(r['preset'] for r in e['rows'])}. "
@@ -1206,6 +1232,8 @@ def main(argv=None):
     ap.add_argument("--reference-presets", default=None,
                     help="lattices of the felupe reference-curve runs of (c), comma-separated "
                          "(default: coarse with --quick, else coarse,standard)")
+    ap.add_argument("--c-coarse-only", action="store_true",
+                    help="(c): felupe on the coarse lattice only (the medium one takes ~1 h)")
     ap.add_argument("--e-presets", default=None,
                     help="lattices of (e), comma-separated (default: tiny,coarse,standard with "
                          "--quick, else coarse,standard,fine)")
@@ -1226,7 +1254,7 @@ def main(argv=None):
         if "c" in parts:
             log("(c) felupe on the same lattice")
             lats = [("coarse", "coarse")]
-            if not quick:
+            if not quick and not args.c_coarse_only:
                 lats.append(("medium", family(2)))
             R["c"] = dict(felupe=part_c_felupe(lats))
             log("(c) against the felupe axisymmetric reference curves")
@@ -1250,6 +1278,7 @@ def main(argv=None):
                                  f"{platform.python_version()}, taichi {taichi.__version__}",
                          log=_LOG)
         rpath.write_text(json.dumps(strip_for_json(R), indent=1))
+    refresh_reference_metrics(R)
     write_tables(R)
     figs = plots(R)
     write_doc(R, figs)
