@@ -11,8 +11,9 @@ same creep test with another code and, on purpose or by necessity, other physics
   3. an isochoric Maxwell branch (no volumetric overstress; ours has K1 relaxing with
      tau_v = tau_d);
   4. a compressible neo-Hookean law instead of our Hencky one (the same at small strain).
-Each curve is treated as a measurement (its own times, the recorded load applied as a ramp
-linear in pressure, sigma 0.5 um as for a laser), truncated to --return-s after the release
+Each curve is treated as a measurement (its own times without felupe's release
+sub-increments, the recorded load applied as a ramp linear in pressure, sigma 0.5 um as for
+a laser), truncated to --return-s after the release
 (the cost of a run is the return's), the base Zener model is fitted (HY.E_inf_MPa,
 all.E1_MPa, all.eta_d_MPa_s) and diagnosed over the 7 built-in candidates, with the
 numerical floor of the time steps and the solver. Writes outputs/diagnose_reference/<curve>/
@@ -59,10 +60,15 @@ def reference_file(name: str) -> Path:
 
 
 def reference_measurement(name: str, return_s: float) -> Measurement:
-    rows = list(csv.DictReader(reference_file(name).open()))
+    # felupe's "unload" rows are the sub-increments of the instantaneous release, all at the
+    # release time: a load path, not samples of a time history (a reader would reject the
+    # repeated times); left out
+    rows = [r for r in csv.DictReader(reference_file(name).open()) if r["phase"] != "unload"]
     dwell = float(name.split("_dwell_")[1].rstrip("s"))
     ramp = 9.1
     t = np.array([0.0] + [float(r["time_s"]) for r in rows])
+    if np.any(np.diff(t) <= 0):
+        raise SystemExit(f"{reference_file(name)}: times not increasing after the unload rows")
     d = np.array([0.0] + [float(r["deflection_mm"]) for r in rows]) * 1e-3
     keep = t <= ramp + dwell + return_s + 1e-9
     return Measurement(f"felupe_{name}", str(reference_file(name)), t[keep], d[keep],
