@@ -70,7 +70,7 @@ def main():
                  "all.eta_d_MPa_s": 3e-4}
         start = {k: v * f for (k, v), f in zip(truth.items(), (1.3, 0.7, 1.3, 0.7))}
         t0 = time.time()
-        fr = fit(scene, [m0], FREE4, start=start, max_iter=args.max_iter)
+        fr = fit(scene, [m0], FREE4, start=start, max_iter=args.max_iter, quiet=False)
         wall = time.time() - t0
         out["fit"] = dict(free=FREE4, wall_s=wall, evaluations=fr.n_evaluations,
                           member_runs=fr.n_member_runs, s_per_evaluation=wall / fr.n_evaluations,
@@ -84,7 +84,7 @@ def main():
         m = measurement([{"kind": args.hidden, **HIDDEN[args.hidden]}], f"hidden_{args.hidden}")
         t0 = time.time()
         start = apply_overrides(scene, START)
-        fb = fit(start, [m], FREE, max_iter=args.max_iter)
+        fb = fit(start, [m], FREE, max_iter=args.max_iter, quiet=False)
         out["base_fit"] = dict(wall_s=time.time() - t0, evaluations=fb.n_evaluations,
                                rmse_um=float(fb.rmse * 1e6))
         print(f"base fit of the hidden-effect curve: {out['base_fit']['wall_s']:.0f} s, RMSE "
