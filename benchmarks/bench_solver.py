@@ -3,8 +3,9 @@
     python benchmarks/bench_solver.py [--lattices coarse standard] [--ensemble 8] [--compare-line]
 
 For each lattice: cells, dofs, kernel compile time (cold: offline cache off, in a fresh process;
-cached), seconds per DR iteration, cell-updates per second of the force kernel and its share of
-this machine's memory bandwidth (measured with a copy in the same run), DR iterations per step
+cached), seconds per DR iteration, cell-updates per second of the force kernel (at a peak-like
+deformed state; also at rest) and its share of this machine's memory bandwidth, the time of one
+preconditioner application (measured with a copy in the same run), DR iterations per step
 for ramp, dwell and return, and the wall time of the young in vivo protocol (9.1/1/14 s).
 """
 from __future__ import annotations
@@ -48,8 +49,22 @@ def bandwidth_GBs() -> float:
     return 2 * a.nbytes * 5 / (time.time() - t) / 1e9
 
 
-def force_kernel(sim, reps=30):
-    u = np.zeros((sim.B, sim.lattice.n_nodes, 3))
+def peak_like(sim, w_m=1e-3):
+    """A deformed state shaped like the peak of the protocol (axis deflection w_m decaying
+    over the jet radius and with depth): the Jacobi eigen-solves then do real work."""
+    P = sim.lattice.points
+    r2 = P[:, 0] ** 2 + P[:, 1] ** 2
+    a2 = float(sim.base.jet.a_m) ** 2 * 4.0
+    z = P[:, 2] / P[:, 2].max()
+    u = np.zeros((sim.B, len(P), 3))
+    u[:, :, 2] = -w_m * np.exp(-r2 / a2) * z ** 2
+    u[:, :, 0] = 0.2 * w_m * P[:, 0] / np.sqrt(a2) * np.exp(-r2 / a2) * z
+    u[:, :, 1] = 0.2 * w_m * P[:, 1] / np.sqrt(a2) * np.exp(-r2 / a2) * z
+    return u
+
+
+def force_kernel(sim, reps=30, deformed=True):
+    u = peak_like(sim) if deformed else np.zeros((sim.B, sim.lattice.n_nodes, 3))
     f = np.zeros_like(u)
     sim.k.internal_force_nd(u, f)
     t = time.time()
@@ -100,11 +115,20 @@ def main():
             r["compile_cached_s"] = compile_time(lat, cached=True)
         sim, res, wall, per = protocol(lat)
         dt, cups, gbs = force_kernel(sim)
+        dt0, _, _ = force_kernel(sim, deformed=False)
+        R = np.random.default_rng(0).standard_normal((sim.lattice.n_dofs, 1))
+        sim.dr.M.apply(R)
+        t = time.time()
+        for _ in range(10):
+            sim.dr.M.apply(R)
+        vcycle_ms = (time.time() - t) / 10 * 1e3
         n_it = int(res.iterations.sum())
         r.update(cells=sim.lattice.n_cells, dofs=sim.lattice.n_dofs, steps=res.info["steps"],
                  protocol_wall_s=wall, dr_iterations_total=n_it,
                  seconds_per_dr_iteration=wall / max(n_it, 1),
-                 force_kernel_ms=dt * 1e3, cell_updates_per_s=cups,
+                 force_kernel_ms=dt * 1e3, force_kernel_at_rest_ms=dt0 * 1e3,
+                 cell_updates_per_s=cups, preconditioner_apply_ms=vcycle_ms,
+                 preconditioner=getattr(sim.dr.M, "describe", lambda: sim.dr.M.name)(),
                  force_kernel_GBs=gbs, bandwidth_fraction=gbs / bw,
                  iterations_per_phase={k: {"mean": v[0], "max": v[1], "steps": v[2]}
                                        for k, v in per.items()},

@@ -187,6 +187,8 @@ class Solver:
     residual_floor_N: float = 1e-9
     max_iterations: int = 3000
     preconditioner: str = "multigrid"
+    multigrid_backend: str = "auto"      # taichi (device kernels), host (scipy), auto
+    multigrid_sweeps: int = 4            # z-line Gauss-Seidel sweeps per level and side
     check_every: int = 10
     arch: str = "cpu"
     precision: str = "f64"
@@ -240,6 +242,7 @@ PROFILES = ("gaussian",)
 WIDTH_CONVENTIONS = ("a", "sigma")
 RAMP_SHAPES = ("linear_flux", "linear_pressure", "table")
 PRECONDITIONERS = ("diagonal", "line", "multigrid")
+MG_BACKENDS = ("auto", "taichi", "host")
 ARCHS = ("cpu", "cuda", "vulkan", "auto")
 PRECISIONS = ("f64", "f32")
 KINEMATICS = ("large", "small")
@@ -573,9 +576,10 @@ def _check_solver(v: Solver, src):
     _range(0 < v.tolerance < 1, src, "solver.tolerance", v.tolerance, "0 < tolerance < 1")
     _range(0 < v.residual_floor_N < math.inf, src, "solver.residual_floor_N",
            v.residual_floor_N, "> 0")
-    for k in ("max_iterations", "check_every"):
+    for k in ("max_iterations", "check_every", "multigrid_sweeps"):
         _check(getattr(v, k) >= 1, src, f"solver.{k}", f"{getattr(v, k)}", "an integer >= 1")
     _choice(v.preconditioner, PRECONDITIONERS, "solver.preconditioner", src)
+    _choice(v.multigrid_backend, MG_BACKENDS, "solver.multigrid_backend", src)
     _choice(v.arch, ARCHS, "solver.arch", src)
     _choice(v.precision, PRECISIONS, "solver.precision", src)
     _choice(v.kinematics, KINEMATICS, "solver.kinematics", src)

@@ -146,6 +146,7 @@ class Simulation:
         self._setup_material()
         self._setup_load()
         self.k.internal_force()                  # compile (or load from the offline cache)
+        self.k.cauchy()                          # the state kernel likewise
         self.info["compile_s"] = time.time() - t0
         self._stiff_cache = None
         self._built_for = None
@@ -229,19 +230,29 @@ class Simulation:
                 g = len(reps) - 1
             group_of[b] = g
         lo, hi = np.zeros(self.B), np.zeros(self.B)
+        # Lanczos Ritz values approach l_min from above; a rebuild of the same kind of M on a
+        # nearby tangent runs a shorter Lanczos and keeps the lower of the two estimates (a
+        # low l_min only slows the momentum; l_max, the stability bound, is measured anew)
+        lo_prev = getattr(self, "_lo_prev", None)
+        lz = 24 if lo_prev is None else 12
         for g, r in enumerate(reps):
             A0 = tangent(r)
-            Mg = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed)
+            Mg = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed,
+                                    backend=self._mg_backend(),
+                                    sweeps=self.base.solver.multigrid_sweeps)
             precs.append(Mg)
             rhs = (self.g[r] * self.free).reshape(-1, 1)
-            l0, h0 = precondition.lanczos_extremes(A0, Mg, rhs, iters=40)
+            l0, h0 = precondition.lanczos_extremes(A0, Mg, rhs, iters=lz)
             for b in np.flatnonzero(group_of == g):   # members with other moduli: own estimate
                 if b == r or (np.max(np.abs(Ge[b] / Ge[r] - 1)) <= 0.05
                               and np.max(np.abs(Ke[b] / Ke[r] - 1)) <= 0.05):
                     lo[b], hi[b] = l0[0], h0[0]
                 else:
-                    lb, hb = precondition.lanczos_extremes(tangent(b), Mg, rhs, iters=40)
+                    lb, hb = precondition.lanczos_extremes(tangent(b), Mg, rhs, iters=lz)
                     lo[b], hi[b] = lb[0], hb[0]
+        if lo_prev is not None and lo_prev.shape == lo.shape:
+            lo = np.minimum(lo, lo_prev)
+        self._lo_prev = lo.copy()
         M = precs[0] if len(precs) == 1 else precondition.PerMember(precs, group_of)
         sv = self.base.solver
         if self.dr is None:
@@ -264,6 +275,14 @@ class Simulation:
              "levels": getattr(M, "describe", lambda: "")()})
 
     # ---- outputs -----------------------------------------------------------------------
+    def _mg_backend(self):
+        """solver.multigrid_backend; auto: the Taichi V-cycle on a GPU, scipy on the CPU
+        (faster there on this machine class: docs/solver.md, benchmarks/bench_solver.py)."""
+        b = self.base.solver.multigrid_backend
+        if b == "auto":
+            b = "host" if self.arch == "cpu" else "taichi"
+        return b
+
     def _surface_traction(self, szz, fext, u):
         """sigma_zz of a probe on the loaded top surface is its boundary value, minus the jet
         pressure on the axis (PHYSICS.md 2-3): the cell mean of the 5 um top cell is a value

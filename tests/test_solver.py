@@ -370,3 +370,34 @@ def test_stalled_limit_cycle_restarts_with_larger_lmax(stall):
         f = np.zeros_like(u)
         dr.k.internal_force_nd(u, f)
         np.testing.assert_allclose(f[0, 0], 1e-3, rtol=1e-7)      # equilibrium reached
+
+
+@pytest.mark.parametrize("sweeps", [1, 4])
+def test_taichi_vcycle_equals_host_vcycle(taichi_runtime, sweeps):
+    """The multigrid V-cycle as Taichi kernels (parallel over lines and members) is the host
+    (scipy) cycle: same hierarchy, same colour order; only the coarsest solve differs
+    (inverse against LU). Three members at once; M^-1 symmetric positive definite."""
+    from taichi_skin.solver import precondition
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "coarse"})
+    lat = build_lattice(scene)
+    G, K = effective_moduli(scene, DT)
+    fixed = lat.fixed_mask()
+    A, _ = stiffness.assemble(lat, G[lat.cell_layer_id], K[lat.cell_layer_id])
+    A = stiffness.apply_dirichlet(A, fixed)
+    xy = (lat.x_m, lat.y_m)
+    dev = precondition.Multigrid(A, lat.node_shape, xy, fixed, sweeps=sweeps, backend="taichi")
+    host = precondition.Multigrid(A, lat.node_shape, xy, fixed, sweeps=sweeps, backend="host")
+    assert dev.device is not None and len(dev.levels) >= 3
+    assert dev.describe().endswith("(Taichi)") and host.describe().endswith("(host)")
+    rng = np.random.default_rng(3)
+    R = rng.standard_normal((A.shape[0], 3)) * (~fixed.ravel())[:, None]
+    Zd, Zh = dev.apply(R), host.apply(R)
+    assert np.abs(Zd - Zh).max() <= 1e-8 * np.abs(Zh).max()
+    sym = R[:, 0] @ Zd[:, 1], R[:, 1] @ Zd[:, 0]
+    assert abs(sym[0] - sym[1]) <= 1e-9 * abs(sym[0])
+    assert np.all(np.einsum("ij,ij->j", R, Zd) > 0)
+
+
+def test_multigrid_backend_choice_is_checked():
+    with pytest.raises(taichi_skin.SceneError, match="solver.multigrid_backend.*allowed"):
+        taichi_skin.load_scene(YOUNG, {"solver.multigrid_backend": "gpu"})

@@ -46,9 +46,9 @@ class SecondMaxwell(Effect):
                 self.b = ti.field(real, (B, L))
 
             @ti.func
-            def stress(self, b, e, g, lay, H, devH, lnJ, mode: ti.template()):
+            def stress(self, b, e, g, lay, H, devH, lnJ, mode):
                 Q = self.a[b, lay] * self.Q[b, e, g] + self.b[b, lay] * (devH - self.Hn[b, e, g])
-                if ti.static(mode == 1):
+                if mode == 1:                 # commit (mode: see kernels.element)
                     self.Q[b, e, g] = Q
                     self.Hn[b, e, g] = devH
                 return Q
@@ -95,7 +95,7 @@ class StrainStiffening(Effect):
                 self.beta.from_numpy(beta)
 
             @ti.func
-            def stress(self, b, e, g, lay, H, devH, lnJ, mode: ti.template()):
+            def stress(self, b, e, g, lay, H, devH, lnJ, mode):
                 x = self.beta[b] * devH.norm_sqr()
                 return 2.0 * self.G[b, lay] * (ti.exp(x) - 1.0) * devH
 
@@ -132,7 +132,7 @@ class Pretension(Effect):
                 self.sy.from_numpy(sy)
 
             @ti.func
-            def stress(self, b, e, g, lay, H, devH, lnJ, mode: ti.template()):
+            def stress(self, b, e, g, lay, H, devH, lnJ, mode):
                 T = ti.Matrix.zero(real, 3, 3)
                 T[0, 0] = self.sx[b, lay]
                 T[1, 1] = self.sy[b, lay]

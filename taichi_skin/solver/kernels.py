@@ -84,27 +84,35 @@ def _make_class(ti, real):
     @ti.func
     def jacobi_eig(A):
         """Eigen-decomposition A = V diag(w) V^T of a symmetric 3x3 (cyclic Jacobi, robust
-        for the nearly equal eigenvalues of small strains, unlike closed-form solvers)."""
+        for the nearly equal eigenvalues of small strains, unlike closed-form solvers). The
+        rotations update only the rows and columns p, q (in-place form of A <- J^T A J)."""
         V = ti.Matrix.identity(real, 3)
         scale = A.norm_sqr() + 1e-300
         for _sweep in range(10):
             off = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
             if off > eps * eps * scale:
-                for p, q in ti.static([(0, 1), (0, 2), (1, 2)]):
-                    if ti.abs(A[p, q]) > 1e-300:
-                        theta = (A[q, q] - A[p, p]) / (2.0 * A[p, q])
+                for p, q, r in ti.static([(0, 1, 2), (0, 2, 1), (1, 2, 0)]):
+                    apq = A[p, q]
+                    if ti.abs(apq) > 1e-300:
+                        theta = (A[q, q] - A[p, p]) / (2.0 * apq)
                         t = 1.0 / (ti.abs(theta) + ti.sqrt(theta * theta + 1.0))
                         if theta < 0:
                             t = -t
                         c = 1.0 / ti.sqrt(t * t + 1.0)
                         s = t * c
-                        J = ti.Matrix.identity(real, 3)
-                        J[p, p] = c
-                        J[q, q] = c
-                        J[p, q] = s
-                        J[q, p] = -s
-                        A = J.transpose() @ A @ J
-                        V = V @ J
+                        arp, arq = A[r, p], A[r, q]
+                        A[p, p] -= t * apq
+                        A[q, q] += t * apq
+                        A[p, q] = 0.0
+                        A[q, p] = 0.0
+                        A[r, p] = c * arp - s * arq
+                        A[p, r] = A[r, p]
+                        A[r, q] = s * arp + c * arq
+                        A[q, r] = A[r, q]
+                        for k in ti.static(range(3)):
+                            vkp, vkq = V[k, p], V[k, q]
+                            V[k, p] = c * vkp - s * vkq
+                            V[k, q] = s * vkp + c * vkq
         return ti.Vector([A[0, 0], A[1, 1], A[2, 2]]), V
 
     @ti.func
@@ -134,6 +142,8 @@ def _make_class(ti, real):
             self.hexes = ti.Vector.field(8, ti.i32, C)
             self.layer = ti.field(ti.i32, C)
             self.dNdxi = ti.Vector.field(3, real, (9, 8))
+            self.Gp = ti.Matrix.field(8, 3, real, (C, 8))    # grad_X N at the Gauss points
+            self.wp = ti.field(real, (C, 8))                 # det(dX/dxi) there
             self.u = ti.Vector.field(3, real, (B, N))
             self.f = ti.Vector.field(3, real, (B, N))
             self.active = ti.field(ti.i32, B)
@@ -156,6 +166,10 @@ def _make_class(ti, real):
             """Geometry and layer map of a lattice of this shape (thicknesses may differ)."""
             self.X.from_numpy(lattice.points.astype(np.float64))
             self.hexes.from_numpy(lattice.hexes.astype(np.int32))
+            from .stiffness import element_gradients        # one host computation per lattice
+            G, detJ = element_gradients(lattice)
+            self.Gp.from_numpy(np.ascontiguousarray(G, dtype=np.float64))
+            self.wp.from_numpy(np.ascontiguousarray(detJ, dtype=np.float64))
             self.layer.from_numpy(lattice.cell_layer_id.astype(np.int32))
             self.active.fill(1)
 
@@ -172,33 +186,19 @@ def _make_class(ti, real):
 
         # ---- element routine -----------------------------------------------------------
         @ti.func
-        def grad_N(self, Xe, g):
-            """Shape-function gradients in the reference frame at point g, and det(dX/dxi)."""
-            Jx = ti.Matrix.zero(real, 3, 3)
-            for a in ti.static(range(8)):
-                Jx += Xe[a, :].outer_product(self.dNdxi[g, a])
-            detJ = Jx.determinant()
-            Jinv = Jx.inverse()
-            G = ti.Matrix.zero(real, 8, 3)
-            for a in ti.static(range(8)):
-                G[a, :] = Jinv.transpose() @ self.dNdxi[g, a]
-            return G, detJ
-
-        @ti.func
-        def element(self, b, e, mode: ti.template(), u: ti.template(), f: ti.template()):
+        def element(self, b, e, mode, u: ti.template(), f: ti.template()):
             """PHYSICS.md 4-5: nodal forces of cell e (mode 0), plus history commit (1),
             the cell-mean Cauchy stress of the trial step at u (2: read it before commit), or
-            the overstress change of the trial step (3)."""
+            the overstress change of the trial step (3). The force kernel passes the constant
+            0 (its other branches fold away); one state kernel serves modes 1-3 at run time,
+            so the element is compiled twice, not four times."""
             lay = self.layer[e]
             Gm, Km = self.G_inf[b, lay], self.K_inf[b, lay]
             ad, bd = self.a_d[b, lay], self.b_d[b, lay]
             av, bv = self.a_v[b, lay], self.b_v[b, lay]
-            Xe = ti.Matrix.zero(real, 8, 3)
             Ue = ti.Matrix.zero(real, 8, 3)
             for a in ti.static(range(8)):
-                n = self.hexes[e][a]
-                Xe[a, :] = self.X[n]
-                Ue[a, :] = u[b, n]
+                Ue[a, :] = u[b, self.hexes[e][a]]
             I = ti.Matrix.identity(real, 3)
             fe = ti.Matrix.zero(real, 8, 3)
             sig = ti.Matrix.zero(real, 3, 3)
@@ -208,7 +208,7 @@ def _make_class(ti, real):
             dv = ti.Matrix.zero(real, 8, 3)
             # deviatoric terms at the 8 Gauss points
             for g in range(8):
-                Gg, detJ = self.grad_N(Xe, g)
+                Gg, detJ = self.Gp[e, g], self.wp[e, g]
                 A = Ue.transpose() @ Gg                  # displacement gradient
                 F = I + A
                 cofF = I
@@ -246,13 +246,13 @@ def _make_class(ti, real):
                 if ti.static(not self.small):
                     P = F @ Uinv @ T @ Uinv
                 fe += Gg @ P.transpose() * detJ
-                if ti.static(mode == 1 or mode == 3):
+                if mode == 1 or mode == 3:
                     self.dq2[b] += (Q - self.Qd[b, e, g]).norm_sqr() * detJ
                     self.q2[b] += Q.norm_sqr() * detJ
-                if ti.static(mode == 1):
+                if mode == 1:
                     self.Qd[b, e, g] = Q
                     self.Hd[b, e, g] = devH
-                if ti.static(mode == 2):
+                if mode == 2:
                     if ti.static(self.small):
                         sig += 0.125 * P
                     else:
@@ -270,17 +270,17 @@ def _make_class(ti, real):
             q = av * self.qv[b, e] + bv * (lnJb - self.lnJ[b, e])
             p = Km * lnJb + q                                  # Kirchhoff pressure
             fe += (p / Jdiv) * dv
-            if ti.static(mode == 1 or mode == 3):
+            if mode == 1 or mode == 3:
                 self.dq2[b] += 3.0 * (q - self.qv[b, e]) ** 2 * V0
                 self.q2[b] += 3.0 * q * q * V0
-            if ti.static(mode == 1):
+            if mode == 1:
                 self.qv[b, e] = q
                 self.lnJ[b, e] = lnJb
-            if ti.static(mode == 2):
+            if mode == 2:
                 sig += (p / Jdiv) * I
                 self.sig[b, e] = ti.Vector([sig[0, 0], sig[1, 1], sig[2, 2],
                                             sig[1, 2], sig[0, 2], sig[0, 1]])
-            elif ti.static(mode != 3):
+            elif mode != 3:
                 for a in ti.static(range(8)):
                     n = self.hexes[e][a]
                     f[b, n] += fe[a, :]
@@ -298,41 +298,44 @@ def _make_class(ti, real):
                     self.element(b, e, 0, u, f)
 
         @ti.kernel
-        def internal_force(self):
-            """f = f_int(u): PHYSICS.md section 4 (sum of P grad N over quadrature points)."""
-            self._force(self.u, self.f)
-
-        @ti.kernel
         def internal_force_nd(self, u: ti.types.ndarray(dtype=ti.math.vec3, ndim=2),
                               f: ti.types.ndarray(dtype=ti.math.vec3, ndim=2)):
-            """f = f_int(u) on external arrays (PHYSICS.md section 4)."""
+            """f = f_int(u): PHYSICS.md section 4 (sum of P grad N over quadrature points),
+            on external arrays (numpy on the CPU: zero copy, the relaxation's hot path)."""
             self._force(u, f)
 
+        def internal_force(self):
+            """f = f_int(u) on the fields u, f (through host copies: not a hot path)."""
+            u = np.ascontiguousarray(self.u.to_numpy(), dtype=self.np_real)
+            f = np.zeros_like(u)
+            self.internal_force_nd(u, f)
+            self.f.from_numpy(f)
+
         @ti.kernel
+        def state(self, mode: ti.i32):
+            """The cell state at the trial u (PHYSICS.md sections 4-5): commit of the Maxwell
+            overstress (mode 1), cell-mean Cauchy stress (2), overstress change (3)."""
+            for b, n in ti.ndrange(self.B, self.N):      # (top-level loops: the tests inside)
+                if mode == 1:
+                    self.f[b, n] = ti.Vector.zero(real, 3)
+            for b in range(self.B):
+                if mode != 2:
+                    self.dq2[b] = 0.0
+                    self.q2[b] = 0.0
+            for b, e in ti.ndrange(self.B, self.C):
+                self.element(b, e, mode, self.u, self.f)
+
         def commit(self):
             """Accept the converged step: Maxwell overstress update, PHYSICS.md section 5."""
-            for b, n in self.f:
-                self.f[b, n] = ti.Vector.zero(real, 3)
-            for b in self.dq2:
-                self.dq2[b] = 0.0
-                self.q2[b] = 0.0
-            for b, e in ti.ndrange(self.B, self.C):
-                self.element(b, e, 1, self.u, self.f)
+            self.state(1)
 
-        @ti.kernel
         def overstress_change(self):
             """|Q(n+1) - Q(n)| and |Q(n+1)| of the trial step, no commit (rate-driven dt)."""
-            for b in self.dq2:
-                self.dq2[b] = 0.0
-                self.q2[b] = 0.0
-            for b, e in ti.ndrange(self.B, self.C):
-                self.element(b, e, 3, self.u, self.f)
+            self.state(3)
 
-        @ti.kernel
         def cauchy(self):
             """Cell-mean Cauchy stress sigma = tau / J (PHYSICS.md section 4)."""
-            for b, e in ti.ndrange(self.B, self.C):
-                self.element(b, e, 2, self.u, self.f)
+            self.state(2)
 
     _CLASS[real] = LatticeKernels
     return LatticeKernels

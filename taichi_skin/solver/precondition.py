@@ -37,19 +37,26 @@ def _column_blocks(A, line_dofs):
 
 class _BandedSPD:
     """Cholesky of a symmetric banded matrix (the z-lines: 3 dofs per node, neighbours k +- 1,
-    so half-bandwidth 5), solved by LAPACK's banded routines: O(n) per solve."""
+    so half-bandwidth 5), solved by LAPACK's banded routines: O(n) per solve (dpbtrs called
+    directly: the scipy wrapper's checks cost more than the solve on these sizes)."""
 
     def __init__(self, M):
         import scipy.linalg as sla
+        from scipy.linalg import lapack
         M = sp.triu(sp.csr_matrix(M)).tocoo()
         u = int((M.col - M.row).max()) if M.nnz else 0
         ab = np.zeros((u + 1, M.shape[0]))
         ab[u + M.row - M.col, M.col] = M.data
-        self._solve = sla.cho_solve_banded
-        self.cb = (sla.cholesky_banded(ab, lower=False, check_finite=False), False)
+        self.cb = np.asfortranarray(sla.cholesky_banded(ab, lower=False, check_finite=False))
+        self._pbtrs = lapack.dpbtrs
 
-    def solve(self, b):
-        return self._solve(self.cb, b, check_finite=False)
+    def solve(self, b, overwrite=False):
+        b = np.asarray(b, dtype=np.float64)
+        vec = b.ndim == 1
+        x, info = self._pbtrs(self.cb, b[:, None] if vec else b, overwrite_b=int(overwrite))
+        if info != 0:
+            raise np.linalg.LinAlgError(f"banded line solve failed (info {info})")
+        return x[:, 0] if vec else x
 
 
 def _lu(M):
@@ -72,7 +79,7 @@ class _Level:
     """One multigrid level: operator and its 4-colour z-line Gauss-Seidel smoother."""
 
     def __init__(self, A, node_shape):
-        self.A = A.tocsr()
+        self.A, self.node_shape = A.tocsr(), node_shape
         nx1, ny1, nz1 = node_shape
         line = 3 * nz1
         I, J = np.meshgrid(np.arange(nx1), np.arange(ny1), indexing="ij")
@@ -91,7 +98,7 @@ class _Level:
     def smooth(self, x, b, order):
         for c in order:
             S = self.sets[c]
-            x[S] += self.lus[c].solve(np.asfortranarray(b[S] - self.rows[c] @ x))
+            x[S] += self.lus[c].solve(np.asfortranarray(b[S] - self.rows[c] @ x), True)
         return x
 
 
@@ -113,17 +120,29 @@ def _interpolation_1d(coords):
 
 
 class Multigrid:
-    """Symmetric V-cycle, z-line smoothing, x-y semi-coarsening (PHYSICS.md section 6)."""
+    """Symmetric V-cycle, z-line smoothing, x-y semi-coarsening (PHYSICS.md section 6).
+
+    backend "taichi" runs the cycle as Taichi kernels (mg_kernels: parallel over lines and
+    members, on the CPU threads or the GPU, no host round trip); "host" runs it with scipy
+    (single-threaded sparse products, LAPACK banded line solves). Both coarsen x-y down to at
+    most `coarse_dofs` (default 1200) or 3 x 3 lines; the coarsest level is solved exactly
+    (precomputed inverse on the device, SuperLU on the host)."""
     name = "multigrid"
 
-    def __init__(self, A, node_shape, coords_xy, fixed, coarse_dofs=6000, sweeps=1, **_):
-        self.sweeps = sweeps
+    def __init__(self, A, node_shape, coords_xy, fixed, coarse_dofs=None, sweeps=1,
+                 backend="taichi", **_):
+        if backend not in ("taichi", "host"):
+            raise ValueError(f"multigrid backend {backend!r}; allowed: taichi, host")
+        self.sweeps, self.backend = sweeps, backend
+        coarse_dofs = coarse_dofs or 1200
         self.levels, self.P = [], []
         xs, ys = coords_xy
         fixed = fixed.reshape(node_shape + (3,))
         A = A.tocsr()
+        self.line_dofs = 3 * node_shape[2]
         while True:
-            self.levels.append(_Level(A, node_shape))
+            self.levels.append(_Level(A, node_shape) if backend == "host" else
+                               _LineColours(A, node_shape))
             nx1, ny1, nz1 = node_shape
             if A.shape[0] <= coarse_dofs or (nx1 <= 3 and ny1 <= 3):
                 break
@@ -139,7 +158,14 @@ class Multigrid:
             self.P.append(P)
             A, fixed, xs, ys = Ac, fixed_c, xs[kx], ys[ky]
             node_shape = (len(kx), len(ky), nz1)
-        self.coarse = spla.splu(sp.csc_matrix(self.levels[-1].A), permc_spec="MMD_AT_PLUS_A")
+        coarsest = sp.csc_matrix(self.levels[-1].A)
+        if backend == "taichi" and coarsest.shape[0] <= 3000:
+            self.device = _DeviceCycle(self)
+        else:
+            self.device = None
+            self.coarse = spla.splu(coarsest, permc_spec="MMD_AT_PLUS_A")
+            if backend == "taichi":                   # a very tall lattice: host fallback
+                self.levels = [_Level(lev.A, lev.node_shape) for lev in self.levels]
 
     def _vcycle(self, l, b):
         if l == len(self.levels) - 1:
@@ -155,10 +181,88 @@ class Multigrid:
         return x
 
     def apply(self, R):
+        if self.device is not None:
+            return self.device.apply(R)
         return self._vcycle(0, np.ascontiguousarray(R))
 
     def describe(self):
-        return " -> ".join(str(lev.A.shape[0]) for lev in self.levels) + " dofs"
+        where = "Taichi" if self.device is not None else "host"
+        return " -> ".join(str(lev.A.shape[0]) for lev in self.levels) + f" dofs ({where})"
+
+
+class _LineColours:
+    """A level of the Taichi cycle: operator, node shape and the lines of each colour."""
+
+    def __init__(self, A, node_shape):
+        self.A, self.node_shape = A, node_shape
+        nx1, ny1, _ = node_shape
+        I, J = np.meshgrid(np.arange(nx1), np.arange(ny1), indexing="ij")
+        colour = ((I % 2) * 2 + (J % 2)).ravel()
+        self.colour_lines = [np.flatnonzero(colour == c).astype(np.int32) for c in range(4)
+                             if np.any(colour == c)]
+
+
+def _band_factor(A, line_dofs):
+    """Banded Cholesky factors of all z-line blocks of A at once (the block-diagonal part
+    factors block by block), as ub[d, s] = U[d - s, d]."""
+    import scipy.linalg as sla
+    from .mg_kernels import BAND
+    M = sp.triu(_column_blocks(A, line_dofs)).tocoo()
+    if M.nnz and int((M.col - M.row).max()) > BAND:
+        raise ValueError("z-line blocks wider than the kernel band")
+    n = A.shape[0]
+    ab = np.zeros((BAND + 1, n))
+    ab[BAND + M.row - M.col, M.col] = M.data
+    U = sla.cholesky_banded(ab, lower=False, check_finite=False)
+    return np.ascontiguousarray(U[::-1].T)            # ub[d, s] = ab[BAND - s, d]
+
+
+class _DeviceCycle:
+    """The V-cycle of a Multigrid hierarchy on Taichi ndarrays (mg_kernels)."""
+
+    def __init__(self, mg):
+        import taichi as ti
+        self.ti, self.mg = ti, mg
+        nd = lambda arr, dt: self._nd(np.ascontiguousarray(arr), dt)
+        csr = lambda M: (nd(M.indptr.astype(np.int32), ti.i32),
+                         nd(M.indices.astype(np.int32), ti.i32), nd(M.data, ti.f64))
+        self.A = [csr(lev.A) for lev in mg.levels]
+        self.ub = [nd(_band_factor(lev.A, mg.line_dofs), ti.f64) for lev in mg.levels[:-1]]
+        self.lines, self.cuts = [], []
+        for lev in mg.levels[:-1]:                    # lines sorted by colour, colour k in
+            cl = (lev.colour_lines + [np.zeros(0, np.int32)] * 4)[:4]      # cuts[k]:cuts[k+1]
+            self.lines.append(nd(np.concatenate(cl).astype(np.int32), ti.i32))
+            self.cuts.append(tuple(int(c) for c in np.cumsum([0] + [len(c) for c in cl])))
+        self.P = [csr(P) for P in mg.P]
+        self.PT = [csr(P.T.tocsr()) for P in mg.P]
+        self.Ainv = nd(np.linalg.inv(mg.levels[-1].A.toarray()), ti.f64)
+        self.n = [lev.A.shape[0] for lev in mg.levels]
+        self.work = {}
+
+    def _nd(self, arr, dt):
+        out = self.ti.ndarray(dt, arr.shape)
+        out.from_numpy(arr)
+        return out
+
+    def _vectors(self, m):
+        if m not in self.work:
+            mk = lambda n: self.ti.ndarray(self.ti.f64, (m, n))
+            self.work[m] = [(mk(n), mk(n), mk(n)) for n in self.n]     # x, b, t per level
+        return self.work[m]
+
+    def apply(self, R):
+        from . import mg_kernels as mk
+        W = self._vectors(R.shape[1])
+        W[0][1].from_numpy(np.ascontiguousarray(R.T, dtype=np.float64))
+        L = len(self.n) - 1
+        for l in range(L):                                # down: smooth, restrict
+            mk.down(*self.A[l], self.ub[l], self.lines[l], *self.cuts[l], self.mg.line_dofs,
+                    *W[l], *self.PT[l], W[l + 1][1], self.mg.sweeps_at(l))
+        mk.dense_solve(self.Ainv, W[L][1], W[L][0])
+        for l in reversed(range(L)):                      # up: prolong, smooth
+            mk.up(*self.A[l], self.ub[l], self.lines[l], *self.cuts[l], self.mg.line_dofs,
+                  *W[l], *self.P[l], W[l + 1][0], self.mg.sweeps_at(l))
+        return W[0][0].to_numpy().T
 
 
 class PerMember:
@@ -188,13 +292,14 @@ class PerMember:
             getattr(M, "describe", lambda: M.name)() for M in self.precs)
 
 
-def build(name, A, lattice, fixed):
+def build(name, A, lattice, fixed, backend="taichi", sweeps=1):
     if name == "diagonal":
         return Diagonal(A)
     if name == "line":
         return ZLine(A, lattice.node_shape)
     if name == "multigrid":
-        return Multigrid(A, lattice.node_shape, (lattice.x_m, lattice.y_m), fixed)
+        return Multigrid(A, lattice.node_shape, (lattice.x_m, lattice.y_m), fixed,
+                         backend=backend, sweeps=sweeps)
     raise ValueError(f"solver.preconditioner: unknown {name!r}; allowed: {', '.join(NAMES)}")
 
 

@@ -49,24 +49,30 @@ class DynamicRelaxation:
 
     def estimate_lmax(self, u, iters=12):
         """Largest eigenvalue of M^-1 J(u) for every member by power iteration, J the true
-        tangent of the kernels (finite-difference directional derivatives of f_int)."""
+        tangent of the kernels (finite-difference directional derivatives of f_int). A later
+        call starts from the last dominant vector (plus noise) and needs half the iterations."""
         B = u.shape[0]
         rng = np.random.default_rng(0)
         z = rng.standard_normal(u.shape) * self.free
-        self.k.u.from_numpy(u)
-        self.k.internal_force()
-        f0 = self.k.f.to_numpy()
+        zlast = getattr(self, "_zmax", None)
+        if zlast is not None and zlast.shape == z.shape:
+            z = zlast + 0.1 * z / np.sqrt(z[0].size)
+            iters = max(iters // 2, 4)
+        real = self.k.np_real
+        f0 = np.zeros(u.shape, dtype=real)
+        f1 = np.zeros_like(f0)
+        self.k.internal_force_nd(np.ascontiguousarray(u, dtype=real), f0)
         lam = np.zeros(B)
         for _ in range(iters):
             z /= np.linalg.norm(z.reshape(B, -1), axis=1)[:, None, None]
             scale = 1e-6 * np.maximum(np.abs(u).reshape(B, -1).max(axis=1), 1e-9)
-            self.k.u.from_numpy(u + scale[:, None, None] * z)
-            self.k.internal_force()
-            Jz = (self.k.f.to_numpy() - f0) / scale[:, None, None] * self.free
+            self.k.internal_force_nd(np.ascontiguousarray(u + scale[:, None, None] * z,
+                                                          dtype=real), f1)
+            Jz = (f1 - f0) / scale[:, None, None] * self.free
             y = self.M.apply(Jz.reshape(B, -1).T).T.reshape(u.shape) * self.free
             lam = np.einsum("bi,bi->b", y.reshape(B, -1), z.reshape(B, -1))   # Rayleigh
             z = y
-        self.k.u.from_numpy(u)
+        self._zmax = z / np.maximum(np.linalg.norm(z.reshape(B, -1), axis=1), 1e-300)[:, None, None]
         return np.abs(lam)
 
     def momentum(self, b):

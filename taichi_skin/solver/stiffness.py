@@ -44,18 +44,41 @@ def _geometry(lattice, cache):
     return cache["G"], cache["detJ"]
 
 
-def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None):
+def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None, chunk=2048):
     """Global tangent (n_dofs, n_dofs) CSR for cell moduli G_cell, K_cell (n_cells,).
 
     With u (n_nodes, 3) the total-Lagrangian tangent at that state: material part on
     delta E = sym(F^T grad delta u), plus the initial-stress part grad N_a . S grad N_b with
     the cell 2nd Piola-Kirchhoff stress S_cell (n_cells, 3, 3). It matters here: the
-    stretched stratum corneum is a membrane whose stiffness comes from its tension."""
+    stretched stratum corneum is a membrane whose stiffness comes from its tension.
+    Cells go in chunks so that the per-cell temporaries stay in cache."""
     cache = {} if cache is None else cache
     G, detJ = _geometry(lattice, cache)
     C = G.shape[0]
-    I3 = np.eye(3)
     ue = None if u is None else u[lattice.hexes]                    # (C, 8, 3)
+    data = np.empty((C, 24, 24))
+    for c0 in range(0, C, chunk):
+        sl = slice(c0, min(c0 + chunk, C))
+        data[sl] = _element_tangents(G[sl], detJ[sl], G_cell[sl], K_cell[sl],
+                                     None if ue is None else ue[sl],
+                                     None if S_cell is None else S_cell[sl])
+    n = lattice.n_dofs
+    if "csr_of" not in cache:           # the CSR pattern and where each entry goes, once
+        keys, inv = np.unique(cache["rows"].astype(np.int64) * n + cache["cols"],
+                              return_inverse=True)
+        r = keys // n
+        cache["csr_of"] = inv.ravel()
+        cache["indices"] = (keys % n).astype(np.int32)
+        cache["indptr"] = np.searchsorted(r, np.arange(n + 1)).astype(np.int32)
+    vals = np.bincount(cache["csr_of"], weights=data.ravel(), minlength=cache["indices"].size)
+    K = sp.csr_matrix((vals, cache["indices"].copy(), cache["indptr"].copy()), shape=(n, n))
+    return K, cache
+
+
+def _element_tangents(G, detJ, G_cell, K_cell, ue, S_cell):
+    """(C, 24, 24) element tangents of one chunk of cells (see assemble)."""
+    C = G.shape[0]
+    I3 = np.eye(3)
     Kd = np.zeros((C, 24, 24))
     Kg = np.zeros((C, 24, 24))
     bbar = np.zeros((C, 24))
@@ -65,22 +88,22 @@ def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None):
         F = np.broadcast_to(I3, (C, 3, 3)) if ue is None else \
             I3 + np.einsum("cai,caj->cij", ue, Bg)
         # delta E_kl for a unit displacement of node a along i: 1/2 (F_ik N_a,l + F_il N_a,k)
-        FN = np.einsum("cik,cal->caikl", F, Bg)
+        FN = F[:, None, :, :, None] * Bg[:, :, None, None, :]
         E = 0.5 * (FN + FN.transpose(0, 1, 2, 4, 3))
-        tr = np.einsum("caikk->cai", E)
+        tr = E[..., 0, 0] + E[..., 1, 1] + E[..., 2, 2]
         Edev = E - tr[..., None, None] * I3 / 3.0
-        Kd += 2.0 * np.einsum("caikl,cbjkl,c->caibj", Edev, E, w).reshape(C, 24, 24)
+        # 2 G Edev : E summed over k, l, as batched (24 x 9) (9 x 24) products
+        Kd += 2.0 * np.matmul((Edev * w[:, None, None, None, None]).reshape(C, 24, 9),
+                              E.reshape(C, 24, 9).transpose(0, 2, 1))
         bbar += (tr * w[:, None, None]).reshape(C, 24)
         if S_cell is not None:
-            gSg = np.einsum("cak,ckl,cbl,c->cab", Bg, S_cell, Bg, w)
-            Kg += np.einsum("cab,ij->caibj", gSg, I3).reshape(C, 24, 24)
+            gSg = np.matmul(np.matmul(Bg, S_cell), Bg.transpose(0, 2, 1)) * w[:, None, None]
+            Kg5 = Kg.reshape(C, 8, 3, 8, 3)
+            for i in range(3):
+                Kg5[:, :, i, :, i] += gSg
     V = detJ.sum(axis=1)
     Kv = np.einsum("ca,cb,c->cab", bbar, bbar, 1.0 / V)
-    data = G_cell[:, None, None] * Kd + K_cell[:, None, None] * Kv + Kg
-    n = lattice.n_dofs
-    K = sp.coo_matrix((data.ravel(), (cache["rows"], cache["cols"])), shape=(n, n)).tocsr()
-    K.sum_duplicates()
-    return K, cache
+    return G_cell[:, None, None] * Kd + K_cell[:, None, None] * Kv + Kg
 
 
 def second_piola(lattice, u, cauchy6, cache):
