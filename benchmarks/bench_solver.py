@@ -42,7 +42,8 @@ def compile_time(lattice: str, cached: bool) -> float:
 
 def bandwidth_GBs() -> float:
     a = np.ones(50_000_000)
-    b = np.empty_like(a)
+    b = np.zeros_like(a)
+    np.copyto(b, a)                       # touch the pages first: time copies, not faults
     t = time.time()
     for _ in range(5):
         np.copyto(b, a)

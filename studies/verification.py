@@ -1234,6 +1234,8 @@ def main(argv=None):
                          "(default: coarse with --quick, else coarse,standard)")
     ap.add_argument("--c-coarse-only", action="store_true",
                     help="(c): felupe on the coarse lattice only (the medium one takes ~1 h)")
+    ap.add_argument("--c-skip-reference", action="store_true",
+                    help="(c): felupe on the same lattice only, keep the reference-curve results")
     ap.add_argument("--e-presets", default=None,
                     help="lattices of (e), comma-separated (default: tiny,coarse,standard with "
                          "--quick, else coarse,standard,fine)")
@@ -1256,11 +1258,12 @@ def main(argv=None):
             lats = [("coarse", "coarse")]
             if not quick and not args.c_coarse_only:
                 lats.append(("medium", family(2)))
-            R["c"] = dict(felupe=part_c_felupe(lats))
-            log("(c) against the felupe axisymmetric reference curves")
-            refp = (args.reference_presets.split(",") if args.reference_presets else
-                    ["coarse"] if quick else ["coarse", "standard"])
-            R["c"]["reference"] = part_c_reference(refp)
+            R["c"] = dict(R.get("c", {}), felupe=part_c_felupe(lats))
+            if not args.c_skip_reference:
+                log("(c) against the felupe axisymmetric reference curves")
+                refp = (args.reference_presets.split(",") if args.reference_presets else
+                        ["coarse"] if quick else ["coarse", "standard"])
+                R["c"]["reference"] = part_c_reference(refp)
         if "d" in parts:
             log("(d) SC in large deflection")
             R["d"] = part_d("coarse" if quick else "standard")
