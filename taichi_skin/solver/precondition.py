@@ -257,11 +257,11 @@ class _DeviceCycle:
         L = len(self.n) - 1
         for l in range(L):                                # down: smooth, restrict
             mk.down(*self.A[l], self.ub[l], self.lines[l], *self.cuts[l], self.mg.line_dofs,
-                    *W[l], *self.PT[l], W[l + 1][1], self.mg.sweeps_at(l))
+                    *W[l], *self.PT[l], W[l + 1][1], self.mg.sweeps)
         mk.dense_solve(self.Ainv, W[L][1], W[L][0])
         for l in reversed(range(L)):                      # up: prolong, smooth
             mk.up(*self.A[l], self.ub[l], self.lines[l], *self.cuts[l], self.mg.line_dofs,
-                  *W[l], *self.P[l], W[l + 1][0], self.mg.sweeps_at(l))
+                  *W[l], *self.P[l], W[l + 1][0], self.mg.sweeps)
         return W[0][0].to_numpy().T
 
 
