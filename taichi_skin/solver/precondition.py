@@ -126,7 +126,7 @@ class Multigrid:
     members, on the CPU threads or the GPU, no host round trip); "host" runs it with scipy
     (single-threaded sparse products, LAPACK banded line solves). Both coarsen x-y down to at
     most `coarse_dofs` (default 1200) or 3 x 3 lines; the coarsest level is solved exactly
-    (precomputed inverse on the device, SuperLU on the host)."""
+    with its precomputed inverse (sparse LU on the host if it has over 3000 dofs)."""
     name = "multigrid"
 
     def __init__(self, A, node_shape, coords_xy, fixed, coarse_dofs=None, sweeps=1,
@@ -163,12 +163,19 @@ class Multigrid:
             self.device = _DeviceCycle(self)
         else:
             self.device = None
-            self.coarse = spla.splu(coarsest, permc_spec="MMD_AT_PLUS_A")
+            # a few hundred dofs: the inverse (one BLAS product, fast for many members);
+            # larger (a very tall lattice): sparse LU
+            self.coarse_inv = (np.linalg.inv(coarsest.toarray())
+                               if coarsest.shape[0] <= 3000 else None)
+            if self.coarse_inv is None:
+                self.coarse = spla.splu(coarsest, permc_spec="MMD_AT_PLUS_A")
             if backend == "taichi":                   # a very tall lattice: host fallback
                 self.levels = [_Level(lev.A, lev.node_shape) for lev in self.levels]
 
     def _vcycle(self, l, b):
         if l == len(self.levels) - 1:
+            if self.coarse_inv is not None:
+                return self.coarse_inv @ b
             return self.coarse.solve(np.asfortranarray(b))
         lev = self.levels[l]
         x = np.zeros_like(b)
