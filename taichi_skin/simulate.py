@@ -276,14 +276,13 @@ class Simulation:
 
     # ---- outputs -----------------------------------------------------------------------
     def _mg_backend(self):
-        """solver.multigrid_backend; auto: the Taichi V-cycle on a GPU; on the CPU the host
-        (scipy) cycle below 50,000 dofs and Taichi above, where each colour has enough lines
-        for the threads (measured, 4 sweeps, 2 cores: coarse host 7.5 ms vs Taichi 10.5 ms,
-        standard host 115 ms vs Taichi 100 ms; docs/solver.md)."""
+        """solver.multigrid_backend; auto: the Taichi V-cycle on a GPU, the host (scipy) cycle
+        on the CPU (measured, 4 sweeps, 2 cores: coarse host 7.5 ms vs Taichi 10.5 ms,
+        standard host 115 ms vs Taichi 100 ms; the whole protocols were benchmarked with the
+        host cycle: docs/solver.md)."""
         b = self.base.solver.multigrid_backend
         if b == "auto":
-            big = self.lattice.n_dofs >= 50_000
-            b = "taichi" if self.arch != "cpu" or big else "host"
+            b = "host" if self.arch == "cpu" else "taichi"
         return b
 
     def _surface_traction(self, szz, fext, u):
