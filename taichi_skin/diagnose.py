@@ -999,7 +999,9 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
       candidate lowers the BIC (linearised, and in the confirmation when it ran): at the
       noise level (chi2 per point within 3 standard deviations of 1) no effect needed, else
       unexplained (the signature is drawn);
-    - else the confirmed candidate with the lowest BIC is named, with its refit."""
+    - else the confirmed candidate with the lowest BIC is named, with its refit; when that
+      refit does not reach the noise, rivals whose refits come as close are named with it
+      ("alternatives": the protocol cannot separate them)."""
     N = ana["n_points"]
     noise = ana["noise_m"]
     um = lambda x: f"{x * 1e6:.2f} um"  # noqa: E731
@@ -1066,10 +1068,29 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         if row["kind"] != best["kind"]:
             text += (f" (First by explained fraction: {best['kind']}, "
                      f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
+        alts = _inseparable(win, confirmed, noise)
+        if alts:
+            text += (" Not separable from it with this protocol: " + ", ".join(
+                f"{cf['kind']} (refit RMSE {um(cf['rmse_m'])})" for cf in alts) +
+                f"; neither refit reaches the noise, so the BIC difference is not decisive. "
+                "A longer dwell or return, or another probe depth, tells them apart.")
     else:
+        alts = []
         text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
                  "confirmed by a refit).")
-    return {"code": "missing_physics", "text": text, "winner": row["kind"]}
+    return {"code": "missing_physics", "text": text, "winner": row["kind"],
+            "alternatives": [cf["kind"] for cf in alts]}
+
+
+def _inseparable(win, confirmed, noise, noise_factor=1.3, rmse_ratio=1.2):
+    """Confirmed rivals of the winner that the data cannot reject: when the winner's refit
+    does not reach the noise (RMSE > noise_factor x noise, so both models are misspecified
+    and their BIC gap says little), a rival whose refit RMSE is within rmse_ratio of the
+    winner's is as plausible."""
+    if win["rmse_m"] <= noise_factor * noise:
+        return []
+    return [cf for cf in confirmed if cf is not win and cf["kind"] != win["kind"]
+            and cf["rmse_m"] <= rmse_ratio * win["rmse_m"]]
 
 
 # ============================================================================ driver

@@ -188,6 +188,15 @@ def test_verdict_rules_pure():
              "units": {"tau2_s": "s"}}]
     v = dg.verdict(ana, conf)
     assert "7.90 um -> 0.52 um" in v["text"] and "tau2_s = 210 +- 15 s" in v["text"]
+    assert v["alternatives"] == []
+    # a rival that comes as close when neither reaches the noise is named with the winner
+    near = [dict(conf[0], rmse_m=0.75e-6, delta_bic=-4900.0),
+            dict(conf[0], kind="volumetric_creep", rmse_m=0.84e-6, delta_bic=-4800.0),
+            dict(conf[0], kind="incomplete_recovery", rmse_m=1.6e-6, delta_bic=-4000.0)]
+    v = dg.verdict(ana, near)
+    assert v["winner"] == "second_maxwell" and v["alternatives"] == ["volumetric_creep"]
+    assert "Not separable" in v["text"] and "volumetric_creep" in v["text"]
+    assert dg.verdict(ana, [dict(near[0], rmse_m=0.55e-6), near[1]])["alternatives"] == []
     assert dg.verdict(ana, [dict(conf[0], delta_bic=+3.0)])["code"] == "unexplained"
     weak = dict(ana, ranking=[dict(row, explained=0.3, explained_excess=0.3)])
     assert dg.verdict(weak)["code"] == "unexplained"
