@@ -138,10 +138,8 @@ def _make_class(ti, real):
             self.real = real
             self.np_real = np.float64 if real == ti.f64 else np.float32
             N, C = self.N, self.C
-            self.X = ti.Vector.field(3, real, N)
             self.hexes = ti.Vector.field(8, ti.i32, C)
             self.layer = ti.field(ti.i32, C)
-            self.dNdxi = ti.Vector.field(3, real, (9, 8))
             self.Gp = ti.Matrix.field(8, 3, real, (C, 8))    # grad_X N at the Gauss points
             self.wp = ti.field(real, (C, 8))                 # det(dX/dxi) there
             self.u = ti.Vector.field(3, real, (B, N))
@@ -159,12 +157,10 @@ def _make_class(ti, real):
             self.q2 = ti.field(real, B)      # sum |Q(n+1)|^2 dV
             self.owner = None
             self.load_lattice(lattice)
-            self.dNdxi.from_numpy(shape_gradients_ref())
 
         # ---- host helpers --------------------------------------------------------------
         def load_lattice(self, lattice):
             """Geometry and layer map of a lattice of this shape (thicknesses may differ)."""
-            self.X.from_numpy(lattice.points.astype(np.float64))
             self.hexes.from_numpy(lattice.hexes.astype(np.int32))
             from .stiffness import element_gradients        # one host computation per lattice
             G, detJ = element_gradients(lattice)
