@@ -139,7 +139,7 @@ def cmd_fit(args):
         res = fit(scene, args.data, free, start=start or None, bounds=bounds or None,
                   lattice=None, max_iter=args.max_iter, holdout=args.holdout, out=out,
                   quiet=args.quiet,
-                  check_lattice=None if args.check_lattice == "none" else args.check_lattice)
+                  check_lattice=_check_lattice(args.check_lattice, scene))
     except FitError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -162,6 +162,17 @@ def cmd_fit(args):
           f"model evaluations ({res.n_member_runs} parameter sets) in {res.wall_s:.1f} s; "
           f"outputs in {out}")
     return 0
+
+
+def _check_lattice(choice: str, scene) -> str | None:
+    """--check-lattice: "finer" is the next preset above the scene's (none above fine)."""
+    if choice == "none":
+        return None
+    if choice == "finer":
+        order = ("tiny", "coarse", "standard", "fine")
+        i = order.index(scene.lattice.preset) if scene.lattice.preset in order else 0
+        return order[i + 1] if i + 1 < len(order) else None
+    return choice
 
 
 def cmd_diagnose(args):
@@ -274,10 +285,11 @@ def build_parser():
     q.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scene key, e.g. --set solver.preconditioner=line")
     q.add_argument("--max-iter", type=int, default=20, help="most model evaluations (20)")
-    q.add_argument("--check-lattice", default="standard",
-                   choices=("none", "coarse", "standard", "fine"),
-                   help="rerun the fitted set once on this finer lattice (default standard; "
-                        "none to skip)")
+    q.add_argument("--check-lattice", default="finer",
+                   choices=("finer", "none", "coarse", "standard", "fine"),
+                   help="rerun the fitted set once on a finer lattice (default: the next "
+                        "finer than the fit's: tiny -> coarse, coarse -> standard, "
+                        "standard -> fine; none to skip)")
     q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
     q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
     q.set_defaults(func=cmd_fit)
@@ -293,9 +305,10 @@ def build_parser():
     q.add_argument("--add-effect", action="append", nargs="+", metavar="KIND [PARAM=VALUE]",
                    help="switch an effect on in the fitted scene first, e.g. --add-effect "
                         "second_maxwell E2_MPa=1e-4 tau2_s=50 (free it as effects.N.E2_MPa)")
-    q.add_argument("--confirm", choices=("fit", "linear", "none"), default="fit",
+    q.add_argument("--confirm", choices=("auto", "fit", "linear", "none"), default="fit",
                    help="refit the top candidates with fit.py (default), evaluate them at "
-                        "the linear estimate (one solve), or not at all")
+                        "the linear estimate (one solve), auto (linear, refits when no "
+                        "linear estimate reaches the noise), or not at all")
     q.add_argument("--top", type=int, default=3, help="candidates confirmed (3)")
     q.add_argument("--rounds", type=int, default=1,
                    help="add the winner, refit and diagnose again, up to N rounds")

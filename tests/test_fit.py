@@ -192,3 +192,15 @@ def test_cli_fit(scene, data, tmp_path, capsys):
     assert check["rows"][0]["max_deflection_change"] > 0.1
     rc = main(["fit", str(path), data["A"].path, "--free", "HY.E_MPa", "--lattice", "tiny"])
     assert rc == 2 and "not a layer key" in capsys.readouterr().err
+
+
+def test_check_lattice_default_is_the_next_finer():
+    """taichi-skin fit --check-lattice finer (default): one preset above the fit's."""
+    import taichi_skin
+    from taichi_skin.cli import _check_lattice
+    from taichi_skin.simulate import apply_overrides
+    sc = taichi_skin.load_scene(ROOT / "scenes" / "young_in_vivo.toml")
+    got = [_check_lattice("finer", apply_overrides(sc, {"lattice.preset": p}))
+           for p in ("tiny", "coarse", "standard", "fine")]
+    assert got == ["coarse", "standard", "fine", None]
+    assert _check_lattice("none", sc) is None and _check_lattice("fine", sc) == "fine"
