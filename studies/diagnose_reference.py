@@ -134,7 +134,7 @@ def main():
     ap.add_argument("--curves", nargs="+", default=["young_dwell_1s", "elderly_dwell_1s"])
     ap.add_argument("--lattice", default="coarse")
     ap.add_argument("--return-s", type=float, default=60.0)
-    ap.add_argument("--confirm", default="linear", choices=("linear", "fit"))
+    ap.add_argument("--confirm", default="linear", choices=("linear", "fit", "auto"))
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -66,6 +66,7 @@ MAX_LINEAR_STEP = 0.7            # a linear estimate moving a free parameter by 
 EF_MIN = 0.5                     # an effect must explain at least half of the residual's
                                  # part above the noise
 BIC_MIN = 10.0                   # and lower the BIC by at least this ("very strong" evidence)
+NOISE_REACHED = 1.3              # a refit RMSE within 1.3x the noise explains the data
 FLOOR_FACTOR = 2.0               # refuse a missing-physics verdict below 2x the floor
 FINER = {"tiny": "coarse", "coarse": "standard", "standard": "fine"}
 PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"}
@@ -805,13 +806,25 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     candidate at its linearised estimate (free parameters stepped too) and the base at its
     linearised refit; standard errors are the linear ones. `ana` may be a list of analyses of
     data on the same fingerprints (mode "linear": one solve for all; a list of lists back).
+    mode "auto": the linear confirmation, then fit.fit refits of the same candidates when no
+    linearised refit reaches the noise (NOISE_REACHED x noise): a nonlinear effect or a poor
+    linear estimate is refitted, a decisive linear answer costs one solve.
     kinds: confirm these candidates instead of the top ones."""
+    if mode == "auto":
+        lin = confirm(fp, ana, top, "linear", lattice, max_iter, quiet, kinds)
+        if _linear_decisive(lin, ana["noise_m"]):
+            return lin
+        fits = {e["kind"]: e for e in confirm(fp, ana, top, "fit", lattice, max_iter, quiet,
+                                               kinds or [e["kind"] for e in lin])}
+        # a refit that fails keeps its linear figures (marked mode "linear")
+        return [fits[e["kind"]] if fits.get(e["kind"], {}).get("status") == "ok" else e
+                for e in lin]
     if mode == "linear":
         many = isinstance(ana, (list, tuple))
         out = _confirm_linear(fp, list(ana) if many else [ana], top, quiet, kinds)
         return out if many else out[0]
     if mode != "fit":
-        raise DiagnoseError(f"confirm mode {mode!r}; allowed: fit, linear, none")
+        raise DiagnoseError(f"confirm mode {mode!r}; allowed: auto, fit, linear, none")
     from .simulate import apply_overrides
     ms, N, k0 = fp.measurements, ana["n_points"], len(fp.free)
     cands = {c.kind: c for c in fp.candidates}
@@ -854,6 +867,17 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
                      fit=fr, free=free2, n_evaluations=fr.n_evaluations)
         out.append(entry)
     return out
+
+
+def _linear_decisive(entries, noise) -> bool:
+    """The linearised confirmations settle the question when the one with the lowest BIC
+    reaches the noise: the data are explained, a refit could only confirm it."""
+    ok = [e for e in entries if e.get("status") == "ok" and math.isfinite(e.get("rmse_m",
+                                                                              math.nan))]
+    if not ok:
+        return False
+    win = min(ok, key=lambda e: e["delta_bic"])
+    return win["rmse_m"] <= NOISE_REACHED * noise
 
 
 def _chosen(ana, top, kinds=None) -> list:
@@ -1082,7 +1106,7 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
             "alternatives": [cf["kind"] for cf in alts]}
 
 
-def _inseparable(win, confirmed, noise, noise_factor=1.3, rmse_ratio=1.2):
+def _inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED, rmse_ratio=1.2):
     """Confirmed rivals of the winner that the data cannot reject: when the winner's refit
     does not reach the noise (RMSE > noise_factor x noise, so both models are misspecified
     and their BIC gap says little), a rival whose refit RMSE is within rmse_ratio of the

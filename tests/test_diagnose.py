@@ -203,6 +203,38 @@ def test_verdict_rules_pure():
     assert dg.verdict(dict(ana, systematic=False))["code"] == "no_effect_needed"
 
 
+def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise(monkeypatch):
+    """confirm(mode="auto"): the linear confirmation stands when its best (lowest BIC) entry
+    is within 1.3x the noise; otherwise the same candidates are refitted with fit.py, and a
+    refit that fails keeps its linear figures."""
+    from taichi_skin import diagnose as dg
+    real, calls = dg.confirm, []
+    lin_rmse = {}
+
+    def fake(fp, ana, top=3, mode="fit", lattice=None, max_iter=12, quiet=True, kinds=None):
+        if mode == "auto":
+            return real(fp, ana, top, mode, lattice, max_iter, quiet, kinds)
+        calls.append((mode, kinds))
+        if mode == "linear":
+            return [dict(kind=k, status="ok", mode="linear", rmse_m=r, delta_bic=-100.0 / r)
+                    for k, r in lin_rmse.items()]
+        return [dict(kind="a", status="ok", mode="fit", rmse_m=0.5e-6, delta_bic=-900.0),
+                dict(kind="b", status="refit failed: diverged", mode="fit", rmse_m=math.nan)]
+
+    monkeypatch.setattr(dg, "confirm", fake)
+    ana = {"noise_m": 0.5e-6}
+    lin_rmse.update(a=0.6e-6, b=2e-6)                       # decisive: a reaches the noise
+    out = dg.confirm(None, ana, mode="auto")
+    assert [c[0] for c in calls] == ["linear"] and [e["mode"] for e in out] == ["linear"] * 2
+    calls.clear()
+    lin_rmse.update(a=0.8e-6, b=0.9e-6)                     # not decisive: refits
+    out = dg.confirm(None, ana, mode="auto")
+    assert calls == [("linear", None), ("fit", ["a", "b"])]
+    assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear")]
+    assert not dg._linear_decisive([dict(kind="a", status="ok", rmse_m=math.nan)], 0.5e-6)
+    assert not dg._linear_decisive([], 0.5e-6)
+
+
 def test_candidate_columns():
     """Every built-in effect gets columns at 1, 1/4, 1/16 of its typical size; a time-like
     shape parameter (tau2) is scanned over the protocol's time scales; amplitude params are
@@ -249,13 +281,14 @@ def model_all():
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", [*HIDDEN, *SLOW_HIDDEN])
 def test_matrix_all_seven(model_all, kind, capsys):
-    """Each of the seven effects hidden: flagged, ranked, confirmed (linear). Printed: the
+    """Each of the seven effects hidden: flagged, ranked, confirmed (mode auto: linear, and
+    fit.py refits of the top 3 where no linear estimate reaches the noise). Printed: the
     ranking, for the record of which effects the short protocol can tell apart."""
     from taichi_skin import diagnose as dg
     fp, truths = model_all
     m = _meas(truths[kind], 21, kind)
     ana = dg.analyse(fp, [m])
-    confs = dg.confirm(fp, ana, top=3, mode="linear")
+    confs = dg.confirm(fp, ana, top=3, mode="auto", max_iter=8)
     v = dg.verdict(ana, confs)
     raw = np.sqrt(np.mean((truths[kind] - truths["none"]) ** 2))
     with capsys.disabled():
@@ -264,13 +297,15 @@ def test_matrix_all_seven(model_all, kind, capsys):
         for r in ana["ranking"][:4]:
             print(f"   {r['rank']}. {r['kind']:20s} EF {r['explained']:.4f}")
         for c in confs:
-            print(f"   confirm {c['kind']:20s} RMSE {c.get('rmse_m', math.nan) * 1e6:.3f} um "
+            print(f"   confirm {c['kind']:20s} ({c['mode']}) "
+                  f"RMSE {c.get('rmse_m', math.nan) * 1e6:.3f} um "
                   f"dBIC {c.get('delta_bic', math.nan):+.1f} {c.get('values')}")
     assert raw >= 5 * NOISE
     assert ana["systematic"] or ana["rmse_lin_m"] < 1.1 * NOISE   # absorbed by the refit
     if ana["rmse_lin_m"] >= 2 * NOISE:        # what the base cannot absorb must be found
         assert ana["systematic"]
-        assert ana["ranking"][0]["kind"] == kind
+        # the ranking's first, or the refits' choice where they overrule it
+        assert kind in (ana["ranking"][0]["kind"], v.get("winner")), ana["ranking"][0]["kind"]
         assert v["code"] == "missing_physics" and v["winner"] == kind, v["text"]
         win = next(c for c in confs if c["kind"] == kind)
         assert win["rmse_m"] <= 1.3 * NOISE, (win["rmse_m"], win["values"])
