@@ -737,6 +737,11 @@ def part_e(presets=("coarse", "standard", "fine"), protocol="in vivo"):
         log(f"  (e) {p}: {rows[-1]['lattice']} max {rows[-1]['max_mm']:.5f} mm, "
             f"hysteresis {area:.5f} Pa m, {wall:.0f} s")
         del sim
+    return convergence(rows, protocol)
+
+
+def convergence(rows, protocol):
+    """Observed order and Richardson extrapolation of (e) from its rows (coarse to fine)."""
     out = dict(rows=rows, protocol=protocol)
     if len(rows) >= 3:
         h = np.array([r["cells"] ** (-1.0 / 3.0) for r in rows])
@@ -752,6 +757,24 @@ def part_e(presets=("coarse", "standard", "fine"), protocol="in vivo"):
         out["standard_rel_to_extrapolated"] = next(
             (r["max_mm"] / ext - 1 for r in rows if r["preset"] == "standard"), None)
     return out
+
+
+def merge_e(R, other):
+    """R with the (e) rows of `other` (same protocol) added, a preset in both taken from
+    `other`; rows ordered coarse to fine and the summary recomputed."""
+    order = ("tiny", "coarse", "standard", "fine")
+    for key in ("e", "e_static"):
+        if key not in other:
+            continue
+        mine = R.get(key, {"rows": [], "protocol": other[key]["protocol"]})
+        if mine["protocol"] != other[key]["protocol"]:
+            raise SystemExit(f"--merge-e: protocol {other[key]['protocol']!r} against "
+                             f"{mine['protocol']!r} in {key}")
+        rows = {r["preset"]: r for r in mine["rows"]}
+        rows.update({r["preset"]: r for r in other[key]["rows"]})
+        R[key] = convergence(sorted(rows.values(), key=lambda r: order.index(r["preset"])
+                                    if r["preset"] in order else 99), mine["protocol"])
+    return R
 
 
 def order_unequal(h, f):
@@ -1239,10 +1262,18 @@ def main(argv=None):
     ap.add_argument("--e-presets", default=None,
                     help="lattices of (e), comma-separated (default: tiny,coarse,standard with "
                          "--quick, else coarse,standard,fine)")
+    ap.add_argument("--merge-e", metavar="RESULTS_JSON",
+                    help="merge the (e) rows of another run's results.json (e.g. the fine "
+                         "lattice run alone, in TAICHI_SKIN_VERIFICATION_OUT) into these, "
+                         "recompute the extrapolation, rewrite tables and doc")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     rpath = OUT / "results.json"
     R = json.loads(rpath.read_text()) if rpath.is_file() else {}
+    if args.merge_e:
+        R = merge_e(R, json.loads(Path(args.merge_e).read_text()))
+        rpath.write_text(json.dumps(strip_for_json(R), indent=1))
+        args.doc_only = True
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     t0 = time.time()
     if not args.doc_only:
