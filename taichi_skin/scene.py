@@ -189,7 +189,8 @@ class Solver:
     preconditioner: str = "multigrid"
     multigrid_backend: str = "auto"      # taichi (device kernels), host (scipy), auto
     multigrid_sweeps: int = 4            # z-line Gauss-Seidel sweeps per level and side
-    check_every: int = 10
+    dr_backend: str = "auto"             # device (Taichi kernels), host (numpy), auto
+    check_every: int = 4                 # device loop: residual norms read every k its
     arch: str = "cpu"
     precision: str = "f64"
     kinematics: str = "large"
@@ -243,6 +244,7 @@ WIDTH_CONVENTIONS = ("a", "sigma")
 RAMP_SHAPES = ("linear_flux", "linear_pressure", "table")
 PRECONDITIONERS = ("diagonal", "line", "multigrid")
 MG_BACKENDS = ("auto", "taichi", "host")
+DR_BACKENDS = ("auto", "device", "host")
 ARCHS = ("cpu", "cuda", "vulkan", "auto")
 PRECISIONS = ("f64", "f32")
 KINEMATICS = ("large", "small")
@@ -580,6 +582,7 @@ def _check_solver(v: Solver, src):
         _check(getattr(v, k) >= 1, src, f"solver.{k}", f"{getattr(v, k)}", "an integer >= 1")
     _choice(v.preconditioner, PRECONDITIONERS, "solver.preconditioner", src)
     _choice(v.multigrid_backend, MG_BACKENDS, "solver.multigrid_backend", src)
+    _choice(v.dr_backend, DR_BACKENDS, "solver.dr_backend", src)
     _choice(v.arch, ARCHS, "solver.arch", src)
     _choice(v.precision, PRECISIONS, "solver.precision", src)
     _choice(v.kinematics, KINEMATICS, "solver.kinematics", src)

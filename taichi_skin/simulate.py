@@ -22,7 +22,7 @@ from .effects import build_effects
 from .scene import Scene, SceneError, load_scene, scene_to_toml
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
-from .solver.relax import ConvergenceError, DynamicRelaxation
+from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation
 
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
 
@@ -260,8 +260,12 @@ class Simulation:
             if self.precision == "f32":   # round-off floor of f32 forces, ~3e-5 of the peak load
                 peak = np.linalg.norm((self.g * self.free).reshape(self.B, -1), axis=1) * self.p_peak
                 floor = max(floor, 3e-5 * float(peak.max()))
-            self.dr = DynamicRelaxation(self.k, self.free, M, (lo, hi), sv.tolerance,
-                                        floor, sv.max_iterations)
+            if self._dr_backend() == "device":
+                self.dr = DeviceRelaxation(self.k, self.free, M, (lo, hi), sv.tolerance,
+                                           floor, sv.max_iterations, check_every=sv.check_every)
+            else:
+                self.dr = DynamicRelaxation(self.k, self.free, M, (lo, hi), sv.tolerance,
+                                            floor, sv.max_iterations)
         else:
             self.dr.M, self.dr.lo, self.dr.hi = M, lo, hi
         if u is not None and sv.kinematics == "large":
@@ -282,7 +286,15 @@ class Simulation:
         host cycle: docs/solver.md)."""
         b = self.base.solver.multigrid_backend
         if b == "auto":
-            b = "host" if self.arch == "cpu" else "taichi"
+            b = "host" if self.arch == "cpu" and self._dr_backend() == "host" else "taichi"
+        return b
+
+    def _dr_backend(self):
+        """solver.dr_backend; auto: the device-resident loop on a GPU (no host round trip of
+        the vectors inside the iteration), the numpy loop on the CPU (zero-copy there)."""
+        b = self.base.solver.dr_backend
+        if b == "auto":
+            b = "host" if self.arch == "cpu" else "device"
         return b
 
     def _surface_traction(self, szz, fext, u):

@@ -401,3 +401,34 @@ def test_taichi_vcycle_equals_host_vcycle(taichi_runtime, sweeps):
 def test_multigrid_backend_choice_is_checked():
     with pytest.raises(taichi_skin.SceneError, match="solver.multigrid_backend.*allowed"):
         taichi_skin.load_scene(YOUNG, {"solver.multigrid_backend": "gpu"})
+
+
+def test_device_relaxation_takes_the_host_loops_path(young_short):
+    """solver.dr_backend = "device" (the iteration on Taichi arrays, residual norms read every
+    check_every iterations): with check_every = 1 the same iterates as the host loop with the
+    Taichi V-cycle (deflection to 1e-12, same iteration counts) for a 2-member ensemble; with
+    check_every = 4 a member may run up to 3 iterations past convergence: equal to the solver
+    tolerance (1e-7 relative) at no more than 4 extra iterations per step and member."""
+    members = [MEMBERS[0], MEMBERS[2]]
+    host = Simulation(apply_overrides(young_short, {"solver.dr_backend": "host",
+                                                    "solver.multigrid_backend": "taichi"}),
+                      members, quiet=True)
+    h = host.run()
+    for k, tol in ((1, 1e-12), (4, 1e-7)):
+        sim = Simulation(apply_overrides(young_short, {"solver.dr_backend": "device",
+                                                       "solver.check_every": k}),
+                         members, quiet=True)
+        d = sim.run()
+        assert type(sim.dr).__name__ == "DeviceRelaxation"
+        for a, b in zip(h, d):
+            assert a.status == "ok" and b.status == "ok", (a.status, b.status)
+            assert np.array_equal(a.time_s, b.time_s)
+            assert rel(b.deflection_m, a.deflection_m) <= tol, k
+            extra = np.asarray(b.iterations) - np.asarray(a.iterations)
+            # per step: at most k - 1 extra per attempt (the release is walked in 4 parts)
+            assert (extra == 0).all() if k == 1 else 0 <= extra.min() <= extra.max() <= 12
+
+
+def test_dr_backend_choice_is_checked():
+    with pytest.raises(taichi_skin.SceneError, match="solver.dr_backend.*allowed"):
+        taichi_skin.load_scene(YOUNG, {"solver.dr_backend": "gpu"})

@@ -52,41 +52,49 @@ def _line(ip: ti.template(), ix: ti.template(), a: ti.template(), ub: ti.templat
 @ti.kernel
 def down(ip: i1, ix: i1, a: f1, ub: f2, lines: i1, c0: ti.i32, c1: ti.i32, c2: ti.i32,
          c3: ti.i32, c4: ti.i32, line_dofs: ti.i32, x: f2, b: f2, t: f2,
-         rp: i1, rx: i1, ra: f1, bc: f2, sweeps: ti.template()):
+         rp: i1, rx: i1, ra: f1, bc: f2, sweeps: ti.template(), act: i1):
     """One level on the way down (section 6): x = 0, z-line Gauss-Seidel sweeps over the 4
     colours (lines[c_k:c_k+1]: colour k; lines of one colour share no cell, so they run in
-    parallel), r = b - A x, restriction bc = P^T r. Top-level loops run in order."""
+    parallel), r = b - A x, restriction bc = P^T r. Top-level loops run in order. Rows j
+    with act[j] = 0 (converged members) are skipped."""
     for j, i in x:
-        x[j, i] = 0.0
+        if act[j]:
+            x[j, i] = 0.0
     cuts = ti.Vector([c0, c1, c2, c3, c4])
     for _s, c in ti.static(ti.ndrange(sweeps, 4)):
         for j, q in ti.ndrange(x.shape[0], (cuts[c], cuts[c + 1])):
-            _line(ip, ix, a, ub, lines[q], line_dofs, x, b, t, j)
+            if act[j]:
+                _line(ip, ix, a, ub, lines[q], line_dofs, x, b, t, j)
     for j, i in x:
-        t[j, i] = b[j, i] - _row(ip, ix, a, x, j, i)
+        if act[j]:
+            t[j, i] = b[j, i] - _row(ip, ix, a, x, j, i)
     for j, i in bc:
-        bc[j, i] = _row(rp, rx, ra, t, j, i)
+        if act[j]:
+            bc[j, i] = _row(rp, rx, ra, t, j, i)
 
 
 @ti.kernel
 def up(ip: i1, ix: i1, a: f1, ub: f2, lines: i1, c0: ti.i32, c1: ti.i32, c2: ti.i32,
        c3: ti.i32, c4: ti.i32, line_dofs: ti.i32, x: f2, b: f2, t: f2,
-       pp: i1, px: i1, pa: f1, xc: f2, sweeps: ti.template()):
+       pp: i1, px: i1, pa: f1, xc: f2, sweeps: ti.template(), act: i1):
     """One level on the way up (section 6): prolongation x += P xc, then the sweep in the
     reverse colour order (the cycle stays symmetric)."""
     for j, i in x:
-        x[j, i] += _row(pp, px, pa, xc, j, i)
+        if act[j]:
+            x[j, i] += _row(pp, px, pa, xc, j, i)
     cuts = ti.Vector([c0, c1, c2, c3, c4])
     for _s, c in ti.static(ti.ndrange(sweeps, 4)):
         for j, q in ti.ndrange(x.shape[0], (cuts[3 - c], cuts[4 - c])):
-            _line(ip, ix, a, ub, lines[q], line_dofs, x, b, t, j)
+            if act[j]:
+                _line(ip, ix, a, ub, lines[q], line_dofs, x, b, t, j)
 
 
 @ti.kernel
-def dense_solve(Ainv: f2, b: f2, x: f2):
+def dense_solve(Ainv: f2, b: f2, x: f2, act: i1):
     """x = A^-1 b on the coarsest level (its inverse precomputed: a few hundred dofs)."""
     for j, i in x:
-        s = ti.f64(0.0)
-        for k in range(b.shape[1]):
-            s += Ainv[i, k] * b[j, k]
-        x[j, i] = s
+        if act[j]:
+            s = ti.f64(0.0)
+            for k in range(b.shape[1]):
+                s += Ainv[i, k] * b[j, k]
+            x[j, i] = s

@@ -251,25 +251,37 @@ class _DeviceCycle:
         out.from_numpy(arr)
         return out
 
-    def _vectors(self, m):
+    def vectors(self, m):
         if m not in self.work:
             mk = lambda n: self.ti.ndarray(self.ti.f64, (m, n))
             self.work[m] = [(mk(n), mk(n), mk(n)) for n in self.n]     # x, b, t per level
         return self.work[m]
 
     def apply(self, R):
-        from . import mg_kernels as mk
-        W = self._vectors(R.shape[1])
+        W = self.vectors(R.shape[1])
         W[0][1].from_numpy(np.ascontiguousarray(R.T, dtype=np.float64))
+        self.cycle(R.shape[1])
+        return W[0][0].to_numpy().T
+
+    def all_rows(self, m):
+        if ("act", m) not in self.work:
+            self.work[("act", m)] = self._nd(np.ones(m, np.int32), self.ti.i32)
+        return self.work[("act", m)]
+
+    def cycle(self, m, act=None):
+        """z = M^-1 r on the device: r in vectors(m)[0][1], z out in vectors(m)[0][0]; rows with
+        act[j] = 0 untouched (act: an i32 ndarray of m, default all)."""
+        from . import mg_kernels as mk
+        W = self.vectors(m)
+        act = self.all_rows(m) if act is None else act
         L = len(self.n) - 1
         for l in range(L):                                # down: smooth, restrict
             mk.down(*self.A[l], self.ub[l], self.lines[l], *self.cuts[l], self.mg.line_dofs,
-                    *W[l], *self.PT[l], W[l + 1][1], self.mg.sweeps)
-        mk.dense_solve(self.Ainv, W[L][1], W[L][0])
+                    *W[l], *self.PT[l], W[l + 1][1], self.mg.sweeps, act)
+        mk.dense_solve(self.Ainv, W[L][1], W[L][0], act)
         for l in reversed(range(L)):                      # up: prolong, smooth
             mk.up(*self.A[l], self.ub[l], self.lines[l], *self.cuts[l], self.mg.line_dofs,
-                  *W[l], *self.P[l], W[l + 1][0], self.mg.sweeps)
-        return W[0][0].to_numpy().T
+                  *W[l], *self.P[l], W[l + 1][0], self.mg.sweeps, act)
 
 
 class PerMember:

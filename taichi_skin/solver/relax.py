@@ -178,3 +178,142 @@ class DynamicRelaxation:
         self.total_iterations += int(it.sum())
         rel = res / np.maximum(fnorm, self.floor / self.tol)
         return u, StepStats(it, rel, conv, restarts, msgs)
+
+
+class DeviceRelaxation(DynamicRelaxation):
+    """The same iteration with every vector on the device (dr_kernels, the Taichi V-cycle of
+    mg_kernels): per iteration a force launch, a residual launch, the V-cycle and an update
+    launch; the host reads the members' residual norms (B numbers, with the inverted-cell
+    flag) every `check_every` iterations and runs the bookkeeping of the host loop on them
+    (convergence, restarts, stalls). With check_every = 1 it takes the host loop's path
+    (same iterates to round-off). Needs the Taichi multigrid of one member group and a load
+    that does not follow the deflection; otherwise it falls back to the host loop."""
+
+    def __init__(self, *args, check_every=10, **kw):
+        super().__init__(*args, **kw)
+        self.check_every = max(int(check_every), 1)
+        self._dev = {}
+
+    def supported(self, load_fn) -> bool:
+        return load_fn is None and getattr(self.M, "device", None) is not None
+
+    def _arrays(self, B, N):
+        if self._dev.get("shape") != (B, N):
+            import taichi as ti
+            f64, real = ti.f64, self.k.real
+            vec = lambda dt, shape: ti.Vector.ndarray(3, dt, shape)       # noqa: E731
+            d = dict(shape=(B, N), u=vec(f64, (B, N)), v=vec(f64, (B, N)),
+                     u0=vec(f64, (B, N)), fext=vec(f64, (B, N)), f=vec(real, (B, N)),
+                     free=vec(f64, (N,)), act=ti.ndarray(ti.i32, B),
+                     upd=ti.ndarray(ti.i32, B), rn2=ti.ndarray(f64, B),
+                     alpha=ti.ndarray(f64, B), beta=ti.ndarray(f64, B))
+            d["cast"] = real != f64
+            d["ur"] = vec(real, (B, N)) if d["cast"] else d["u"]
+            d["free"].from_numpy(np.ascontiguousarray(self.free[0], dtype=np.float64))
+            self._dev = d
+        return self._dev
+
+    def _momenta(self, B, D, last):
+        ab = np.array([self.momentum(b) for b in range(B)], dtype=np.float64)
+        if last is None or not np.array_equal(ab, last):
+            D["alpha"].from_numpy(np.ascontiguousarray(ab[:, 0]))
+            D["beta"].from_numpy(np.ascontiguousarray(ab[:, 1]))
+        return ab
+
+    def solve(self, u0, fext, members=None, load_fn=None):
+        if not self.supported(load_fn):
+            return super().solve(u0, fext, members, load_fn)
+        from . import dr_kernels as dk
+        B, N = u0.shape[:2]
+        D = self._arrays(B, N)
+        cyc = self.M.device
+        W = cyc.vectors(B)
+        R, Z = W[0][1], W[0][0]
+        u0 = np.ascontiguousarray(u0, dtype=np.float64)
+        for key in ("u0", "u"):
+            D[key].from_numpy(u0)
+        if D["cast"]:
+            D["ur"].from_numpy(u0.astype(self.k.np_real))
+        D["v"].fill(0.0)
+        D["fext"].from_numpy(np.ascontiguousarray(fext, dtype=np.float64))
+        members = np.arange(B) if members is None else np.asarray(members)
+        act = np.zeros(B, dtype=bool)
+        act[members] = True
+        fnorm = np.linalg.norm((fext * self.free).reshape(B, -1), axis=1)
+        target = np.maximum(self.tol * fnorm, self.floor)
+        it = np.zeros(B, dtype=int)
+        res = np.full(B, np.inf)
+        best = np.full(B, np.inf)
+        since_best = np.zeros(B, dtype=int)
+        restarts = np.zeros(B, dtype=int)
+        conv = np.zeros(B, dtype=bool)
+        msgs = []
+        self.k.bad_cell.fill(0)
+        sent = upd_sent = ab = bad = None
+        k = self.check_every
+        for loop in range(self.max_it + 1):
+            if sent is None or not np.array_equal(sent, act):
+                sent = act.copy()
+                self.k.active.from_numpy(act.astype(np.int32))
+                D["act"].from_numpy(act.astype(np.int32))
+            self.k.internal_force_nd(D["ur"], D["f"])
+            dk.residual(D["fext"], D["f"], D["free"], D["act"], R, D["rn2"])
+            skip = np.zeros(B, dtype=bool)
+            if loop % k == 0 or it[act].max(initial=0) >= self.max_it:
+                rn = np.sqrt(D["rn2"].to_numpy())
+                # the inverted-cell flag: at every check, or (k = 1) when the host loop reads it
+                if (k > 1 or it.max() % 8 == 0 or not np.all(np.isfinite(rn[act]))
+                        or np.any(rn[act] <= target[act]) or np.any(rn[act] > 1e3 * best[act])):
+                    bad = self.k.bad_cell.to_numpy()
+                elif bad is None:
+                    bad = np.zeros(B, dtype=np.int32)
+                for b in np.flatnonzero(act):
+                    res[b] = rn[b]
+                    stalled = since_best[b] > self.stall
+                    diverged = (not np.isfinite(rn[b]) or bad[b] > 0 or stalled
+                                or rn[b] > 1e3 * max(best[b], target[b]))
+                    if diverged and restarts[b] < 6:
+                        restarts[b] += 1
+                        self.hi[b] *= 1.5
+                        dk.restart(int(b), D["u0"], D["u"], D["v"])
+                        if D["cast"]:
+                            dk.restart(int(b), D["u0"], D["ur"], D["v"])
+                        best[b], since_best[b], skip[b] = np.inf, 0, True
+                        continue
+                    if diverged:
+                        act[b] = False
+                        why = (f" (inverted cell {bad[b] - 1})" if bad[b] else
+                               " (residual stalled: oscillation)" if stalled else "")
+                        msgs.append((b, "diverged" + why))
+                        continue
+                    if rn[b] < 0.99 * best[b]:
+                        best[b], since_best[b] = rn[b], 0
+                    else:
+                        since_best[b] += k
+                    if rn[b] <= target[b]:
+                        act[b], conv[b] = False, True
+                    elif it[b] >= self.max_it:
+                        act[b] = False
+                        msgs.append((b, f"no convergence in {self.max_it} iterations"))
+                if not act.any():
+                    break
+                if bad.any():
+                    self.k.bad_cell.fill(0)
+                    bad[:] = 0
+                ab = self._momenta(B, D, ab)
+            upd = act & ~skip
+            if not upd.any():
+                continue
+            if upd_sent is None or not np.array_equal(upd_sent, upd):
+                upd_sent = upd.copy()
+                D["upd"].from_numpy(upd.astype(np.int32))
+            cyc.cycle(B, D["upd"])
+            dk.heavy_ball(Z, D["free"], D["alpha"], D["beta"], D["upd"], D["v"], D["u"],
+                          D["ur"], D["cast"])
+            it[upd] += 1
+        u = D["u"].to_numpy()
+        self.k.active.fill(1)
+        self.k.u.from_numpy(u.astype(self.k.np_real))
+        self.total_iterations += int(it.sum())
+        rel = res / np.maximum(fnorm, self.floor / self.tol)
+        return u, StepStats(it, rel, conv, restarts, msgs)
