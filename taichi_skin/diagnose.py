@@ -29,7 +29,8 @@ The steps, each reported:
 (v)   the numerical error floor: the fitted base re-run with halved time steps, a 10x tighter
       solver and the next finer lattice; its change after projecting out the free parameters
       (what a re-fit cannot absorb) is the floor; a "missing physics" verdict is refused when
-      the residual RMS is below 2x the floor.
+      the residual RMS is below 2x the floor and the floor's own curves (each up to 2x its
+      size) take the residual down to the noise: the numerics explain it.
 
 `fingerprints` (the solves) and `analyse` (linear algebra only) are separate so that several
 data sets on one model reuse one ensemble solve. `diagnose_loop` adds the winner, refits and
@@ -761,12 +762,33 @@ def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=Tr
         out["variants"][v] = {"label": label, "max_abs_m": float(np.max(np.abs(dm))),
                               "rms_m": float(np.sqrt(np.mean(dm ** 2))),
                               "rms_after_refit_m": float(np.sqrt(np.mean(dp ** 2))),
-                              "change_m": dm, "wall_s": time.time() - t0}
+                              "change_m": dm, "change_perp_m": dp, "wall_s": time.time() - t0}
     vals = [x["rms_after_refit_m"] for x in out["variants"].values() if "rms_m" in x]
     out["floor_m"] = float(math.sqrt(sum(v * v for v in vals))) if vals else 0.0
     out["floor_raw_max_m"] = max((x["max_abs_m"] for x in out["variants"].values()
                                   if "rms_m" in x), default=0.0)
     return out
+
+
+def floor_share(ana: dict, floor: dict) -> dict:
+    """How much of the residual the numerical floor explains: the residual of the linearised
+    base refit against the floor's curves after the same refit (one per variant), each
+    scaled by a coefficient within +-FLOOR_FACTOR (a finer run's change is the leading part
+    of the discretisation error; twice it bounds the rest). Returns the coefficients, the
+    explained fraction and the RMS left."""
+    from scipy.optimize import lsq_linear
+    r = _stack(ana["residual_lin"])
+    s = _stack(ana["sigma"])
+    cols = [v["change_perp_m"] for v in floor.get("variants", {}).values()
+            if v.get("change_perp_m") is not None and np.any(v["change_perp_m"])]
+    if not cols or not np.any(r):
+        return {"coef": [], "explained": 0.0, "rms_after_m": float(np.sqrt(np.mean(r ** 2)))}
+    D = np.column_stack(cols)
+    sol = lsq_linear(D / s[:, None], r / s, bounds=(-FLOOR_FACTOR, FLOOR_FACTOR))
+    left = r - D @ sol.x
+    return {"coef": sol.x.tolist(),
+            "explained": float(1.0 - np.sum((left / s) ** 2) / np.sum((r / s) ** 2)),
+            "rms_after_m": float(np.sqrt(np.mean(left ** 2)))}
 
 
 # ============================================================================ confirmation
@@ -1018,7 +1040,9 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
     "unexplained", "below_floor" (a pure function of the analysis, confirmations and floor).
 
     - the residual passes the structure test: no effect needed;
-    - its RMS is below FLOOR_FACTOR x the numerical floor: refused (refine the numerics);
+    - its RMS is below FLOOR_FACTOR x the numerical floor and the floor's curves take it down
+      to NOISE_REACHED x the noise (floor_share): refused (refine the numerics); a residual
+      the floor's shape does not explain goes on, with the floor named in the text;
     - the best candidate explains < EF_MIN of the residual's part above the noise, or no
       candidate lowers the BIC (linearised, and in the confirmation when it ran): at the
       noise level (chi2 per point within 3 standard deviations of 1) no effect needed, else
@@ -1047,12 +1071,20 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                         f"with noise (RMS {um(ana['rmse_lin_m'])}, noise {um(noise)}, chi2 per "
                         f"point {chi2n:.2f}; Ljung-Box p {st['ljung_box_p']:.2g}, runs z "
                         f"{st['runs_z']:.2f})."}
-    if floor is not None and ana["rmse_lin_m"] < FLOOR_FACTOR * floor["floor_m"]:
+    near_floor = floor is not None and ana["rmse_lin_m"] < FLOOR_FACTOR * floor["floor_m"]
+    share = floor_share(ana, floor) if near_floor else None
+    if near_floor and share["rms_after_m"] <= NOISE_REACHED * noise:
         return {"code": "below_floor",
                 "text": f"{where} But it is below {FLOOR_FACTOR:g}x the numerical error floor "
                         f"({um(floor['floor_m'])}: the model's own change with finer steps, "
                         "tolerance and lattice that a re-fit cannot absorb): refine the "
-                        "numerics before attributing it to missing physics."}
+                        "numerics before attributing it to missing physics (the floor's "
+                        f"curves explain {share['explained']:.0%} of it, leaving "
+                        f"{um(share['rms_after_m'])})."}
+    if near_floor:
+        where += (f" The numerical floor ({um(floor['floor_m'])}) is as large, but its shape "
+                  f"explains only {share['explained']:.0%} of the residual (RMS left "
+                  f"{um(share['rms_after_m'])}): the rest is not numerics.")
     explains = best is not None and best["explained_excess"] >= EF_MIN and \
         best["delta_bic_lin"] < -BIC_MIN
     confirmed = [cf for cf in (confirmations or []) if cf.get("status") == "ok"
@@ -1420,7 +1452,8 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
         L += ["", f"Floor (root sum of squares of the after-re-fit changes): "
               f"{_um(res.floor['floor_m'])} µm, noise {_um(ana['noise_m'])} µm, residual RMS "
               f"{_um(ana['rmse_lin_m'])} µm; a missing-physics verdict needs the residual above "
-              f"{FLOOR_FACTOR:g}x the floor."]
+              f"{FLOOR_FACTOR:g}x the floor, or a residual that the floor's curves (each within "
+              f"+-{FLOOR_FACTOR:g}x) do not take down to the noise."]
     else:
         L.append("Skipped (floor=False / --no-floor).")
     L += ["", "## Error ladder", "", "| model | RMSE (µm) |", "|---|---|"]
@@ -1440,7 +1473,8 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
                                  for c in res.confirmations],
                "floor": None if res.floor is None else
                {"floor_m": res.floor["floor_m"],
-                "variants": {k: {kk: vv for kk, vv in v.items() if kk != "change_m"}
+                "variants": {k: {kk: vv for kk, vv in v.items()
+                                 if kk not in ("change_m", "change_perp_m")}
                              for k, v in res.floor["variants"].items()}},
                "ladder": res.ladder, "structure": [e["structure"] for e in
                                                    ana["per_measurement"]]}

@@ -177,11 +177,27 @@ def test_verdict_rules_pure():
     row = {"kind": "second_maxwell", "description": "A second, slower Maxwell branch",
            "explained": 0.94, "explained_excess": 0.99, "delta_bic_lin": -5000.0,
            "rmse_pred_m": 0.52e-6, "status": "ok"}
+    t = np.linspace(0.0, 1.0, 600)
+    r = 8e-6 * np.sqrt(2.0) * np.sin(2 * np.pi * t)          # RMS 8 um
     ana = {"n_points": 600, "noise_m": 0.5e-6, "chi2_lin": 600 * 256.0, "rmse_lin_m": 8e-6,
-           "systematic": True, "per_measurement": [{"structure": st}], "ranking": [row]}
+           "systematic": True, "per_measurement": [{"structure": st}], "ranking": [row],
+           "residual_lin": [r], "sigma": [np.full(600, 0.5e-6)]}
     assert dg.verdict(ana)["code"] == "missing_physics"
-    v = dg.verdict(ana, None, {"floor_m": 5e-6})
+    # a floor of 5 um whose curve has the residual's shape explains it: refused
+    along = {"floor_m": 5e-6, "variants": {"lattice": {"change_perp_m": 0.625 * r}}}
+    v = dg.verdict(ana, None, along)
     assert v["code"] == "below_floor" and "floor" in v["text"]
+    assert dg.floor_share(ana, along)["explained"] > 0.999
+    # as large but of another shape (orthogonal): the residual is not numerics
+    other = {"floor_m": 5e-6, "variants": {"lattice": {
+        "change_perp_m": 5e-6 * np.sqrt(2.0) * np.sin(4 * np.pi * t)}}}
+    v = dg.verdict(ana, None, other)
+    assert v["code"] == "missing_physics" and "not numerics" in v["text"], v["text"]
+    # a floor curve that would need more than 2x its size to explain the residual: not enough
+    small = {"floor_m": 5e-6, "variants": {"lattice": {"change_perp_m": 0.2 * r}}}
+    assert dg.floor_share(ana, small)["rms_after_m"] == pytest.approx(
+        0.6 * np.sqrt(np.mean(r ** 2)), rel=1e-6)
+    assert dg.verdict(ana, None, small)["code"] == "missing_physics"
     conf = [{"kind": "second_maxwell", "status": "ok", "delta_bic": -4000.0, "mode": "fit",
              "rmse_m": 0.52e-6, "base_rmse_m": 7.9e-6, "free_added": ["tau2_s"],
              "values": {"tau2_s": 210.0}, "std_error": {"tau2_s": 15.0},
