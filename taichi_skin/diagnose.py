@@ -797,12 +797,18 @@ def _aic_bic(chi2, k, N):
 
 
 def _effect_free_params(c: Candidate, row) -> list[str]:
-    """Effect parameters to free in the refit: its amplitudes and (estimated from the scan)
-    its shape parameters; positive ones only (the fit works in ln p), the rest stay at the
-    estimate."""
+    """The effect's parameters the data determine: its amplitudes and (estimated from the
+    scan) its shape parameters, those away from their off value (positive ones for log
+    parameters); the rest stay at the estimate."""
     names = list(c.amp) + list(c.shape)
-    return [n for n in names if row["estimate"].get(n, 0) > 0
-            and row["estimate"][n] != c.cls.params[n].off]
+    return [n for n in names if n in row["estimate"] and row["estimate"][n] != c.cls.params[n].off
+            and (row["estimate"][n] > 0 or not c.cls.params[n].log)]
+
+
+def _fit_free(cls, names) -> list[str]:
+    """Of those, the ones fit.fit refits (it works in ln p: log parameters); a signed linear
+    parameter (sensor drift) is held at its joint linear estimate, exact for a linear effect."""
+    return [n for n in names if cls.params[n].log]
 
 
 def _start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
@@ -856,7 +862,8 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     for row in _chosen(ana, top, kinds):
         c = cands[row["kind"]]
         names = _effect_free_params(c, row)
-        start_v, bnds = _start_and_bounds(c, row, names)
+        fit_names = _fit_free(c.cls, names)
+        start_v, bnds = _start_and_bounds(c, row, fit_names)
         vals = _clip_values(c, row["estimate"])
         vals.update(start_v)
         i = len(fp.scene.effects)
@@ -864,8 +871,8 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
         # start: the free parameters and the effect at the joint linear estimate
         sc = apply_overrides(fp.scene, _with_effect(fp, row["dtheta_ln"], spec))
         sc.name, sc.source = fp.scene.name, fp.scene.source
-        free2 = list(fp.free) + [f"effects.{i}.{k}" for k in names]
-        entry = {"kind": row["kind"], "mode": "fit", "free_added": names,
+        free2 = list(fp.free) + [f"effects.{i}.{k}" for k in fit_names]
+        entry = {"kind": row["kind"], "mode": "fit", "free_added": names, "fit_free": fit_names,
                  "base_chi2": ana["chi2_actual"], "base_rmse_m": ana["rmse_actual_m"],
                  "units": {k: c.cls.params[k].unit for k in names}, "start": start_v}
         try:
@@ -878,12 +885,14 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
             entry.update(status=f"refit failed: {exc}", rmse_m=math.nan)
             out.append(entry)
             continue
-        k = len(free2)
+        k = len(fp.free) + len(names)              # held parameters count too
         aic, bic = _aic_bic(fr.chi2, k, N)
         entry.update(status="ok", chi2=fr.chi2, rmse_m=fr.rmse, k=k, delta_aic=aic - aic0,
                      delta_bic=bic - bic0,
-                     values={q: fr.values[f"effects.{i}.{q}"] for q in names},
-                     std_error={q: fr.std_error[f"effects.{i}.{q}"] for q in names},
+                     values={q: (fr.values[f"effects.{i}.{q}"] if q in fit_names else vals[q])
+                             for q in names},
+                     std_error={q: (fr.std_error[f"effects.{i}.{q}"] if q in fit_names else
+                                    row["estimate_se"].get(q, math.nan)) for q in names},
                      free_values=dict(fr.values), warnings=list(fr.warnings),
                      residual=[e["data"] - e["model"] for e in fr.per_measurement],
                      fit=fr, free=free2, n_evaluations=fr.n_evaluations)
@@ -969,7 +978,7 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
         b = base_of[a]
         N, k0 = ana["n_points"], len(fp.free)
         entry = {"kind": kind, "mode": "linear", "free_added": names,
-                 "values": {k: est[k] for k in names},
+                 "fit_free": _fit_free(c.cls, names), "values": {k: est[k] for k in names},
                  "std_error": {k: row["estimate_se"].get(k, math.nan) for k in names},
                  "units": {k: c.cls.params[k].unit for k in names},
                  "base_chi2": b[0], "base_rmse_m": b[1], "points_tried": n_tried}
@@ -1230,7 +1239,8 @@ def _scene_with(fp: Fingerprints, conf: dict):
         return sc, list(conf["free"])
     sc = apply_overrides(fp.scene, dict(conf["scene_overrides"]))
     i = len(fp.scene.effects)
-    return sc, list(fp.free) + [f"effects.{i}.{k}" for k in conf["free_added"]]
+    return sc, list(fp.free) + [f"effects.{i}.{k}" for k in conf.get("fit_free",
+                                                                     conf["free_added"])]
 
 
 def diagnose_loop(scene, measurements, free: list[str], rounds=2, candidates=None, out=None,

@@ -3,7 +3,7 @@
 Young subject, tiny lattice, a short fixed-step protocol (2 s ramp, 1 s dwell, 3 s return),
 100 Hz, 0.5 um white noise; free parameters HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s. Each
 data set is the model with one effect hidden in it at a realistic size (its RMS change of the
-curve >= 5x the noise). The diagnosis does not know which: it ranks all seven built-in
+curve >= 5x the noise). The diagnosis does not know which: it ranks all eight built-in
 effects. Asserted per hidden effect: the base residual is flagged systematic, the top-ranked
 effect is the hidden one, and with it added (free parameters and effect parameter at the
 linearised estimate, one model run) the RMSE is <= 1.3x the noise. Control: the model without
@@ -42,7 +42,8 @@ T = np.round(np.arange(0.0, RAMP + DWELL + RETURN + 1e-9, 0.01), 10)
 # realistic sizes, away from the fingerprints' own levels and scan points
 HIDDEN = {"second_maxwell": {"E2_MPa": 3e-4, "tau2_s": 3.0},
           "standoff_jet": {"n": 1.0},
-          "valve_lag": {"tau_valve_s": 0.03}}
+          "valve_lag": {"tau_valve_s": 0.03},
+          "sensor_drift": {"drift_um_per_s": -0.8}}
 SLOW_HIDDEN = {"strain_stiffening": {"beta": 6.0},
                "pretension": {"sigma_x_kPa": 4.0, "sigma_y_kPa": 4.0},
                "volumetric_creep": {"tau_v_ratio": 6.0},
@@ -72,7 +73,7 @@ def _truths(fp, names):
 
 @pytest.fixture(scope="module")
 def model():
-    """Fingerprints of the base model (all seven candidates) with the truths solved along."""
+    """Fingerprints of the base model (all eight candidates) with the truths solved along."""
     from taichi_skin import diagnose as dg
     template = _meas(np.zeros_like(T), 0, "template")
     extra = [{}] + [{"effects": [{"kind": k, **v}]} for k, v in HIDDEN.items()]
@@ -257,7 +258,7 @@ def test_candidate_columns():
     those that switch the effect on by themselves."""
     from taichi_skin import diagnose as dg
     cands = {c.kind: c for c in dg.build_candidates(None, None, [(RAMP, DWELL, RETURN)])}
-    assert len(cands) == 7
+    assert len(cands) == 8
     sm = cands["second_maxwell"]
     assert sm.amp == ["E2_MPa"] and sm.shape == ["tau2_s"]
     taus = sorted(col.shape["tau2_s"] for col in sm.columns if col.shape)

@@ -35,7 +35,7 @@ SHORT = {"lattice.preset": "tiny", "schedule.ramp_s": RAMP, "schedule.dwell_s": 
          "solver.residual_floor_N": 1e-11}
 
 KINDS = ("second_maxwell", "strain_stiffening", "pretension", "volumetric_creep",
-         "standoff_jet", "valve_lag", "incomplete_recovery")
+         "standoff_jet", "valve_lag", "incomplete_recovery", "sensor_drift")
 # switched on at sizes that change the response clearly (a few % to tens of %)
 ON = {"second_maxwell": {"E2_MPa": 1e-3, "tau2_s": 2.0},
       "strain_stiffening": {"beta": 10.0},
@@ -43,7 +43,8 @@ ON = {"second_maxwell": {"E2_MPa": 1e-3, "tau2_s": 2.0},
       "volumetric_creep": {"tau_v_ratio": 10.0},
       "standoff_jet": {"n": 2.0},
       "valve_lag": {"tau_valve_s": 0.05},
-      "incomplete_recovery": {"flow_um_per_s": 1.0}}
+      "incomplete_recovery": {"flow_um_per_s": 1.0},
+      "sensor_drift": {"drift_um_per_s": -0.4}}
 
 
 def _off(kind):
@@ -150,6 +151,21 @@ def test_incomplete_recovery_closed_form(runs):
     assert excess == pytest.approx(c * (RAMP / 3 + DWELL), rel=1e-3)
     # the solid itself is unchanged (a measurement-side effect)
     np.testing.assert_allclose(-ir.probe_uz_m[:, 0], base.deflection_m, rtol=0,
+                               atol=1e-8 * base.deflection_m.max())
+
+
+def test_sensor_drift_grows_through_the_return(runs):
+    """u_obs = u + d t: the excess is d t at every recorded time (either sign), still growing
+    after the release, where incomplete recovery stays flat; the solid is unchanged."""
+    base, _, on = runs
+    sd = on["sensor_drift"]
+    d = ON["sensor_drift"]["drift_um_per_s"] * 1e-6
+    np.testing.assert_allclose(sd.deflection_m - base.deflection_m, d * sd.time_s, rtol=1e-9,
+                               atol=1e-15)
+    ir = on["incomplete_recovery"]
+    late = sd.time_s > RELEASE + 0.5
+    assert np.ptp((ir.deflection_m - base.deflection_m)[late]) < 1e-12
+    np.testing.assert_allclose(-sd.probe_uz_m[:, 0], base.deflection_m, rtol=0,
                                atol=1e-8 * base.deflection_m.max())
 
 

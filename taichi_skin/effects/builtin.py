@@ -223,3 +223,21 @@ class IncompleteRecovery(Effect):
         imp = np.concatenate([[0], np.cumsum(0.5 * np.diff(tf) * (pressure_fraction(tf[1:], sched)
                                                                   + pressure_fraction(tf[:-1], sched)))])
         return u + c * np.interp(t, tf, imp)
+
+
+@register
+class SensorDrift(Effect):
+    """Sensor drift: a slow linear drift of the laser displacement sensor's zero (thermal
+    drift of the head and the mount, a few tenths of a um per second over a test), not a
+    property of the skin: the laser sees u_obs(t) = u(t) + d * t, t from the start of the
+    record. Unlike incomplete recovery it keeps growing through the free return. Either sign;
+    linear in d, so its linearised estimate is exact. Off: d = 0."""
+    name = "sensor_drift"
+    hook = "measurement"
+    params = {"drift_um_per_s": Param("um/s", 0.0, -50.0, 50.0, 0.5, log=False)}
+
+    def observe(self, t, u, sched, b):
+        d = self.v["drift_um_per_s"][b] * 1e-6
+        if d == 0.0:
+            return u
+        return u + d * (np.asarray(t, float) - float(t[0]))
