@@ -9,7 +9,7 @@ Synthetic measurements of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 
      all.eta_d_MPa_s) fitted to the base model's curve from a start 30 % off: wall time,
      model evaluations, time per batched evaluation (5 members), RMSE against the noise;
   2. the diagnosis benchmark: a curve with an effect hidden in it (--hidden), the base
-     (HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s) fitted, then diagnosed over the 7 built-in
+     (HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s) fitted, then diagnosed over the 8 built-in
      candidates with fit.py refits of the top 3 (no error floor): wall time, ranking, verdict.
 Writes outputs/benchmarks/fit_diagnose.json. Not a test: the figures go in the issue notes.
 """
@@ -97,8 +97,9 @@ def main():
                                verdict=res.verdict,
                                ranking=[(r["kind"], r["explained"]) for r in res.ranking],
                                ladder=[(lab, v * 1e6) for lab, v in res.ladder])
-        print(f"diagnose (7 candidates, top 3 refitted): {out['diagnose']['wall_s']:.0f} s; "
-              f"winner {res.winner}\n  {res.verdict}", flush=True)
+        print(f"diagnose ({len(res.fingerprints.candidates)} candidates, top 3 refitted): "
+              f"{out['diagnose']['wall_s']:.0f} s; winner {res.winner}\n  {res.verdict}",
+              flush=True)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=1, default=float))
     print(f"wrote {args.json}")

@@ -15,7 +15,7 @@ Each curve is treated as a measurement (its own times without felupe's release
 sub-increments, the recorded load applied as a ramp linear in pressure, sigma 0.5 um as for
 a laser), truncated to --return-s after the release
 (the cost of a run is the return's), the base Zener model is fitted (HY.E_inf_MPa,
-all.E1_MPa, all.eta_d_MPa_s) and diagnosed over the 7 built-in candidates, with the
+all.E1_MPa, all.eta_d_MPa_s) and diagnosed over the 8 built-in candidates, with the
 numerical floor of the time steps and the solver. Writes outputs/diagnose_reference/<curve>/
 (fit and diagnose reports) and outputs/diagnose_reference/summary.md; docs/effects.md
 quotes the summary.
