@@ -444,6 +444,7 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
         row = _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits)
         row.setdefault("kind", c.kind)
         row.setdefault("description", c.description)
+        row.setdefault("artefact", bool(getattr(c.cls, "artefact", False)))
         rows.append(row)
     rows.sort(key=lambda row: -row["explained"])
     for i, row in enumerate(rows):
@@ -1121,7 +1122,9 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                         "produce that shape."}
     win = min(confirmed, key=lambda cf: cf["delta_bic"]) if confirmed else None
     row = next(r for r in ranking if r["kind"] == (win["kind"] if win else best["kind"]))
-    text = (f"{where} Most likely missing: {row['description'][0].lower()}"
+    what = ("Most likely cause, a measurement artefact rather than skin physics"
+            if row.get("artefact") else "Most likely missing")
+    text = (f"{where} {what}: {row['description'][0].lower()}"
             f"{row['description'][1:]} ({row['kind']}); it explains {row['explained']:.0%} "
             f"of the residual")
     if win is not None:
@@ -1143,6 +1146,9 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         alts = []
         text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
                  "confirmed by a refit).")
+    if row.get("artefact"):
+        text += (" Correct the record for it (or keep the effect in the scene) before reading "
+                 "skin parameters from the fit.")
     return {"code": "missing_physics", "text": text, "winner": row["kind"],
             "alternatives": [cf["kind"] for cf in alts]}
 

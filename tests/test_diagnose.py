@@ -215,6 +215,8 @@ def test_verdict_rules_pure():
     assert "Not separable" in v["text"] and "volumetric_creep" in v["text"]
     assert dg.verdict(ana, [dict(near[0], rmse_m=0.55e-6), near[1]])["alternatives"] == []
     assert dg.verdict(ana, [dict(conf[0], delta_bic=+3.0)])["code"] == "unexplained"
+    art = dg.verdict(dict(ana, ranking=[dict(row, artefact=True)]), conf)
+    assert "measurement artefact" in art["text"] and "Most likely missing" not in art["text"]
     weak = dict(ana, ranking=[dict(row, explained=0.3, explained_excess=0.3)])
     assert dg.verdict(weak)["code"] == "unexplained"
     assert dg.verdict(dict(ana, systematic=False))["code"] == "no_effect_needed"

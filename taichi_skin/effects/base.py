@@ -23,6 +23,7 @@ class Effect:
     """Base class. Subclasses set `name`, `hook`, `params` and override the hooks they use."""
     name = "effect"
     hook = "stress"              # "stress" | "load" | "material" | "measurement"
+    artefact = False             # True: an artefact of the measurement, not skin physics
     params: dict[str, Param] = {}
     __doc__ = "An effect."
 

@@ -234,6 +234,7 @@ class SensorDrift(Effect):
     linear in d, so its linearised estimate is exact. Off: d = 0."""
     name = "sensor_drift"
     hook = "measurement"
+    artefact = True              # of the measurement, not of the skin (diagnosis wording)
     params = {"drift_um_per_s": Param("um/s", 0.0, -50.0, 50.0, 0.5, log=False)}
 
     def observe(self, t, u, sched, b):
