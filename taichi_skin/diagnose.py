@@ -806,10 +806,11 @@ def _effect_free_params(c: Candidate, row) -> list[str]:
             and (row["estimate"][n] > 0 or not c.cls.params[n].log)]
 
 
-def _fit_free(cls, names) -> list[str]:
-    """Of those, the ones fit.fit refits (it works in ln p: log parameters); a signed linear
-    parameter (sensor drift) is held at its joint linear estimate, exact for a linear effect."""
-    return [n for n in names if cls.params[n].log]
+def _fit_free(names, est) -> list[str]:
+    """Of those, the ones fit.fit refits (it works in ln p: positive values); a negative one
+    (a signed parameter such as a sensor drift downwards) is held at its joint linear
+    estimate, exact for an effect linear in it."""
+    return [n for n in names if est.get(n, 0) > 0]
 
 
 def _start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
@@ -855,7 +856,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     if mode != "fit":
         raise DiagnoseError(f"confirm mode {mode!r}; allowed: auto, fit, linear, none")
     from .simulate import apply_overrides
-    ms, N, k0 = fp.measurements, ana["n_points"], len(fp.free)
+    ms, N, k0 = _analysed_data(fp, ana), ana["n_points"], len(fp.free)
     cands = {c.kind: c for c in fp.candidates}
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
     aic0, bic0 = _aic_bic(ana["chi2_actual"], k0, N)
@@ -863,7 +864,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     for row in _chosen(ana, top, kinds):
         c = cands[row["kind"]]
         names = _effect_free_params(c, row)
-        fit_names = _fit_free(c.cls, names)
+        fit_names = _fit_free(names, row["estimate"])
         start_v, bnds = _start_and_bounds(c, row, fit_names)
         vals = _clip_values(c, row["estimate"])
         vals.update(start_v)
@@ -899,6 +900,15 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
                      fit=fr, free=free2, n_evaluations=fr.n_evaluations)
         out.append(entry)
     return out
+
+
+def _analysed_data(fp: Fingerprints, ana) -> list:
+    """The measurements the analysis ran on: fp's (times, protocols) with ana's data values
+    (analyse() takes other data on the fingerprints' times: the refits must fit those)."""
+    import dataclasses
+    return [m if np.array_equal(m.deflection_m, d) else
+            dataclasses.replace(m, deflection_m=np.asarray(d, float))
+            for m, d in zip(fp.measurements, ana["data_m"])]
 
 
 def _linear_decisive(entries, noise) -> bool:
@@ -946,7 +956,6 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
             for m in g.measurements:
                 curves[i].append((id(m), sample_model(rr, m) if rr.status == "ok" else None,
                                   rr.status))
-    sig = [_sigma(m)[0] for m in ms]
     out = [[] for _ in anas]
     base_of, best_of = {}, {}
     for i, (a, row, est) in enumerate(meta):
@@ -957,7 +966,7 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
             chi = None
         else:
             rs = [d - u for d, u in zip(ana["data_m"], us)]
-            rw = _stack([r / sg for r, sg in zip(rs, sig)])
+            rw = _stack([r / sg for r, sg in zip(rs, ana["sigma"])])     # the data's noise
             chi = (float(rw @ rw), float(np.sqrt(np.mean(_stack(rs) ** 2))), rs)
         if row is None:
             base_of[a] = chi or (ana["chi2_actual"], ana["rmse_actual_m"],
@@ -979,7 +988,7 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
         b = base_of[a]
         N, k0 = ana["n_points"], len(fp.free)
         entry = {"kind": kind, "mode": "linear", "free_added": names,
-                 "fit_free": _fit_free(c.cls, names), "values": {k: est[k] for k in names},
+                 "fit_free": _fit_free(names, est), "values": {k: est[k] for k in names},
                  "std_error": {k: row["estimate_se"].get(k, math.nan) for k in names},
                  "units": {k: c.cls.params[k].unit for k in names},
                  "base_chi2": b[0], "base_rmse_m": b[1], "points_tried": n_tried}
