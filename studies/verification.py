@@ -774,6 +774,7 @@ def merge_e(R, other):
         rows.update({r["preset"]: r for r in other[key]["rows"]})
         R[key] = convergence(sorted(rows.values(), key=lambda r: order.index(r["preset"])
                                     if r["preset"] in order else 99), mine["protocol"])
+        R[key]["merged"] = True
     return R
 
 
@@ -1217,6 +1218,10 @@ def write_doc(R, figs):
             "(f1 - f2)/(f2 - f3) = (h1^p - h2^p)/(h2^p - h3^p); Richardson: "
             "f_inf = f3 + (f3 - f2)/((h2/h3)^p - 1) (p = 2 when the observed p is outside [0.5, 4]).\n")
         L.append(md_table(*T[key]) + "\n")
+        if e.get("merged"):
+            L.append("Rows from separate runs (merged with `--merge-e`): the DR iterations and run "
+                     "times are those of the solver and the machine load of each run, the "
+                     "deflections agree to the solver tolerance whatever the solver version.\n")
         if "standard_rel_to_extrapolated" in e and e["standard_rel_to_extrapolated"] is not None:
             s = e["standard_rel_to_extrapolated"]
             L.append(f"Observed orders: max deflection {e['order_max_mm']:.2f}, hysteresis "
