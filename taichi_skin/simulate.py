@@ -262,7 +262,8 @@ class Simulation:
                 floor = max(floor, 3e-5 * float(peak.max()))
             if self._dr_backend() == "device":
                 self.dr = DeviceRelaxation(self.k, self.free, M, (lo, hi), sv.tolerance,
-                                           floor, sv.max_iterations, check_every=sv.check_every)
+                                           floor, sv.max_iterations,
+                                           check_every=sv.check_every)
             else:
                 self.dr = DynamicRelaxation(self.k, self.free, M, (lo, hi), sv.tolerance,
                                             floor, sv.max_iterations)
