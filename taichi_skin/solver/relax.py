@@ -35,6 +35,74 @@ class StepStats:
     messages: list = field(default_factory=list)
 
 
+class _Members:
+    """Per-member bookkeeping of one relaxed step, shared by the host and device loops:
+    convergence, restarts from the step's start with a larger l_max, stalls."""
+
+    def __init__(self, dr, B, members, fext):
+        self.dr = dr
+        self.act = np.zeros(B, dtype=bool)
+        self.act[members] = True
+        self.fnorm = np.linalg.norm((fext * dr.free).reshape(B, -1), axis=1)
+        self.target = np.maximum(dr.tol * self.fnorm, dr.floor)
+        self.it = np.zeros(B, dtype=int)
+        self.res = np.full(B, np.inf)
+        self.best = np.full(B, np.inf)
+        self.since_best = np.zeros(B, dtype=int)   # iterations since the residual fell 1 %
+        self.restarts = np.zeros(B, dtype=int)
+        self.conv = np.zeros(B, dtype=bool)
+        self.msgs = []
+
+    def residual_looks_wrong(self, rn) -> bool:
+        """Read the inverted-cell flag now (each read is a kernel launch): every 8
+        iterations, and whenever the residual is non-finite, converged or exploding."""
+        a = self.act
+        return bool(self.it.max() % 8 == 0 or not np.all(np.isfinite(rn[a]))
+                    or np.any(rn[a] <= self.target[a]) or np.any(rn[a] > 1e3 * self.best[a]))
+
+    def check(self, rn, bad, step, restart):
+        """Update every active member from its residual norm rn[b] and inverted-cell flag;
+        `step` iterations since the last check; restart(b) puts member b back at the step's
+        start. Returns the members restarted now (not updated this iteration)."""
+        dr = self.dr
+        skip = np.zeros(self.act.shape, dtype=bool)
+        for b in np.flatnonzero(self.act):
+            self.res[b] = rn[b]
+            # a mode past the stability limit either grows or, the tangent softening with
+            # its amplitude, settles into a period-2 limit cycle: the residual stalls
+            stalled = self.since_best[b] > dr.stall
+            diverged = (not np.isfinite(rn[b]) or bad[b] > 0 or stalled
+                        or rn[b] > 1e3 * max(self.best[b], self.target[b]))
+            if diverged and self.restarts[b] < 6:
+                self.restarts[b] += 1
+                dr.hi[b] *= 1.5                             # the tangent was stiffer: safer step
+                restart(b)
+                self.best[b], self.since_best[b], skip[b] = np.inf, 0, True
+                continue
+            if diverged:
+                self.act[b] = False
+                why = (f" (inverted cell {bad[b] - 1})" if bad[b] else
+                       " (residual stalled: oscillation)" if stalled else "")
+                self.msgs.append((b, "diverged" + why))
+                continue
+            if rn[b] < 0.99 * self.best[b]:
+                self.best[b], self.since_best[b] = rn[b], 0
+            else:
+                self.since_best[b] += step
+            if rn[b] <= self.target[b]:
+                self.act[b], self.conv[b] = False, True
+            elif self.it[b] >= dr.max_it:
+                self.act[b] = False
+                self.msgs.append((b, f"no convergence in {dr.max_it} iterations"))
+        return skip
+
+    def stats(self) -> StepStats:
+        dr = self.dr
+        dr.total_iterations += int(self.it.sum())
+        rel = self.res / np.maximum(self.fnorm, dr.floor / dr.tol)
+        return StepStats(self.it, rel, self.conv, self.restarts, self.msgs)
+
+
 class DynamicRelaxation:
     def __init__(self, kernels, free_mask, precond, spectrum, tol=1e-6, floor=1e-9,
                  max_iterations=3000):
@@ -96,19 +164,14 @@ class DynamicRelaxation:
         members = np.arange(B) if members is None else np.asarray(members)
         u = u0.copy()
         v = np.zeros_like(u)
-        act = np.zeros(B, dtype=bool)
-        act[members] = True
-        fnorm = np.linalg.norm((fext * self.free).reshape(B, -1), axis=1)
-        target = np.maximum(self.tol * fnorm, self.floor)
-        it = np.zeros(B, dtype=int)
-        res = np.full(B, np.inf)
-        best = np.full(B, np.inf)
-        since_best = np.zeros(B, dtype=int)     # iterations since the residual last fell 1 %
-        restarts = np.zeros(B, dtype=int)
-        conv = np.zeros(B, dtype=bool)
-        msgs = []
+        mb = _Members(self, B, members, fext)
+        act, it = mb.act, mb.it
         self.k.bad_cell.fill(0)
         bad = np.zeros(B, dtype=np.int32)
+
+        def restart(b):                          # back to the step's start, at rest
+            u[b], v[b] = u0[b], 0.0
+
         sent = None
         for _ in range(self.max_it + 1):
             if sent is None or not np.array_equal(sent, act):   # one launch only on change
@@ -118,45 +181,12 @@ class DynamicRelaxation:
                 fext = load_fn(u)
             r = self.residual(u, fext, act)
             rn = np.linalg.norm(r.reshape(B, -1), axis=1)
-            # inverted cells: the flag is read when the residual looks wrong and every 8
-            # iterations (each read is a kernel launch)
-            if (it.max() % 8 == 0 or not np.all(np.isfinite(rn[act]))
-                    or np.any(rn[act] <= target[act]) or np.any(rn[act] > 1e3 * best[act])):
+            if mb.residual_looks_wrong(rn):
                 bad = self.k.bad_cell.to_numpy()
             if _DEBUG and _DEBUG_DR and it[0] % 10 == 0:
-                print(f"    DR it {it[0]:5d} rel res {rn[0] / max(fnorm[0], 1e-300):.3e} "
-                      f"restarts {restarts[0]} hi {self.hi[0]:.3g}", flush=True)
-            skip = np.zeros(B, dtype=bool)
-            for b in np.flatnonzero(act):
-                res[b] = rn[b]
-                # a mode past the stability limit either grows or, the tangent softening with
-                # its amplitude, settles into a period-2 limit cycle: the residual stalls
-                stalled = since_best[b] > self.stall
-                diverged = (not np.isfinite(rn[b]) or bad[b] > 0 or stalled
-                            or rn[b] > 1e3 * max(best[b], target[b]))
-                if diverged and restarts[b] < 6:
-                    restarts[b] += 1
-                    self.hi[b] *= 1.5                       # the tangent was stiffer: safer step
-                    u[b], v[b] = u0[b], 0.0
-                    best[b] = np.inf
-                    since_best[b] = 0
-                    skip[b] = True
-                    continue
-                if diverged:
-                    act[b] = False
-                    why = (f" (inverted cell {bad[b] - 1})" if bad[b] else
-                           " (residual stalled: oscillation)" if stalled else "")
-                    msgs.append((b, "diverged" + why))
-                    continue
-                if rn[b] < 0.99 * best[b]:
-                    best[b], since_best[b] = rn[b], 0
-                else:
-                    since_best[b] += 1
-                if rn[b] <= target[b]:
-                    act[b], conv[b] = False, True
-                elif it[b] >= self.max_it:
-                    act[b] = False
-                    msgs.append((b, f"no convergence in {self.max_it} iterations"))
+                print(f"    DR it {it[0]:5d} rel res {rn[0] / max(mb.fnorm[0], 1e-300):.3e} "
+                      f"restarts {mb.restarts[0]} hi {self.hi[0]:.3g}", flush=True)
+            skip = mb.check(rn, bad, 1, restart)
             if not act.any():
                 break
             if bad.any():
@@ -175,9 +205,7 @@ class DynamicRelaxation:
                 it[b] += 1
         self.k.active.fill(1)
         self.k.u.from_numpy(u)                 # the fields hold the accepted trial state
-        self.total_iterations += int(it.sum())
-        rel = res / np.maximum(fnorm, self.floor / self.tol)
-        return u, StepStats(it, rel, conv, restarts, msgs)
+        return u, mb.stats()
 
 
 class DeviceRelaxation(DynamicRelaxation):
@@ -237,20 +265,17 @@ class DeviceRelaxation(DynamicRelaxation):
         D["v"].fill(0.0)
         D["fext"].from_numpy(np.ascontiguousarray(fext, dtype=np.float64))
         members = np.arange(B) if members is None else np.asarray(members)
-        act = np.zeros(B, dtype=bool)
-        act[members] = True
-        fnorm = np.linalg.norm((fext * self.free).reshape(B, -1), axis=1)
-        target = np.maximum(self.tol * fnorm, self.floor)
-        it = np.zeros(B, dtype=int)
-        res = np.full(B, np.inf)
-        best = np.full(B, np.inf)
-        since_best = np.zeros(B, dtype=int)
-        restarts = np.zeros(B, dtype=int)
-        conv = np.zeros(B, dtype=bool)
-        msgs = []
+        mb = _Members(self, B, members, fext)
+        act, it = mb.act, mb.it
         self.k.bad_cell.fill(0)
         sent = upd_sent = ab = bad = None
         k = self.check_every
+
+        def restart(b):
+            dk.restart(int(b), D["u0"], D["u"], D["v"])
+            if D["cast"]:
+                dk.restart(int(b), D["u0"], D["ur"], D["v"])
+
         for loop in range(self.max_it + 1):
             if sent is None or not np.array_equal(sent, act):
                 sent = act.copy()
@@ -262,39 +287,11 @@ class DeviceRelaxation(DynamicRelaxation):
             if loop % k == 0 or it[act].max(initial=0) >= self.max_it:
                 rn = np.sqrt(D["rn2"].to_numpy())
                 # the inverted-cell flag: at every check, or (k = 1) when the host loop reads it
-                if (k > 1 or it.max() % 8 == 0 or not np.all(np.isfinite(rn[act]))
-                        or np.any(rn[act] <= target[act]) or np.any(rn[act] > 1e3 * best[act])):
+                if k > 1 or mb.residual_looks_wrong(rn):
                     bad = self.k.bad_cell.to_numpy()
                 elif bad is None:
                     bad = np.zeros(B, dtype=np.int32)
-                for b in np.flatnonzero(act):
-                    res[b] = rn[b]
-                    stalled = since_best[b] > self.stall
-                    diverged = (not np.isfinite(rn[b]) or bad[b] > 0 or stalled
-                                or rn[b] > 1e3 * max(best[b], target[b]))
-                    if diverged and restarts[b] < 6:
-                        restarts[b] += 1
-                        self.hi[b] *= 1.5
-                        dk.restart(int(b), D["u0"], D["u"], D["v"])
-                        if D["cast"]:
-                            dk.restart(int(b), D["u0"], D["ur"], D["v"])
-                        best[b], since_best[b], skip[b] = np.inf, 0, True
-                        continue
-                    if diverged:
-                        act[b] = False
-                        why = (f" (inverted cell {bad[b] - 1})" if bad[b] else
-                               " (residual stalled: oscillation)" if stalled else "")
-                        msgs.append((b, "diverged" + why))
-                        continue
-                    if rn[b] < 0.99 * best[b]:
-                        best[b], since_best[b] = rn[b], 0
-                    else:
-                        since_best[b] += k
-                    if rn[b] <= target[b]:
-                        act[b], conv[b] = False, True
-                    elif it[b] >= self.max_it:
-                        act[b] = False
-                        msgs.append((b, f"no convergence in {self.max_it} iterations"))
+                skip = mb.check(rn, bad, k, restart)
                 if not act.any():
                     break
                 if bad.any():
@@ -314,6 +311,4 @@ class DeviceRelaxation(DynamicRelaxation):
         u = D["u"].to_numpy()
         self.k.active.fill(1)
         self.k.u.from_numpy(u.astype(self.k.np_real))
-        self.total_iterations += int(it.sum())
-        rel = res / np.maximum(fnorm, self.floor / self.tol)
-        return u, StepStats(it, rel, conv, restarts, msgs)
+        return u, mb.stats()
