@@ -1276,7 +1276,14 @@ def main(argv=None):
     rpath = OUT / "results.json"
     R = json.loads(rpath.read_text()) if rpath.is_file() else {}
     if args.merge_e:
-        R = merge_e(R, json.loads(Path(args.merge_e).read_text()))
+        try:
+            other = json.loads(Path(args.merge_e).read_text())
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"--merge-e {args.merge_e}: not a readable results.json ({exc})")
+        if not any(k in other for k in ("e", "e_static")):
+            raise SystemExit(f"--merge-e {args.merge_e}: no (e) results in it; allowed: a "
+                             "results.json written by --parts e")
+        R = merge_e(R, other)
         rpath.write_text(json.dumps(strip_for_json(R), indent=1))
         args.doc_only = True
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
