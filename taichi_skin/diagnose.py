@@ -68,6 +68,8 @@ EF_MIN = 0.5                     # an effect must explain at least half of the r
                                  # part above the noise
 BIC_MIN = 10.0                   # and lower the BIC by at least this ("very strong" evidence)
 NOISE_REACHED = 1.3              # a refit RMSE within 1.3x the noise explains the data
+CLOSE_FACTOR = 2.0               # a rival's linear estimate this near the noise may reach it
+BIC_DECISIVE = 10.0              # Delta BIC between two rivals that decides (Kass-Raftery)
 FLOOR_FACTOR = 2.0               # refuse a missing-physics verdict below 2x the floor
 FINER = {"tiny": "coarse", "coarse": "standard", "standard": "fine"}
 PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"}
@@ -836,16 +838,19 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     candidate at its linearised estimate (free parameters stepped too) and the base at its
     linearised refit; standard errors are the linear ones. `ana` may be a list of analyses of
     data on the same fingerprints (mode "linear": one solve for all; a list of lists back).
-    mode "auto": the linear confirmation, then fit.fit refits of the same candidates when no
-    linearised refit reaches the noise (NOISE_REACHED x noise): a nonlinear effect or a poor
-    linear estimate is refitted, a decisive linear answer costs one solve.
+    mode "auto": the linear confirmation, then fit.fit refits when it does not settle the
+    question: of the same candidates when no linearised refit reaches the noise
+    (NOISE_REACHED x noise: a nonlinear effect or a poor linear estimate), of the winner and
+    its close rivals when one does but a rival's linear estimate is within CLOSE_FACTOR x
+    the noise (a linearisation error of that size can reverse the order). A decisive
+    linear answer costs one solve.
     kinds: confirm these candidates instead of the top ones."""
     if mode == "auto":
         lin = confirm(fp, ana, top, "linear", lattice, max_iter, quiet, kinds)
         if _linear_decisive(lin, ana["noise_m"]):
             return lin
         fits = {e["kind"]: e for e in confirm(fp, ana, top, "fit", lattice, max_iter, quiet,
-                                               kinds or [e["kind"] for e in lin])}
+                                               _refit_kinds(lin, ana["noise_m"]))}
         # a refit that fails keeps its linear figures (marked mode "linear")
         return [fits[e["kind"]] if fits.get(e["kind"], {}).get("status") == "ok" else e
                 for e in lin]
@@ -911,15 +916,39 @@ def _analysed_data(fp: Fingerprints, ana) -> list:
             for m, d in zip(fp.measurements, ana["data_m"])]
 
 
+def _usable(entries) -> list:
+    return [e for e in entries if e.get("status") == "ok" and math.isfinite(e.get("rmse_m",
+                                                                                math.nan))]
+
+
+def _close_rivals(entries, noise) -> list:
+    """Linear entries other than the lowest-BIC one whose estimate is within CLOSE_FACTOR x
+    the noise: their own refit may reach the noise too."""
+    ok = _usable(entries)
+    win = min(ok, key=lambda e: e["delta_bic"])
+    return [e for e in ok if e["kind"] != win["kind"] and e["rmse_m"] <= CLOSE_FACTOR * noise]
+
+
 def _linear_decisive(entries, noise) -> bool:
     """The linearised confirmations settle the question when the one with the lowest BIC
-    reaches the noise: the data are explained, a refit could only confirm it."""
-    ok = [e for e in entries if e.get("status") == "ok" and math.isfinite(e.get("rmse_m",
-                                                                              math.nan))]
+    reaches the noise and no rival comes close to it: the data are explained, a refit could
+    only confirm it."""
+    ok = _usable(entries)
     if not ok:
         return False
     win = min(ok, key=lambda e: e["delta_bic"])
-    return win["rmse_m"] <= NOISE_REACHED * noise
+    return win["rmse_m"] <= NOISE_REACHED * noise and not _close_rivals(ok, noise)
+
+
+def _refit_kinds(entries, noise) -> list:
+    """What auto mode refits when the linear answer is not decisive: every entry when no
+    linear estimate reaches the noise, else the winner and its close rivals."""
+    ok = _usable(entries)
+    if ok:
+        win = min(ok, key=lambda e: e["delta_bic"])
+        if win["rmse_m"] <= NOISE_REACHED * noise:
+            return [win["kind"]] + [e["kind"] for e in _close_rivals(ok, noise)]
+    return [e["kind"] for e in entries]
 
 
 def _chosen(ana, top, kinds=None) -> list:
@@ -1147,10 +1176,14 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                      f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
         alts = _inseparable(win, confirmed, noise)
         if alts:
+            why = ("both refits reach the noise and their BIC differs by less than "
+                   f"{BIC_DECISIVE:g}" if win["rmse_m"] <= NOISE_REACHED * noise else
+                   "neither refit reaches the noise, so the BIC difference is not decisive")
             text += (" Not separable from it with this protocol: " + ", ".join(
-                f"{cf['kind']} (refit RMSE {um(cf['rmse_m'])})" for cf in alts) +
-                f"; neither refit reaches the noise, so the BIC difference is not decisive. "
-                "A longer dwell or return, or another probe depth, tells them apart.")
+                f"{cf['kind']} (refit RMSE {um(cf['rmse_m'])}, Delta BIC "
+                f"{cf['delta_bic']:+.4g})" for cf in alts) +
+                f"; {why}. A longer dwell or return, or another probe depth, tells them "
+                "apart.")
     else:
         alts = []
         text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
@@ -1163,14 +1196,16 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
 
 
 def _inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED, rmse_ratio=1.2):
-    """Confirmed rivals of the winner that the data cannot reject: when the winner's refit
+    """Confirmed rivals of the winner that the data cannot reject. When the winner's refit
     does not reach the noise (RMSE > noise_factor x noise, so both models are misspecified
     and their BIC gap says little), a rival whose refit RMSE is within rmse_ratio of the
-    winner's is as plausible."""
+    winner's is as plausible. When it does, a rival that reaches the noise as well with a
+    BIC within BIC_DECISIVE of the winner's explains the data as well."""
+    rivals = [cf for cf in confirmed if cf is not win and cf["kind"] != win["kind"]]
     if win["rmse_m"] <= noise_factor * noise:
-        return []
-    return [cf for cf in confirmed if cf is not win and cf["kind"] != win["kind"]
-            and cf["rmse_m"] <= rmse_ratio * win["rmse_m"]]
+        return [cf for cf in rivals if cf["rmse_m"] <= noise_factor * noise
+                and cf["delta_bic"] - win["delta_bic"] < BIC_DECISIVE]
+    return [cf for cf in rivals if cf["rmse_m"] <= rmse_ratio * win["rmse_m"]]
 
 
 # ============================================================================ driver

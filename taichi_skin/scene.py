@@ -191,6 +191,7 @@ class Solver:
     multigrid_sweeps: int = 4            # z-line Gauss-Seidel sweeps per level and side
     dr_backend: str = "auto"             # device (Taichi kernels), host (numpy), auto
     check_every: int = 4                 # device loop: residual norms read every k its
+    adaptive_bounds: bool = True         # refine l_min / l_max from the iterates (section 6)
     arch: str = "cpu"
     precision: str = "f64"
     kinematics: str = "large"

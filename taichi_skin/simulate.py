@@ -269,6 +269,7 @@ class Simulation:
                                             floor, sv.max_iterations)
         else:
             self.dr.M, self.dr.lo, self.dr.hi = M, lo, hi
+        self.dr.adaptive_bounds = sv.adaptive_bounds
         if u is not None and sv.kinematics == "large":
             # the assembled tangent is approximate: measure l_max on the true one
             self.dr.hi = np.maximum(hi, 1.15 * self.dr.estimate_lmax(u))
@@ -355,6 +356,7 @@ class Simulation:
                    FixedSteps(jetmod.time_grid(sched, dt_scale)))
         t, u_prev, dt_prev = 0.0, None, None
         self._fext_prev = None
+        load_scale = np.zeros(B)               # the largest load so far: the force scale
         n = 0
         try:
             while not stepper.done(t) and n < max_steps:
@@ -364,12 +366,15 @@ class Simulation:
                 self.set_step(dt)
                 frac = self.load_fraction(t_new)
                 fext = (frac * self.p_peak)[:, None, None] * self.g
+                load_scale = np.maximum(load_scale, np.linalg.norm(
+                    (fext * self.free[None]).reshape(B, -1), axis=1))
                 self._dt_now = dt
                 u0, pred = u.copy(), None
                 if u_prev is not None and stepper.smooth(t, t_new):
                     pred = u + (dt / dt_prev) * (u - u_prev)       # 2nd-order predictor
                     u0 = u + min(dt / dt_prev, 1.0) * (u - u_prev)
                 members = np.flatnonzero(alive)
+                self.dr.load_scale = load_scale
                 u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
                 if not st.converged[alive].all() and not getattr(self, "_continuing", False):
                     u_new, st = self._continuation(u, fext, t_new, members)
@@ -390,7 +395,7 @@ class Simulation:
                 self._surface_traction(szz, fext, u_new)
                 self.k.commit()
                 self._fext_prev = fext
-                self._check_tangent(st, jump=not stepper.smooth(t, t_new))
+                self._check_tangent(st, jump=stepper.jumps(t, t_new))
                 u_prev, dt_prev, u, t = u, dt, u_new, t_new
                 n += 1
                 times.append(t); phases.append(phase); pres.append(frac * self.p_peak)
@@ -531,6 +536,9 @@ class FixedSteps:
     def smooth(self, t0, t1):
         return True
 
+    def jumps(self, t0, t1):
+        return False
+
     def check(self, sim, t, dt, st, u_new=None, pred=None):
         self.i += 1
         return True, None
@@ -574,6 +582,10 @@ class AdaptiveSteps:
             dt = min(dt, self.load_tol / df, s.dt_ramp_s * 5)
         if abs(t - self.release) < 1e-9 and s.return_s > 0:
             dt = min(s.dt_dwell_s, 0.02 * self.tau_min)   # first step after the release
+        elif abs(t - s.ramp_s) < 1e-9 and s.dwell_s > 0:
+            # the load stops rising: the ramp's overstress relaxes as exp(-t / tau), a
+            # change of 1 - exp(-0.5) = 39 % in tau / 2, within the q-rate bound of check
+            dt = min(dt, 0.5 * self.tau_min)
         dt = float(np.clip(dt, s.dt_min_s, s.dt_max_s))
         for tb in (s.ramp_s, self.release, self.end):     # land exactly on the next boundary
             if t < tb - 1e-9:
@@ -583,8 +595,13 @@ class AdaptiveSteps:
         return dt
 
     def smooth(self, t0, t1):
-        # no extrapolation across the release, nor from the jump step itself
-        return not (t0 <= self.release + 1e-9 < t1) and not self.after_jump
+        # no extrapolation across the release, nor from the jump step itself, nor from the
+        # end of the ramp (the load rate jumps to zero there: a kink, not a curvature)
+        kink = self.s.dwell_s > 0 and abs(t0 - self.s.ramp_s) < 1e-9
+        return not self.jumps(t0, t1) and not self.after_jump and not kink
+
+    def jumps(self, t0, t1):
+        return t0 <= self.release + 1e-9 < t1
 
     after_jump = False
 

@@ -250,8 +250,32 @@ def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise(monk
     out = dg.confirm(None, ana, mode="auto")
     assert calls == [("linear", None), ("fit", ["a", "b"])]
     assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear")]
+    calls.clear()
+    lin_rmse.clear()
+    lin_rmse.update(a=0.6e-6, b=0.9e-6, c=3e-6)    # a reaches the noise, b is close: refit both
+    out = dg.confirm(None, ana, mode="auto")
+    assert calls == [("linear", None), ("fit", ["a", "b"])]
+    assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear"),
+                                                      ("c", "linear")]
     assert not dg._linear_decisive([dict(kind="a", status="ok", rmse_m=math.nan)], 0.5e-6)
     assert not dg._linear_decisive([], 0.5e-6)
+
+
+def test_rivals_that_both_reach_the_noise_are_reported_inseparable():
+    """Two confirmed effects that both reach the noise with BICs less than 10 apart explain
+    the data equally well: the verdict names the rival; 10 or more apart, the data decide;
+    a rival above the noise is no rival when the winner reaches it."""
+    from taichi_skin import diagnose as dg
+    noise = 0.5e-6
+    win = dict(kind="second_maxwell", rmse_m=0.50e-6, delta_bic=-800.0)
+    near = dict(kind="volumetric_creep", rmse_m=0.51e-6, delta_bic=-795.0)
+    far = dict(kind="volumetric_creep", rmse_m=0.55e-6, delta_bic=-700.0)
+    above = dict(kind="strain_stiffening", rmse_m=0.9e-6, delta_bic=-799.0)
+    assert dg._inseparable(win, [win, near, above], noise) == [near]
+    assert dg._inseparable(win, [win, far, above], noise) == []
+    # neither reaches the noise: a rival within 1.2x the winner's RMSE is as plausible
+    w2 = dict(win, rmse_m=2e-6)
+    assert dg._inseparable(w2, [w2, dict(above, rmse_m=2.3e-6)], noise) != []
 
 
 def test_candidate_columns():

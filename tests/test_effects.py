@@ -160,8 +160,10 @@ def test_sensor_drift_grows_through_the_return(runs):
     base, _, on = runs
     sd = on["sensor_drift"]
     d = ON["sensor_drift"]["drift_um_per_s"] * 1e-6
+    # the two solids are one model converged to the solver tolerance by separate members
+    # (their iterations may part at round-off): equal to 1e-9 of the peak, not bitwise
     np.testing.assert_allclose(sd.deflection_m - base.deflection_m, d * sd.time_s, rtol=1e-9,
-                               atol=1e-15)
+                               atol=1e-9 * base.deflection_m.max())
     ir = on["incomplete_recovery"]
     late = sd.time_s > RELEASE + 0.5
     assert np.ptp((ir.deflection_m - base.deflection_m)[late]) < 1e-12

@@ -355,11 +355,13 @@ class _Identity:
 def test_stalled_limit_cycle_restarts_with_larger_lmax(stall):
     """l_max underestimated 10x on a softening spring: the iteration settles into a period-2
     limit cycle that neither grows nor turns NaN. The stall test restarts it with a larger
-    l_max and it converges; without the stall test it runs out of iterations."""
+    l_max and it converges; without the stall test it runs out of iterations. (The bounds
+    refined from the iterates are off here: they would cure it first, next test.)"""
     from taichi_skin.solver.relax import DynamicRelaxation
     dr = DynamicRelaxation(_SofteningSpring(), np.ones((1, 3), bool), _Identity(),
                            ([0.9], [1.0]), tol=1e-8, floor=1e-14,
                            max_iterations=3000)
+    dr.adaptive_bounds = False
     if stall is None:
         dr.stall = 10 ** 9
     u, st = dr.solve(np.zeros((1, 1, 3)), np.full((1, 1, 3), 1e-3))
@@ -408,15 +410,19 @@ def test_device_relaxation_takes_the_host_loops_path(young_short):
     check_every iterations): with check_every = 1 the same iterates as the host loop with the
     Taichi V-cycle (deflection to 1e-12, same iteration counts) for a 2-member ensemble; with
     check_every = 4 a member may run up to 3 iterations past convergence: equal to the solver
-    tolerance (1e-7 relative) at no more than 4 extra iterations per step and member."""
+    tolerance (1e-7 relative) at no more than 4 extra iterations per step and member. (The
+    spectral bounds refined from the iterates move at the checks only, so the k = 4 path is
+    compared with them off in both loops, the k = 1 path with them on.)"""
     members = [MEMBERS[0], MEMBERS[2]]
-    host = Simulation(apply_overrides(young_short, {"solver.dr_backend": "host",
-                                                    "solver.multigrid_backend": "taichi"}),
-                      members, quiet=True)
-    h = host.run()
-    for k, tol in ((1, 1e-12), (4, 1e-7)):
+    for k, tol, bounds in ((1, 1e-12, True), (4, 1e-7, False)):
+        host = Simulation(apply_overrides(young_short, {"solver.dr_backend": "host",
+                                                        "solver.multigrid_backend": "taichi",
+                                                        "solver.adaptive_bounds": bounds}),
+                          members, quiet=True)
+        h = host.run()
         sim = Simulation(apply_overrides(young_short, {"solver.dr_backend": "device",
-                                                       "solver.check_every": k}),
+                                                       "solver.check_every": k,
+                                                       "solver.adaptive_bounds": bounds}),
                          members, quiet=True)
         d = sim.run()
         assert type(sim.dr).__name__ == "DeviceRelaxation"
@@ -432,3 +438,43 @@ def test_device_relaxation_takes_the_host_loops_path(young_short):
 def test_dr_backend_choice_is_checked():
     with pytest.raises(taichi_skin.SceneError, match="solver.dr_backend.*allowed"):
         taichi_skin.load_scene(YOUNG, {"solver.dr_backend": "gpu"})
+
+
+def test_rayleigh_bounds_cure_an_underestimated_lmax_without_restart():
+    """The same spring, l_max underestimated 10x: the Rayleigh quotient of the iterates
+    proves the stiffer tangent, l_max moves to it within the step and the member converges
+    to the equilibrium with no restart, in fewer iterations than the stall-and-restart path."""
+    from taichi_skin.solver.relax import DynamicRelaxation
+
+    def run(adaptive):
+        dr = DynamicRelaxation(_SofteningSpring(), np.ones((1, 3), bool), _Identity(),
+                               ([0.9], [1.0]), tol=1e-8, floor=1e-14, max_iterations=3000)
+        dr.adaptive_bounds = adaptive
+        return dr, *dr.solve(np.zeros((1, 1, 3)), np.full((1, 1, 3), 1e-3))
+
+    dr, u, st = run(True)
+    assert st.converged[0] and st.restarts[0] == 0
+    assert dr.hi[0] > 5.0                              # the true l_max is 10
+    f = np.zeros_like(u)
+    dr.k.internal_force_nd(u, f)
+    np.testing.assert_allclose(f[0, 0], 1e-3, rtol=1e-7)
+    _, _, st_off = run(False)
+    assert st.iterations[0] < st_off.iterations[0]
+
+
+def test_rayleigh_quotient_of_a_linear_system_lies_in_its_spectrum():
+    """On a linear SPD system (K diagonal, eigenvalues 1..50, identity M) the quotient
+    (dr . dz) / (-dr . v), dr = -K v, lies within [l_min, l_max] for any update v and
+    equals the eigenvalue along an eigenvector; a non-positive part means no estimate."""
+    from taichi_skin.solver.relax import DynamicRelaxation
+    rng = np.random.default_rng(3)
+    k = np.linspace(1.0, 50.0, 30)
+    for _ in range(20):
+        v = rng.standard_normal(30)
+        dr = -k * v
+        assert 1.0 <= DynamicRelaxation.rayleigh(float(dr @ dr), -float(dr @ v)) <= 50.0
+    e = np.zeros(30)
+    e[7] = 0.3
+    dr = -k * e
+    assert DynamicRelaxation.rayleigh(float(dr @ dr), -float(dr @ e)) == pytest.approx(k[7])
+    assert DynamicRelaxation.rayleigh(-1.0, 1.0) == np.inf

@@ -47,9 +47,32 @@ def heavy_ball(Z: f2, free: ti.types.ndarray(ndim=1), alpha: f1, beta: f1, act: 
 
 
 @ti.kernel
+def rayleigh(R: f2, Z: f2, free: ti.types.ndarray(ndim=1), v: ti.types.ndarray(ndim=2),
+             act: i1, Rp: f2, Zp: f2, have: i1, num: f1, den: f1):
+    """Section 6: the Rayleigh quotient's parts along the last update v, num = dr . dz and
+    den = -dr . v (dr = r - r_prev, dz = M^-1 dr; zero without a previous iterate), then
+    r and M^-1 r become the previous ones."""
+    for b in num:
+        if act[b]:
+            num[b], den[b] = 0.0, 0.0
+    for b, i in ti.ndrange(R.shape[0], R.shape[1]):
+        if act[b]:
+            z = Z[b, i] * free[i // 3][i % 3]
+            if have[b]:
+                dr = R[b, i] - Rp[b, i]
+                num[b] += dr * (z - Zp[b, i])
+                den[b] -= dr * v[b, i // 3][i % 3]
+            Rp[b, i], Zp[b, i] = R[b, i], z
+    for b in have:
+        if act[b]:
+            have[b] = 1
+
+
+@ti.kernel
 def restart(b: ti.i32, u0: ti.types.ndarray(ndim=2), u: ti.types.ndarray(ndim=2),
-            v: ti.types.ndarray(ndim=2)):
-    """A member that diverged restarts from the step's start, at rest."""
+            v: ti.types.ndarray(ndim=2), have: i1, num: f1):
+    """A member that diverged restarts from the step's start, at rest, without history."""
     for n in range(u.shape[1]):
         u[b, n] = u0[b, n]
         v[b, n] = ti.Vector.zero(ti.f64, 3)
+    have[b], num[b] = 0, 0.0

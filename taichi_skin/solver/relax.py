@@ -44,6 +44,8 @@ class _Members:
         self.act = np.zeros(B, dtype=bool)
         self.act[members] = True
         self.fnorm = np.linalg.norm((fext * dr.free).reshape(B, -1), axis=1)
+        if dr.load_scale is not None:         # the largest load so far (the return: peak)
+            self.fnorm = np.maximum(self.fnorm, dr.load_scale)
         self.target = np.maximum(dr.tol * self.fnorm, dr.floor)
         self.it = np.zeros(B, dtype=int)
         self.res = np.full(B, np.inf)
@@ -114,6 +116,12 @@ class DynamicRelaxation:
         self.tol, self.floor, self.max_it = tol, floor, max_iterations
         self.total_iterations = 0
         self.stall = 60      # iterations without a 1 % fall of the residual: unstable
+        # force scale of the relative tolerance per member; None: the step's own load. The
+        # simulation sets the largest load applied so far, so that a step under a small or
+        # vanished load (the free return) is converged as tightly as the loaded ones
+        # relative to the forces of the test, not to 1e-6 of nothing.
+        self.load_scale = None
+        self.adaptive_bounds = True   # refine l_min, l_max from the iterates (refine_spectrum)
 
     def estimate_lmax(self, u, iters=12):
         """Largest eigenvalue of M^-1 J(u) for every member by power iteration, J the true
@@ -143,6 +151,26 @@ class DynamicRelaxation:
         self._zmax = z / np.maximum(np.linalg.norm(z.reshape(B, -1), axis=1), 1e-300)[:, None, None]
         return np.abs(lam)
 
+    @staticmethod
+    def rayleigh(num, den):
+        """Rayleigh quotient of M^-1 K in the K inner product along the last update v:
+        with dr = r_n - r_n-1 ~ -K v and dz = M^-1 dr, (K v)^T M^-1 (K v) / v^T K v =
+        (dr . dz) / (-dr . v): it lies in [l_min, l_max] and costs no force evaluation."""
+        return num / den if num > 0 and den > 0 else np.inf
+
+    def refine_spectrum(self, b, lam):
+        """Section 6, checked not assumed: the iterate's own Rayleigh quotient proves a
+        softer mode than l_min (slow convergence) or a stiffer one than l_max (the true
+        tangent stiffened past the last build: slow, then unstable); either bound moves to
+        it for the rest of the step and until the next build. Applied from the 5th
+        iteration (the first updates carry the predictor's transient)."""
+        if not (self.adaptive_bounds and np.isfinite(lam)):
+            return
+        if lam < 0.9 * self.lo[b]:
+            self.lo[b] = lam
+        elif lam > self.hi[b]:
+            self.hi[b] = lam
+
     def momentum(self, b):
         hi = 1.1 * self.hi[b]                               # margins for the nonlinear tangent
         lo = min(max(0.9 * self.lo[b], 1e-4 * hi), 0.5 * hi)
@@ -169,8 +197,13 @@ class DynamicRelaxation:
         self.k.bad_cell.fill(0)
         bad = np.zeros(B, dtype=np.int32)
 
+        rp, zp = np.zeros_like(u), np.zeros_like(u)    # last residual and M^-1 r
+        have = np.zeros(B, dtype=bool)
+        lam = np.full(B, np.inf)                # pending Rayleigh estimate (next iteration)
+
         def restart(b):                          # back to the step's start, at rest
             u[b], v[b] = u0[b], 0.0
+            have[b], lam[b] = False, np.inf
 
         sent = None
         for _ in range(self.max_it + 1):
@@ -199,6 +232,14 @@ class DynamicRelaxation:
             Z = (self.M.apply_members(R, idx) if hasattr(self.M, "apply_members") else
                  self.M.apply(R)).T.reshape(idx.size, -1, 3)
             for j, b in enumerate(idx):
+                z = Z[j] * self.free[0]
+                if it[b] >= 5:
+                    self.refine_spectrum(b, lam[b])
+                lam[b] = np.inf
+                if have[b]:
+                    dr_, dz = r[b] - rp[b], z - zp[b]
+                    lam[b] = self.rayleigh(float(np.vdot(dr_, dz)), -float(np.vdot(dr_, v[b])))
+                rp[b], zp[b], have[b] = r[b], z, True
                 alpha, beta = self.momentum(b)
                 v[b] = beta * v[b] + alpha * Z[j] * self.free[0]
                 u[b] += v[b]
@@ -234,7 +275,10 @@ class DeviceRelaxation(DynamicRelaxation):
                      u0=vec(f64, (B, N)), fext=vec(f64, (B, N)), f=vec(real, (B, N)),
                      free=vec(f64, (N,)), act=ti.ndarray(ti.i32, B),
                      upd=ti.ndarray(ti.i32, B), rn2=ti.ndarray(f64, B),
-                     alpha=ti.ndarray(f64, B), beta=ti.ndarray(f64, B))
+                     alpha=ti.ndarray(f64, B), beta=ti.ndarray(f64, B),
+                     Rp=ti.ndarray(f64, (B, 3 * N)), Zp=ti.ndarray(f64, (B, 3 * N)),
+                     have=ti.ndarray(ti.i32, B), num=ti.ndarray(f64, B),
+                     den=ti.ndarray(f64, B))
             d["cast"] = real != f64
             d["ur"] = vec(real, (B, N)) if d["cast"] else d["u"]
             d["free"].from_numpy(np.ascontiguousarray(self.free[0], dtype=np.float64))
@@ -263,6 +307,8 @@ class DeviceRelaxation(DynamicRelaxation):
         if D["cast"]:
             D["ur"].from_numpy(u0.astype(self.k.np_real))
         D["v"].fill(0.0)
+        D["have"].fill(0)
+        D["num"].fill(0.0)
         D["fext"].from_numpy(np.ascontiguousarray(fext, dtype=np.float64))
         members = np.arange(B) if members is None else np.asarray(members)
         mb = _Members(self, B, members, fext)
@@ -272,9 +318,9 @@ class DeviceRelaxation(DynamicRelaxation):
         k = self.check_every
 
         def restart(b):
-            dk.restart(int(b), D["u0"], D["u"], D["v"])
+            dk.restart(int(b), D["u0"], D["u"], D["v"], D["have"], D["num"])
             if D["cast"]:
-                dk.restart(int(b), D["u0"], D["ur"], D["v"])
+                dk.restart(int(b), D["u0"], D["ur"], D["v"], D["have"], D["num"])
 
         for loop in range(self.max_it + 1):
             if sent is None or not np.array_equal(sent, act):
@@ -297,6 +343,9 @@ class DeviceRelaxation(DynamicRelaxation):
                 if bad.any():
                     self.k.bad_cell.fill(0)
                     bad[:] = 0
+                num, den = D["num"].to_numpy(), D["den"].to_numpy()
+                for b in np.flatnonzero(act & ~skip & (it >= 5)):
+                    self.refine_spectrum(b, self.rayleigh(num[b], den[b]))
                 ab = self._momenta(B, D, ab)
             upd = act & ~skip
             if not upd.any():
@@ -305,6 +354,8 @@ class DeviceRelaxation(DynamicRelaxation):
                 upd_sent = upd.copy()
                 D["upd"].from_numpy(upd.astype(np.int32))
             cyc.cycle(B, D["upd"])
+            dk.rayleigh(R, Z, D["free"], D["v"], D["upd"], D["Rp"], D["Zp"], D["have"],
+                        D["num"], D["den"])
             dk.heavy_ball(Z, D["free"], D["alpha"], D["beta"], D["upd"], D["v"], D["u"],
                           D["ur"], D["cast"])
             it[upd] += 1
