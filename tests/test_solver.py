@@ -478,3 +478,24 @@ def test_rayleigh_quotient_of_a_linear_system_lies_in_its_spectrum():
     dr = -k * e
     assert DynamicRelaxation.rayleigh(float(dr @ dr), -float(dr @ e)) == pytest.approx(k[7])
     assert DynamicRelaxation.rayleigh(-1.0, 1.0) == np.inf
+
+
+def test_vanished_load_converges_relative_to_the_largest_load_so_far():
+    """The free return: f_ext = 0, so a tolerance relative to the step's own load would ask
+    for the absolute floor. With load_scale (the largest load so far) the step stops at
+    tol x that scale: residual below it, and fewer iterations than down to the floor."""
+    from taichi_skin.solver.relax import DynamicRelaxation
+
+    def run(scale):
+        dr = DynamicRelaxation(_SofteningSpring(), np.ones((1, 3), bool), _Identity(),
+                               ([0.9], [10.0]), tol=1e-6, floor=1e-14, max_iterations=3000)
+        dr.load_scale = scale
+        u, st = dr.solve(np.full((1, 1, 3), 1e-3), np.zeros((1, 1, 3)))
+        f = np.zeros_like(u)
+        dr.k.internal_force_nd(u, f)
+        return st, float(np.linalg.norm(f))
+
+    st, r = run(np.array([1e-2]))
+    assert st.converged[0] and 1e-14 < r <= 1e-6 * 1e-2
+    st0, r0 = run(None)
+    assert st0.converged[0] and r0 <= 1e-14 and st.iterations[0] < st0.iterations[0]
