@@ -241,7 +241,7 @@ class DynamicRelaxation:
                     lam[b] = self.rayleigh(float(np.vdot(dr_, dz)), -float(np.vdot(dr_, v[b])))
                 rp[b], zp[b], have[b] = r[b], z, True
                 alpha, beta = self.momentum(b)
-                v[b] = beta * v[b] + alpha * Z[j] * self.free[0]
+                v[b] = beta * v[b] + alpha * z
                 u[b] += v[b]
                 it[b] += 1
         self.k.active.fill(1)
