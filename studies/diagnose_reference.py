@@ -2,6 +2,7 @@
 
     python studies/diagnose_reference.py [--curves young_dwell_1s elderly_dwell_1s]
                                          [--lattice coarse] [--return-s 60] [--confirm linear]
+                                         [--reuse-fit] [--append]
 
 The reference curves of shared/reference/ (also in taichi_skin/data/reference/) solve the
 same creep test with another code and, on purpose or by necessity, other physics:
@@ -76,26 +77,36 @@ def reference_measurement(name: str, return_s: float) -> Measurement:
                        protocol=Protocol(ramp, dwell, return_s, 20.0))
 
 
-def run_curve(name: str, lattice: str, return_s: float, confirm: str) -> dict:
+def base_fit(scene, m: Measurement, out: Path, reuse: bool) -> tuple[float, dict, dict, float]:
+    """The base fit (RMSE, values, overrides, wall s), or the one written before with --reuse-fit."""
+    done = out / "fit" / "fit.json"
+    if reuse and done.exists():
+        d = json.loads(done.read_text())
+        values = {k: p["value"] for k, p in d["parameters"].items()}
+        return d["rmse_m"], values, d["overrides"], d["wall_s"]
+    t0 = time.time()
+    fr = fit(scene, [m], FREE, max_iter=12)
+    write_fit(fr, out / "fit")
+    return fr.rmse, fr.values, fr.overrides, time.time() - t0
+
+
+def run_curve(name: str, lattice: str, return_s: float, confirm: str, reuse: bool) -> dict:
     subject = name.split("_")[0]
     m = reference_measurement(name, return_s)
     scene = taichi_skin.load_scene(SCENES[subject], {"lattice.preset": lattice,
                                                      "schedule.ramp_shape": "linear_pressure"})
     out = OUT / name
-    t0 = time.time()
-    fr = fit(scene, [m], FREE, max_iter=12)
-    write_fit(fr, out / "fit")
-    t_fit = time.time() - t0
-    print(f"[{name}] base fit: RMSE {fr.rmse * 1e6:.2f} um in {t_fit:.0f} s; "
-          f"{', '.join(f'{k} {v:.4g}' for k, v in fr.values.items())}", flush=True)
-    fitted = apply_overrides(scene, fr.overrides)
+    rmse, values, overrides, t_fit = base_fit(scene, m, out, reuse)
+    print(f"[{name}] base fit: RMSE {rmse * 1e6:.2f} um in {t_fit:.0f} s; "
+          f"{', '.join(f'{k} {v:.4g}' for k, v in values.items())}", flush=True)
+    fitted = apply_overrides(scene, overrides)
     t0 = time.time()
     res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm, floor=("steps", "solver"),
                       out=out / "diagnose", max_iter=8)
     t_dg = time.time() - t0
     print(f"[{name}] diagnose in {t_dg:.0f} s: {res.verdict}", flush=True)
     return dict(curve=name, lattice=lattice, return_s=return_s, points=int(m.time_s.size),
-                fit_rmse_um=fr.rmse * 1e6, fit_values=fr.values, fit_wall_s=t_fit,
+                fit_rmse_um=rmse * 1e6, fit_values=values, fit_wall_s=t_fit,
                 code=res.code, winner=res.winner, verdict=res.verdict,
                 ranking=[(r["kind"], float(r["explained"])) for r in res.ranking],
                 confirmations=[dict(kind=c["kind"], status=c.get("status"),
@@ -135,11 +146,18 @@ def main():
     ap.add_argument("--lattice", default="coarse")
     ap.add_argument("--return-s", type=float, default=60.0)
     ap.add_argument("--confirm", default="linear", choices=("linear", "fit", "auto"))
+    ap.add_argument("--reuse-fit", action="store_true",
+                    help="take the base fit from an earlier run's fit/fit.json where there is one")
+    ap.add_argument("--append", action="store_true",
+                    help="keep the curves already in summary.json, replacing those run again")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     rows = []
+    if args.append and (OUT / "summary.json").exists():
+        rows = [r for r in json.loads((OUT / "summary.json").read_text())
+                if r["curve"] not in args.curves]
     for name in args.curves:
-        rows.append(run_curve(name, args.lattice, args.return_s, args.confirm))
+        rows.append(run_curve(name, args.lattice, args.return_s, args.confirm, args.reuse_fit))
         (OUT / "summary.json").write_text(json.dumps(rows, indent=1, default=float))
         (OUT / "summary.md").write_text(summary_md(rows))
     print(f"wrote {OUT / 'summary.md'}")
