@@ -529,6 +529,7 @@ def _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits) -> dict:
             "linear_in_range": in_range,
             "explained_excess": (float(min(gain / excess, 1.0)) if excess > 0 else 0.0),
             "columns": [col.label for col in combo], "coef": coef.tolist(), "k": len(combo),
+            "tied": [list(col.amp) for col in combo if len(col.amp) > 1],
             "delta_bic_lin": best["bic_lin"] - chi2_lin,
             "rmse_pred_m": float(np.sqrt(np.mean((e_w * s) ** 2))),
             "estimate": est, "estimate_se": se, "singles": singles,
@@ -860,51 +861,116 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
         return out if many else out[0]
     if mode != "fit":
         raise DiagnoseError(f"confirm mode {mode!r}; allowed: auto, fit, linear, none")
-    from .simulate import apply_overrides
-    ms, N, k0 = _analysed_data(fp, ana), ana["n_points"], len(fp.free)
+    ms = _analysed_data(fp, ana)
     cands = {c.kind: c for c in fp.candidates}
+    # one ensemble solve: each candidate along its linearised path, the best point the start
+    lin = {e["kind"]: e for e in _confirm_linear(fp, [ana], top, quiet, kinds)[0]}
+    return [_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
+                   lin.get(row["kind"])) for row in _chosen(ana, top, kinds)]
+
+
+def _effect_value(fr, i, q, default):
+    """Parameter q of effect i in a fit's scene (a held one keeps its start value)."""
+    try:
+        return float(getattr(fr.scene.effects[i], "params", {}).get(q, default[q]))
+    except (AttributeError, IndexError, TypeError):
+        return default[q]
+
+
+def _tie_groups(row, fit_names) -> list[list[str]]:
+    """The fitted parameters the chosen fingerprint column moves together (one column with
+    several amplitudes, e.g. sigma_x = sigma_y): refitted as one value, since data that
+    only saw them together cannot split them (a degenerate pair stalls the optimiser)."""
+    groups = [[q for q in g if q in fit_names] for g in row.get("tied", [])]
+    groups = [g for g in groups if len(g) > 1
+              and len({round(math.log(row["estimate"][q]), 9) for q in g}) == 1]
+    tied = {q for g in groups for q in g}
+    return groups + [[q] for q in fit_names if q not in tied]
+
+
+def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quiet,
+           lin=None) -> dict:
+    """fit.fit with the free parameters plus the candidate's (mode "fit" of confirm).
+
+    Start: the best point of the linearised path (`lin`, from _confirm_linear), else the
+    linear estimate. The extended model nests the base (the effect at its off value), so its
+    best chi2 is at most the base's: a refit that ends above it was stopped in a bad region
+    (a poor start for a strongly nonlinear effect), and one short of the noise may sit in a
+    local minimum. Either is run once more from the effect switched on a little (the
+    smallest fingerprint level) at the base's free values, and the better kept; if both end
+    above the base, the entry reports the base point (effect off, marked "no_gain"), the
+    best the extended model was seen to do. Parameters that the chosen column moved
+    together are fitted as one tied value (_tie_groups)."""
+    from .simulate import apply_overrides
+    N, k0 = ana["n_points"], len(fp.free)
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
     aic0, bic0 = _aic_bic(ana["chi2_actual"], k0, N)
-    out = []
-    for row in _chosen(ana, top, kinds):
-        c = cands[row["kind"]]
-        names = _effect_free_params(c, row)
-        fit_names = _fit_free(names, row["estimate"])
-        start_v, bnds = _start_and_bounds(c, row, fit_names)
-        vals = _clip_values(c, row["estimate"])
-        vals.update(start_v)
-        i = len(fp.scene.effects)
-        spec = {"kind": _kind_for_scene(c.kind, base_dir), **vals}
-        # start: the free parameters and the effect at the joint linear estimate
-        sc = apply_overrides(fp.scene, _with_effect(fp, row["dtheta_ln"], spec))
+    names = _effect_free_params(c, row)
+    fit_names = _fit_free(names, row["estimate"])
+    groups = _tie_groups(row, fit_names)
+    start_v, bnds = _start_and_bounds(c, row, fit_names)
+    vals = _clip_values(c, row["estimate"])
+    vals.update(start_v)
+    i = len(fp.scene.effects)
+    gname = lambda g: "+".join(f"effects.{i}.{q}" for q in g)  # noqa: E731
+    free2 = list(fp.free) + [gname(g) for g in groups]
+    k = len(fp.free) + len(names)              # held parameters count too
+    entry = {"kind": row["kind"], "mode": "fit", "free_added": names, "fit_free": fit_names,
+             "base_chi2": ana["chi2_actual"], "base_rmse_m": ana["rmse_actual_m"],
+             "units": {q: c.cls.params[q].unit for q in names}, "start": start_v,
+             "tied": [g for g in groups if len(g) > 1]}
+    small = {q: _level_value(c.cls.params[q], LEVELS[-1]) for q in fit_names}
+    starts = [(row["dtheta_ln"], {**vals, **start_v}, start_v),
+              ([0.0] * k0, {**vals, **small}, small)]
+    if lin and lin.get("status") == "ok" and lin.get("point"):   # the path's best point
+        pt = lin["point"]
+        sv = _start_and_bounds(c, {"estimate": pt["estimate"]}, fit_names)[0]
+        first = (pt["dtheta_ln"], {**_clip_values(c, pt["estimate"]), **sv}, sv)
+        starts = [first, starts[1]] if lin["chi2"] < ana["chi2_actual"] else \
+            [starts[1], first]
+        entry["start"] = sv
+    best, errors = None, []
+    for dtheta, start_vals, sv in starts:
+        spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
+        sc = apply_overrides(fp.scene, _with_effect(fp, dtheta, spec))
         sc.name, sc.source = fp.scene.name, fp.scene.source
-        free2 = list(fp.free) + [f"effects.{i}.{k}" for k in fit_names]
-        entry = {"kind": row["kind"], "mode": "fit", "free_added": names, "fit_free": fit_names,
-                 "base_chi2": ana["chi2_actual"], "base_rmse_m": ana["rmse_actual_m"],
-                 "units": {k: c.cls.params[k].unit for k in names}, "start": start_v}
         try:
-            fr = fitmod.fit(sc, ms, free2, start={f"effects.{i}.{k}": v for k, v in
-                                                  start_v.items()},
-                            bounds={f"effects.{i}.{k}": b for k, b in bnds.items()},
+            fr = fitmod.fit(sc, ms, free2, start={gname(g): sv[g[0]] for g in groups},
+                            bounds={gname(g): bnds[g[0]] for g in groups},
                             lattice=lattice, max_iter=max_iter, quiet=quiet,
                             tolerance=fp.scene.solver.tolerance)
         except (FitError, ValueError) as exc:
-            entry.update(status=f"refit failed: {exc}", rmse_m=math.nan)
-            out.append(entry)
+            errors.append(str(exc))
             continue
-        k = len(fp.free) + len(names)              # held parameters count too
-        aic, bic = _aic_bic(fr.chi2, k, N)
-        entry.update(status="ok", chi2=fr.chi2, rmse_m=fr.rmse, k=k, delta_aic=aic - aic0,
-                     delta_bic=bic - bic0,
-                     values={q: (fr.values[f"effects.{i}.{q}"] if q in fit_names else vals[q])
-                             for q in names},
-                     std_error={q: (fr.std_error[f"effects.{i}.{q}"] if q in fit_names else
-                                    row["estimate_se"].get(q, math.nan)) for q in names},
-                     free_values=dict(fr.values), warnings=list(fr.warnings),
-                     residual=[e["data"] - e["model"] for e in fr.per_measurement],
-                     fit=fr, free=free2, n_evaluations=fr.n_evaluations)
-        out.append(entry)
-    return out
+        if best is None or fr.chi2 < best.chi2:
+            best = fr
+        if best.chi2 <= ana["chi2_actual"] and best.rmse <= NOISE_REACHED * ana["noise_m"]:
+            break                       # the other start only where this one fell short
+    if best is None:
+        entry.update(status=f"refit failed: {errors[0]}", rmse_m=math.nan)
+        return entry
+    fitted = {q: best.values[gname(g)] for g in groups for q in g}
+    ses = {q: best.std_error[gname(g)] for g in groups for q in g}
+    entry.update(status="ok", k=k, free=free2, fit=best, n_evaluations=best.n_evaluations,
+                 warnings=list(best.warnings), free_values=dict(best.values))
+    if best.chi2 > ana["chi2_actual"]:
+        entry.update(no_gain=True, chi2=ana["chi2_actual"], rmse_m=ana["rmse_actual_m"],
+                     values={q: c.cls.params[q].off for q in names},
+                     std_error={q: math.nan for q in names},
+                     residual=[r for r in ana["residual_actual"]],
+                     refit_rmse_m=best.rmse)
+        entry["warnings"].append(
+            f"both refits ended above the base (RMSE {best.rmse * 1e6:.3g} um > "
+            f"{ana['rmse_actual_m'] * 1e6:.3g} um): the best point seen is the effect off")
+    else:
+        entry.update(chi2=best.chi2, rmse_m=best.rmse,
+                     values={q: fitted.get(q, _effect_value(best, i, q, vals)) for q in names},
+                     std_error={q: ses.get(q, row["estimate_se"].get(q, math.nan))
+                                for q in names},
+                     residual=[e["data"] - e["model"] for e in best.per_measurement])
+    aic, bic = _aic_bic(entry["chi2"], k, N)
+    entry.update(delta_aic=aic - aic0, delta_bic=bic - bic0)
+    return entry
 
 
 def _analysed_data(fp: Fingerprints, ana) -> list:
@@ -923,10 +989,15 @@ def _usable(entries) -> list:
 
 def _close_rivals(entries, noise) -> list:
     """Linear entries other than the lowest-BIC one whose estimate is within CLOSE_FACTOR x
-    the noise: their own refit may reach the noise too."""
+    the noise: their own refit may reach the noise too. So may a candidate whose linear
+    estimate could not be evaluated (out of range: a large, nonlinear effect) when the
+    ranking predicted that close."""
     ok = _usable(entries)
     win = min(ok, key=lambda e: e["delta_bic"])
-    return [e for e in ok if e["kind"] != win["kind"] and e["rmse_m"] <= CLOSE_FACTOR * noise]
+    unverified = [e for e in entries if e not in ok
+                  and e.get("rmse_pred_m", math.inf) <= CLOSE_FACTOR * noise]
+    return [e for e in ok if e["kind"] != win["kind"] and e["rmse_m"] <= CLOSE_FACTOR * noise] \
+        + unverified
 
 
 def _linear_decisive(entries, noise) -> bool:
@@ -937,7 +1008,7 @@ def _linear_decisive(entries, noise) -> bool:
     if not ok:
         return False
     win = min(ok, key=lambda e: e["delta_bic"])
-    return win["rmse_m"] <= NOISE_REACHED * noise and not _close_rivals(ok, noise)
+    return win["rmse_m"] <= NOISE_REACHED * noise and not _close_rivals(entries, noise)
 
 
 def _refit_kinds(entries, noise) -> list:
@@ -947,7 +1018,7 @@ def _refit_kinds(entries, noise) -> list:
     if ok:
         win = min(ok, key=lambda e: e["delta_bic"])
         if win["rmse_m"] <= NOISE_REACHED * noise:
-            return [win["kind"]] + [e["kind"] for e in _close_rivals(ok, noise)]
+            return [win["kind"]] + [e["kind"] for e in _close_rivals(entries, noise)]
     return [e["kind"] for e in entries]
 
 
@@ -971,13 +1042,13 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
             if not row.get("linear_in_range", True):
                 out_of_range.append((a, row))
                 continue
-            points = [(row["estimate"], row["dtheta_ln"])]
+            points = [(row["estimate"], row["dtheta_ln"])] + _path_points(c, row)
             if j == 0:                    # the first: trials along its nonlinear parameter
                 points += [(t["estimate"], t["dtheta_ln"]) for t in row.get("trials", [])]
             for est, dth in points:
                 spec = {"kind": _kind_for_scene(c.kind, base_dir), **_clip_values(c, est)}
                 members.append(_with_effect(fp, dth, spec))
-                meta.append((a, row, est))
+                meta.append((a, row, (est, list(dth))))
     curves = [[] for _ in members]
     for g in _groups(fp.scene, ms):
         res = _solve(g.scene, members, quiet)
@@ -1009,7 +1080,7 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
             best_of[key] = (chi, est, (i, status), n_tried)
         else:
             best_of[key] = (*prev[:3], n_tried)
-    for (a, kind), (chi, est, (i, status), n_tried) in best_of.items():
+    for (a, kind), (chi, (est, dth), (i, status), n_tried) in best_of.items():
         ana = anas[a]
         row = next(r for r in ana["ranking"] if r["kind"] == kind)
         c = cands[kind]
@@ -1020,7 +1091,8 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
                  "fit_free": _fit_free(names, est), "values": {k: est[k] for k in names},
                  "std_error": {k: row["estimate_se"].get(k, math.nan) for k in names},
                  "units": {k: c.cls.params[k].unit for k in names},
-                 "base_chi2": b[0], "base_rmse_m": b[1], "points_tried": n_tried}
+                 "base_chi2": b[0], "base_rmse_m": b[1], "points_tried": n_tried,
+                 "point": {"estimate": dict(est), "dtheta_ln": dth}}
         if chi is None:
             entry.update(status=f"the model with this effect failed: {status}", rmse_m=math.nan)
         else:
@@ -1039,10 +1111,31 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
                        "units": {k: c.cls.params[k].unit for k in names},
                        "base_chi2": base_of[a][0], "base_rmse_m": base_of[a][1],
                        "status": "linear estimate out of range (a refit is needed)",
-                       "rmse_m": math.nan, "points_tried": 0})
+                       "rmse_m": math.nan, "points_tried": 0,
+                       "rmse_pred_m": row.get("rmse_pred_m", math.nan)})
     for a in range(len(out)):
         rank = {r["kind"]: i for i, r in enumerate(anas[a]["ranking"])}
         out[a].sort(key=lambda e: rank.get(e["kind"], 99))
+    return out
+
+
+PATH_FRACTIONS = (0.5, 0.25)
+
+
+def _path_points(c: Candidate, row, fractions=PATH_FRACTIONS) -> list:
+    """Points part of the way along the linearised step (effect amplitudes and the free
+    parameters' step scaled by s; shape parameters kept): a strongly nonlinear effect's
+    linear estimate overshoots (the fingerprint's slope at a small size overstates what a
+    large one does), and the best of these is where a refit starts."""
+    out = []
+    for f in fractions:
+        est = dict(row["estimate"])
+        for q in c.amp:
+            if q in est:
+                p, v = c.cls.params[q], est[q]
+                est[q] = (p.off * (v / p.off) ** f if p.log and p.off > 0 and v > 0
+                          else p.off + f * (v - p.off))
+        out.append((est, [f * d for d in row["dtheta_ln"]]))
     return out
 
 
@@ -1279,6 +1372,15 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     return res
 
 
+def _status(conf: dict) -> str:
+    if conf.get("no_gain"):
+        return (f"no gain: both refits ended at {_um(conf['refit_rmse_m'])} µm, above the "
+                "base; shown at the effect off")
+    if conf.get("tied"):
+        return f"{conf['status']} (tied: {'; '.join(' = '.join(g) for g in conf['tied'])})"
+    return conf["status"]
+
+
 def _scene_with(fp: Fingerprints, conf: dict):
     """The scene with the confirmed effect added at its refitted (or linear) values, and the
     free names extended by the effect's."""
@@ -1492,7 +1594,7 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
                              if k in c.get("values", {}))
             L.append(f"| {c['kind']} | {c['mode']} | {_um(c['base_rmse_m'])} -> "
                      f"{_um(c.get('rmse_m'))} | {c.get('delta_aic', math.nan):+.4g} | "
-                     f"{c.get('delta_bic', math.nan):+.4g} | {pars} | {c['status']} |")
+                     f"{c.get('delta_bic', math.nan):+.4g} | {pars} | {_status(c)} |")
         L += ["", "AIC = chi2 + 2k, BIC = chi2 + k ln N with the noise fixed at its estimate "
               "(Gaussian likelihood; k = number of free parameters); negative Δ favours the "
               "effect."]

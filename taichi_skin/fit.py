@@ -94,7 +94,17 @@ def _scene_value(scene: Scene, key: str):
 
 
 def resolve_free(scene: Scene, name: str) -> FreeParam:
-    """Map a command-line name onto scene keys: `HY.X`, `all.X`, `material.X`, or a dotted key."""
+    """Map a command-line name onto scene keys: `HY.X`, `all.X`, `material.X`, a dotted key,
+    or several of those joined by "+" (tied: one value sets them all, e.g. an equi-biaxial
+    `effects.0.sigma_x_kPa+effects.0.sigma_y_kPa` that an on-axis probe cannot split)."""
+    if "+" in name:
+        parts = [resolve_free(scene, n) for n in name.split("+")]
+        vals = [q.value for q in parts]
+        if max(vals) > min(vals) * (1 + 1e-12):
+            raise FitError(f"free parameter {name!r}: the tied keys differ "
+                           f"({dict((q.name, q.value) for q in parts)}); allowed: tied keys "
+                           "of one value")
+        return FreeParam(name, tuple(k for q in parts for k in q.keys), vals[0], parts[0].unit)
     layers = [l.name for l in scene.layers]
     parts = name.split(".")
     if len(parts) == 2 and parts[0] in ("all", "material", *layers):

@@ -257,8 +257,74 @@ def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise(monk
     assert calls == [("linear", None), ("fit", ["a", "b"])]
     assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear"),
                                                       ("c", "linear")]
+    # a candidate the linear step could not evaluate (out of range) but the ranking predicts
+    # near the noise: not decisive, refitted with the winner
+    oor = dict(kind="p", status="linear estimate out of range", rmse_m=math.nan,
+               rmse_pred_m=0.7e-6)
+    ok = [dict(kind="a", status="ok", rmse_m=0.6e-6, delta_bic=-300.0)]
+    assert not dg._linear_decisive(ok + [oor], 0.5e-6)
+    assert dg._refit_kinds(ok + [oor], 0.5e-6) == ["a", "p"]
+    assert dg._linear_decisive(ok + [{**oor, "rmse_pred_m": 1.2e-6}], 0.5e-6)
     assert not dg._linear_decisive([dict(kind="a", status="ok", rmse_m=math.nan)], 0.5e-6)
     assert not dg._linear_decisive([], 0.5e-6)
+
+
+def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
+    """confirm's refit (no solve: fit.fit faked): parameters that the chosen column moved
+    together are fitted as one tied value; a refit ending above the base chi2 (the extended
+    model nests the base, so it was stopped in a bad region) is run again from the effect
+    switched on a little at the base's free values; when both end above, the entry reports
+    the base point (effect off, "no_gain", Delta BIC = +k ln N) and the verdict rejects it."""
+    from types import SimpleNamespace
+    from taichi_skin import diagnose as dg, fit as fitmod
+    from taichi_skin.simulate import apply_overrides
+    scene = _scene()
+    fp = SimpleNamespace(scene=scene, free=FREE, params=[fitmod.resolve_free(scene, n)
+                                                         for n in FREE])
+    c = dg.build_candidates(["pretension"])[0]
+    row = {"kind": "pretension", "estimate": {"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0},
+           "estimate_se": {}, "dtheta_ln": [0.1, 0.0, 0.0],
+           "tied": [["sigma_x_kPa", "sigma_y_kPa"]]}
+    N = 600
+    ana = {"n_points": N, "chi2_actual": 1000.0, "rmse_actual_m": 3e-7, "noise_m": 3e-7,
+           "residual_actual": [np.zeros(N)]}
+    tied = "effects.0.sigma_x_kPa+effects.0.sigma_y_kPa"
+    chi2_of_start, calls = {}, []
+
+    def fake_fit(sc, ms, free, start=None, bounds=None, **kw):
+        calls.append((list(free), dict(start), sc.layers[-1].E_inf_MPa))
+        x = start[tied]
+        return SimpleNamespace(chi2=chi2_of_start(x), rmse=3e-7 * math.sqrt(
+            chi2_of_start(x) / 1000.0), values={tied: x, **{n: 1.0 for n in FREE}},
+            std_error={tied: 0.1}, warnings=[], n_evaluations=5,
+            per_measurement=[{"data": np.zeros(N), "model": np.zeros(N)}], scene=sc)
+
+    monkeypatch.setattr(fitmod, "fit", fake_fit)
+    chi2_of_start = lambda x: 800.0 if x < 1.0 else 1200.0   # noqa: E731  only a small start
+    e = dg._refit(fp, ana, [], c, row, None, 8, True)
+    assert [f[-1] for f, _, _ in calls] == [tied, tied]           # one tied value, two starts
+    assert calls[0][1][tied] == pytest.approx(7.0)                # the linear estimate first
+    assert calls[1][1][tied] < 1.0                                # then switched on a little
+    assert calls[1][2] == pytest.approx(scene.layers[-1].E_inf_MPa)   # at the base's values
+    assert calls[0][2] == pytest.approx(scene.layers[-1].E_inf_MPa * math.exp(0.1))
+    assert e["status"] == "ok" and not e.get("no_gain") and e["chi2"] == 800.0
+    assert e["values"]["sigma_x_kPa"] == e["values"]["sigma_y_kPa"] < 1.0
+    assert e["tied"] == [["sigma_x_kPa", "sigma_y_kPa"]]
+    calls.clear()
+    chi2_of_start = lambda x: 1500.0                            # noqa: E731  never better
+    e = dg._refit(fp, ana, [], c, row, None, 8, True)
+    assert len(calls) == 2 and e["no_gain"] and e["chi2"] == 1000.0
+    assert e["rmse_m"] == 3e-7 and e["values"] == {"sigma_x_kPa": 0.0, "sigma_y_kPa": 0.0}
+    assert e["delta_bic"] == pytest.approx(2 * math.log(N))
+    # a tied name is one free parameter over both keys, refused where their values differ
+    sc2 = apply_overrides(scene, {"effects": [{"kind": "pretension", "sigma_x_kPa": 3.0,
+                                               "sigma_y_kPa": 3.0}]})
+    assert fitmod.resolve_free(sc2, tied).keys == ("effects.0.sigma_x_kPa",
+                                                   "effects.0.sigma_y_kPa")
+    sc3 = apply_overrides(scene, {"effects": [{"kind": "pretension", "sigma_x_kPa": 3.0,
+                                               "sigma_y_kPa": 4.0}]})
+    with pytest.raises(fitmod.FitError, match="tied keys differ"):
+        fitmod.resolve_free(sc3, tied)
 
 
 def test_rivals_that_both_reach_the_noise_are_reported_inseparable():

@@ -1,0 +1,283 @@
+"""Blind trials of the missing-physics diagnosis: random effects, sizes, noise levels, pairs.
+
+    python studies/blind_trials.py [--trials 40] [--pairs 4] [--seed 1] [--lattice tiny]
+                                   [--noise-um 0.2 2.0] [--size 0.2 5.0]
+
+The tests hide each effect once, at one size and one noise level. This study asks how the
+diagnosis does on data it was not tuned on: each trial hides one built-in effect (or none:
+a control) at a random size (its test size times a log-uniform factor in --size, random
+sign where the effect has one, a random time constant for the second Maxwell branch, unequal
+pre-tension along x and y), adds white noise of a random level (log-uniform in --noise-um)
+that the diagnosis is NOT told (it estimates the noise from the data), and diagnoses it
+blind over all eight candidates (linearised confirmation of the top 3). Pairs hide two
+effects and run two rounds (diagnose_loop).
+
+Scoring. A hidden effect that the re-fitted base cannot absorb (linearised base RMSE >= 2x
+the noise) must be found: the winner, or named inseparable from the winner, with a refit at
+<= 1.3x the noise ("found"; "found, strict" when it is the winner itself). One the base
+absorbs (or nearly) may be found or get "no effect needed"; naming another effect is a
+"false claim" at any size ("named, refit above the noise": the right one named, its refit
+short of the noise). A control must give "no effect needed". A pair is "found, strict" when both are named and
+the ladder ends at the noise, "found one, the other absorbed" when one is named and the
+ladder still ends at the noise.
+
+Base: the young subject on the short protocol of the tests (2 s ramp, 1 s dwell, 3 s
+return, 100 Hz), free HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s, linearised at the true base
+parameters (the diagnosis re-fits them linearly). One ensemble solve carries the fingerprints
+and every trial's truth; one more confirms all single trials. Writes
+outputs/blind_trials/trials.csv and summary.md.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import taichi_skin  # noqa: E402
+from taichi_skin import diagnose as dg  # noqa: E402
+from taichi_skin.measurements import Measurement, Protocol, synth_noise  # noqa: E402
+
+OUT = ROOT / "outputs" / "blind_trials"
+YOUNG = ROOT / "scenes" / "young_in_vivo.toml"
+RAMP, DWELL, RETURN = 2.0, 1.0, 3.0
+SHORT = {"schedule.ramp_s": RAMP, "schedule.dwell_s": DWELL, "schedule.return_s": RETURN,
+         "schedule.adaptive": False, "schedule.dt_ramp_s": 0.2, "schedule.dt_dwell_s": 0.25,
+         "schedule.return_growth": 1.35, "schedule.dt_return_first_s": 0.01}
+FREE = ["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
+T = np.round(np.arange(0.0, RAMP + DWELL + RETURN + 1e-9, 0.01), 10)
+KINDS = ("second_maxwell", "strain_stiffening", "pretension", "volumetric_creep",
+         "standoff_jet", "valve_lag", "incomplete_recovery", "sensor_drift")
+MUST_FIND = 2.0          # linearised base RMSE / noise above which the effect must be found
+
+
+def hidden_effect(kind: str, rng) -> dict:
+    """One effect at a random size around the test's realistic one (5x a 0.5 um noise)."""
+    f = lambda: 10.0 ** rng.uniform(*np.log10(SIZE))  # noqa: E731
+    sign = lambda: float(rng.choice([-1.0, 1.0]))     # noqa: E731
+    if kind == "second_maxwell":
+        return {"E2_MPa": 3e-4 * f(), "tau2_s": 10.0 ** rng.uniform(math.log10(0.3), 1.5)}
+    if kind == "strain_stiffening":
+        return {"beta": 6.0 * f()}
+    if kind == "pretension":
+        return {"sigma_x_kPa": 4.0 * f(), "sigma_y_kPa": 4.0 * f()}
+    if kind == "volumetric_creep":       # tau_v longer or shorter than tau_d
+        return {"tau_v_ratio": float(np.clip(6.0 ** (sign() * f()), 0.02, 500.0))}
+    if kind == "standoff_jet":
+        return {"n": 1.0 * f()}
+    if kind == "valve_lag":
+        return {"tau_valve_s": 0.03 * f()}
+    if kind == "incomplete_recovery":
+        return {"flow_um_per_s": 3.0 * f()}
+    if kind == "sensor_drift":
+        return {"drift_um_per_s": 0.8 * sign() * f()}
+    raise KeyError(kind)
+
+
+def draw_trials(n: int, n_pairs: int, rng) -> list[dict]:
+    trials = []
+    for i in range(n):
+        kind = "none" if i % 9 == 8 else KINDS[rng.integers(len(KINDS))]
+        effects = [] if kind == "none" else [{"kind": kind, **hidden_effect(kind, rng)}]
+        trials.append(dict(id=i, kinds=[kind] if effects else [], effects=effects))
+    for j in range(n_pairs):
+        a, b = rng.choice(len(KINDS), 2, replace=False)
+        ks = [KINDS[a], KINDS[b]]
+        trials.append(dict(id=n + j, kinds=ks,
+                           effects=[{"kind": k, **hidden_effect(k, rng)} for k in ks]))
+    for t in trials:
+        t["noise_um"] = float(10.0 ** rng.uniform(*np.log10(NOISE_UM)))
+        t["seed"] = int(rng.integers(1 << 30))
+    return trials
+
+
+def measurement(u, trial) -> Measurement:
+    return Measurement(f"trial_{trial['id']}", "<synthetic>", T.copy(),
+                       synth_noise(u, T, trial["noise_um"], 0.0, trial["seed"]),
+                       protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
+
+
+def score_single(trial, ana, v, confs) -> dict:
+    noise = ana["noise_m"]
+    rel = ana["rmse_lin_m"] / noise
+    hidden = trial["kinds"][0] if trial["kinds"] else None
+    named = [v.get("winner")] + list(v.get("alternatives", [])) if v["code"] == \
+        "missing_physics" else []
+    win = next((c for c in confs if c["kind"] == hidden and c.get("status") == "ok"), None)
+    reached = win is not None and win["rmse_m"] <= dg.NOISE_REACHED * noise
+    if hidden is None:
+        outcome = "ok" if v["code"] == "no_effect_needed" else "false claim"
+    elif hidden in named and reached:
+        outcome = "found, strict" if v["winner"] == hidden else "found"
+    elif hidden in named:
+        outcome = "named, refit above the noise"
+    elif named:
+        outcome = "false claim"
+    elif rel >= MUST_FIND:
+        outcome = "missed"
+    else:
+        outcome = "ok (absorbed)" if v["code"] == "no_effect_needed" else "weak"
+    return dict(rel=rel, code=v["code"], winner=v.get("winner") or "-",
+                alternatives="+".join(v.get("alternatives", [])) or "-", outcome=outcome,
+                refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
+                top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
+
+
+def run_pair(scene, trial, u, tmp: Path) -> dict:
+    m = measurement(u, trial)
+    res = dg.diagnose_loop(scene, [m], FREE, rounds=2, fit_base=False, confirm_mode="linear",
+                           out=tmp / f"pair_{trial['id']}")
+    found = [r.winner for r in res if r.code == "missing_physics"]
+    last = res[-1].ladder[-1][1] if res[-1].ladder else float("nan")
+    noise = res[0].analysis["noise_m"]
+    both = set(trial["kinds"]) <= set(found)
+    return dict(rel=res[0].analysis["rmse_lin_m"] / noise, code=res[-1].code,
+                winner="+".join(found) or "-", alternatives="-",
+                outcome=("found, strict" if both and last <= dg.NOISE_REACHED * noise else
+                         "false claim" if set(found) - set(trial["kinds"]) else "missed"),
+                refit_over_noise=last / noise, top=res[0].analysis["ranking"][0]["kind"],
+                noise_est_um=noise * 1e6)
+
+
+def run_full(scene, trial, u, confirm_mode: str, tmp: Path) -> dict:
+    """The user's pipeline: fit the base (fit.fit), then diagnose (one round, or two for a
+    pair) with the confirmation mode of the CLI."""
+    from taichi_skin.fit import fit
+    from taichi_skin.simulate import apply_overrides
+    m = measurement(u, trial)
+    fr = fit(scene, [m], FREE, max_iter=12)
+    fitted = apply_overrides(scene, fr.overrides)
+    if len(trial["kinds"]) > 1:
+        res = dg.diagnose_loop(fitted, [m], FREE, rounds=2, fit_base=False,
+                               confirm_mode=confirm_mode, out=tmp / f"trial_{trial['id']}")
+        found = [r.winner for r in res if r.code == "missing_physics"]
+        last = res[-1].ladder[-1][1] if res[-1].ladder else float("nan")
+        noise = res[0].analysis["noise_m"]
+        both = set(trial["kinds"]) <= set(found)
+        at_noise = last <= dg.NOISE_REACHED * noise
+        return dict(rel=res[0].analysis["rmse_lin_m"] / noise, code=res[-1].code,
+                    winner="+".join(found) or "-", alternatives="-",
+                    outcome=("found, strict" if both and at_noise else
+                             "false claim" if set(found) - set(trial["kinds"]) else
+                             "found one, the other absorbed" if found and at_noise else
+                             "missed"),
+                    refit_over_noise=last / noise, top=res[0].analysis["ranking"][0]["kind"],
+                    noise_est_um=noise * 1e6)
+    res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm_mode, floor=False,
+                      out=tmp / f"trial_{trial['id']}")
+    return score_single(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
+                        res.confirmations)
+
+
+def summary(rows, wall_s) -> str:
+    single = [r for r in rows if len(r["kinds"].split("+")) == 1]
+    pairs = [r for r in rows if "+" in r["kinds"]]
+    def count(rs, pred): return sum(1 for r in rs if pred(r))  # noqa: E704
+    must = [r for r in single if r["kinds"] != "none" and r["rel"] >= MUST_FIND]
+    lines = ["# Blind trials of the diagnosis", "",
+             f"Written by `python studies/blind_trials.py` ({len(rows)} trials, {wall_s:.0f} s).",
+             "",
+             f"- must-find singles (linearised base RMSE >= {MUST_FIND:g}x noise): "
+             f"{count(must, lambda r: r['outcome'].startswith('found'))}/{len(must)} found "
+             f"({count(must, lambda r: r['outcome'] == 'found, strict')} as the winner)",
+             f"- smaller singles: {count(single, lambda r: r['kinds'] != 'none' and r['rel'] < MUST_FIND)}"
+             f" ({count(single, lambda r: r['kinds'] != 'none' and r['rel'] < MUST_FIND and r['outcome'].startswith('found'))} found)",
+             f"- controls: {count(single, lambda r: r['kinds'] == 'none' and r['outcome'] == 'ok')}"
+             f"/{count(single, lambda r: r['kinds'] == 'none')} 'no effect needed'",
+             f"- pairs: {count(pairs, lambda r: r['outcome'] == 'found, strict')}/{len(pairs)} "
+             "both found in two rounds",
+             f"- false claims (another effect named): {count(rows, lambda r: r['outcome'] == 'false claim')}",
+             "", "| id | hidden | parameters | noise um (est) | effect/noise | base/noise | verdict | winner "
+             "(alternatives) | refit/noise | outcome |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['id']} | {r['kinds']} | {r['params']} | {r['noise_um']:.2f} "
+                     f"({r['noise_est_um']:.2f}) | {r['raw_over_noise']:.1f} | {r['rel']:.1f} | {r['code']} | "
+                     f"{r['winner']} ({r['alternatives']}) | {r['refit_over_noise']:.2f} | "
+                     f"{r['outcome']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write(rows, wall_s):
+    OUT.mkdir(parents=True, exist_ok=True)
+    with (OUT / "trials.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (OUT / "summary.md").write_text(summary(rows, wall_s))
+
+
+def main():
+    global SIZE, NOISE_UM, OUT
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=40, help="single-effect trials and controls")
+    ap.add_argument("--pairs", type=int, default=4, help="trials with two effects hidden")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--lattice", default="tiny")
+    ap.add_argument("--pipeline", default="linear", choices=("linear", "full"),
+                    help="linear: diagnosed at the true base, all trials on shared solves "
+                         "(cheap); full: each trial fitted (fit.fit) and diagnosed like the CLI")
+    ap.add_argument("--confirm", default="auto", choices=("auto", "fit", "linear"),
+                    help="confirmation mode of the full pipeline")
+    ap.add_argument("--noise-um", type=float, nargs=2, default=(0.2, 2.0))
+    ap.add_argument("--size", type=float, nargs=2, default=(0.2, 5.0),
+                    help="range of the factor on the tests' effect sizes (log-uniform)")
+    ap.add_argument("--only", type=int, nargs="+", help="run these trial ids of the draw")
+    ap.add_argument("--out", type=Path, default=OUT, help=f"folder (default {OUT})")
+    args = ap.parse_args()
+    SIZE, NOISE_UM, OUT = tuple(args.size), tuple(args.noise_um), args.out
+    t0 = time.time()
+    rng = np.random.default_rng(args.seed)
+    trials = draw_trials(args.trials, args.pairs, rng)
+    if args.only:
+        trials = [t for t in trials if t["id"] in args.only]
+    scene = taichi_skin.load_scene(YOUNG, {**SHORT, "lattice.preset": args.lattice})
+    template = Measurement("template", "<template>", T.copy(), np.zeros_like(T),
+                           protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
+    print(f"solving the base, its fingerprints and {len(trials)} truths ...", flush=True)
+    fp = dg.fingerprints(scene, [template], FREE,
+                         extra_members=[{"effects": t["effects"]} for t in trials])
+    truths = [np.interp(T, r.time_s, r.deflection_m) for r in fp.extra[0]]
+    bad = [t["id"] for t, r in zip(trials, fp.extra[0]) if r.status != "ok"]
+    if bad:
+        print(f"trials {bad}: the truth did not solve; left out", flush=True)
+    singles = [i for i, t in enumerate(trials) if len(t["effects"]) <= 1
+               and t["id"] not in bad and args.pipeline == "linear"]
+    anas = {i: dg.analyse(fp, [measurement(truths[i], trials[i])]) for i in singles}
+    if singles:
+        print(f"confirming {len(singles)} single trials ({time.time() - t0:.0f} s so far)",
+              flush=True)
+    confs = dict(zip(singles, dg.confirm(fp, [anas[i] for i in singles], top=3,
+                                         mode="linear"))) if singles else {}
+    rows = []
+    for i, t in enumerate(trials):
+        if t["id"] in bad:
+            continue
+        if i in anas:
+            s = score_single(t, anas[i], dg.verdict(anas[i], confs[i]), confs[i])
+        elif args.pipeline == "full":
+            s = run_full(scene, t, truths[i], args.confirm, OUT / "full")
+        else:
+            print(f"pair trial {t['id']}: {'+'.join(t['kinds'])} ...", flush=True)
+            s = run_pair(scene, t, truths[i], OUT / "pairs")
+        raw = float(np.sqrt(np.mean((truths[i] - fp.base[0]) ** 2)))   # the effect's own size
+        rows.append(dict(id=t["id"], kinds="+".join(t["kinds"]) or "none",
+                         params="; ".join(", ".join(f"{k}={v:.3g}" for k, v in e.items()
+                                                    if k != "kind") for e in t["effects"]) or "-",
+                         noise_um=t["noise_um"], raw_over_noise=raw / (t["noise_um"] * 1e-6),
+                         **s))
+        print(f"  {rows[-1]['id']:3d} {rows[-1]['kinds']:36s} base/noise {s['rel']:6.1f} "
+              f"{s['code']:17s} {s['winner']:20s} {s['outcome']}", flush=True)
+        write(rows, time.time() - t0)          # after every trial: a long run keeps its part
+    print((OUT / "summary.md").read_text().split("\n| id")[0])
+    print(f"wrote {OUT / 'summary.md'}")
+
+
+if __name__ == "__main__":
+    main()
