@@ -864,7 +864,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     ms = _analysed_data(fp, ana)
     cands = {c.kind: c for c in fp.candidates}
     # one ensemble solve: each candidate along its linearised path, the best point the start
-    lin = {e["kind"]: e for e in _confirm_linear(fp, [ana], top, quiet, kinds)[0]}
+    lin = {e["kind"]: e for e in _confirm_linear(fp, [ana], top, quiet, kinds, path=True)[0]}
     return [_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
                    lin.get(row["kind"])) for row in _chosen(ana, top, kinds)]
 
@@ -1029,7 +1029,12 @@ def _chosen(ana, top, kinds=None) -> list:
     return ok[:max(top, 1)]
 
 
-def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> list:
+def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=False) -> list:
+    """Each chosen candidate at its linear estimate (the first also at its family trials);
+    path: also part of the way along the linearised step (_path_points), for the refits'
+    starts only: as evidence of its own, more points for every candidate would let a rival
+    that the data do not need win on a lucky point (two effects hidden, tiny lattice: a
+    second Maxwell branch lost to incomplete recovery that way)."""
     ms = fp.measurements
     cands = {c.kind: c for c in fp.candidates}
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
@@ -1042,7 +1047,8 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None) -> lis
             if not row.get("linear_in_range", True):
                 out_of_range.append((a, row))
                 continue
-            points = [(row["estimate"], row["dtheta_ln"])] + _path_points(c, row)
+            points = [(row["estimate"], row["dtheta_ln"])] + (_path_points(c, row) if path
+                                                               else [])
             if j == 0:                    # the first: trials along its nonlinear parameter
                 points += [(t["estimate"], t["dtheta_ln"]) for t in row.get("trials", [])]
             for est, dth in points:
