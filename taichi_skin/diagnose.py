@@ -1032,9 +1032,7 @@ def _chosen(ana, top, kinds=None) -> list:
 def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=False) -> list:
     """Each chosen candidate at its linear estimate (the first also at its family trials);
     path: also part of the way along the linearised step (_path_points), for the refits'
-    starts only: as evidence of its own, more points for every candidate would let a rival
-    that the data do not need win on a lucky point (two effects hidden, tiny lattice: a
-    second Maxwell branch lost to incomplete recovery that way)."""
+    starts (confirm mode "fit"); the linear confirmation itself keeps to its estimates."""
     ms = fp.measurements
     cands = {c.kind: c for c in fp.candidates}
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
