@@ -130,20 +130,26 @@ def score_single(trial, ana, v, confs) -> dict:
                 top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
 
 
-def run_pair(scene, trial, u, tmp: Path) -> dict:
-    m = measurement(u, trial)
-    res = dg.diagnose_loop(scene, [m], FREE, rounds=2, fit_base=False, confirm_mode="linear",
-                           out=tmp / f"pair_{trial['id']}")
+def score_pair(trial, res) -> dict:
+    """Two effects hidden: both named with the ladder at the noise, or one named and the
+    ladder at the noise (the other absorbed by the fit), or a false claim, or missed."""
     found = [r.winner for r in res if r.code == "missing_physics"]
     last = res[-1].ladder[-1][1] if res[-1].ladder else float("nan")
     noise = res[0].analysis["noise_m"]
-    both = set(trial["kinds"]) <= set(found)
+    at_noise = last <= dg.NOISE_REACHED * noise
+    outcome = ("found, strict" if set(trial["kinds"]) <= set(found) and at_noise else
+               "false claim" if set(found) - set(trial["kinds"]) else
+               "found one, the other absorbed" if found and at_noise else "missed")
     return dict(rel=res[0].analysis["rmse_lin_m"] / noise, code=res[-1].code,
-                winner="+".join(found) or "-", alternatives="-",
-                outcome=("found, strict" if both and last <= dg.NOISE_REACHED * noise else
-                         "false claim" if set(found) - set(trial["kinds"]) else "missed"),
+                winner="+".join(found) or "-", alternatives="-", outcome=outcome,
                 refit_over_noise=last / noise, top=res[0].analysis["ranking"][0]["kind"],
                 noise_est_um=noise * 1e6)
+
+
+def run_pair(scene, trial, u, tmp: Path) -> dict:
+    return score_pair(trial, dg.diagnose_loop(
+        scene, [measurement(u, trial)], FREE, rounds=2, fit_base=False, confirm_mode="linear",
+        out=tmp / f"pair_{trial['id']}"))
 
 
 def run_full(scene, trial, u, confirm_mode: str, tmp: Path) -> dict:
@@ -155,21 +161,9 @@ def run_full(scene, trial, u, confirm_mode: str, tmp: Path) -> dict:
     fr = fit(scene, [m], FREE, max_iter=12)
     fitted = apply_overrides(scene, fr.overrides)
     if len(trial["kinds"]) > 1:
-        res = dg.diagnose_loop(fitted, [m], FREE, rounds=2, fit_base=False,
-                               confirm_mode=confirm_mode, out=tmp / f"trial_{trial['id']}")
-        found = [r.winner for r in res if r.code == "missing_physics"]
-        last = res[-1].ladder[-1][1] if res[-1].ladder else float("nan")
-        noise = res[0].analysis["noise_m"]
-        both = set(trial["kinds"]) <= set(found)
-        at_noise = last <= dg.NOISE_REACHED * noise
-        return dict(rel=res[0].analysis["rmse_lin_m"] / noise, code=res[-1].code,
-                    winner="+".join(found) or "-", alternatives="-",
-                    outcome=("found, strict" if both and at_noise else
-                             "false claim" if set(found) - set(trial["kinds"]) else
-                             "found one, the other absorbed" if found and at_noise else
-                             "missed"),
-                    refit_over_noise=last / noise, top=res[0].analysis["ranking"][0]["kind"],
-                    noise_est_um=noise * 1e6)
+        return score_pair(trial, dg.diagnose_loop(
+            fitted, [m], FREE, rounds=2, fit_base=False, confirm_mode=confirm_mode,
+            out=tmp / f"trial_{trial['id']}"))
     res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm_mode, floor=False,
                       out=tmp / f"trial_{trial['id']}")
     return score_single(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
