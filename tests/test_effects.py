@@ -289,3 +289,32 @@ def test_builtin_params_nested_and_documented():
             assert math.isfinite(p.off)
         amp = [k for k, p in cls.params.items() if p.typical != p.off]
         assert amp, kind
+
+
+def test_valve_lag_filter_exact_and_smooth_in_tau():
+    """The lag filter against its closed form for a linear flux ramp, a dwell and a cut
+    (PHYSICS.md 2 with dQ/dt = (Q_set - Q) / tau), and its slope in ln tau against the
+    analytic one: a release between grid nodes made that slope jitter (stalled refits)."""
+    import math
+    from types import SimpleNamespace
+    from taichi_skin.effects.builtin import ValveLag
+    R, D = 2.0, 1.0
+    sched = SimpleNamespace(ramp_s=R, dwell_s=D, total_s=6.0, ramp_shape="linear")
+
+    def lagged(tau, t):
+        e = ValveLag.__new__(ValveLag)
+        e.v = {"tau_valve_s": [tau]}
+        return math.sqrt(float(e.load_fraction(t, np.zeros(1), sched)[0]))
+
+    def exact(tau, t):
+        q_ramp = 1.0 - tau / R * (1.0 - math.exp(-R / tau))
+        q_rel = 1.0 - (1.0 - q_ramp) * math.exp(-D / tau)
+        return q_rel * math.exp(-(t - R - D) / tau)
+
+    t = R + D + 0.01                          # the first sample after the cut
+    for tau in (0.002, 0.00862, 0.0097, 0.03, 0.3):
+        assert lagged(tau, t) == pytest.approx(exact(tau, t), rel=1e-4, abs=1e-12), tau
+        h = 1e-3
+        fd = (lagged(tau * math.exp(h), t) - lagged(tau, t)) / h
+        an = (exact(tau * math.exp(h), t) - exact(tau, t)) / h
+        assert fd == pytest.approx(an, rel=1e-2, abs=1e-9), (tau, fd, an)

@@ -2,6 +2,8 @@
 model is recovered exactly."""
 
 
+import math
+
 import numpy as np
 
 from .base import Effect, Param, register
@@ -183,24 +185,31 @@ class ValveLag(Effect):
         for b, tau in enumerate(self.v["tau_valve_s"]):
             if tau > 0:
                 ts, q = self._lagged(b, tau, sched)
-                out[b] = np.interp(t, ts, q) ** 2
+                t_rel = ts[-1]
+                tt = np.asarray(t, float)
+                out[b] = np.where(tt <= t_rel, np.interp(tt, ts, q),
+                                  q[-1] * np.exp(-np.maximum(tt - t_rel, 0.0) / tau)) ** 2
         return out
 
     def _lagged(self, b, tau, sched):
-        """Exact first-order filter of the set point on a fine uniform grid (cached)."""
+        """First-order filter of the set point up to the release, exact for a set point
+        linear between grid nodes (cached per member). The grid ends exactly at the
+        release; after it the lagged flux decays as exp(-(t - t_rel) / tau) in closed form
+        (load_fraction): a release that fell between grid nodes would move with tau's grid,
+        a jitter that finite differences in tau read as a huge slope (a stalled refit, an
+        absurdly small standard error)."""
         from scipy.signal import lfilter
         from ..jet import flux_fraction
         cache = self.__dict__.setdefault("_cache", {})
         if b not in cache:
-            dt = min(tau / 20, 1e-3)
-            t_end = min(sched.total_s, sched.ramp_s + sched.dwell_s + 40 * tau)
-            ts = np.arange(0.0, t_end + dt, dt)
+            t_rel = sched.ramp_s + sched.dwell_s
+            n = max(int(math.ceil(t_rel / min(tau / 20, 1e-3))), 1)
+            h = t_rel / n
+            ts = np.linspace(0.0, t_rel, n + 1)
             x = flux_fraction(ts, sched)
-            a = np.exp(-dt / tau)
-            mid = np.concatenate([[0.0], 0.5 * (x[1:] + x[:-1])])
-            q = lfilter([1 - a], [1, -a], mid)
-            ts, q = np.append(ts, sched.total_s + 1), np.append(q, 0.0)
-            cache[b] = (ts, q)
+            a = math.exp(-h / tau)
+            g = tau / h * (1.0 - a)          # q1 = a q0 + (1 - g) x1 + (g - a) x0
+            cache[b] = (ts, lfilter([1.0 - g, g - a], [1.0, -a], x))
         return cache[b]
 
 
