@@ -225,12 +225,17 @@ def main():
     ap.add_argument("--only", type=int, nargs="+", help="run these trial ids of the draw")
     ap.add_argument("--out", type=Path, default=OUT, help=f"folder (default {OUT})")
     args = ap.parse_args()
+    for key, (lo, hi) in (("--noise-um", args.noise_um), ("--size", args.size)):
+        if not 0 < lo <= hi:
+            ap.error(f"{key} {lo:g} {hi:g}: allowed two values 0 < low <= high")
     SIZE, NOISE_UM, OUT = tuple(args.size), tuple(args.noise_um), args.out
     t0 = time.time()
     rng = np.random.default_rng(args.seed)
     trials = draw_trials(args.trials, args.pairs, rng)
     if args.only:
         trials = [t for t in trials if t["id"] in args.only]
+        if not trials:
+            ap.error(f"--only {args.only}: no such trial; allowed ids 0..{args.trials + args.pairs - 1}")
     scene = taichi_skin.load_scene(YOUNG, {**SHORT, "lattice.preset": args.lattice})
     template = Measurement("template", "<template>", T.copy(), np.zeros_like(T),
                            protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
