@@ -27,7 +27,7 @@ from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
 
 # scene keys that change the lattice or the load pattern: equal in every ensemble member
-_SHARED = ("size_mm", "lattice", "probes")
+_SHARED = ("size_mm", "lattice", "probes", "schedule")   # one lattice, one time grid
 GROUP_RATIO = 1.5        # members with moduli within this factor share one preconditioner
 
 
@@ -114,6 +114,11 @@ class Simulation:
                 if getattr(s, key) != getattr(scene, key):
                     raise ValueError(f"ensemble member changes '{key}': members must share "
                                      "the lattice; run them separately")
+            for la, lb in zip(s.layers, scene.layers):     # the lattice's z coordinates
+                for key in ("thickness_mm", "cells"):
+                    if getattr(la, key) != getattr(lb, key):
+                        raise ValueError(f"ensemble member changes 'layers.{la.name}.{key}': "
+                                         "members must share the lattice; run them separately")
         self.B = len(self.scenes)
         self.quiet = quiet
         sv = scene.solver

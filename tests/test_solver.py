@@ -285,6 +285,17 @@ def test_material_override_of_an_ensemble_member_takes_effect(young_short):
     assert [l.eta_d_MPa_s for l in member.layers] == [1e-3] * 4
 
 
+@pytest.mark.parametrize("override, key", [
+    ({"layers.HY.thickness_mm": 8.0}, "thickness_mm|probes"),   # the probes move with it
+    ({"schedule.dwell_s": 2.0}, "'schedule'")])
+def test_ensemble_member_that_needs_another_lattice_or_time_grid_is_refused(young_short,
+                                                                           override, key):
+    """One lattice and one time grid serve all members: a member with another layer
+    thickness or schedule would silently run the base's, so it is refused, naming the key."""
+    with pytest.raises(ValueError, match=key):
+        Simulation(young_short, [{}, override], quiet=True)
+
+
 def test_large_strain_solution_is_swap_symmetric(ensemble_runs, young_short):
     """Large strain, a quarter of the peak load in one step from rest: u_x(x, y) = u_y(y, x)
     to 1e-8 relative."""
