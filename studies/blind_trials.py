@@ -1,7 +1,7 @@
 """Blind trials of the missing-physics diagnosis: random effects, sizes, noise levels, pairs.
 
-    python studies/blind_trials.py [--trials 40] [--pairs 4] [--seed 1] [--lattice tiny]
-                                   [--noise-um 0.2 2.0] [--size 0.2 5.0]
+    python studies/blind_trials.py [--trials 40] [--pairs 4] [--unknown 0] [--seed 1]
+                                   [--lattice tiny] [--noise-um 0.2 2.0] [--size 0.2 5.0]
 
 The tests hide each effect once, at one size and one noise level. This study asks how the
 diagnosis does on data it was not tuned on: each trial hides one built-in effect (or none:
@@ -20,6 +20,13 @@ absorbs (or nearly) may be found or get "no effect needed"; naming another effec
 short of the noise). A control must give "no effect needed". A pair is "found, strict" when both are named and
 the ladder ends at the noise, "found one, the other absorbed" when one is named and the
 ladder still ends at the noise.
+
+Causes outside the catalogue (--unknown N): the pulse or breathing seen by the laser, a
+sensor gain error, a trigger delay, a zero offset, a jet wider or narrower than the scene's,
+a follower pressure. No candidate models them, so "no effect needed" (absorbed) and
+"unexplained" are right; a named effect whose refit reaches the noise is a "look-alike"
+(the data cannot tell them apart); one whose refit does not is right only when the verdict
+says it explains the misfit in part ("named, said partial"), else a false claim.
 
 Base: the young subject on the short protocol of the tests (2 s ramp, 1 s dwell, 3 s
 return, 100 Hz), free HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s, linearised at the true base
@@ -81,7 +88,50 @@ def hidden_effect(kind: str, rng) -> dict:
     raise KeyError(kind)
 
 
-def draw_trials(n: int, n_pairs: int, rng) -> list[dict]:
+# Causes outside the catalogue: the diagnosis has no candidate for them. Measurement-side
+# ones transform the solved curve; scene-side ones are solved as ensemble members.
+UNKNOWN = ("pulse", "breathing", "sensor_gain", "trigger_delay", "zero_offset", "jet_width",
+           "follower_load")
+
+
+def hidden_unknown(kind: str, rng) -> dict:
+    """One out-of-catalogue cause at a random size (same factor range as the effects)."""
+    f = 10.0 ** rng.uniform(*np.log10(SIZE))
+    sign = float(rng.choice([-1.0, 1.0]))
+    if kind == "pulse":                 # the pulse seen by the laser
+        return {"amp_um": 0.6 * f, "f_hz": rng.uniform(0.8, 1.8),
+                "phase": rng.uniform(0, 2 * math.pi)}
+    if kind == "breathing":
+        return {"amp_um": 1.5 * f, "f_hz": rng.uniform(0.15, 0.4),
+                "phase": rng.uniform(0, 2 * math.pi)}
+    if kind == "sensor_gain":           # a mis-calibrated laser sensor
+        return {"gain": float(np.clip(1.0 + sign * 0.03 * f, 0.7, 1.4))}
+    if kind == "trigger_delay":         # the record starts late against the valve command
+        return {"delay_s": 0.01 * f}
+    if kind == "zero_offset":           # the sensor zeroed on a moving or tilted surface
+        return {"offset_um": sign * 0.8 * f}
+    if kind == "jet_width":             # the real jet is wider or narrower than the scene's
+        return {"jet.width_mm": float(np.clip(1.0 + sign * 0.1 * f, 0.6, 1.8))}
+    if kind == "follower_load":         # the pressure follows the surface normal
+        return {"jet.follower": True}
+    raise KeyError(kind)
+
+
+def apply_unknown(u, unk: dict):
+    """The measurement-side causes on a solved curve u(T) (the scene-side ones are in u)."""
+    k, p = unk["kind"], unk
+    if k in ("pulse", "breathing"):
+        return u + p["amp_um"] * 1e-6 * np.sin(2 * np.pi * p["f_hz"] * T + p["phase"])
+    if k == "sensor_gain":
+        return u * p["gain"]
+    if k == "trigger_delay":
+        return np.interp(T - p["delay_s"], T, u, left=0.0)
+    if k == "zero_offset":
+        return u + p["offset_um"] * 1e-6
+    return u
+
+
+def draw_trials(n: int, n_pairs: int, rng, n_unknown: int = 0) -> list[dict]:
     trials = []
     for i in range(n):
         kind = "none" if i % 9 == 8 else KINDS[rng.integers(len(KINDS))]
@@ -92,6 +142,13 @@ def draw_trials(n: int, n_pairs: int, rng) -> list[dict]:
         ks = [KINDS[a], KINDS[b]]
         trials.append(dict(id=n + j, kinds=ks,
                            effects=[{"kind": k, **hidden_effect(k, rng)} for k in ks]))
+    for j in range(n_unknown):
+        kind = UNKNOWN[j % len(UNKNOWN)] if n_unknown >= len(UNKNOWN) else \
+            UNKNOWN[rng.integers(len(UNKNOWN))]
+        unk = {"kind": kind, **hidden_unknown(kind, rng)}
+        trials.append(dict(id=n + n_pairs + j, kinds=[f"unknown:{kind}"], effects=[],
+                           unknown=unk,
+                           overrides={k: v for k, v in unk.items() if k.startswith("jet.")}))
     for t in trials:
         t["noise_um"] = float(10.0 ** rng.uniform(*np.log10(NOISE_UM)))
         t["seed"] = int(rng.integers(1 << 30))
@@ -126,6 +183,34 @@ def score_single(trial, ana, v, confs) -> dict:
         outcome = "ok (absorbed)" if v["code"] == "no_effect_needed" else "weak"
     return dict(rel=rel, code=v["code"], winner=v.get("winner") or "-",
                 alternatives="+".join(v.get("alternatives", [])) or "-", outcome=outcome,
+                refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
+                top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
+
+
+def score_unknown(trial, ana, v, confs) -> dict:
+    """A cause outside the catalogue: "no effect needed" (absorbed) and "unexplained" are
+    right; a named effect whose refit reaches the noise is a look-alike (the data cannot
+    tell); one whose refit does not is acceptable only when the verdict says it explains
+    the misfit in part (complete False), else a false claim."""
+    noise = ana["noise_m"]
+    win = next((c for c in confs if c["kind"] == v.get("winner") and c.get("status") == "ok"),
+               None)
+    if v["code"] == "no_effect_needed":
+        outcome = "ok (absorbed)"
+    elif v["code"] == "unexplained":
+        outcome = "ok (unexplained)"
+    elif win is not None and win["rmse_m"] <= dg.NOISE_REACHED * noise:
+        outcome = "look-alike"
+    elif v.get("complete") is False:
+        outcome = "named, said partial"
+    else:
+        outcome = "false claim"
+    per = [p for p in (v.get("periodic") or []) if p]
+    if not per and "periodic part at" in v["text"]:
+        per = [True]
+    return dict(rel=ana["rmse_lin_m"] / noise, code=v["code"], winner=v.get("winner") or "-",
+                alternatives="+".join(v.get("alternatives", [])) or "-",
+                outcome=outcome + (", periodic found" if per else ""),
                 refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
                 top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
 
@@ -166,12 +251,14 @@ def run_full(scene, trial, u, confirm_mode: str, tmp: Path) -> dict:
             out=tmp / f"trial_{trial['id']}"))
     res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm_mode, floor=False,
                       out=tmp / f"trial_{trial['id']}")
-    return score_single(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
-                        res.confirmations)
+    score = score_unknown if trial.get("unknown") else score_single
+    return score(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
+                 res.confirmations)
 
 
 def summary(rows, wall_s) -> str:
-    single = [r for r in rows if len(r["kinds"].split("+")) == 1]
+    unknown = [r for r in rows if r["kinds"].startswith("unknown:")]
+    single = [r for r in rows if len(r["kinds"].split("+")) == 1 and r not in unknown]
     pairs = [r for r in rows if "+" in r["kinds"]]
     def count(rs, pred): return sum(1 for r in rs if pred(r))  # noqa: E704
     must = [r for r in single if r["kinds"] != "none" and r["rel"] >= MUST_FIND]
@@ -187,7 +274,14 @@ def summary(rows, wall_s) -> str:
              f"/{count(single, lambda r: r['kinds'] == 'none')} 'no effect needed'",
              f"- pairs: {count(pairs, lambda r: r['outcome'] == 'found, strict')}/{len(pairs)} "
              "both found in two rounds",
-             f"- false claims (another effect named): {count(rows, lambda r: r['outcome'] == 'false claim')}",
+             f"- causes outside the catalogue: {len(unknown)}: "
+             + ", ".join(f"{count(unknown, lambda r, o=o: r['outcome'].startswith(o))} {o}"
+                         for o in ("ok (absorbed)", "ok (unexplained)", "look-alike",
+                                   "named, said partial", "false claim"))
+             + f"; periodic part found in {count(unknown, lambda r: 'periodic' in r['outcome'])}"
+             f" of {count(unknown, lambda r: r['kinds'] in ('unknown:pulse', 'unknown:breathing'))}"
+             " pulse/breathing trials",
+             f"- false claims (another effect named): {count(rows, lambda r: r['outcome'].startswith('false claim'))}",
              "", "| id | hidden | parameters | noise um (est) | effect/noise | base/noise | verdict | winner "
              "(alternatives) | refit/noise | outcome |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -212,6 +306,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=40, help="single-effect trials and controls")
     ap.add_argument("--pairs", type=int, default=4, help="trials with two effects hidden")
+    ap.add_argument("--unknown", type=int, default=0,
+                    help="trials with a cause outside the catalogue (pulse, breathing, sensor "
+                         "gain, trigger delay, zero offset, jet width, follower load)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--lattice", default="tiny")
     ap.add_argument("--pipeline", default="linear", choices=("linear", "full"),
@@ -231,18 +328,22 @@ def main():
     SIZE, NOISE_UM, OUT = tuple(args.size), tuple(args.noise_um), args.out
     t0 = time.time()
     rng = np.random.default_rng(args.seed)
-    trials = draw_trials(args.trials, args.pairs, rng)
+    trials = draw_trials(args.trials, args.pairs, rng, args.unknown)
     if args.only:
         trials = [t for t in trials if t["id"] in args.only]
         if not trials:
-            ap.error(f"--only {args.only}: no such trial; allowed ids 0..{args.trials + args.pairs - 1}")
+            ap.error(f"--only {args.only}: no such trial; allowed ids "
+                     f"0..{args.trials + args.pairs + args.unknown - 1}")
     scene = taichi_skin.load_scene(YOUNG, {**SHORT, "lattice.preset": args.lattice})
     template = Measurement("template", "<template>", T.copy(), np.zeros_like(T),
                            protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
     print(f"solving the base, its fingerprints and {len(trials)} truths ...", flush=True)
     fp = dg.fingerprints(scene, [template], FREE,
-                         extra_members=[{"effects": t["effects"]} for t in trials])
-    truths = [np.interp(T, r.time_s, r.deflection_m) for r in fp.extra[0]]
+                         extra_members=[{"effects": t["effects"], **t.get("overrides", {})}
+                                        for t in trials])
+    truths = [apply_unknown(np.interp(T, r.time_s, r.deflection_m), t["unknown"])
+              if t.get("unknown") else np.interp(T, r.time_s, r.deflection_m)
+              for t, r in zip(trials, fp.extra[0])]
     bad = [t["id"] for t, r in zip(trials, fp.extra[0]) if r.status != "ok"]
     if bad:
         print(f"trials {bad}: the truth did not solve; left out", flush=True)
@@ -259,16 +360,18 @@ def main():
         if t["id"] in bad:
             continue
         if i in anas:
-            s = score_single(t, anas[i], dg.verdict(anas[i], confs[i]), confs[i])
+            score = score_unknown if t.get("unknown") else score_single
+            s = score(t, anas[i], dg.verdict(anas[i], confs[i]), confs[i])
         elif args.pipeline == "full":
             s = run_full(scene, t, truths[i], args.confirm, OUT / "full")
         else:
             print(f"pair trial {t['id']}: {'+'.join(t['kinds'])} ...", flush=True)
             s = run_pair(scene, t, truths[i], OUT / "pairs")
         raw = float(np.sqrt(np.mean((truths[i] - fp.base[0]) ** 2)))   # the effect's own size
+        shown = t["effects"] + ([t["unknown"]] if t.get("unknown") else [])
         rows.append(dict(id=t["id"], kinds="+".join(t["kinds"]) or "none",
                          params="; ".join(", ".join(f"{k}={v:.3g}" for k, v in e.items()
-                                                    if k != "kind") for e in t["effects"]) or "-",
+                                                    if k != "kind") for e in shown) or "-",
                          noise_um=t["noise_um"], raw_over_noise=raw / (t["noise_um"] * 1e-6),
                          **s))
         print(f"  {rows[-1]['id']:3d} {rows[-1]['kinds']:36s} base/noise {s['rel']:6.1f} "

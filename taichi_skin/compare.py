@@ -146,6 +146,70 @@ def structure_test(residual, t=None, phase=None, lags=10, alpha=0.01) -> dict:
     return out
 
 
+MIN_CYCLES = 3            # a periodic part must repeat this often within the record
+PERIODIC_FAP = 1e-3       # false-alarm probability of the periodogram peak in white noise
+PERIODIC_SHARE = 0.5      # ... and it must carry this share of the rest's excess variance
+
+
+def periodic_part(t, rest, noise) -> dict | None:
+    """A sinusoid hidden in a misfit (physiological motion: the pulse at 0.8-2 Hz, breathing
+    at 0.1-0.5 Hz; vibration of the set-up), or None.
+
+    Least-squares periodogram: at each frequency from MIN_CYCLES / record to a quarter of the
+    sampling rate, fit a sin + b cos + c + d t (the line keeps a slow trend from leaking in).
+    Called periodic when the peak's power z = N A^2 / (4 noise^2) passes the white-noise
+    false-alarm level ln(M / PERIODIC_FAP) over the M frequencies tried, and the sinusoid
+    carries >= PERIODIC_SHARE of the rest's variance above the noise."""
+    t = np.asarray(t, float)
+    r = np.asarray(rest, float)
+    n = r.size
+    if n < 16 or noise <= 0:
+        return None
+    span = float(t[-1] - t[0])
+    fs = (n - 1) / span if span > 0 else 0.0
+    f_lo, f_hi = MIN_CYCLES / span if span > 0 else math.inf, 0.25 * fs
+    if not f_lo < f_hi:
+        return None
+    freqs = np.arange(f_lo, f_hi, 1.0 / (4.0 * span))
+    tc = t - t.mean()
+    base = np.column_stack([np.ones(n), tc])
+    rss0 = float(np.sum((r - base @ np.linalg.lstsq(base, r, rcond=None)[0]) ** 2))
+    best = None
+    for f in freqs:
+        X = np.column_stack([np.sin(2 * np.pi * f * tc), np.cos(2 * np.pi * f * tc), base])
+        coef, *_ = np.linalg.lstsq(X, r, rcond=None)
+        gain = rss0 - float(np.sum((r - X @ coef) ** 2))
+        if best is None or gain > best[0]:
+            best = (gain, f, coef)
+    for f in np.linspace(best[1] - 0.25 / span, best[1] + 0.25 / span, 11):  # between nodes
+        X = np.column_stack([np.sin(2 * np.pi * f * tc), np.cos(2 * np.pi * f * tc), base])
+        coef, *_ = np.linalg.lstsq(X, r, rcond=None)
+        gain = rss0 - float(np.sum((r - X @ coef) ** 2))
+        if gain > best[0]:
+            best = (gain, f, coef)
+    gain, f, coef = best
+    amp = float(math.hypot(coef[0], coef[1]))
+    z = n * amp ** 2 / (4.0 * noise ** 2)
+    excess = float(np.sum(r ** 2)) - n * noise ** 2
+    share = gain / excess if excess > 0 else 0.0
+    if z < math.log(len(freqs) / PERIODIC_FAP) or share < PERIODIC_SHARE:
+        return None
+    return {"frequency_hz": float(f), "amplitude_m": amp, "share": float(min(share, 1.0)),
+            "cycles": float(f * span), "z": float(z)}
+
+
+def periodic_words(per: dict) -> str:
+    """One sentence on a periodic part (see periodic_part)."""
+    f = per["frequency_hz"]
+    like = ("the pulse (0.8-2 Hz)" if 0.7 <= f <= 2.5 else
+            "breathing (0.1-0.5 Hz)" if 0.08 <= f <= 0.6 else "vibration of the set-up")
+    return (f"a periodic part at {f:.3g} Hz ({per['cycles']:.0f} cycles in the "
+            f"record, amplitude {per['amplitude_m'] * 1e6:.2g} um, {per['share']:.0%} of the "
+            f"misfit above the noise): physiological motion such as {like} or vibration, not "
+            "skin creep; none of the candidates models it (average repeats, or gate the record "
+            "on the motion, or add it as a measurement effect).")
+
+
 def _peak_time(t, r, width=11) -> float:
     """Time of the largest |residual| after a short moving average (not a single noisy sample)."""
     w = min(width, r.size)

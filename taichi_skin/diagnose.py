@@ -459,7 +459,7 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
             "residual_actual": np.split(r, splits), "per_measurement": per,
             "systematic": systematic, "ranking": rows, "top": [x["kind"] for x in rows[:top]],
             "free": list(fp.free), "sigma": np.split(s, splits),
-            "data_m": [m.deflection_m for m in ms]}
+            "data_m": [m.deflection_m for m in ms], "time_s": [m.time_s for m in ms]}
 
 
 def _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits) -> dict:
@@ -1250,11 +1250,13 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                    f"residual, {best['explained_excess']:.0%} of its part above the noise")
             if explains:
                 why += ", but no refit lowers the BIC"
+        rest = _rest(ana, best)
         return {"code": "unexplained",
                 "text": f"{where} No candidate explains it ({why}). The unexplained signature "
                         "(the residual after re-fitting the free parameters and removing the "
                         "best candidate) is drawn in unexplained.png: a new effect must "
-                        "produce that shape."}
+                        "produce that shape." + _periodic_text(ana, rest),
+                "periodic": _periodic(ana, rest)}
     win = min(confirmed, key=lambda cf: cf["delta_bic"]) if confirmed else None
     row = next(r for r in ranking if r["kind"] == (win["kind"] if win else best["kind"]))
     what = ("Most likely cause, a measurement artefact rather than skin physics"
@@ -1285,11 +1287,43 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         alts = []
         text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
                  "confirmed by a refit).")
+    complete = None if win is None else bool(win["rmse_m"] <= NOISE_REACHED * noise)
+    if complete is False:
+        rest = [np.asarray(x) for x in win["residual"]] if win.get("residual") is not None \
+            else _rest(ana, row)
+        text += (f" It explains part of the misfit only: with it the RMSE is "
+                 f"{um(win['rmse_m'])}, {win['rmse_m'] / noise:.1f}x the noise, so another "
+                 "effect is missing as well (or a different one mimics part of it): the rest "
+                 "is drawn in unexplained.png; a second round (diagnose_loop) looks for it."
+                 + _periodic_text(ana, rest))
     if row.get("artefact"):
         text += (" Correct the record for it (or keep the effect in the scene) before reading "
                  "skin parameters from the fit.")
     return {"code": "missing_physics", "text": text, "winner": row["kind"],
-            "alternatives": [cf["kind"] for cf in alts]}
+            "alternatives": [cf["kind"] for cf in alts], "complete": complete}
+
+
+def _rest(ana, row) -> list:
+    """Per measurement: the linearised residual less a candidate's explained curve."""
+    cur = (row or {}).get("explained_curve_m")
+    return [r - (cur[i] if cur is not None else 0.0)
+            for i, r in enumerate(ana.get("residual_lin", []))]
+
+
+def _periodic(ana, rest) -> list:
+    """periodic_part of each measurement's rest (None where there is none)."""
+    ts = ana.get("time_s") or [None] * len(rest)
+    sig = ana.get("sigma") or [None] * len(rest)
+    return [cmp.periodic_part(t, r, float(np.sqrt(np.mean(s ** 2))))
+            if t is not None and s is not None else None for t, r, s in zip(ts, rest, sig)]
+
+
+def _periodic_text(ana, rest) -> str:
+    found = [(e["name"], p) for e, p in zip(ana["per_measurement"], _periodic(ana, rest)) if p]
+    if not found:
+        return ""
+    name, p = max(found, key=lambda x: x[1]["z"])
+    return f" What is left of {name} holds " + cmp.periodic_words(p)
 
 
 def _inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED, rmse_ratio=1.2):
@@ -1320,6 +1354,7 @@ class DiagnoseResult:
     wall_s: float
     scene_with_winner: Scene | None = None
     free_with_winner: list | None = None
+    complete: bool | None = None          # missing_physics: does the winner's refit reach the noise
 
     @property
     def ranking(self) -> list:
@@ -1367,7 +1402,7 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
         if winner_conf is not None:
             lad.append((f"{here} + {v['winner']}", winner_conf["rmse_m"]))
     res = DiagnoseResult(v["text"], v["code"], v.get("winner"), ana, confs or [], fl, fp,
-                         None, lad, 0.0)
+                         None, lad, 0.0, complete=v.get("complete"))
     if winner_conf is not None:
         res.scene_with_winner, res.free_with_winner = _scene_with(fp, winner_conf)
     res.wall_s = time.time() - t0
@@ -1474,19 +1509,23 @@ def _write_unexplained(path, res: DiagnoseResult):
     ana = res.analysis
     ms = res.fingerprints.measurements
     best = next((r for r in ana["ranking"] if r.get("status") == "ok"), None)
+    win = next((c for c in res.confirmations if c["kind"] == res.winner
+                and c.get("residual") is not None), None) if res.complete is False else None
+    rests = [np.asarray(x) for x in win["residual"]] if win else _rest(ana, best)
+    after = (f"the free parameters and {res.winner} refitted" if win else
+             "the free parameters and the best candidate")
     fig, axes = plt.subplots(len(ms), 1, figsize=(8, 3.2 * len(ms)), layout="constrained",
                              squeeze=False)
     for i, (ax, m) in enumerate(zip(axes[:, 0], ms)):
         cmp._shade_phases(ax, m.time_s, m.protocol or res.fingerprints.scene.schedule)
-        r = ana["residual_lin"][i]
-        rest = r - (best["explained_curve_m"][i] if best else 0.0)
+        rest = rests[i]
         w = max(5, min(51, m.time_s.size // 50) | 1)
         sm = np.convolve(rest, np.ones(w) / w, mode="same")
         ax.plot(m.time_s, rest * 1e6, ".", ms=2, color="0.6", label="unexplained")
         ax.plot(m.time_s, sm * 1e6, "-", color="tab:red", lw=1.5, label=f"moving mean ({w})")
         ax.set(xlabel="time (s)", ylabel="µm")
         ax.set_title(f"{ana['per_measurement'][i]['name']}: unexplained signature (residual "
-                     "after the free parameters and the best candidate)", pad=16, fontsize=10)
+                     f"after {after})", pad=16, fontsize=10)
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
@@ -1545,7 +1584,7 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
     _write_residual(outdir / "residual.png", res)
     _write_bars(outdir / "explained.png", res)
     _write_ladder(outdir / "ladder.png", res.ladder, ana["noise_m"], res.floor)
-    if res.code == "unexplained":
+    if res.code == "unexplained" or res.complete is False:
         _write_unexplained(outdir / "unexplained.png", res)
     L = [f"# Diagnosis of {fp.scene.name}", "", f"**{res.verdict}**", "",
          f"Free parameters: {', '.join(fp.free) or '-'}; {len(fp.measurements)} measurement(s), "

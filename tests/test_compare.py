@@ -100,3 +100,21 @@ def test_without_protocol(tmp_path):
     m = metrics(T, u + 1e-6, u, None)
     assert m["rmse_phase"] == {} and m["rmse"] == pytest.approx(1e-6)
     assert len(plot_compare(tmp_path, T, u + 1e-6, u, None, "no protocol")) == 2
+
+
+def test_periodic_part_found_at_its_frequency_and_not_in_noise_or_creep():
+    """The least-squares periodogram of a misfit: a 0.3 um pulse at 1.2 Hz under 0.5 um of
+    white noise is found (frequency, amplitude); white noise alone, a creep-like misfit and a
+    breathing wave with under 3 cycles in the record are not called periodic."""
+    from taichi_skin.compare import periodic_part
+    rng = np.random.default_rng(3)
+    t = np.round(np.arange(0.0, 6.0 + 1e-9, 0.01), 10)
+    s = 0.5e-6
+    noise = lambda: s * rng.standard_normal(t.size)  # noqa: E731
+    p = periodic_part(t, 0.3e-6 * np.sin(2 * np.pi * 1.2 * t + 1.0) + noise(), s)
+    assert p is not None and p["frequency_hz"] == pytest.approx(1.2, abs=0.01)
+    assert p["amplitude_m"] == pytest.approx(0.3e-6, rel=0.25)
+    assert all(periodic_part(t, noise(), s) is None for _ in range(10))
+    creep = 2e-6 * np.exp(-((t - 2.0) / 0.5) ** 2) + 1e-6 * (t > 3) * np.exp(-(t - 3.0))
+    assert periodic_part(t, creep + noise(), s) is None
+    assert periodic_part(t, 2e-6 * np.sin(2 * np.pi * 0.3 * t) + noise(), s) is None

@@ -137,6 +137,44 @@ def test_no_hidden_effect_no_effect_needed(model):
         assert ana["rmse_lin_m"] < 1.1 * NOISE
 
 
+def _pulse(amp_m=1.5e-6, f_hz=1.1):
+    """Physiological motion that no candidate models: the pulse seen by the laser."""
+    return amp_m * np.sin(2 * np.pi * f_hz * T + 0.7)
+
+
+def test_effect_outside_the_catalogue_is_unexplained_not_claimed(model):
+    """A pulse artefact (1.1 Hz, 1.5 um) on the base model: no candidate is named; the
+    verdict says unexplained and finds the periodic part at its frequency."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    ana = dg.analyse(fp, [_meas(truths["none"] + _pulse(), 7, "pulse")])
+    v = dg.verdict(ana)
+    assert v["code"] == "unexplained", v["text"]
+    (per,) = v["periodic"]
+    assert per["frequency_hz"] == pytest.approx(1.1, abs=0.02)
+    assert per["amplitude_m"] == pytest.approx(1.5e-6, rel=0.1)
+    assert "periodic part at 1.1 Hz" in v["text"] and "pulse" in v["text"], v["text"]
+
+
+def test_partial_explanation_is_said_and_its_rest_drawn(model, tmp_path):
+    """A valve lag with a pulse on top: the valve lag is named, but its refit stays above
+    the noise, so the verdict says the misfit is explained in part only, names the periodic
+    rest, and draws it (unexplained.png)."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    m = _meas(truths["valve_lag"] + _pulse(1.0e-6), 8, "valve_pulse")
+    res = dg.diagnose(fp.scene, [m], FREE, fp=fp, confirm_mode="linear", floor=False,
+                      out=tmp_path / "diag")
+    assert res.code == "missing_physics" and res.winner == "valve_lag", res.verdict
+    assert res.complete is False
+    assert "part of the misfit only" in res.verdict and "periodic part at 1.1" in res.verdict
+    assert (tmp_path / "diag" / "unexplained.png").stat().st_size > 0
+    alone = dg.diagnose(fp.scene, [_meas(truths["valve_lag"], 5, "valve")], FREE, fp=fp,
+                        confirm_mode="linear", floor=False, out=tmp_path / "alone")
+    assert alone.complete is True and "part of the misfit only" not in alone.verdict
+    assert not (tmp_path / "alone" / "unexplained.png").exists()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", HIDDEN)
 def test_hidden_effect_refit_with_fit(model, cases, kind):
