@@ -139,7 +139,8 @@ def cmd_fit(args):
         res = fit(scene, args.data, free, start=start or None, bounds=bounds or None,
                   lattice=None, max_iter=args.max_iter, holdout=args.holdout, out=out,
                   quiet=args.quiet,
-                  check_lattice=_check_lattice(args.check_lattice, scene))
+                  check_lattice=_check_lattice(args.check_lattice, scene),
+                  jacobian_lattice=args.jacobian_lattice)
     except FitError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -290,6 +291,10 @@ def build_parser():
                    help="rerun the fitted set once on a finer lattice (default: the next "
                         "finer than the fit's: tiny -> coarse, coarse -> standard, "
                         "standard -> fine; none to skip)")
+    q.add_argument("--jacobian-lattice", choices=("tiny", "coarse", "standard"),
+                   help="compute the Jacobian on this cheaper lattice (residual and fitted "
+                        "curve stay on --lattice): several times faster; steps and standard "
+                        "errors then use its sensitivities")
     q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
     q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
     q.set_defaults(func=cmd_fit)

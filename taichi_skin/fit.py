@@ -214,11 +214,13 @@ def run_members(base: Scene, members: list[dict], quiet: bool = True):
 
     Simulations are kept per base scene (and ensemble size) for the process: a later call on
     the same scene reuses the compiled kernels, padding the members with copies of the first
-    when a kept Simulation has more of them."""
+    when a kept Simulation has more of them (at most twice as many)."""
     from .simulate import Simulation
     members = [dict(m or {}) for m in members]
     text = scene_to_toml(base)
-    hits = [k for k in _SIMS if k[0] == text and k[1] >= len(members)]
+    # a kept Simulation with more members pads them: worth it up to twice the members (the
+    # force kernel's cost grows with them; a new Simulation of a compiled shape is cheap)
+    hits = [k for k in _SIMS if k[0] == text and len(members) <= k[1] <= 2 * len(members)]
     if not hits:
         sim = Simulation(base, members, quiet=quiet)
         _SIMS[(text, len(members))] = sim
@@ -380,10 +382,17 @@ def _member_sets(params, values, h):
 class _Problem:
     """The weighted residual r(x) = (data - model)/sigma and its Jacobian, x = ln(p/p_start).
 
-    Both come from one ensemble evaluation per protocol; evaluations are cached by x."""
+    Exact mode (jgroups None): both from one ensemble evaluation per protocol (the nominal
+    set and one forward-difference member per parameter). With jgroups (the same protocols
+    on a cheaper lattice) the residual comes from a single run on the fit lattice and the
+    Jacobian, only where the optimiser asks for one, from an ensemble on the cheap lattice:
+    a Gauss-Newton with the cheap lattice's sensitivities, corrected by Broyden secant
+    updates from the fit lattice's own residuals (_secant; docs/fitting.md). Evaluations are
+    cached by x."""
 
-    def __init__(self, groups, params, p_start, h, quiet, upper=None):
+    def __init__(self, groups, params, p_start, h, quiet, upper=None, jgroups=None):
         self.groups, self.params, self.p0 = groups, params, np.asarray(p_start, float)
+        self.jgroups = jgroups
         self.h, self.quiet = h, quiet
         self.upper = np.full(len(params), np.inf) if upper is None else np.asarray(upper, float)
         self.ms = [m for g in groups for m in g.measurements]
@@ -395,68 +404,117 @@ class _Problem:
         self.n_solves = 0
         self.n_member_runs = 0
         self.warnings: list[str] = []
+        self._last, self._C = None, None          # secant correction of a cheap Jacobian
 
     def values(self, x) -> np.ndarray:
         return self.p0 * np.exp(np.asarray(x, float))
 
-    def evaluate(self, x) -> dict:
+    def _solve(self, groups, members):
+        """Per member, the model at every measurement's times over sigma (None where its run
+        failed), in the order of self.ms; and the failures (member, status)."""
+        out, failed = [[] for _ in members], []
+        for g in groups:
+            results = run_members(g.scene, members)     # quiet: one line per evaluation
+            self.n_solves += 1
+            self.n_member_runs += len(members)
+            failed += [(b, r.status) for b, r in enumerate(results) if r.status != "ok"]
+            for m in g.measurements:
+                s = self.sig[id(m)][0]
+                for b, r in enumerate(results):
+                    out[b].append(sample_model(r, m) / s if r.status == "ok" else None)
+        order = {id(m): i for i, m in enumerate(m for g in groups for m in g.measurements)}
+        return [[per[order[id(m)]] for m in self.ms] for per in out], failed
+
+    def _columns(self, runs, hs):
+        """Forward-difference columns -(u_j - u_0)/h_j (0 where a perturbed run failed)."""
+        u0 = np.concatenate(runs[0])
+        cols = [-(np.concatenate([uj if uj is not None else a for uj, a in zip(runs[j + 1],
+                                                                              runs[0])]) - u0) / h
+                for j, h in enumerate(hs)]
+        return np.column_stack(cols)
+
+    def evaluate(self, x, jac=True) -> dict:
         x = np.asarray(x, float)
         key = x.tobytes()
-        if key in self.cache:
-            return self.cache[key]
+        ev = self.cache.get(key)
+        if ev is not None and (not jac or "J" in ev or "J_cheap" in ev or not ev["ok"]):
+            return ev
         t0 = time.time()
         p = self.values(x)
         # forward differences, backward where the forward step would cross the upper bound
         hs = np.where(p * math.exp(self.h) > self.upper, -self.h, self.h)
         members = _member_sets(self.params, p, hs)
-        nominal, perturbed, failed = [], [[] for _ in self.params], []
-        for g in self.groups:
-            results = run_members(g.scene, members)     # quiet: one line per evaluation
-            self.n_solves += 1
-            self.n_member_runs += len(members)
-            for b, r in enumerate(results):
-                if r.status != "ok":
-                    failed.append((b, r.status))
-            for m in g.measurements:
-                s = self.sig[id(m)][0]
-                ok = results[0].status == "ok"
-                u0 = sample_model(results[0], m) if ok else np.full(m.time_s.shape, np.nan)
-                nominal.append(u0 / s)
-                for j in range(len(self.params)):
-                    rj = results[j + 1]
-                    uj = sample_model(rj, m) if (ok and rj.status == "ok") else u0
-                    perturbed[j].append(uj / s)
-        model = np.concatenate(nominal)
-        ok = bool(np.all(np.isfinite(model)))
-        models = [u * self.sig[id(m)][0] for u, m in zip(nominal, self.ms)]
-        r = self.data - model
-        J = np.column_stack([-(np.concatenate(pj) - model) / hj for pj, hj in zip(perturbed, hs)])
-        bad_cols = sorted({b - 1 for b, _ in failed if b > 0})
-        ev = {"index": len(self.evaluations), "x": x.copy(), "values": p.tolist(), "ok": ok,
-              "failed": failed, "bad_columns": bad_cols, "wall_s": 0.0, "models": models}
-        if ok:
-            scale = np.concatenate([self.sig[id(m)][0] for m in self.ms])
-            ev.update(r=r, J=J, chi2=float(r @ r), rmse_m=float(np.sqrt(np.mean((r * scale) ** 2))))
-        ev["wall_s"] = time.time() - t0
-        self.cache[key] = ev
-        self.evaluations.append(ev)
-        if not self.quiet:
-            txt = ", ".join(f"{q.name}={v:.5g}" for q, v in zip(self.params, p))
-            rm = f"RMSE {ev['rmse_m'] * 1e6:.3f} um" if ok else "model failed"
-            print(f"  evaluation {ev['index'] + 1}: {txt}: {rm} ({ev['wall_s']:.1f} s)", flush=True)
+        if ev is None:
+            runs, failed = self._solve(self.groups, members if self.jgroups is None
+                                       else members[:1])
+            ok = all(u is not None for u in runs[0])
+            models = [(u if u is not None else np.full(m.time_s.shape, np.nan))
+                      * self.sig[id(m)][0] for u, m in zip(runs[0], self.ms)]
+            ev = {"index": len(self.evaluations), "x": x.copy(), "values": p.tolist(),
+                  "ok": ok, "failed": failed, "bad_columns": [], "wall_s": 0.0,
+                  "models": models, "jacobian_wall_s": 0.0}
+            if ok:
+                r = self.data - np.concatenate(runs[0])
+                scale = np.concatenate([self.sig[id(m)][0] for m in self.ms])
+                ev.update(r=r, chi2=float(r @ r),
+                          rmse_m=float(np.sqrt(np.mean((r * scale) ** 2))))
+                if self.jgroups is None:
+                    ev["J"] = self._columns(runs, hs)
+                    ev["bad_columns"] = sorted({b - 1 for b, _ in failed if b > 0})
+            ev["wall_s"] = time.time() - t0
+            self.cache[key] = ev
+            self.evaluations.append(ev)
+            if not self.quiet:
+                txt = ", ".join(f"{q.name}={v:.5g}" for q, v in zip(self.params, p))
+                rm = f"RMSE {ev['rmse_m'] * 1e6:.3f} um" if ok else "model failed"
+                print(f"  evaluation {ev['index'] + 1}: {txt}: {rm} ({ev['wall_s']:.1f} s)",
+                      flush=True)
+        if jac and ev["ok"] and "J" not in ev and "J_cheap" not in ev:   # the cheap lattice's
+            t1 = time.time()
+            runs, failed = self._solve(self.jgroups, members)
+            if any(u is None for u in runs[0]):
+                runs[0] = [u if u is not None else np.zeros(m.time_s.shape)
+                           for u, m in zip(runs[0], self.ms)]
+                failed.append((0, "nominal run of the Jacobian lattice"))
+            ev["J_cheap"] = self._columns(runs, hs)
+            ev["bad_columns"] = sorted({b - 1 for b, _ in failed if b > 0} |
+                                       ({*range(len(hs))} if any(b == 0 for b, _ in failed)
+                                        else set()))
+            ev["jacobian_wall_s"] = time.time() - t1
+            ev["wall_s"] += ev["jacobian_wall_s"]
         return ev
 
     def fun(self, x):
-        ev = self.evaluate(x)
+        ev = self.evaluate(x, jac=False)
         if not ev["ok"]:          # a failing model: a large residual makes trf step back
             best = min((e["chi2"] for e in self.evaluations if e["ok"]), default=self.data @ self.data)
             return np.full(self.data.shape, 10.0 * math.sqrt(max(best, 1.0) / self.data.size))
         return ev["r"]
 
+    def _secant(self, ev):
+        """J = J_cheap(x) + C: C is the Broyden correction that makes J map the last step
+        onto the fit lattice's own residual change (J s = r_k - r_k-1), so the cheap
+        lattice's sensitivities are corrected along every direction the optimiser has
+        moved in (without it the steps overshoot: linear convergence at the cheap/fine
+        sensitivity ratio)."""
+        Jc = ev["J_cheap"]
+        if self._last is not None:
+            x0, r0 = self._last
+            s = ev["x"] - x0
+            if float(s @ s) > 1e-24:
+                pred = (Jc + self._C) @ s
+                self._C = self._C + np.outer(ev["r"] - r0 - pred, s) / float(s @ s)
+        else:
+            self._C = np.zeros_like(Jc)
+        self._last = (ev["x"].copy(), ev["r"].copy())
+        return Jc + self._C
+
     def jac(self, x):
         ev = self.evaluate(x)
         if not ev["ok"]:
             return np.zeros((self.data.size, len(self.params)))
+        if "J" not in ev:
+            ev["J"] = self._secant(ev)
         if not self.iterations or not np.array_equal(self.iterations[-1]["x"], ev["x"]):
             self.iterations.append({"iteration": len(self.iterations), "evaluation": ev["index"],
                                     "x": ev["x"], "values": ev["values"], "rmse_m": ev["rmse_m"],
@@ -580,7 +638,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         bounds: dict | None = None, lattice: str | None = None, max_iter: int = 20,
         holdout=None, out=None, quiet: bool = True, tolerance: float | None = FIT_TOLERANCE,
         step: float = FD_STEP, ftol: float = 1e-4, xtol: float = 1e-4,
-        gtol: float = 1e-8, check_lattice: str | None = None) -> FitResult:
+        gtol: float = 1e-8, check_lattice: str | None = None,
+        jacobian_lattice: str | None = None) -> FitResult:
     """Weighted least squares of `free` parameters on measurements (jointly), trf in ln p.
 
     scene: the model (a Scene); measurements: Measurement objects or CSV paths; free: names
@@ -589,7 +648,11 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     for the fit's runs (default: the scene's); max_iter: the most model evaluations (one
     ensemble solve per protocol each); holdout: measurements predicted, not fitted; out: a
     folder for write_fit; tolerance: the DR tolerance of the fit's solves (at least this tight);
-    check_lattice: a finer preset on which the fitted set is rerun once (lattice_check).
+    check_lattice: a finer preset on which the fitted set is rerun once (lattice_check);
+    jacobian_lattice: a cheaper preset for the Jacobian (the residual stays on the fit
+    lattice; one single run per evaluation there, an ensemble on the cheap lattice only at
+    the accepted iterates): several times faster, steps and standard errors with the cheap
+    lattice's sensitivities (docs/fitting.md).
     """
     from scipy.optimize import least_squares
 
@@ -616,7 +679,10 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     lo, hi = _bounds(params, p_start, bounds)
     p0 = np.array([p_start[p.name] for p in params])
     groups = _groups(base, ms)
-    prob = _Problem(groups, params, p0, step, quiet, upper=hi)
+    jgroups = None
+    if jacobian_lattice and jacobian_lattice != base.lattice.preset:
+        jgroups = _groups(_fit_scene(scene, jacobian_lattice, tolerance), ms)
+    prob = _Problem(groups, params, p0, step, quiet, upper=hi, jgroups=jgroups)
     ev0 = prob.evaluate(np.zeros(len(params)))
     if not ev0["ok"]:
         raise FitError(f"the model fails at the start values: {ev0['failed'][:1]}")
@@ -638,6 +704,10 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                             "upper" if sol.x[j] >= xhi[j] - tol_b else "")
     warnings = prob.warnings + _assess(params, values, p_start, lo, hi, corr, cond, ev["J"],
                                        at_bound, sol.status, sol.message)
+    if jgroups is not None:
+        warnings.append(f"Jacobian from the {jacobian_lattice} lattice: the residual and the "
+                        f"fitted curve are the {base.lattice.preset} lattice's, the steps and "
+                        "the standard errors use the cheaper lattice's sensitivities")
     ov = _overrides_of(params, values)
     finals = []                                      # the final model: no extra solve
     for g in groups:
@@ -655,6 +725,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     fitted = apply_overrides(groups[0].scene, ov)
     fitted.name = f"{scene.name}_fit"
     fit_ov = {k: v for k, v in (("lattice.preset", lattice),
+                                ("jacobian_lattice", jgroups and jacobian_lattice),
                                 ("solver.tolerance", base.solver.tolerance)) if v is not None}
     res = FitResult(
         scene=fitted, params=params, values={p.name: float(v) for p, v in zip(params, values)},

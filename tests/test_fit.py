@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -204,3 +205,33 @@ def test_check_lattice_default_is_the_next_finer():
            for p in ("tiny", "coarse", "standard", "fine")]
     assert got == ["coarse", "standard", "fine", None]
     assert _check_lattice("none", sc) is None and _check_lattice("fine", sc) == "fine"
+
+
+@pytest.mark.slow
+def test_jacobian_from_a_cheaper_lattice(scene, tmp_path):
+    """Coarse-lattice data fitted on the coarse lattice with the Jacobian from the tiny one
+    (secant-corrected): it reaches the coarse lattice's own least-squares optimum. Checked
+    with the exact coarse Jacobian at the result: the Gauss-Newton step left from there is
+    under 0.2 standard errors in every parameter, and the RMSE is at the noise."""
+    from taichi_skin.simulate import apply_overrides
+    coarse = apply_overrides(scene, {"lattice.preset": "coarse"})
+    m = _synth(tmp_path, coarse, DWELL_A, seed=21)
+    start = {"HY.E_inf_MPa": 1.3 * TRUTH["HY.E_inf_MPa"], "all.E1_MPa": 0.7 * TRUTH["all.E1_MPa"],
+             "all.eta_d_MPa_s": 1.3 * TRUTH["all.eta_d_MPa_s"]}
+    res = F.fit(coarse, [m], FREE, start=start, max_iter=15, jacobian_lattice="tiny")
+    assert res.status > 0, res.message
+    assert res.rmse * 1e6 == pytest.approx(NOISE_UM, rel=0.2)
+    assert res.fit_overrides["jacobian_lattice"] == "tiny"
+    assert any("Jacobian from the tiny lattice" in w for w in res.warnings)
+    # the exact Jacobian (coarse, forward differences) at the fitted values
+    base = F._fit_scene(coarse, None, F.FIT_TOLERANCE)
+    params = [F.resolve_free(base, n) for n in FREE]
+    p = np.array([res.values[n] for n in FREE])
+    prob = F._Problem(F._groups(base, [m]), params, p, F.FD_STEP, True)
+    ev = prob.evaluate(np.zeros(len(FREE)))
+    step = -np.linalg.lstsq(ev["J"], ev["r"], rcond=None)[0]       # in ln p
+    se_ln = np.array([res.std_error[n] / res.values[n] for n in FREE])
+    assert np.all(np.abs(step) < 0.2 * se_ln), (step, se_ln)
+    # and its standard errors near the exact Jacobian's (measured: 0.83-1.13 of them)
+    cov = F._uncertainty(ev["J"], ev["r"], len(FREE))[0]
+    assert np.all(np.abs(np.log(se_ln / np.sqrt(np.diag(cov)))) < math.log(1.33)), se_ln
