@@ -174,20 +174,15 @@ def periodic_part(t, rest, noise) -> dict | None:
     tc = t - t.mean()
     base = np.column_stack([np.ones(n), tc])
     rss0 = float(np.sum((r - base @ np.linalg.lstsq(base, r, rcond=None)[0]) ** 2))
-    best = None
-    for f in freqs:
+
+    def fit_at(f):              # (variance the sinusoid takes out, f, coefficients)
         X = np.column_stack([np.sin(2 * np.pi * f * tc), np.cos(2 * np.pi * f * tc), base])
-        coef, *_ = np.linalg.lstsq(X, r, rcond=None)
-        gain = rss0 - float(np.sum((r - X @ coef) ** 2))
-        if best is None or gain > best[0]:
-            best = (gain, f, coef)
-    for f in np.linspace(best[1] - 0.25 / span, best[1] + 0.25 / span, 11):  # between nodes
-        X = np.column_stack([np.sin(2 * np.pi * f * tc), np.cos(2 * np.pi * f * tc), base])
-        coef, *_ = np.linalg.lstsq(X, r, rcond=None)
-        gain = rss0 - float(np.sum((r - X @ coef) ** 2))
-        if gain > best[0]:
-            best = (gain, f, coef)
-    gain, f, coef = best
+        coef = np.linalg.lstsq(X, r, rcond=None)[0]
+        return rss0 - float(np.sum((r - X @ coef) ** 2)), f, coef
+
+    best = max((fit_at(f) for f in freqs), key=lambda g: g[0])
+    fine = np.linspace(best[1] - 0.25 / span, best[1] + 0.25 / span, 11)  # between nodes
+    gain, f, coef = max([best] + [fit_at(f) for f in fine], key=lambda g: g[0])
     amp = float(math.hypot(coef[0], coef[1]))
     z = n * amp ** 2 / (4.0 * noise ** 2)
     excess = float(np.sum(r ** 2)) - n * noise ** 2

@@ -1274,6 +1274,12 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
             text += (f" (First by explained fraction: {best['kind']}, "
                      f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
         alts = _inseparable(win, confirmed, noise)
+        if win["mode"] == "linear" and win["rmse_m"] > NOISE_REACHED * noise:
+            # a linear-mode evaluation holds the other parameters at their linear values: a
+            # rival that the linear analysis predicts at the noise is not rejected by it
+            pred = {r["kind"]: r.get("rmse_pred_m", math.inf) for r in ranking}
+            alts += [cf for cf in confirmed if cf["kind"] != win["kind"] and cf not in alts
+                     and pred.get(cf["kind"], math.inf) <= NOISE_REACHED * noise]
         if alts:
             why = ("both refits reach the noise and their BIC differs by less than "
                    f"{BIC_DECISIVE:g}" if win["rmse_m"] <= NOISE_REACHED * noise else
@@ -1282,7 +1288,9 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                 f"{cf['kind']} (refit RMSE {um(cf['rmse_m'])}, Delta BIC "
                 f"{cf['delta_bic']:+.4g})" for cf in alts) +
                 f"; {why}. A longer dwell or return, or another probe depth, tells them "
-                "apart.")
+                "apart" + ("; with linearised refits only (confirm linear) a refit of "
+                           "each (confirm fit) may decide." if win["mode"] == "linear"
+                           else "."))
     else:
         alts = []
         text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "

@@ -252,6 +252,17 @@ def test_verdict_rules_pure():
     assert v["winner"] == "second_maxwell" and v["alternatives"] == ["volumetric_creep"]
     assert "Not separable" in v["text"] and "volumetric_creep" in v["text"]
     assert dg.verdict(ana, [dict(near[0], rmse_m=0.55e-6), near[1]])["alternatives"] == []
+    # linearised refits only: a rival predicted at the noise by the linear analysis is not
+    # rejected by a winner whose own linearised refit stays above it (the two-round case)
+    ir = {**row, "kind": "incomplete_recovery", "rmse_pred_m": 0.98e-6}
+    lin = [dict(conf[0], kind="incomplete_recovery", mode="linear", rmse_m=0.93e-6,
+                delta_bic=-39921.0),
+           dict(conf[0], mode="linear", rmse_m=1.16e-6, delta_bic=-38694.0)]
+    v = dg.verdict(dict(ana, ranking=[row, ir]), lin)
+    assert v["winner"] == "incomplete_recovery" and v["alternatives"] == ["second_maxwell"]
+    assert v["complete"] is False and "confirm fit" in v["text"], v["text"]
+    v = dg.verdict(dict(ana, ranking=[row, ir]), [dict(c, mode="fit") for c in lin])
+    assert v["alternatives"] == []                   # fit refits: their RMSEs decide
     assert dg.verdict(ana, [dict(conf[0], delta_bic=+3.0)])["code"] == "unexplained"
     art = dg.verdict(dict(ana, ranking=[dict(row, artefact=True)]), conf)
     assert "measurement artefact" in art["text"] and "Most likely missing" not in art["text"]
@@ -460,12 +471,16 @@ def test_matrix_all_seven(model_all, kind, capsys):
 
 @pytest.mark.slow
 def test_two_effects_in_two_rounds(model_all, tmp_path):
-    """second_maxwell and valve_lag hidden at once: diagnose_loop finds both (linear refits)."""
+    """second_maxwell and valve_lag hidden at once: diagnose_loop finds both (confirmation
+    auto: linearised refits, fit.py refits where those do not reach the noise; in round 2
+    the linearised ones do not: the slow branch's tau2 equals the 3 s return and is held
+    against a linear valve lag, so incomplete_recovery came out ahead with linear refits
+    only, the second Maxwell branch named beside it)."""
     from taichi_skin import diagnose as dg
     fp, truths = model_all
     m = _meas(truths["two"], 31, "two_effects")
     res = dg.diagnose_loop(fp.scene, [m], FREE, rounds=2, fit_base=False,
-                           confirm_mode="linear", out=tmp_path / "loop")
+                           confirm_mode="auto", out=tmp_path / "loop")
     found = [r.winner for r in res]
     assert set(found) == {"second_maxwell", "valve_lag"}, [r.verdict for r in res]
     assert res[-1].ladder[-1][1] <= 1.3 * NOISE, res[-1].ladder
