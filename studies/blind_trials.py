@@ -322,6 +322,13 @@ def main():
     ap.add_argument("--only", type=int, nargs="+", help="run these trial ids of the draw")
     ap.add_argument("--out", type=Path, default=OUT, help=f"folder (default {OUT})")
     args = ap.parse_args()
+    for key, n in (("--trials", args.trials), ("--pairs", args.pairs),
+                   ("--unknown", args.unknown)):
+        if n < 0:
+            ap.error(f"{key} {n}: allowed a count >= 0")
+    if args.trials + args.pairs + args.unknown == 0:
+        ap.error("--trials, --pairs and --unknown are all 0: nothing to run (the last "
+                 "summary is kept)")
     for key, (lo, hi) in (("--noise-um", args.noise_um), ("--size", args.size)):
         if not 0 < lo <= hi:
             ap.error(f"{key} {lo:g} {hi:g}: allowed two values 0 < low <= high")

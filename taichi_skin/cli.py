@@ -292,9 +292,8 @@ def build_parser():
                         "finer than the fit's: tiny -> coarse, coarse -> standard, "
                         "standard -> fine; none to skip)")
     q.add_argument("--jacobian-lattice", choices=("tiny", "coarse", "standard"),
-                   help="compute the Jacobian on this cheaper lattice (residual and fitted "
-                        "curve stay on --lattice): several times faster; steps and standard "
-                        "errors then use its sensitivities")
+                   help="compute the Jacobian on this cheaper lattice, secant-corrected "
+                        "(residual and fitted curve stay on --lattice): fewer member runs")
     q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
     q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
     q.set_defaults(func=cmd_fit)

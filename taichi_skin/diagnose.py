@@ -1250,13 +1250,13 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                    f"residual, {best['explained_excess']:.0%} of its part above the noise")
             if explains:
                 why += ", but no refit lowers the BIC"
-        rest = _rest(ana, best)
+        per = _periodic(ana, _rest(ana, best))
         return {"code": "unexplained",
                 "text": f"{where} No candidate explains it ({why}). The unexplained signature "
                         "(the residual after re-fitting the free parameters and removing the "
                         "best candidate) is drawn in unexplained.png: a new effect must "
-                        "produce that shape." + _periodic_text(ana, rest),
-                "periodic": _periodic(ana, rest)}
+                        "produce that shape." + _periodic_text(ana, per),
+                "periodic": per}
     win = min(confirmed, key=lambda cf: cf["delta_bic"]) if confirmed else None
     row = next(r for r in ranking if r["kind"] == (win["kind"] if win else best["kind"]))
     what = ("Most likely cause, a measurement artefact rather than skin physics"
@@ -1303,7 +1303,7 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                  f"{um(win['rmse_m'])}, {win['rmse_m'] / noise:.1f}x the noise, so another "
                  "effect is missing as well (or a different one mimics part of it): the rest "
                  "is drawn in unexplained.png; a second round (diagnose_loop) looks for it."
-                 + _periodic_text(ana, rest))
+                 + _periodic_text(ana, _periodic(ana, rest)))
     if row.get("artefact"):
         text += (" Correct the record for it (or keep the effect in the scene) before reading "
                  "skin parameters from the fit.")
@@ -1326,8 +1326,9 @@ def _periodic(ana, rest) -> list:
             if t is not None and s is not None else None for t, r, s in zip(ts, rest, sig)]
 
 
-def _periodic_text(ana, rest) -> str:
-    found = [(e["name"], p) for e, p in zip(ana["per_measurement"], _periodic(ana, rest)) if p]
+def _periodic_text(ana, periodic) -> str:
+    """The sentence on the strongest periodic part of _periodic's list ("" if none)."""
+    found = [(e["name"], p) for e, p in zip(ana["per_measurement"], periodic) if p]
     if not found:
         return ""
     name, p = max(found, key=lambda x: x[1]["z"])

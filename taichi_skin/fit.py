@@ -32,7 +32,7 @@ import numpy as np
 
 from . import compare as cmp
 from .measurements import Measurement, read_measurements, resample_model
-from .scene import MATERIAL_KEYS, Scene, scene_to_toml
+from .scene import LATTICE_PRESETS, MATERIAL_KEYS, Scene, scene_to_toml
 
 # The fit's own solves use at least this tolerance (relative residual of the DR solve): the
 # default 1e-6 leaves solver noise of ~1e-6 of the deflection in each member; 1e-8 makes it
@@ -427,11 +427,12 @@ class _Problem:
 
     def _columns(self, runs, hs):
         """Forward-difference columns -(u_j - u_0)/h_j (0 where a perturbed run failed)."""
-        u0 = np.concatenate(runs[0])
-        cols = [-(np.concatenate([uj if uj is not None else a for uj, a in zip(runs[j + 1],
-                                                                              runs[0])]) - u0) / h
-                for j, h in enumerate(hs)]
-        return np.column_stack(cols)
+        u0 = runs[0]
+        base = np.concatenate(u0)
+
+        def perturbed(j):
+            return np.concatenate([u if u is not None else a for u, a in zip(runs[j + 1], u0)])
+        return np.column_stack([-(perturbed(j) - base) / h for j, h in enumerate(hs)])
 
     def evaluate(self, x, jac=True) -> dict:
         x = np.asarray(x, float)
@@ -477,9 +478,9 @@ class _Problem:
                            for u, m in zip(runs[0], self.ms)]
                 failed.append((0, "nominal run of the Jacobian lattice"))
             ev["J_cheap"] = self._columns(runs, hs)
-            ev["bad_columns"] = sorted({b - 1 for b, _ in failed if b > 0} |
-                                       ({*range(len(hs))} if any(b == 0 for b, _ in failed)
-                                        else set()))
+            bad = {b - 1 for b, _ in failed if b > 0}
+            ev["bad_columns"] = sorted(range(len(hs)) if any(b == 0 for b, _ in failed)
+                                       else bad)
             ev["jacobian_wall_s"] = time.time() - t1
             ev["wall_s"] += ev["jacobian_wall_s"]
         return ev
@@ -651,8 +652,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     check_lattice: a finer preset on which the fitted set is rerun once (lattice_check);
     jacobian_lattice: a cheaper preset for the Jacobian (the residual stays on the fit
     lattice; one single run per evaluation there, an ensemble on the cheap lattice only at
-    the accepted iterates): several times faster, steps and standard errors with the cheap
-    lattice's sensitivities (docs/fitting.md).
+    the accepted iterates, its sensitivities secant-corrected by the fit lattice's own
+    residuals; docs/fitting.md: 1.5x faster on a 3-parameter coarse fit).
     """
     from scipy.optimize import least_squares
 
@@ -680,6 +681,9 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     p0 = np.array([p_start[p.name] for p in params])
     groups = _groups(base, ms)
     jgroups = None
+    if jacobian_lattice and jacobian_lattice not in LATTICE_PRESETS:
+        raise FitError(f"jacobian_lattice: unknown preset {jacobian_lattice!r}; allowed: "
+                       f"{', '.join(LATTICE_PRESETS)}")
     if jacobian_lattice and jacobian_lattice != base.lattice.preset:
         jgroups = _groups(_fit_scene(scene, jacobian_lattice, tolerance), ms)
     prob = _Problem(groups, params, p0, step, quiet, upper=hi, jgroups=jgroups)
@@ -706,8 +710,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                                        at_bound, sol.status, sol.message)
     if jgroups is not None:
         warnings.append(f"Jacobian from the {jacobian_lattice} lattice: the residual and the "
-                        f"fitted curve are the {base.lattice.preset} lattice's, the steps and "
-                        "the standard errors use the cheaper lattice's sensitivities")
+                        f"fitted curve are the {base.lattice.preset} lattice's; the steps and "
+                        "the standard errors use its sensitivities, secant-corrected")
     ov = _overrides_of(params, values)
     finals = []                                      # the final model: no extra solve
     for g in groups:
