@@ -61,7 +61,7 @@ def main():
         t0 = time.time()
         truth = Simulation(scene, [{"effects": effects}], quiet=True).run()[0]
         t = np.round(np.arange(0.0, sch.total_s + 1e-9, 0.01), 10)
-        u = synth_noise(np.interp(t, truth.time_s, truth.deflection_m), t, args.noise_um, 0.0, 1)
+        u = synth_noise(truth.deflection_at(t), t, args.noise_um, 0.0, 1)
         m = Measurement(name, "<synthetic>", t, u,
                         protocol=Protocol(sch.ramp_s, sch.dwell_s, sch.return_s, 20.0))
         print(f"synthetic {name}: {t.size} samples, {time.time() - t0:.0f} s", flush=True)

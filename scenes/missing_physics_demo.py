@@ -56,7 +56,7 @@ scene = taichi_skin.load_scene(here / "young_in_vivo.toml", {
 truth = Simulation(scene, [{"effects": [{"kind": args.hidden, **HIDDEN[args.hidden]}]}, {}],
                    quiet=True).run()[0]
 t = np.round(np.arange(0.0, scene.schedule.total_s + 1e-9, 0.01), 10)
-u = synth_noise(np.interp(t, truth.time_s, truth.deflection_m), t, args.noise_um, 0.0,
+u = synth_noise(truth.deflection_at(t), t, args.noise_um, 0.0,
                 args.seed)
 data = Measurement(f"hidden_{args.hidden}", "<synthetic>", t, u,
                    protocol=Protocol(args.ramp, args.dwell, args.ret, 20.0))

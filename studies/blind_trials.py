@@ -348,8 +348,8 @@ def main():
     fp = dg.fingerprints(scene, [template], FREE,
                          extra_members=[{"effects": t["effects"], **t.get("overrides", {})}
                                         for t in trials])
-    truths = [apply_unknown(np.interp(T, r.time_s, r.deflection_m), t["unknown"])
-              if t.get("unknown") else np.interp(T, r.time_s, r.deflection_m)
+    truths = [apply_unknown(r.deflection_at(T), t["unknown"])
+              if t.get("unknown") else r.deflection_at(T)
               for t, r in zip(trials, fp.extra[0])]
     bad = [t["id"] for t, r in zip(trials, fp.extra[0]) if r.status != "ok"]
     if bad:

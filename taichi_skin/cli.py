@@ -50,20 +50,19 @@ def cmd_render(args):
     return 0
 
 
-def _model_curve(scene, quiet=True):
+def _model_run(scene, quiet=True):
     from .api import run
-    res = run(scene, quiet=quiet, write=False)
-    return res.time_s, res.deflection_m
+    return run(scene, quiet=quiet, write=False)
 
 
 def cmd_synth(args):
     from .measurements import synth_noise, write_measurement
     from .scene import load_scene
     scene = load_scene(args.scene, _overrides(args))
-    t_model, u_model = _model_curve(scene, args.quiet)
+    res = _model_run(scene, args.quiet)
     s = scene.schedule
     t = np.arange(0.0, s.total_s + 1e-9, 1.0 / args.rate_hz)
-    u = np.interp(t, t_model, u_model)
+    u = res.deflection_at(t)
     u = synth_noise(u, t, args.noise_um, args.drift_um_per_s, args.seed)
     meta = {"subject": scene.name, "ramp_s": s.ramp_s, "dwell_s": s.dwell_s,
             "return_s": s.return_s, "flux_nl_min": scene.jet.flux_nl_min,
@@ -75,7 +74,7 @@ def cmd_synth(args):
 
 def cmd_compare(args):
     from . import compare as cmp
-    from .measurements import read_measurements, resample_model
+    from .measurements import read_measurements
     from .scene import load_scene
     base_ov = _overrides(args)
     out_root = Path(args.out) if args.out else None
@@ -87,8 +86,7 @@ def cmd_compare(args):
                        "schedule.return_s": m.protocol.return_s,
                        "jet.flux_nl_min": m.protocol.flux_nl_min})
         scene = load_scene(args.scene, ov)
-        t_model, u_model = _model_curve(scene, args.quiet)
-        u = resample_model(t_model, u_model, m.time_s)
+        u = _model_run(scene, args.quiet).deflection_at(m.time_s)
         proto = m.protocol or scene.schedule
         met = cmp.metrics(m.time_s, m.deflection_m, u, proto, m.sigma_m)
         st = cmp.structure_test(m.deflection_m - u, m.time_s, cmp.phase_of(m.time_s, proto))

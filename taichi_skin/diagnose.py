@@ -362,11 +362,7 @@ def _observe_post_hoc(cls, values, res, scene, m):
     """A measurement effect applied to the base run (exact: it only transforms the curve)."""
     e = cls([values], _SimView(scene))
     obs = e.observe(res.time_s, res.deflection_m, scene.schedule, 0)
-    t, u = res.time_s, np.asarray(obs, float)
-    if m.time_s[0] < t[0]:
-        t, u = np.r_[m.time_s[0], t], np.r_[0.0, u]
-    from .measurements import resample_model
-    return resample_model(t, u, m.time_s) - sample_model(res, m)
+    return res.deflection_at(m.time_s, np.asarray(obs, float)) - sample_model(res, m)
 
 
 # ============================================================================ analysis

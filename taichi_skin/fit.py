@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import compare as cmp
-from .measurements import Measurement, read_measurements, resample_model
+from .measurements import Measurement, read_measurements
 from .scene import LATTICE_PRESETS, MATERIAL_KEYS, Scene, scene_to_toml
 
 # The fit's own solves use at least this tolerance (relative residual of the DR solve): the
@@ -260,11 +260,7 @@ def protocol_overrides(m: Measurement, scene: Scene) -> dict:
 def sample_model(res, m: Measurement) -> np.ndarray:
     """Model deflection at the measured times, as the laser sees it (measurement effects
     applied: RunResult.observed_m when set); a pre-ramp baseline (t < 0) is at rest."""
-    obs = getattr(res, "observed_m", None)
-    t, u = res.time_s, (res.deflection_m if obs is None else obs)
-    if m.time_s[0] < t[0]:
-        t, u = np.r_[m.time_s[0], t], np.r_[0.0, u]
-    return resample_model(t, u, m.time_s)
+    return res.deflection_at(m.time_s)
 
 
 def _sigma(m: Measurement) -> tuple[np.ndarray, str]:

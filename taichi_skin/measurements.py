@@ -455,8 +455,26 @@ def synth_noise(deflection_m, time_s, noise_um, drift_um_per_s=0.0, seed=0) -> n
     return u + 1e-6 * (noise_um * rng.standard_normal(u.shape) + drift_um_per_s * (t - t[0]))
 
 
-def resample_model(model_t, model_u, data_t) -> np.ndarray:
-    """Model curve linearly interpolated at the measured times (it must cover them)."""
+def smooth_segments(phase) -> list[tuple[int, int]]:
+    """Index ranges [i0, i1] (inclusive) of the model steps over which the curve is smooth:
+    one per phase. The end of the ramp is a kink (the load rate stops), a knot shared by the
+    ramp and the dwell; the release is a jump, so the interval before the first return step
+    belongs to no segment (linear there), as does anything before the ramp."""
+    cuts, start = [], 0
+    for i in range(1, len(phase)):
+        if phase[i] != phase[i - 1]:
+            cuts.append((start, i - 1))
+            start = i - 1 if (phase[i - 1], phase[i]) == ("ramp", "dwell") else i
+    cuts.append((start, len(phase) - 1))
+    return [(a, b) for a, b in cuts if b > a and phase[b] in ("ramp", "dwell", "return")]
+
+
+def resample_model(model_t, model_u, data_t, phase=None) -> np.ndarray:
+    """Model curve at the measured times (it must cover them). Given the phase of each model
+    step, a monotone cubic (PCHIP) through the steps of each smooth segment, so that long
+    adaptive steps are not read with the dt^2 u''/8 error of a straight line (at tau = 0.15 s
+    and dt = 0.05 s ~1 % of the relaxing part, above laser noise); unlike a spline it does
+    not overshoot beside a fast transient. Without phases, and between segments: linear."""
     mt, mu, dt = (np.asarray(a, float) for a in (model_t, model_u, data_t))
     if mt.shape != mu.shape or mt.ndim != 1 or mt.size < 2:
         raise ValueError(f"model curve: time {mt.shape} and values {mu.shape} must be 1-D, "
@@ -468,4 +486,14 @@ def resample_model(model_t, model_u, data_t) -> np.ndarray:
         raise ValueError(f"model curve covers {mt[0]:g}..{mt[-1]:g} s but the data span "
                          f"{dt.min():g}..{dt.max():g} s; run the model over the whole record "
                          "(no extrapolation)")
-    return np.interp(dt, mt, mu)
+    out = np.interp(dt, mt, mu)
+    if phase is None:
+        return out
+    if len(phase) != mt.size:
+        raise ValueError(f"model curve: {len(phase)} phases for {mt.size} times")
+    from scipy.interpolate import PchipInterpolator
+    for i0, i1 in smooth_segments(phase):
+        sel = (dt >= mt[i0]) & (dt <= mt[i1])
+        if i1 - i0 >= 2 and sel.any():
+            out[sel] = PchipInterpolator(mt[i0:i1 + 1], mu[i0:i1 + 1])(dt[sel])
+    return out

@@ -52,8 +52,15 @@ class RunResult:
         """Top-centre deflection as the laser sees it, positive into the skin."""
         return -self.probe_uz_m[:, 0] if self.observed_m is None else self.observed_m
 
-    def deflection_at(self, t):
-        return np.interp(t, self.time_s, self.deflection_m)
+    def deflection_at(self, t, curve=None):
+        """The deflection (or `curve`, one value per step) at times t: a monotone cubic within
+        each phase (measurements.resample_model); before the ramp the skin is at rest."""
+        from .measurements import resample_model
+        t = np.atleast_1d(np.asarray(t, float))
+        tt, u, ph = self.time_s, self.deflection_m if curve is None else curve, list(self.phase)
+        if t.min() < tt[0]:
+            tt, u, ph = np.r_[t.min(), tt], np.r_[0.0, u], ["rest"] + ph
+        return resample_model(tt, u, t, ph)
 
 
 def apply_overrides(scene: Scene, overrides: dict | None) -> Scene:
@@ -360,6 +367,9 @@ class Simulation:
         stepper = (AdaptiveSteps(self, sched) if adaptive else
                    FixedSteps(jetmod.time_grid(sched, dt_scale)))
         t, u_prev, dt_prev = 0.0, None, None
+        u_prev2, dt_prev2, t_prev2 = None, None, None
+        release = sched.ramp_s + sched.dwell_s
+        seg_start = 0.0          # where the curve's smooth piece began (ramp end, release)
         self._fext_prev = None
         load_scale = np.zeros(B)               # the largest load so far: the force scale
         n = 0
@@ -374,16 +384,24 @@ class Simulation:
                 load_scale = np.maximum(load_scale, np.linalg.norm(
                     (fext * self.free[None]).reshape(B, -1), axis=1))
                 self._dt_now = dt
-                u0, pred = u.copy(), None
-                if u_prev is not None and stepper.smooth(t, t_new):
-                    pred = u + (dt / dt_prev) * (u - u_prev)       # 2nd-order predictor
+                u0, pred, order = u.copy(), None, 0
+                smooth = u_prev is not None and stepper.smooth(t, t_new)
+                # the parabola needs three states of one smooth piece and a step that does
+                # not jump in size (a fixed schedule's phase change): else it overshoots
+                if smooth and t_prev2 is not None and t_prev2 >= seg_start - 1e-9 \
+                        and dt <= 2.0 * dt_prev * (1 + 1e-9):
+                    pred = quadratic_extrapolation(u_prev2, u_prev, u, dt_prev2, dt_prev, dt)
+                    u0, order = pred, 3                # local gap ~ dt^3 u'''
+                elif smooth:
+                    pred = u + (dt / dt_prev) * (u - u_prev)       # local gap ~ dt^2 u''
                     u0 = u + min(dt / dt_prev, 1.0) * (u - u_prev)
+                    order = 2
                 members = np.flatnonzero(alive)
                 self.dr.load_scale = load_scale
                 u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
                 if not st.converged[alive].all() and not getattr(self, "_continuing", False):
                     u_new, st = self._continuation(u, fext, t_new, members)
-                accept, dt_retry = stepper.check(self, t, dt, st, u_new, pred)
+                accept, dt_retry = stepper.check(self, t, dt, st, u_new, pred, order)
                 if _DEBUG:
                     print(f"  step t={t_new:.5g} dt={dt:.3g} {phase} it={st.iterations.tolist()} "
                           f"restarts={st.restarts.tolist()} res={st.residual.max():.2e}", flush=True)
@@ -401,6 +419,10 @@ class Simulation:
                 self.k.commit()
                 self._fext_prev = fext
                 self._check_tangent(st, jump=stepper.jumps(t, t_new))
+                if abs(t_new - sched.ramp_s) < 1e-9 or t <= release + 1e-9 < t_new:
+                    seg_start = t_new
+                t_prev2 = t - dt_prev if dt_prev is not None else None
+                u_prev2, dt_prev2 = u_prev, dt_prev
                 u_prev, dt_prev, u, t = u, dt, u_new, t_new
                 n += 1
                 times.append(t); phases.append(phase); pres.append(frac * self.p_peak)
@@ -525,6 +547,16 @@ class Simulation:
         return f", largest residual in layer {self.base.layers[lay].name} (node row {k})"
 
 
+def quadratic_extrapolation(u0, u1, u2, h1, h2, h):
+    """u at t2 + h from the parabola through (t2 - h2 - h1, u0), (t2 - h2, u1), (t2, u2):
+    the predictor of a step (Lagrange weights); its gap to the converged step ~ h^3 d3u/dt3."""
+    a, b, s = -(h1 + h2), -h2, h                    # the nodes relative to t2, the target
+    w0 = (s - b) * s / ((a - b) * a)
+    w1 = (s - a) * s / ((b - a) * b)
+    w2 = (s - a) * (s - b) / (a * b)
+    return w0 * u0 + w1 * u1 + w2 * u2
+
+
 class FixedSteps:
     """The paper's fixed steps per phase (0.1 s ramp, 0.001 s dwell, 1 s return)."""
 
@@ -544,7 +576,7 @@ class FixedSteps:
     def jumps(self, t0, t1):
         return False
 
-    def check(self, sim, t, dt, st, u_new=None, pred=None):
+    def check(self, sim, t, dt, st, u_new=None, pred=None, order=0):
         self.i += 1
         return True, None
 
@@ -557,8 +589,10 @@ class AdaptiveSteps:
 
     - ramp: the load may change by at most `load_tol` of its peak per step;
     - everywhere: the local error of the step, measured as the gap between the converged
-      displacement and its linear extrapolation from the last two steps (a second-order
-      estimate, ~ dt^2 u''), must stay below `adaptive_tol` times the peak deflection; and the
+      displacement and its extrapolation from the last three steps (quadratic, the gap
+      ~ dt^3 u''', the order of the step's own error: the Maxwell update is exact for a
+      strain linear in the step) or, just after a kink or jump, the last two (linear,
+      ~ dt^2 u''), must stay below `adaptive_tol` times the peak deflection; and the
       Maxwell overstress may change by at most `q_tol` of its peak (the viscoelastic rate).
     A step over 2x the tolerance is redone with half the step. The step just after the
     release is short (dt_dwell_s, at most tau/50): an instantaneous jump is not a rate."""
@@ -610,7 +644,7 @@ class AdaptiveSteps:
 
     after_jump = False
 
-    def check(self, sim, t, dt, st, u_new=None, pred=None):
+    def check(self, sim, t, dt, st, u_new=None, pred=None, order=2):
         sim.k.overstress_change()
         dq = np.sqrt(np.maximum(sim.k.dq2.to_numpy(), 0))
         q = np.sqrt(np.maximum(sim.k.q2.to_numpy(), 0))
@@ -627,12 +661,21 @@ class AdaptiveSteps:
         rho_u = 0.0
         if pred is not None:
             rho_u = float(np.max(np.abs(u_new - pred))) / scale / self.s.adaptive_tol
-        rho = rho_u if in_ramp else max(rho_u, rho_q)
-        if not jump and rho > 2.0 and dt > 2 * self.s.dt_min_s:
+        if in_ramp:
+            rho_q = 0.0
+        if not jump and max(rho_u, rho_q) > 2.0 and dt > 2 * self.s.dt_min_s:
             return False, 0.5 * dt
         self.after_jump = jump
-        grow = 2.0 if (rho < 1e-12 or jump) else float(np.clip(0.9 / np.sqrt(rho), 0.5, 2.0))
-        self.dt = dt * grow
+        # each bound scales as dt^p: the gap of a predictor of order p (2: linear, 3:
+        # quadratic); the overstress change as dt, grown at the square root to stay gentle
+        grow = 2.0
+        if not jump:
+            for rho, p in ((rho_u, max(order, 2)), (rho_q, 2)):
+                if rho > 1e-12:
+                    grow = min(grow, 0.9 / rho ** (1.0 / p))
+        self.dt = dt * float(np.clip(grow, 0.5, 2.0))
+        if _DEBUG:
+            print(f"    rho_u {rho_u:.3g} (order {order}) rho_q {rho_q:.3g}", flush=True)
         return True, None
 
     def retry(self, dt):

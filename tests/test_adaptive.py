@@ -21,7 +21,7 @@ def _compare(subject, lattice):
     rf = Simulation(ts.load_scene(f"scenes/{subject}_in_vivo.toml", dict(base, **FINE)),
                     quiet=True).run()[0]
     assert ra.status == "ok" and rf.status == "ok"
-    ref = np.interp(ra.time_s, rf.time_s, rf.deflection_m)
+    ref = rf.deflection_at(ra.time_s)
     dev = np.abs(ra.deflection_m - ref).max() / rf.deflection_m.max()
     n_return = int(np.sum(np.array(ra.phase) == "return"))
     return dev, n_return, len(rf.time_s) - 1
@@ -39,3 +39,13 @@ def test_adaptive_matches_fine_fixed_steps_tiny(subject):
 def test_adaptive_matches_fine_fixed_steps_coarse(subject):
     dev, n_return, _ = _compare(subject, "coarse")
     assert dev < 2e-3 and n_return < 100
+
+
+def test_quadratic_predictor_is_exact_on_a_parabola():
+    """The adaptive stepper's predictor (the start of each relaxation, its gap the error
+    estimate) reproduces any quadratic in time exactly on unequal steps."""
+    from taichi_skin.simulate import quadratic_extrapolation
+    u = lambda t: np.array([1.0 - 2.0 * t + 3.0 * t * t, 0.5 * t * t])
+    t0, t1, t2, t3 = 0.3, 0.45, 0.9, 1.7
+    pred = quadratic_extrapolation(u(t0), u(t1), u(t2), t1 - t0, t2 - t1, t3 - t2)
+    np.testing.assert_allclose(pred, u(t3), rtol=1e-13)

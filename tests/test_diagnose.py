@@ -68,7 +68,7 @@ def _meas(u, seed, name):
 
 
 def _truths(fp, names):
-    return {n: np.interp(T, r.time_s, r.deflection_m) for n, r in zip(names, fp.extra[0])}
+    return {n: r.deflection_at(T) for n, r in zip(names, fp.extra[0])}
 
 
 @pytest.fixture(scope="module")
@@ -497,7 +497,7 @@ def test_blind_pipeline_with_fit(tmp_path):
     scene = _scene(SLOW_LATTICE)
     truth = Simulation(scene, [{}, {"effects": [{"kind": "valve_lag", **HIDDEN["valve_lag"]}]}],
                        quiet=True).run()[1]
-    m = _meas(np.interp(T, truth.time_s, truth.deflection_m), 41, "valve_blind")
+    m = _meas(truth.deflection_at(T), 41, "valve_blind")
     start = apply_overrides(scene, {"layers.HY.E_inf_MPa": 0.0022})    # not the truth
     fr = fit(start, [m], FREE, max_iter=8)
     fitted = apply_overrides(start, fr.overrides)
@@ -518,7 +518,7 @@ def test_cli_diagnose(tmp_path, capsys):
     truth = Simulation(_scene(), [{}, {"effects": [{"kind": "valve_lag",
                                                      **HIDDEN["valve_lag"]}]}],
                        quiet=True).run()[1]
-    u = np.interp(T, truth.time_s, truth.deflection_m)
+    u = truth.deflection_at(T)
     from taichi_skin.measurements import synth_noise
     p = write_measurement(tmp_path / "valve.csv", T, synth_noise(u, T, 0.5, 0.0, 3),
                           meta={"ramp_s": RAMP, "dwell_s": DWELL, "return_s": RETURN,

@@ -6,7 +6,8 @@
   size gives no stress;
 - one-point Zener relaxation under a confined strain step (and a ramp then hold), exact for the
   exponential integrator;
-- creep under a uniaxial stress step: second-order convergence in dt to the closed form.
+- creep under a uniaxial stress step: second-order convergence in dt to the closed form;
+- the closed-form spectral Hencky strain and inverse stretch against numpy's eigh.
 """
 from __future__ import annotations
 
@@ -405,3 +406,30 @@ def test_uniaxial_creep_converges_at_second_order(cube_kernels_small, cube_latti
         order = np.polyfit(np.log(dts), np.log(errors[b]), 1)[0]
         assert 1.7 <= order <= 2.3, (b, order, errors[b])
         assert errors[b, -1] < 1e-6, (b, errors[b])
+
+
+def test_spectral_hencky_matches_eigh_at_coincident_eigenvalues(taichi_runtime):
+    """H = 1/2 ln(I + 2E) and U^-1 of the kernels' closed-form routine against numpy's eigh of
+    E, from 1e-12 to 1 strains, with distinct, double, triple, 1e-9-split and 1e-6-split
+    eigenvalues in random orientations, the zero strain and a near-inverted one."""
+    from taichi_skin.solver.kernels import hencky_strain
+    rng = np.random.default_rng(1)
+    cases = [np.zeros((3, 3)), np.diag([0.1, 0.1, 0.1]), np.diag([0.1, 0.2, 0.1]),
+             np.diag([-0.4999, 0.3, 0.2])]
+    for scale in (1e-12, 1e-8, 1e-5, 1e-3, 0.05, 0.3, 1.0):
+        for gaps in ((1, 0.5, -0.4), (1, 1, -0.3), (1, 1 + 1e-9, 0.2), (1, 1, 1),
+                     (0.3, 0.3 + 1e-6, 0.3 - 1e-6), (1, 1e-7, 0)):
+            Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+            cases.append(Q @ np.diag(gaps) @ Q.T * scale)
+        for _ in range(10):
+            A = rng.standard_normal((3, 3)) * min(scale, 0.15)
+            cases.append(0.5 * (A + A.T))
+    E = np.array(cases)
+    w, V = np.linalg.eigh(E)
+    assert w.min() > -0.5
+    H_ref = np.einsum("nij,nj,nkj->nik", V, 0.5 * np.log1p(2 * w), V)
+    U_ref = np.einsum("nij,nj,nkj->nik", V, 1 / np.sqrt(1 + 2 * w), V)
+    H, Uinv = hencky_strain(E)
+    size = lambda M: np.maximum(np.abs(M).max(axis=(1, 2)), 1e-300)
+    assert np.all(np.abs(H - H_ref).max(axis=(1, 2)) <= 1e-12 * size(H_ref) + 1e-300)
+    assert np.all(np.abs(Uinv - U_ref).max(axis=(1, 2)) <= 1e-12 * size(U_ref))

@@ -194,6 +194,44 @@ def test_resample_model():
         resample_model(mt, mt, [5.0, 10.5])
 
 
+def test_cubic_read_of_long_steps_keeps_the_kink_and_the_jump():
+    """A creep curve on adaptive-like steps (quadratic ramp, a dwell relaxing with tau on the
+    stepper's ladder, a jump at the release, a relaxing return), read at 100 Hz: the phase-wise
+    monotone cubic is several times closer to the true curve than straight lines, the jump is
+    read linearly, and on the paper's 1 s return steps (the whole relaxation inside one step)
+    it does not overshoot the step values."""
+    from taichi_skin.measurements import smooth_segments
+    tau, ramp = 0.15, 2.0
+
+    def true(t, rel):
+        t = np.asarray(t, float)
+        return np.where(t <= ramp, (t / ramp) ** 2,
+                        np.where(t <= rel, 1.0 + 0.3 * (1 - np.exp(-(t - ramp) / tau)),
+                                 0.4 * np.exp(-(t - rel) / tau)))
+    dwell = ramp + np.cumsum([0.075, 0.072, 0.08, 0.097, 0.122, 0.164, 0.226, 0.164])
+    rel = dwell[-1]
+    mt = np.r_[np.linspace(0, ramp, 9), dwell, rel + 0.001,
+               rel + 0.001 + np.cumsum(0.01 * 1.4 ** np.arange(12))]
+    ph = ["ramp"] * 9 + ["dwell"] * 8 + ["return"] * 13
+    assert smooth_segments(ph) == [(0, 8), (8, 16), (17, 29)]
+    T = np.arange(0, mt[-1], 0.01)
+    lin = resample_model(mt, true(mt, rel), T)
+    cub = resample_model(mt, true(mt, rel), T, ph)
+    jump = (T > rel) & (T < rel + 0.001)
+    err = lambda u: np.abs(u - true(T, rel))[~jump].max()
+    assert err(cub) < 0.25 * err(lin)
+    np.testing.assert_allclose(cub[jump], lin[jump])          # linear across the release only
+    # the paper's fixed return steps: 0.001 s, then 1 s each
+    mt = np.r_[0.0, 1.0, 2.0, rel, rel + 0.001, rel + 1.001, rel + 2.001, rel + 3.001]
+    ph = ["ramp"] * 3 + ["dwell", "return", "return", "return", "return"]
+    u = true(mt, rel)
+    T = np.linspace(rel + 0.001, mt[-1], 500)
+    read = resample_model(mt, u, T, ph)
+    assert np.all(np.diff(read) <= 1e-15) and read.min() >= u[-1] - 1e-15
+    with pytest.raises(ValueError, match="phases"):
+        resample_model(mt, u, T, ph[:-1])
+
+
 def test_write_rejects_bad_data_and_leaves_no_file(tmp_path):
     path = tmp_path / "bad.csv"
     with pytest.raises(MeasurementError, match="column 'time_s'"):

@@ -82,40 +82,6 @@ def _make_class(ti, real):
     eps = 1e-15 if real == ti.f64 else 1e-7
 
     @ti.func
-    def jacobi_eig(A):
-        """Eigen-decomposition A = V diag(w) V^T of a symmetric 3x3 (cyclic Jacobi, robust
-        for the nearly equal eigenvalues of small strains, unlike closed-form solvers). The
-        rotations update only the rows and columns p, q (in-place form of A <- J^T A J)."""
-        V = ti.Matrix.identity(real, 3)
-        scale = A.norm_sqr() + 1e-300
-        for _sweep in range(10):
-            off = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
-            if off > eps * eps * scale:
-                for p, q, r in ti.static([(0, 1, 2), (0, 2, 1), (1, 2, 0)]):
-                    apq = A[p, q]
-                    if ti.abs(apq) > 1e-300:
-                        theta = (A[q, q] - A[p, p]) / (2.0 * apq)
-                        t = 1.0 / (ti.abs(theta) + ti.sqrt(theta * theta + 1.0))
-                        if theta < 0:
-                            t = -t
-                        c = 1.0 / ti.sqrt(t * t + 1.0)
-                        s = t * c
-                        arp, arq = A[r, p], A[r, q]
-                        A[p, p] -= t * apq
-                        A[q, q] += t * apq
-                        A[p, q] = 0.0
-                        A[q, p] = 0.0
-                        A[r, p] = c * arp - s * arq
-                        A[p, r] = A[r, p]
-                        A[r, q] = s * arp + c * arq
-                        A[q, r] = A[r, q]
-                        for k in ti.static(range(3)):
-                            vkp, vkq = V[k, p], V[k, q]
-                            V[k, p] = c * vkp - s * vkq
-                            V[k, q] = s * vkp + c * vkq
-        return ti.Vector([A[0, 0], A[1, 1], A[2, 2]]), V
-
-    @ti.func
     def log1p(x):
         """ln(1 + x), accurate for the small strains that f32 would otherwise round away."""
         r = ti.log(1.0 + x)
@@ -123,11 +89,79 @@ def _make_class(ti, real):
             r = x * (1.0 - x * (0.5 - x * (1.0 / 3.0 - x * (0.25 - 0.2 * x))))
         return r
 
+    small_x = ti.static(1e-3 if real == ti.f64 else 1e-2)     # series below: error < eps
+    tiny = ti.static(1e-300 if real == ti.f64 else 1e-30)
+
+    @ti.func
+    def log1p_over_x(x):
+        """ln(1 + x) / x, the first divided difference of ln (PHYSICS.md 5)."""
+        r = 1.0 - x * (0.5 - x * (1.0 / 3.0 - x * (0.25 - 0.2 * x)))
+        if ti.abs(x) >= small_x:
+            r = ti.log(1.0 + x) / x
+        return r
+
+    @ti.func
+    def hencky(E):
+        """H = 1/2 ln(I + 2E) and U^-1 = (I + 2E)^(-1/2) from the Green strain E (PHYSICS.md 5):
+        eigenvalues w1 >= w2 >= w3 in closed form (trigonometric), the two spectral functions
+        by Newton's divided-difference form f(E) = f[w1] I + f[w1,w2] (E - w1) +
+        f[w1,w2,w3] (E - w1)(E - w2), each divided difference written without cancellation
+        (series where eigenvalues nearly coincide). Near a double eigenvalue the closed form's
+        eigenvalue error (~ sqrt(eps) of the deviator) enters only multiplied by the squared
+        gaps: accurate at equal eigenvalues without iterative (Jacobi) rotations."""
+        I = ti.Matrix.identity(real, 3)
+        q = E.trace() / 3.0
+        B = E - q * I
+        p2 = ((B[0, 0] ** 2 + B[1, 1] ** 2 + B[2, 2] ** 2) / 6.0
+              + (B[0, 1] ** 2 + B[0, 2] ** 2 + B[1, 2] ** 2) / 3.0)
+        w1, w2, w3 = q, q, q
+        if p2 > tiny:
+            p = ti.sqrt(p2)
+            r = ti.min(ti.max(0.5 * (B / p).determinant(), -1.0), 1.0)
+            phi = ti.acos(r) / 3.0
+            c, sn = ti.cos(phi), ti.sqrt(3.0) * ti.sin(phi)
+            w1, w2, w3 = q + 2.0 * p * c, q - p * (c - sn), q - p * (c + sn)
+        d12, d23 = 2.0 * (w1 - w2), 2.0 * (w2 - w3)          # y_i - y_j, y = 1 + 2w (C)
+        y1 = ti.max(1.0 + 2.0 * w1, 1e-30)
+        y2 = ti.max(1.0 + 2.0 * w2, 1e-30)
+        y3 = ti.max(1.0 + 2.0 * w3, 1e-30)
+        # ln: h(w) = ln(y) / 2, h[a,b] = L(ya,yb), h[a,b,c] = 2 L(ya,yb,yc) (L: of ln in y)
+        L12 = log1p_over_x(d12 / y2) / y2
+        L23 = log1p_over_x(d23 / y3) / y3
+        dx, dz = d12 / y2, -d23 / y2
+        L123 = 0.0
+        if dx - dz < small_x:            # Taylor of L(y1,y2,y3) about y2, to 4th order
+            hk, ser, sgn = 1.0, -0.5, 1.0
+            for k in ti.static(range(1, 5)):
+                hk = hk * dx + dz ** k                    # complete homogeneous h_k(dx, dz)
+                ser += sgn * hk / (k + 2.0)
+                sgn = -sgn
+            L123 = ser / (y2 * y2)
+        else:
+            L123 = (L12 - L23) / (d12 + d23)
+        E1 = E - w1 * I
+        E12 = E1 @ (E - w2 * I)
+        H = 0.5 * log1p(ti.max(2.0 * w1, -1.0 + 1e-30)) * I + L12 * E1 + 2.0 * L123 * E12
+        # inverse stretch r(w) = y^(-1/2): both divided differences in closed form
+        s1, s2, s3 = ti.sqrt(y1), ti.sqrt(y2), ti.sqrt(y3)
+        R12 = -2.0 / (s1 * s2 * (s1 + s2))
+        R123 = 4.0 * (s1 + s2 + s3) / (s1 * s2 * s3 * (s1 + s2) * (s2 + s3) * (s1 + s3))
+        Uinv = (1.0 / s1) * I + R12 * E1 + R123 * E12
+        return H, Uinv
+
     @ti.func
     def det_minus_one(A):
         """det(I + A) - 1 without cancellation: tr A + (tr^2 A - tr A^2) / 2 + det A."""
         tr = A.trace()
         return tr + 0.5 * (tr * tr - (A @ A).trace()) + A.determinant()
+
+    m3 = ti.types.ndarray(dtype=ti.types.matrix(3, 3, real), ndim=1)
+
+    @ti.kernel
+    def hencky_nd(E: m3, H: m3, Uinv: m3):
+        """hencky() on an array of Green strains (for the tests: against numpy's eigh)."""
+        for i in E:
+            H[i], Uinv[i] = hencky(E[i])
 
     @ti.data_oriented
     class LatticeKernels:
@@ -225,14 +259,8 @@ def _make_class(ti, real):
                 else:
                     if Jg <= 0:
                         ti.atomic_max(self.bad_cell[b], e + 1)
-                    w, V = jacobi_eig(0.5 * (A + A.transpose() + A.transpose() @ A))  # Green E
-                    lam = ti.max(1.0 + 2.0 * w, 1e-30)                    # eigenvalues of C
-                    h = ti.Vector([0.5 * log1p(2.0 * w[0]), 0.5 * log1p(2.0 * w[1]),
-                                   0.5 * log1p(2.0 * w[2])])
-                    H = V @ ti.Matrix([[h[0], 0, 0], [0, h[1], 0], [0, 0, h[2]]]) @ V.transpose()
-                    r = 1.0 / ti.sqrt(lam)
-                    Uinv = V @ ti.Matrix([[r[0], 0, 0], [0, r[1], 0], [0, 0, r[2]]]) @ V.transpose()
-                    lnJ = h.sum()
+                    H, Uinv = hencky(0.5 * (A + A.transpose() + A.transpose() @ A))  # Green E
+                    lnJ = H.trace()
                 devH = H - (lnJ / 3.0) * I
                 Q = ad * self.Qd[b, e, g] + bd * (devH - self.Hd[b, e, g])
                 T = 2.0 * Gm * devH + Q
@@ -333,5 +361,17 @@ def _make_class(ti, real):
             """Cell-mean Cauchy stress sigma = tau / J (PHYSICS.md section 4)."""
             self.state(2)
 
+    LatticeKernels.hencky_nd = staticmethod(hencky_nd)
     _CLASS[real] = LatticeKernels
     return LatticeKernels
+
+
+def hencky_strain(E, arch="cpu", precision="f64"):
+    """(H, U^-1) of the kernels' spectral routine for Green strains E (n, 3, 3)."""
+    ti, real = init(arch, precision)
+    cls = _make_class(ti, real)
+    dt = np.float64 if real == ti.f64 else np.float32
+    E = np.ascontiguousarray(E, dtype=dt)
+    H, Ui = np.zeros_like(E), np.zeros_like(E)
+    cls.hencky_nd(E, H, Ui)
+    return H, Ui
