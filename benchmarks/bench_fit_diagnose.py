@@ -12,7 +12,8 @@ Synthetic measurements of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 
      --lattice per evaluation, a 5-member ensemble on the cheap one per accepted iterate);
   2. the diagnosis benchmark: a curve with an effect hidden in it (--hidden), the base
      (HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s) fitted, then diagnosed over the 8 built-in
-     candidates with fit.py refits of the top 3 (no error floor): wall time, ranking, verdict.
+     candidates with fit.py refits of the top 3 (no error floor): wall time, ranking, verdict
+     (with --jacobian-lattice the base fit and the refits take their Jacobian from it).
 Writes outputs/benchmarks/fit_diagnose.json. Not a test: the figures go in the issue notes.
 """
 from __future__ import annotations
@@ -92,7 +93,8 @@ def main():
         m = measurement([{"kind": args.hidden, **HIDDEN[args.hidden]}], f"hidden_{args.hidden}")
         t0 = time.time()
         start = apply_overrides(scene, START)
-        fb = fit(start, [m], FREE, max_iter=args.max_iter, quiet=False)
+        fb = fit(start, [m], FREE, max_iter=args.max_iter, quiet=False,
+                 jacobian_lattice=args.jacobian_lattice)
         out["base_fit"] = dict(wall_s=time.time() - t0, evaluations=fb.n_evaluations,
                                rmse_um=float(fb.rmse * 1e6))
         print(f"base fit of the hidden-effect curve: {out['base_fit']['wall_s']:.0f} s, RMSE "
@@ -100,7 +102,8 @@ def main():
         t0 = time.time()
         fitted = apply_overrides(start, fb.overrides)
         res = dg.diagnose(fitted, [m], FREE, confirm_mode="fit", floor=False,
-                          out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8)
+                          out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8,
+                          jacobian_lattice=args.jacobian_lattice)
         out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,
                                verdict=res.verdict,
                                ranking=[(r["kind"], r["explained"]) for r in res.ranking],

@@ -206,11 +206,13 @@ def cmd_diagnose(args):
         if args.rounds > 1:
             results = diagnose_loop(scene, args.data, free, rounds=args.rounds, candidates=cands,
                                     out=out, fit_base=False, confirm_mode=args.confirm,
-                                    floor=floor, max_iter=args.max_iter, quiet=args.quiet)
+                                    floor=floor, max_iter=args.max_iter, quiet=args.quiet,
+                                    jacobian_lattice=args.jacobian_lattice)
         else:
             results = [diagnose(scene, args.data, free, cands, out, top=args.top,
                                 confirm_mode=args.confirm, floor=floor,
-                                max_iter=args.max_iter, quiet=args.quiet)]
+                                max_iter=args.max_iter, quiet=args.quiet,
+                                jacobian_lattice=args.jacobian_lattice)]
     except (DiagnoseError, FitError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -315,6 +317,9 @@ def build_parser():
     q.add_argument("--rounds", type=int, default=1,
                    help="add the winner, refit and diagnose again, up to N rounds")
     q.add_argument("--max-iter", type=int, default=12, help="model evaluations per refit (12)")
+    q.add_argument("--jacobian-lattice", choices=("tiny", "coarse", "standard"),
+                   help="the refits' Jacobian on this cheaper lattice, secant-corrected "
+                        "(as in fit): fewer member runs per refit")
     q.add_argument("--no-floor", action="store_true",
                    help="skip the numerical error floor (finer steps, tolerance, lattice)")
     q.add_argument("--out", help="report folder (default outputs/<scene>/diagnose)")

@@ -827,7 +827,7 @@ def _start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
 
 
 def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
-            quiet=True, kinds=None) -> list:
+            quiet=True, kinds=None, jacobian_lattice=None) -> list:
     """The model with each of the top candidates added, against the base (AIC, BIC).
 
     mode "fit": fit.fit refits the free parameters plus the effect's (start: the linear
@@ -841,13 +841,15 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     its close rivals when one does but a rival's linear estimate is within CLOSE_FACTOR x
     the noise (a linearisation error of that size can reverse the order). A decisive
     linear answer costs one solve.
-    kinds: confirm these candidates instead of the top ones."""
+    kinds: confirm these candidates instead of the top ones. jacobian_lattice: the refits
+    take their Jacobian from this cheaper preset (fit.fit's option, secant-corrected)."""
     if mode == "auto":
         lin = confirm(fp, ana, top, "linear", lattice, max_iter, quiet, kinds)
         if _linear_decisive(lin, ana["noise_m"]):
             return lin
         fits = {e["kind"]: e for e in confirm(fp, ana, top, "fit", lattice, max_iter, quiet,
-                                               _refit_kinds(lin, ana["noise_m"]))}
+                                               _refit_kinds(lin, ana["noise_m"]),
+                                               jacobian_lattice)}
         # a refit that fails keeps its linear figures (marked mode "linear")
         return [fits[e["kind"]] if fits.get(e["kind"], {}).get("status") == "ok" else e
                 for e in lin]
@@ -862,7 +864,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     # one ensemble solve: each candidate along its linearised path, the best point the start
     lin = {e["kind"]: e for e in _confirm_linear(fp, [ana], top, quiet, kinds, path=True)[0]}
     return [_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
-                   lin.get(row["kind"])) for row in _chosen(ana, top, kinds)]
+                   lin.get(row["kind"]), jacobian_lattice) for row in _chosen(ana, top, kinds)]
 
 
 def _effect_value(fr, i, q, default):
@@ -885,7 +887,7 @@ def _tie_groups(row, fit_names) -> list[list[str]]:
 
 
 def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quiet,
-           lin=None) -> dict:
+           lin=None, jacobian_lattice=None) -> dict:
     """fit.fit with the free parameters plus the candidate's (mode "fit" of confirm).
 
     Start: the best point of the linearised path (`lin`, from _confirm_linear), else the
@@ -934,7 +936,8 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
             fr = fitmod.fit(sc, ms, free2, start={gname(g): sv[g[0]] for g in groups},
                             bounds={gname(g): bnds[g[0]] for g in groups},
                             lattice=lattice, max_iter=max_iter, quiet=quiet,
-                            tolerance=fp.scene.solver.tolerance)
+                            tolerance=fp.scene.solver.tolerance,
+                            jacobian_lattice=jacobian_lattice)
         except (FitError, ValueError) as exc:
             errors.append(str(exc))
             continue
@@ -1368,7 +1371,8 @@ class DiagnoseResult:
 
 def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=None, top=3,
              confirm_mode="fit", floor=True, lattice=None, max_iter=12, quiet=True,
-             fp: Fingerprints | None = None, ladder=None) -> DiagnoseResult:
+             fp: Fingerprints | None = None, ladder=None,
+             jacobian_lattice=None) -> DiagnoseResult:
     """Diagnose the misfit of a fitted base model (module docstring: steps i-v).
 
     scene_fitted: Scene or path (its parameters are the fit's); measurements: Measurement
@@ -1378,7 +1382,8 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     confirm_mode: "fit" (fit.fit refits), "linear" (one solve at the linear estimates) or
     "none"; floor: True (steps, solver, lattice), False, or a tuple of those names;
     lattice: preset for the solves (default the scene's); fp: fingerprints to reuse (same
-    scene, free parameters and measurement times); ladder: the error ladder so far."""
+    scene, free parameters and measurement times); ladder: the error ladder so far;
+    jacobian_lattice: the confirmation refits' Jacobian from this cheaper preset."""
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
     if lattice:
@@ -1396,7 +1401,7 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     pre = verdict(ana, None, fl)           # would the linear analysis name an effect?
     if pre["code"] == "missing_physics" and confirm_mode not in (None, "none"):
         confs = confirm(fp, ana, max(top, min(3, len(fp.candidates))), confirm_mode, None,
-                        max_iter, quiet)
+                        max_iter, quiet, jacobian_lattice=jacobian_lattice)
     v = verdict(ana, confs, fl)
     here = "base" + "".join(f" + {e.kind}" for e in fp.scene.effects)
     lad = list(ladder) if ladder else [(here, ana["rmse_actual_m"])]
@@ -1441,10 +1446,11 @@ def _scene_with(fp: Fingerprints, conf: dict):
 
 def diagnose_loop(scene, measurements, free: list[str], rounds=2, candidates=None, out=None,
                   fit_base=True, confirm_mode="fit", floor=False, lattice=None, max_iter=12,
-                  quiet=True) -> list[DiagnoseResult]:
+                  quiet=True, jacobian_lattice=None) -> list[DiagnoseResult]:
     """Diagnose, add the winning effect, refit, diagnose again (up to `rounds`); stops when no
     effect is needed or none explains the rest. fit_base: fit the free parameters first
-    (else the scene is taken as fitted). Reports in out/round<k>/, the ladder in out/."""
+    (else the scene is taken as fitted). Reports in out/round<k>/, the ladder in out/.
+    jacobian_lattice: every fit's Jacobian from this cheaper preset (fit.fit)."""
     from .simulate import apply_overrides
     sc = scene if isinstance(scene, Scene) else load_scene(scene)
     if lattice:
@@ -1453,7 +1459,8 @@ def diagnose_loop(scene, measurements, free: list[str], rounds=2, candidates=Non
     free = list(free)
     ladder = []
     if fit_base:
-        fr = fitmod.fit(sc, ms, free, max_iter=max_iter, quiet=quiet)
+        fr = fitmod.fit(sc, ms, free, max_iter=max_iter, quiet=quiet,
+                        jacobian_lattice=jacobian_lattice)
         if fr.iterations:
             ladder.append(("start", fr.iterations[0]["rmse_m"]))
         ladder.append(("base fitted", fr.rmse))
@@ -1463,7 +1470,8 @@ def diagnose_loop(scene, measurements, free: list[str], rounds=2, candidates=Non
     for k in range(rounds):
         res = diagnose(sc, ms, free, candidates, root / f"round{k + 1}",
                        confirm_mode=confirm_mode, floor=floor if k == 0 else False,
-                       max_iter=max_iter, quiet=quiet, ladder=ladder or None)
+                       max_iter=max_iter, quiet=quiet, ladder=ladder or None,
+                       jacobian_lattice=jacobian_lattice)
         results.append(res)
         ladder = res.ladder
         if res.code != "missing_physics" or res.scene_with_winner is None:

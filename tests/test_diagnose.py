@@ -279,10 +279,12 @@ def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise(monk
     real, calls = dg.confirm, []
     lin_rmse = {}
 
-    def fake(fp, ana, top=3, mode="fit", lattice=None, max_iter=12, quiet=True, kinds=None):
+    def fake(fp, ana, top=3, mode="fit", lattice=None, max_iter=12, quiet=True, kinds=None,
+             jacobian_lattice=None):
         if mode == "auto":
-            return real(fp, ana, top, mode, lattice, max_iter, quiet, kinds)
+            return real(fp, ana, top, mode, lattice, max_iter, quiet, kinds, jacobian_lattice)
         calls.append((mode, kinds))
+        assert jacobian_lattice == (None if mode == "linear" else "tiny")
         if mode == "linear":
             return [dict(kind=k, status="ok", mode="linear", rmse_m=r, delta_bic=-100.0 / r)
                     for k, r in lin_rmse.items()]
@@ -296,13 +298,13 @@ def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise(monk
     assert [c[0] for c in calls] == ["linear"] and [e["mode"] for e in out] == ["linear"] * 2
     calls.clear()
     lin_rmse.update(a=0.8e-6, b=0.9e-6)                     # not decisive: refits
-    out = dg.confirm(None, ana, mode="auto")
+    out = dg.confirm(None, ana, mode="auto", jacobian_lattice="tiny")
     assert calls == [("linear", None), ("fit", ["a", "b"])]
     assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear")]
     calls.clear()
     lin_rmse.clear()
     lin_rmse.update(a=0.6e-6, b=0.9e-6, c=3e-6)    # a reaches the noise, b is close: refit both
-    out = dg.confirm(None, ana, mode="auto")
+    out = dg.confirm(None, ana, mode="auto", jacobian_lattice="tiny")
     assert calls == [("linear", None), ("fit", ["a", "b"])]
     assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear"),
                                                       ("c", "linear")]
@@ -338,10 +340,11 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     ana = {"n_points": N, "chi2_actual": 1000.0, "rmse_actual_m": 3e-7, "noise_m": 3e-7,
            "residual_actual": [np.zeros(N)]}
     tied = "effects.0.sigma_x_kPa+effects.0.sigma_y_kPa"
-    chi2_of_start, calls = {}, []
+    chi2_of_start, calls, jac = {}, [], []
 
     def fake_fit(sc, ms, free, start=None, bounds=None, **kw):
         calls.append((list(free), dict(start), sc.layers[-1].E_inf_MPa))
+        jac.append(kw.get("jacobian_lattice"))
         x = start[tied]
         return SimpleNamespace(chi2=chi2_of_start(x), rmse=3e-7 * math.sqrt(
             chi2_of_start(x) / 1000.0), values={tied: x, **{n: 1.0 for n in FREE}},
@@ -365,6 +368,9 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     assert len(calls) == 2 and e["no_gain"] and e["chi2"] == 1000.0
     assert e["rmse_m"] == 3e-7 and e["values"] == {"sigma_x_kPa": 0.0, "sigma_y_kPa": 0.0}
     assert e["delta_bic"] == pytest.approx(2 * math.log(N))
+    assert set(jac) == {None}                    # the cheaper Jacobian only when asked for
+    dg._refit(fp, ana, [], c, row, None, 8, True, jacobian_lattice="tiny")
+    assert jac[-1] == "tiny"
     # a tied name is one free parameter over both keys, refused where their values differ
     sc2 = apply_overrides(scene, {"effects": [{"kind": "pretension", "sigma_x_kPa": 3.0,
                                                "sigma_y_kPa": 3.0}]})
