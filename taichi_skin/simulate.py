@@ -294,21 +294,26 @@ class Simulation:
 
     # ---- outputs -----------------------------------------------------------------------
     def _mg_backend(self):
-        """solver.multigrid_backend; auto: the Taichi V-cycle on a GPU, the host (scipy) cycle
-        on the CPU (measured, 4 sweeps, 2 cores: coarse host 7.5 ms vs Taichi 10.5 ms,
-        standard host 115 ms vs Taichi 100 ms; the whole protocols were benchmarked with the
-        host cycle: docs/solver.md)."""
+        """solver.multigrid_backend; auto: the Taichi V-cycle with the device loop, the host
+        (scipy) cycle with the host loop (measured, 4 sweeps, 2 cores: coarse host 6.4 ms vs
+        Taichi 10.9 ms, standard host 121 ms vs Taichi 107 ms: docs/solver.md)."""
         b = self.base.solver.multigrid_backend
         if b == "auto":
             b = "host" if self.arch == "cpu" and self._dr_backend() == "host" else "taichi"
         return b
 
+    DEVICE_LOOP_DOFS = 40_000      # CPU: the device loop above this many dofs
+
     def _dr_backend(self):
         """solver.dr_backend; auto: the device-resident loop on a GPU (no host round trip of
-        the vectors inside the iteration), the numpy loop on the CPU (zero-copy there)."""
+        the vectors inside the iteration); on the CPU the numpy loop (zero-copy there) on
+        small lattices, the device loop with the Taichi V-cycle on large ones (measured,
+        young in vivo protocol, 2 cores: coarse, 8,619 dofs, host 18.8 s vs device 23.0 s;
+        standard, 88,209 dofs, host 373.9 s vs device 321.5 s; the switch lies between)."""
         b = self.base.solver.dr_backend
         if b == "auto":
-            b = "host" if self.arch == "cpu" else "device"
+            b = ("host" if self.arch == "cpu" and self.lattice.n_dofs <= self.DEVICE_LOOP_DOFS
+                 else "device")
         return b
 
     def _surface_traction(self, szz, fext, u):

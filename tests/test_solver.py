@@ -510,3 +510,14 @@ def test_vanished_load_converges_relative_to_the_largest_load_so_far():
     assert st.converged[0] and 1e-14 < r <= 1e-6 * 1e-2
     st0, r0 = run(None)
     assert st0.converged[0] and r0 <= 1e-14 and st.iterations[0] < st0.iterations[0]
+
+
+def test_auto_backends_follow_the_lattice_size(young_tiny, monkeypatch):
+    """solver backends "auto" on the CPU: the numpy loop and the scipy V-cycle on small
+    lattices, the device loop and the Taichi V-cycle above DEVICE_LOOP_DOFS (measured faster
+    on the standard lattice, slower on the coarse one: docs/solver.md)."""
+    sim = Simulation(young_tiny, quiet=True)
+    assert sim.lattice.n_dofs <= Simulation.DEVICE_LOOP_DOFS
+    assert (sim._dr_backend(), sim._mg_backend()) == ("host", "host")
+    monkeypatch.setattr(Simulation, "DEVICE_LOOP_DOFS", sim.lattice.n_dofs - 1)
+    assert (sim._dr_backend(), sim._mg_backend()) == ("device", "taichi")
