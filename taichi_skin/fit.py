@@ -649,7 +649,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     jacobian_lattice: a cheaper preset for the Jacobian (the residual stays on the fit
     lattice; one single run per evaluation there, an ensemble on the cheap lattice only at
     the accepted iterates, its sensitivities secant-corrected by the fit lattice's own
-    residuals; docs/fitting.md: 1.5x faster on a 3-parameter coarse fit).
+    residuals; docs/fitting.md: 1.5x faster on a 3-parameter coarse fit, the 4-parameter
+    benchmark in 231 s).
     """
     from scipy.optimize import least_squares
 

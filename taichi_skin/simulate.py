@@ -424,6 +424,8 @@ class Simulation:
                 self.k.commit()
                 self._fext_prev = fext
                 self._check_tangent(st, jump=stepper.jumps(t, t_new))
+                # the ramp end (a kink) or the release (a jump) starts a new smooth piece;
+                # tested here, not by stepper.jumps: a fixed schedule's stepper has no release
                 if abs(t_new - sched.ramp_s) < 1e-9 or t <= release + 1e-9 < t_new:
                     seg_start = t_new
                 t_prev2 = t - dt_prev if dt_prev is not None else None
