@@ -70,6 +70,9 @@ BIC_MIN = 10.0                   # and lower the BIC by at least this ("very str
 NOISE_REACHED = 1.3              # a refit RMSE within 1.3x the noise explains the data
 CLOSE_FACTOR = 2.0               # a rival's linear estimate this near the noise may reach it
 BIC_DECISIVE = 10.0              # Delta BIC between two rivals that decides (Kass-Raftery)
+# a confirmation refit stops when a step gains under ~1 chi2 unit (ftol x chi2, chi2 ~ N at
+# the noise): a tenth of BIC_DECISIVE, finer than any decision taken on it
+REFIT_FTOL = (1e-4, 1e-3)
 FLOOR_FACTOR = 2.0               # refuse a missing-physics verdict below 2x the floor
 FINER = {"tiny": "coarse", "coarse": "standard", "standard": "fine"}
 PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"}
@@ -244,10 +247,12 @@ def _solve(scene: Scene, members: list[dict], quiet=True):
 
 
 def _run(scene, members, quiet):
+    """Member 0 is the reference (the base, a linearised refit): the others, perturbations
+    of it, are anchored to it (Simulation's anchor)."""
     if any("effects" in m for m in members):
         from .simulate import Simulation
-        return Simulation(scene, members, quiet=quiet).run()
-    return run_members(scene, members, quiet)
+        return Simulation(scene, members, quiet=quiet, anchor=True).run()
+    return run_members(scene, members, quiet, anchor=True)
 
 
 def _effect_dicts(scene: Scene) -> list[dict]:
@@ -937,7 +942,8 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
                             bounds={gname(g): bnds[g[0]] for g in groups},
                             lattice=lattice, max_iter=max_iter, quiet=quiet,
                             tolerance=fp.scene.solver.tolerance,
-                            jacobian_lattice=jacobian_lattice)
+                            jacobian_lattice=jacobian_lattice,
+                            ftol=float(np.clip(1.0 / N, *REFIT_FTOL)))
         except (FitError, ValueError) as exc:
             errors.append(str(exc))
             continue

@@ -209,8 +209,10 @@ def _move_term(effect, t_new, t_old) -> bool:
     return True
 
 
-def run_members(base: Scene, members: list[dict], quiet: bool = True):
+def run_members(base: Scene, members: list[dict], quiet: bool = True, anchor: bool = False):
     """One ensemble solve of `members` (override dicts) on `base`; returns B RunResults.
+    anchor: the members are small perturbations of the first (Simulation's anchor: each
+    step starts them from its solution; fewer iterations, agreement to the tolerance).
 
     Simulations are kept per base scene (and ensemble size) for the process: a later call on
     the same scene reuses the compiled kernels, padding the members with copies of the first
@@ -234,7 +236,7 @@ def run_members(base: Scene, members: list[dict], quiet: bool = True):
             del _SIMS[key]                     # half-swapped: replace it by a new one
             sim = Simulation(base, members, quiet=quiet)
             _SIMS[(text, len(members))] = sim
-    sim.quiet = quiet
+    sim.quiet, sim.anchor = quiet, anchor
     return sim.run()[: len(members)]
 
 
@@ -410,7 +412,7 @@ class _Problem:
         failed), in the order of self.ms; and the failures (member, status)."""
         out, failed = [[] for _ in members], []
         for g in groups:
-            results = run_members(g.scene, members)     # quiet: one line per evaluation
+            results = run_members(g.scene, members, anchor=True)   # quiet; Jacobian members
             self.n_solves += 1
             self.n_member_runs += len(members)
             failed += [(b, r.status) for b, r in enumerate(results) if r.status != "ok"]

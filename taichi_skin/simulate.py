@@ -22,7 +22,7 @@ from .effects import build_effects
 from .scene import Scene, SceneError, load_scene, scene_to_toml
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
-from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation
+from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation, StepStats
 
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
 
@@ -113,8 +113,11 @@ class Simulation:
     """Lattice, kernels and solver of one scene (and its ensemble members)."""
 
     def __init__(self, scene: Scene, members: list[dict] | None = None, arch=None,
-                 precision=None, quiet=False, terms_factory=None):
+                 precision=None, quiet=False, terms_factory=None, anchor=False):
         self.base = scene
+        # members that are small perturbations of the first (a fit's Jacobian, a diagnosis's
+        # fingerprints) start each step from its solution: _anchored_solve
+        self.anchor = bool(anchor)
         self.scenes = [apply_overrides(scene, o) for o in (members or [None])]
         for s in self.scenes[1:]:
             for key in _SHARED:
@@ -403,7 +406,10 @@ class Simulation:
                     order = 2
                 members = np.flatnonzero(alive)
                 self.dr.load_scale = load_scale
-                u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
+                if self.anchor and alive[0] and members.size > 1:
+                    u_new, st = self._anchored_solve(u0, fext, members, self._load_fn(fext))
+                else:
+                    u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
                 if not st.converged[alive].all() and not getattr(self, "_continuing", False):
                     u_new, st = self._continuation(u, fext, t_new, members)
                 accept, dt_retry = stepper.check(self, t, dt, st, u_new, pred, order)
@@ -464,6 +470,27 @@ class Simulation:
             r.observed_m = None if obs is None or np.array_equal(obs, -r.probe_uz_m[:, 0]) else obs
             out.append(r)
         return out
+
+    def _anchored_solve(self, u0, fext, members, load_fn):
+        """Section 6, one step of an anchored ensemble: member 0 relaxes first, then every
+        other member from its own start shifted by member 0's correction, u0_b + (u_0 -
+        u0_0): the predictor's error is common to members that differ a little, so they
+        start near equilibrium and need fewer iterations (the same equilibrium is sought;
+        only the start differs, so members agree with their single runs to the tolerance,
+        not to round-off). If member 0 fails, the step is relaxed jointly as usual."""
+        ua, sa = self.dr.solve(u0, fext, [0], load_fn)
+        if not sa.converged[0]:
+            return self.dr.solve(u0, fext, members, load_fn)
+        start = u0 + (ua[0] - u0[0])[None]
+        start[0] = ua[0]
+        rest = members[members != 0]
+        ub, sb = self.dr.solve(start, fext, rest, load_fn)
+        first = np.zeros(self.B, dtype=bool)
+        first[0] = True
+        st = StepStats(sa.iterations + sb.iterations,
+                       np.where(first, sa.residual, sb.residual), sa.converged | sb.converged,
+                       sa.restarts + sb.restarts, list(sa.messages) + list(sb.messages))
+        return ub, st
 
     def load_fraction(self, t):
         """Per-member p0(t) / p0_peak: the schedule (PHYSICS.md 2), then the load effects."""

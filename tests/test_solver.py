@@ -9,6 +9,8 @@
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
@@ -273,6 +275,32 @@ def test_ensemble_equals_single_runs(ensemble_runs):
     d = [e.deflection_m for e in ens]
     assert rel(d[2], d[0]) > 1e-2
     assert d[2].max() < d[0].max()                        # a stiffer hypodermis
+
+
+def test_anchored_ensemble_agrees_to_the_tolerance_in_fewer_iterations(young_tiny):
+    """anchor=True (a fit's Jacobian, a diagnosis's fingerprints): member 0 relaxes first and
+    the others start from its solution shifted by their own predictor. The same equilibria are
+    sought, so every member agrees with its joint run to the tolerance's level (1e-6; 1e-9
+    seen here, 3e-7 of the peak on the coarse lattice's Jacobian), while a member that
+    differs a little from member 0 (ln p + 1e-3, a fit's finite difference) needs at least
+    30 % fewer iterations (36 % seen), and members that differ a lot (MEMBERS[1], [2]) still
+    converge. The finite-difference column within 1e-3 of the joint one (3e-6 seen)."""
+    sc = apply_overrides(young_tiny, {**SHORT_SCHEDULE, **DEFAULT_SOLVER})
+    near = {"layers.HY.E_inf_MPa": young_tiny.layer("HY").E_inf_MPa * math.exp(1e-3)}
+    members = [*MEMBERS, near]
+    joint = Simulation(sc, members, quiet=True).run()
+    anch = Simulation(sc, members, quiet=True, anchor=True).run()
+    for a, j in zip(anch, joint):
+        assert a.status == "ok" and j.status == "ok", (a.status, j.status)
+        assert np.array_equal(a.time_s, j.time_s)
+        assert rel(a.deflection_m, j.deflection_m) <= 1e-6
+    it_j = joint[3].info["total_dr_iterations"]
+    it_a = anch[3].info["total_dr_iterations"]
+    assert it_a <= 0.7 * it_j, (it_a, it_j)
+    assert anch[0].info["total_dr_iterations"] == joint[0].info["total_dr_iterations"]
+    col_j = joint[3].deflection_m - joint[0].deflection_m
+    col_a = anch[3].deflection_m - anch[0].deflection_m
+    assert np.abs(col_a - col_j).max() <= 1e-3 * np.abs(col_j).max()
 
 
 def test_material_override_of_an_ensemble_member_takes_effect(young_short):
