@@ -835,8 +835,9 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
             quiet=True, kinds=None, jacobian_lattice=None) -> list:
     """The model with each of the top candidates added, against the base (AIC, BIC).
 
-    mode "fit": fit.fit refits the free parameters plus the effect's (start: the linear
-    estimate; bounds: the effect's). mode "linear": one ensemble solve evaluates every top
+    mode "fit": fit.fit refits the free parameters plus the effect's (start: the best point
+    of the linearised path; bounds: the effect's; _refit), the second start only where it
+    can change the answer (see the loop below). mode "linear": one ensemble solve evaluates every top
     candidate at its linearised estimate (free parameters stepped too) and the base at its
     linearised refit; standard errors are the linear ones. `ana` may be a list of analyses of
     data on the same fingerprints (mode "linear": one solve for all; a list of lists back).
@@ -868,8 +869,25 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     cands = {c.kind: c for c in fp.candidates}
     # one ensemble solve: each candidate along its linearised path, the best point the start
     lin = {e["kind"]: e for e in _confirm_linear(fp, [ana], top, quiet, kinds, path=True)[0]}
-    return [_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
-                   lin.get(row["kind"]), jacobian_lattice) for row in _chosen(ana, top, kinds)]
+    rows = _chosen(ana, top, kinds)
+    out = [_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
+                  lin.get(row["kind"]), jacobian_lattice, which=(0,)) for row in rows]
+    # the second start (the effect switched on a little) where the first ended above the
+    # base (a bad region) or failed, and, while no candidate has reached the noise, where
+    # one fell short of it (a local minimum may hide the effect that explains the data)
+    reached = any(_reaches(e, ana["noise_m"]) for e in out)
+    for i, (row, e) in enumerate(zip(rows, out)):
+        if e.get("status") != "ok" or e.get("no_gain") or not (reached or _reaches(e, ana["noise_m"])):
+            out[i] = _refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
+                            lin.get(row["kind"]), jacobian_lattice, which=(1,),
+                            prior=e if e.get("status") == "ok" else None)
+    return out
+
+
+def _reaches(e, noise) -> bool:
+    """A confirmation entry whose refit explains the data to the noise (NOISE_REACHED)."""
+    return (e.get("status") == "ok" and not e.get("no_gain")
+            and e.get("rmse_m", math.inf) <= NOISE_REACHED * noise)
 
 
 def _effect_value(fr, i, q, default):
@@ -892,7 +910,7 @@ def _tie_groups(row, fit_names) -> list[list[str]]:
 
 
 def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quiet,
-           lin=None, jacobian_lattice=None) -> dict:
+           lin=None, jacobian_lattice=None, which=(0, 1), prior=None) -> dict:
     """fit.fit with the free parameters plus the candidate's (mode "fit" of confirm).
 
     Start: the best point of the linearised path (`lin`, from _confirm_linear), else the
@@ -903,7 +921,10 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     smallest fingerprint level) at the base's free values, and the better kept; if both end
     above the base, the entry reports the base point (effect off, marked "no_gain"), the
     best the extended model was seen to do. Parameters that the chosen column moved
-    together are fitted as one tied value (_tie_groups)."""
+    together are fitted as one tied value (_tie_groups). which: the starts to try, by
+    preference (0: the path's point where it beat the base, else the effect switched on a
+    little; 1: the other); prior: an entry of an earlier call whose fit competes with these
+    (confirm runs the second start only where it is needed)."""
     from .simulate import apply_overrides
     N, k0 = ana["n_points"], len(fp.free)
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
@@ -932,8 +953,9 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
         starts = [first, starts[1]] if lin["chi2"] < ana["chi2_actual"] else \
             [starts[1], first]
         entry["start"] = sv
-    best, errors = None, []
-    for dtheta, start_vals, sv in starts:
+    best, errors = (prior or {}).get("fit"), []
+    n_ev = (prior or {}).get("n_evaluations", 0)
+    for dtheta, start_vals, sv in [starts[i] for i in which]:
         spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
         sc = apply_overrides(fp.scene, _with_effect(fp, dtheta, spec))
         sc.name, sc.source = fp.scene.name, fp.scene.source
@@ -947,6 +969,7 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
         except (FitError, ValueError) as exc:
             errors.append(str(exc))
             continue
+        n_ev += fr.n_evaluations
         if best is None or fr.chi2 < best.chi2:
             best = fr
         if best.chi2 <= ana["chi2_actual"] and best.rmse <= NOISE_REACHED * ana["noise_m"]:
@@ -956,7 +979,7 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
         return entry
     fitted = {q: best.values[gname(g)] for g in groups for q in g}
     ses = {q: best.std_error[gname(g)] for g in groups for q in g}
-    entry.update(status="ok", k=k, free=free2, fit=best, n_evaluations=best.n_evaluations,
+    entry.update(status="ok", k=k, free=free2, fit=best, n_evaluations=n_ev,
                  warnings=list(best.warnings), free_values=dict(best.values))
     if best.chi2 > ana["chi2_actual"]:
         entry.update(no_gain=True, chi2=ana["chi2_actual"], rmse_m=ana["rmse_actual_m"],

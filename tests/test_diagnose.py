@@ -382,6 +382,44 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
         fitmod.resolve_free(sc3, tied)
 
 
+def test_second_refit_start_only_where_it_can_change_the_answer(monkeypatch):
+    """confirm mode "fit" (refits faked): every candidate is refitted from its preferred
+    start; the other start follows for a refit that ended above the base (no_gain) or
+    failed, and, while no candidate has reached the noise, for those that fell short of it.
+    Once one reaches the noise, a rival short of it gets no second start (it cannot become
+    the answer by being stuck: it would have to beat a fit at the noise)."""
+    from types import SimpleNamespace
+    from taichi_skin import diagnose as dg
+    noise = 0.5e-6
+    calls = []
+
+    def run(rmse_first):
+        calls.clear()
+
+        def fake_refit(fp, ana, ms, c, row, lattice, max_iter, quiet, lin=None,
+                       jacobian_lattice=None, which=(0, 1), prior=None):
+            calls.append((row["kind"], tuple(which), prior is not None))
+            r = rmse_first[row["kind"]]
+            if which == (1,):
+                return {"kind": row["kind"], "status": "ok", "rmse_m": 0.9 * (r or 2 * noise)}
+            return ({"kind": row["kind"], "status": "ok", "no_gain": True, "rmse_m": 2 * noise}
+                    if r is None else {"kind": row["kind"], "status": "ok", "rmse_m": r})
+        monkeypatch.setattr(dg, "_refit", fake_refit)
+        monkeypatch.setattr(dg, "_confirm_linear", lambda *a, **k: [[]])
+        monkeypatch.setattr(dg, "_analysed_data", lambda fp, ana: [])
+        rows = [{"kind": k} for k in rmse_first]
+        monkeypatch.setattr(dg, "_chosen", lambda ana, top, kinds=None: rows)
+        fp = SimpleNamespace(candidates=[SimpleNamespace(kind=k) for k in rmse_first])
+        return dg.confirm(fp, {"noise_m": noise}, top=3, mode="fit")
+
+    run({"a": 0.55e-6, "b": 1.5e-6, "c": None})      # a reaches the noise; c ended above
+    assert [c for c in calls if c[1] == (1,)] == [("c", (1,), True)]
+    out = run({"a": 0.9e-6, "b": 1.5e-6, "c": 2e-6})  # none reaches: all get the other start
+    assert sorted(c[0] for c in calls if c[1] == (1,)) == ["a", "b", "c"]
+    assert all(c[2] for c in calls if c[1] == (1,))    # each against its first fit
+    assert [e["rmse_m"] for e in out] == pytest.approx([0.81e-6, 1.35e-6, 1.8e-6])
+
+
 def test_rivals_that_both_reach_the_noise_are_reported_inseparable():
     """Two confirmed effects that both reach the noise with BICs less than 10 apart explain
     the data equally well: the verdict names the rival; 10 or more apart, the data decide;
