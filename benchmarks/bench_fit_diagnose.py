@@ -105,12 +105,19 @@ def main():
                           out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8,
                           jacobian_lattice=args.jacobian_lattice)
         out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,
-                               verdict=res.verdict,
+                               verdict=res.verdict, fingerprints_s=res.fingerprints.wall_s,
+                               members=res.fingerprints.n_members,
+                               confirmations=[(c["kind"], c.get("n_evaluations"),
+                                               c.get("rmse_m", float("nan")) * 1e6)
+                                              for c in res.confirmations],
                                ranking=[(r["kind"], r["explained"]) for r in res.ranking],
                                ladder=[(lab, v * 1e6) for lab, v in res.ladder])
         print(f"diagnose ({len(res.fingerprints.candidates)} candidates, top 3 refitted): "
-              f"{out['diagnose']['wall_s']:.0f} s; winner {res.winner}\n  {res.verdict}",
-              flush=True)
+              f"{out['diagnose']['wall_s']:.0f} s (fingerprints {res.fingerprints.n_members} "
+              f"members {res.fingerprints.wall_s:.0f} s); winner {res.winner}\n  refits "
+              + ", ".join(f"{k}: {n} evaluations, RMSE {r:.3f} um"
+                          for k, n, r in out["diagnose"]["confirmations"])
+              + f"\n  {res.verdict}", flush=True)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=1, default=float))
     print(f"wrote {args.json}")
