@@ -837,8 +837,8 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
 
     mode "fit": fit.fit refits the free parameters plus the effect's (start: the best point
     of the linearised path; bounds: the effect's; _refit), the second start only where it
-    can change the answer (see the loop below). mode "linear": one ensemble solve evaluates every top
-    candidate at its linearised estimate (free parameters stepped too) and the base at its
+    can change the answer (the loop below). mode "linear": one ensemble solve evaluates every
+    top candidate at its linearised estimate (free parameters stepped too) and the base at its
     linearised refit; standard errors are the linear ones. `ana` may be a list of analyses of
     data on the same fingerprints (mode "linear": one solve for all; a list of lists back).
     mode "auto": the linear confirmation, then fit.fit refits when it does not settle the
@@ -875,9 +875,10 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     # the second start (the effect switched on a little) where the first ended above the
     # base (a bad region) or failed, and, while no candidate has reached the noise, where
     # one fell short of it (a local minimum may hide the effect that explains the data)
-    reached = any(_reaches(e, ana["noise_m"]) for e in out)
+    noise = ana["noise_m"]
+    reached = any(_reaches(e, noise) for e in out)
     for i, (row, e) in enumerate(zip(rows, out)):
-        if e.get("status") != "ok" or e.get("no_gain") or not (reached or _reaches(e, ana["noise_m"])):
+        if e.get("status") != "ok" or e.get("no_gain") or not (reached or _reaches(e, noise)):
             out[i] = _refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
                             lin.get(row["kind"]), jacobian_lattice, which=(1,),
                             prior=e if e.get("status") == "ok" else None)
