@@ -41,6 +41,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -960,6 +961,8 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
         spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
         sc = apply_overrides(fp.scene, _with_effect(fp, dtheta, spec))
         sc.name, sc.source = fp.scene.name, fp.scene.source
+        _say(quiet, f"diagnose: refit with {c.kind} ({', '.join(fit_names)} free) from "
+             + ", ".join(f"{q} = {v:.4g}" for q, v in sv.items()))
         try:
             fr = fitmod.fit(sc, ms, free2, start={gname(g): sv[g[0]] for g in groups},
                             bounds={gname(g): bnds[g[0]] for g in groups},
@@ -1421,17 +1424,27 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
         scene = apply_overrides(scene, {"lattice.preset": lattice})
     ms = _as_measurements(measurements)
     if fp is None:
+        _say(quiet, f"diagnose: fingerprints of {scene.name} (one ensemble solve per protocol)")
         fp = fingerprints(scene, ms, free, candidates, None, quiet)
+        _say(quiet, f"diagnose: {fp.n_members} members in {fp.wall_s:.0f} s")
     ana = analyse(fp, ms, top)
+    _say(quiet, "diagnose: ranking " + ", ".join(f"{r['kind']} {r['explained']:.0%}"
+                                                  for r in ana["ranking"][:4]))
     fl = None
     if floor:
         which = ("steps", "solver", "lattice") if floor is True else tuple(floor)
+        _say(quiet, f"diagnose: numerical error floor ({', '.join(which)})")
         fl = error_floor(fp, which, quiet)
     confs = None
     pre = verdict(ana, None, fl)           # would the linear analysis name an effect?
     if pre["code"] == "missing_physics" and confirm_mode not in (None, "none"):
+        _say(quiet, f"diagnose: confirming the top candidates ({confirm_mode})")
         confs = confirm(fp, ana, max(top, min(3, len(fp.candidates))), confirm_mode, None,
                         max_iter, quiet, jacobian_lattice=jacobian_lattice)
+        _say(quiet, "diagnose: " + "; ".join(
+            f"{c['kind']} ({c.get('mode')}) " + (f"RMSE {c['rmse_m'] * 1e6:.3g} um"
+                                                 if c.get("status") == "ok" else c["status"])
+            for c in confs))
     v = verdict(ana, confs, fl)
     here = "base" + "".join(f" + {e.kind}" for e in fp.scene.effects)
     lad = list(ladder) if ladder else [(here, ana["rmse_actual_m"])]
@@ -1449,6 +1462,12 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name / "diagnose"
     res.report = write_report(res, outdir)
     return res
+
+
+def _say(quiet, msg):
+    """A stage line on stderr for a long diagnosis (the solves print their own progress)."""
+    if not quiet:
+        print(msg, file=sys.stderr, flush=True)
 
 
 def _status(conf: dict) -> str:
