@@ -190,7 +190,8 @@ class Solver:
     multigrid_backend: str = "auto"      # taichi (device kernels), host (scipy), auto
     multigrid_sweeps: int = 4            # z-line Gauss-Seidel sweeps per level and side
     dr_backend: str = "auto"             # device (Taichi kernels), host (numpy), auto
-    check_every: int = 4                 # device loop: residual norms read every k its
+    check_every: int = 0                 # device loop: residual norms read every k its
+                                         # (0: auto, 1 on the CPU, 4 on a GPU)
     adaptive_bounds: bool = True         # refine l_min / l_max from the iterates (section 6)
     arch: str = "cpu"
     precision: str = "f64"
@@ -579,8 +580,10 @@ def _check_solver(v: Solver, src):
     _range(0 < v.tolerance < 1, src, "solver.tolerance", v.tolerance, "0 < tolerance < 1")
     _range(0 < v.residual_floor_N < math.inf, src, "solver.residual_floor_N",
            v.residual_floor_N, "> 0")
-    for k in ("max_iterations", "check_every", "multigrid_sweeps"):
+    for k in ("max_iterations", "multigrid_sweeps"):
         _check(getattr(v, k) >= 1, src, f"solver.{k}", f"{getattr(v, k)}", "an integer >= 1")
+    _check(v.check_every >= 0, src, "solver.check_every", f"{v.check_every}",
+           "an integer >= 1, or 0 (auto: 1 on the CPU, 4 on a GPU)")
     _choice(v.preconditioner, PRECONDITIONERS, "solver.preconditioner", src)
     _choice(v.multigrid_backend, MG_BACKENDS, "solver.multigrid_backend", src)
     _choice(v.dr_backend, DR_BACKENDS, "solver.dr_backend", src)

@@ -474,6 +474,20 @@ def test_device_relaxation_takes_the_host_loops_path(young_short):
             assert (extra == 0).all() if k == 1 else 0 <= extra.min() <= extra.max() <= 12
 
 
+def test_device_loop_checks_every_iteration_on_the_cpu(young_short):
+    """solver.check_every = 0 (the default) is auto: 1 on the CPU, where reading the members'
+    norms costs far less than an iteration; an explicit value is kept; negative refused."""
+    auto = Simulation(apply_overrides(young_short, {"solver.dr_backend": "device"}), quiet=True)
+    auto.run()
+    assert young_short.solver.check_every == 0 and auto.dr.check_every == 1
+    four = Simulation(apply_overrides(young_short, {"solver.dr_backend": "device",
+                                                    "solver.check_every": 4}), quiet=True)
+    four.run()
+    assert four.dr.check_every == 4
+    with pytest.raises(taichi_skin.SceneError, match="solver.check_every.*auto"):
+        taichi_skin.load_scene(YOUNG, {"solver.check_every": -1})
+
+
 def test_dr_backend_choice_is_checked():
     with pytest.raises(taichi_skin.SceneError, match="solver.dr_backend.*allowed"):
         taichi_skin.load_scene(YOUNG, {"solver.dr_backend": "gpu"})
