@@ -2,6 +2,7 @@
 
     python benchmarks/bench_fit_diagnose.py [--lattice coarse] [--hidden second_maxwell]
                                             [--skip-diagnose] [--jacobian-lattice tiny]
+                                            [--base-fit FILE]
 
 Synthetic measurements of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 s return,
 24.1 s), 100 Hz, 0.5 um white noise. Timed:
@@ -45,6 +46,8 @@ def main():
     ap.add_argument("--skip-diagnose", action="store_true")
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--jacobian-lattice", help="fit with the Jacobian from this preset")
+    ap.add_argument("--base-fit", help="JSON of the hidden-effect curve's fitted base overrides: "
+                    "read if it exists (the base fit skipped), else written")
     ap.add_argument("--json", default=str(ROOT / "outputs" / "benchmarks" / "fit_diagnose.json"))
     args = ap.parse_args()
     import taichi_skin
@@ -93,14 +96,23 @@ def main():
         m = measurement([{"kind": args.hidden, **HIDDEN[args.hidden]}], f"hidden_{args.hidden}")
         t0 = time.time()
         start = apply_overrides(scene, START)
-        fb = fit(start, [m], FREE, max_iter=args.max_iter, quiet=False,
-                 jacobian_lattice=args.jacobian_lattice)
-        out["base_fit"] = dict(wall_s=time.time() - t0, evaluations=fb.n_evaluations,
-                               rmse_um=float(fb.rmse * 1e6))
-        print(f"base fit of the hidden-effect curve: {out['base_fit']['wall_s']:.0f} s, RMSE "
-              f"{fb.rmse * 1e6:.3f} um", flush=True)
+        cached = Path(args.base_fit) if args.base_fit else None
+        if cached is not None and cached.exists():
+            base_ov = json.loads(cached.read_text())
+            print(f"base fit read from {cached}", flush=True)
+        else:
+            fb = fit(start, [m], FREE, max_iter=args.max_iter, quiet=False,
+                     jacobian_lattice=args.jacobian_lattice)
+            base_ov = fb.overrides
+            out["base_fit"] = dict(wall_s=time.time() - t0, evaluations=fb.n_evaluations,
+                                   rmse_um=float(fb.rmse * 1e6))
+            print(f"base fit of the hidden-effect curve: {out['base_fit']['wall_s']:.0f} s, "
+                  f"RMSE {fb.rmse * 1e6:.3f} um", flush=True)
+            if cached is not None:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                cached.write_text(json.dumps(base_ov))
         t0 = time.time()
-        fitted = apply_overrides(start, fb.overrides)
+        fitted = apply_overrides(start, base_ov)
         res = dg.diagnose(fitted, [m], FREE, confirm_mode="fit", floor=False,
                           out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8,
                           jacobian_lattice=args.jacobian_lattice)
