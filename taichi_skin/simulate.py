@@ -310,8 +310,8 @@ class Simulation:
     def _check_every(self) -> int:
         """Iterations between the device loop's convergence checks: on the CPU a check (B
         norms read from memory the host shares) costs far less than an iteration, so every
-        one (no member runs past convergence: standard lattice 1,820 -> 1,692 iterations);
-        on a GPU a read synchronises the device, so every 4th (section 6)."""
+        one (no member runs past convergence; the host loop's iterates: tiny protocol 728 ->
+        602 iterations); on a GPU a read synchronises the device, so every 4th (section 6)."""
         k = self.base.solver.check_every
         if k > 0:
             return k
