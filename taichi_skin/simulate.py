@@ -498,10 +498,9 @@ class Simulation:
         start[0] = ua[0]
         rest = members[members != 0]
         ub, sb = self.dr.solve(start, fext, rest, load_fn)
-        first = np.zeros(self.B, dtype=bool)
-        first[0] = True
-        st = StepStats(sa.iterations + sb.iterations,
-                       np.where(first, sa.residual, sb.residual), sa.converged | sb.converged,
+        residual = sb.residual.copy()
+        residual[0] = sa.residual[0]
+        st = StepStats(sa.iterations + sb.iterations, residual, sa.converged | sb.converged,
                        sa.restarts + sb.restarts, list(sa.messages) + list(sb.messages))
         return ub, st
 
