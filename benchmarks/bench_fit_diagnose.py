@@ -48,6 +48,8 @@ def main():
     ap.add_argument("--jacobian-lattice", help="fit with the Jacobian from this preset")
     ap.add_argument("--base-fit", help="JSON of the hidden-effect curve's fitted base overrides: "
                     "read if it exists (the base fit skipped), else written")
+    ap.add_argument("--verbose", action="store_true",
+                    help="the diagnosis's stage lines (timed) and every refit evaluation")
     ap.add_argument("--json", default=str(ROOT / "outputs" / "benchmarks" / "fit_diagnose.json"))
     args = ap.parse_args()
     import taichi_skin
@@ -115,12 +117,13 @@ def main():
         fitted = apply_overrides(start, base_ov)
         res = dg.diagnose(fitted, [m], FREE, confirm_mode="fit", floor=False,
                           out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8,
-                          jacobian_lattice=args.jacobian_lattice)
+                          jacobian_lattice=args.jacobian_lattice, quiet=not args.verbose)
         out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,
                                verdict=res.verdict, fingerprints_s=res.fingerprints.wall_s,
                                members=res.fingerprints.n_members,
                                confirmations=[(c["kind"], c.get("n_evaluations"),
-                                               c.get("rmse_m", float("nan")) * 1e6)
+                                               c.get("rmse_m", float("nan")) * 1e6,
+                                               bool(c.get("out_of_reach")))
                                               for c in res.confirmations],
                                ranking=[(r["kind"], r["explained"]) for r in res.ranking],
                                ladder=[(lab, v * 1e6) for lab, v in res.ladder])
@@ -128,7 +131,8 @@ def main():
               f"{out['diagnose']['wall_s']:.0f} s (fingerprints {res.fingerprints.n_members} "
               f"members {res.fingerprints.wall_s:.0f} s); winner {res.winner}\n  refits "
               + ", ".join(f"{k}: {n} evaluations, RMSE {r:.3f} um"
-                          for k, n, r in out["diagnose"]["confirmations"])
+                          + (" (stopped: out of reach of the best)" if oor else "")
+                          for k, n, r, oor in out["diagnose"]["confirmations"])
               + f"\n  {res.verdict}", flush=True)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=1, default=float))

@@ -871,19 +871,31 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     # one ensemble solve: each candidate along its linearised path, the best point the start
     lin = {e["kind"]: e for e in _confirm_linear(fp, [ana], top, quiet, kinds, path=True)[0]}
     rows = _chosen(ana, top, kinds)
-    out = [_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
-                  lin.get(row["kind"]), jacobian_lattice, which=(0,)) for row in rows]
+    noise = ana["noise_m"]
+    out = []
+    for row in rows:     # in ranked order: a refit that reached the noise is the next's rival
+        out.append(_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
+                          lin.get(row["kind"]), jacobian_lattice, which=(0,),
+                          rival=_rival(out, noise)))
     # the second start (the effect switched on a little) where the first ended above the
     # base (a bad region) or failed, and, while no candidate has reached the noise, where
     # one fell short of it (a local minimum may hide the effect that explains the data)
-    noise = ana["noise_m"]
     reached = any(_reaches(e, noise) for e in out)
     for i, (row, e) in enumerate(zip(rows, out)):
         if e.get("status") != "ok" or e.get("no_gain") or not (reached or _reaches(e, noise)):
             out[i] = _refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
                             lin.get(row["kind"]), jacobian_lattice, which=(1,),
-                            prior=e if e.get("status") == "ok" else None)
+                            prior=e if e.get("status") == "ok" else None,
+                            rival=_rival(out[:i] + out[i + 1:], noise))
     return out
+
+
+def _rival(entries, noise):
+    """The lowest chi2 among refits that reached the noise (None if none did): a refit that
+    cannot come near it is stopped (fit's rival_chi2), since the BIC decision between the
+    two is already taken by a wide margin (docs/effects.md, "Confirmation")."""
+    chis = [e["chi2"] for e in entries if _reaches(e, noise)]
+    return min(chis) if chis else None
 
 
 def _reaches(e, noise) -> bool:
@@ -912,7 +924,7 @@ def _tie_groups(row, fit_names) -> list[list[str]]:
 
 
 def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quiet,
-           lin=None, jacobian_lattice=None, which=(0, 1), prior=None) -> dict:
+           lin=None, jacobian_lattice=None, which=(0, 1), prior=None, rival=None) -> dict:
     """fit.fit with the free parameters plus the candidate's (mode "fit" of confirm).
 
     Start: the best point of the linearised path (`lin`, from _confirm_linear), else the
@@ -926,7 +938,9 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     together are fitted as one tied value (_tie_groups). which: the starts to try, by
     preference (0: the path's point where it beat the base, else the effect switched on a
     little; 1: the other); prior: an entry of an earlier call whose fit competes with these
-    (confirm runs the second start only where it is needed)."""
+    (confirm runs the second start only where it is needed); rival: the chi2 of another
+    candidate's refit that reached the noise (fit.fit stops once this one cannot come near
+    it: the entry is marked "out_of_reach", its figures those of the stopping point)."""
     from .simulate import apply_overrides
     N, k0 = ana["n_points"], len(fp.free)
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
@@ -969,7 +983,7 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
                             lattice=lattice, max_iter=max_iter, quiet=quiet,
                             tolerance=fp.scene.solver.tolerance,
                             jacobian_lattice=jacobian_lattice,
-                            ftol=float(np.clip(1.0 / N, *REFIT_FTOL)))
+                            ftol=float(np.clip(1.0 / N, *REFIT_FTOL)), rival_chi2=rival)
         except (FitError, ValueError) as exc:
             errors.append(str(exc))
             continue
@@ -984,7 +998,8 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     fitted = {q: best.values[gname(g)] for g in groups for q in g}
     ses = {q: best.std_error[gname(g)] for g in groups for q in g}
     entry.update(status="ok", k=k, free=free2, fit=best, n_evaluations=n_ev,
-                 warnings=list(best.warnings), free_values=dict(best.values))
+                 warnings=list(best.warnings), free_values=dict(best.values),
+                 out_of_reach=best.status == fitmod.STATUS_OUT_OF_REACH)
     if best.chi2 > ana["chi2_actual"]:
         entry.update(no_gain=True, chi2=ana["chi2_actual"], rmse_m=ana["rmse_actual_m"],
                      values={q: c.cls.params[q].off for q in names},
@@ -1079,7 +1094,8 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=F
                 continue
             points = [(row["estimate"], row["dtheta_ln"])] + (_path_points(c, row) if path
                                                                else [])
-            if j == 0:                    # the first: trials along its nonlinear parameter
+            if j == 0 and not path:       # the first: trials along its nonlinear parameter
+                # (not for the refits' starts: a refit moves that parameter itself)
                 points += [(t["estimate"], t["dtheta_ln"]) for t in row.get("trials", [])]
             for est, dth in points:
                 spec = {"kind": _kind_for_scene(c.kind, base_dir), **_clip_values(c, est)}
@@ -1467,13 +1483,16 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
 def _say(quiet, msg):
     """A stage line on stderr for a long diagnosis (the solves print their own progress)."""
     if not quiet:
-        print(msg, file=sys.stderr, flush=True)
+        print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
 def _status(conf: dict) -> str:
     if conf.get("no_gain"):
         return (f"no gain: both refits ended at {_um(conf['refit_rmse_m'])} µm, above the "
                 "base; shown at the effect off")
+    if conf.get("out_of_reach"):
+        return (f"{conf['status']} (stopped after {conf.get('n_evaluations')} evaluations: "
+                "out of reach of the best refit)")
     if conf.get("tied"):
         return f"{conf['status']} (tied: {'; '.join(' = '.join(g) for g in conf['tied'])})"
     return conf["status"]

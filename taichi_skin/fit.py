@@ -45,6 +45,18 @@ CORR_WARN = 0.95
 COND_WARN = 1e10
 DEFAULT_BOUND_FACTOR = 100.0       # default bounds: start / 100 .. start * 100
 NOISE_FLOOR_REL = 1e-6             # noise-free (synthetic) data: sigma = 1e-6 x peak
+# fit(rival_chi2=): a fit stops once it cannot come within this factor of a rival's chi2
+# (an RMSE ratio of sqrt 2: beyond the diagnosis's 1.2 for rivals it cannot separate)
+RIVAL_FACTOR = 2.0
+STATUS_OUT_OF_REACH = -2           # FitResult.status of a fit stopped that way
+
+
+class _OutOfReach(Exception):
+    """Raised inside the optimiser to stop a fit that cannot reach its rival (fit(rival_chi2))."""
+
+    def __init__(self, x, message):
+        super().__init__(message)
+        self.x = x
 
 
 class FitError(ValueError):
@@ -344,7 +356,7 @@ class FitResult:
     n_solves: int                      # ensemble solves (evaluations x protocols)
     n_member_runs: int                 # parameter sets run in all (solves x members)
     wall_s: float
-    status: int
+    status: int                        # scipy's; STATUS_OUT_OF_REACH: stopped (rival_chi2)
     message: str
     overrides: dict[str, float]        # fitted values as scene override keys
     fit_overrides: dict = field(default_factory=dict)  # lattice / tolerance used by the fit
@@ -388,8 +400,10 @@ class _Problem:
     updates from the fit lattice's own residuals (_secant; docs/fitting.md). Evaluations are
     cached by x."""
 
-    def __init__(self, groups, params, p_start, h, quiet, upper=None, jgroups=None):
+    def __init__(self, groups, params, p_start, h, quiet, upper=None, jgroups=None,
+                 rival_chi2=None, max_iter=None):
         self.groups, self.params, self.p0 = groups, params, np.asarray(p_start, float)
+        self.rival_chi2, self.max_iter = rival_chi2, max_iter
         self.jgroups = jgroups
         self.h, self.quiet = h, quiet
         self.upper = np.full(len(params), np.inf) if upper is None else np.asarray(upper, float)
@@ -518,12 +532,33 @@ class _Problem:
             self.iterations.append({"iteration": len(self.iterations), "evaluation": ev["index"],
                                     "x": ev["x"], "values": ev["values"], "rmse_m": ev["rmse_m"],
                                     "chi2": ev["chi2"]})
+            self._check_reach(ev)
         for j in ev["bad_columns"]:
             msg = (f"the perturbed run of {self.params[j].name} failed at evaluation "
                    f"{ev['index'] + 1}: its Jacobian column was set to 0")
             if msg not in self.warnings:
                 self.warnings.append(msg)
         return ev["J"]
+
+    def _check_reach(self, ev):
+        """fit(rival_chi2=): stop (raise _OutOfReach) at an accepted iterate that cannot come
+        within RIVAL_FACTOR of the rival's chi2: the Gauss-Newton optimum there (the minimum of
+        the linearised residual |r + J d|, a fit's own forecast of where it ends) is above it,
+        and so is what the remaining evaluations would reach if each gained as much as the
+        last step did. Both must hold: early iterates with large gains run on."""
+        if self.rival_chi2 is None or len(self.iterations) < 2:
+            return
+        target = RIVAL_FACTOR * self.rival_chi2
+        J, r, chi2 = ev["J"], ev["r"], ev["chi2"]
+        d = np.linalg.lstsq(J, -r, rcond=None)[0]
+        gn = float(np.sum((r + J @ d) ** 2))
+        gain = max(self.iterations[-2]["chi2"] - chi2, 0.0)
+        left = max((self.max_iter or 0) - len(self.evaluations), 0)
+        if gn > target and chi2 - left * gain > target:
+            raise _OutOfReach(ev["x"].copy(), (
+                f"stopped at evaluation {ev['index'] + 1}: out of reach of the rival's chi2 "
+                f"{self.rival_chi2:.6g} (x {RIVAL_FACTOR:g}): chi2 {chi2:.6g}, Gauss-Newton "
+                f"optimum {gn:.6g}, last step's gain {gain:.3g} x {left} evaluations left"))
 
 
 def _bounds(params, start, bounds):
@@ -638,7 +673,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         holdout=None, out=None, quiet: bool = True, tolerance: float | None = FIT_TOLERANCE,
         step: float = FD_STEP, ftol: float = 1e-4, xtol: float = 1e-4,
         gtol: float = 1e-8, check_lattice: str | None = None,
-        jacobian_lattice: str | None = None) -> FitResult:
+        jacobian_lattice: str | None = None, rival_chi2: float | None = None) -> FitResult:
     """Weighted least squares of `free` parameters on measurements (jointly), trf in ln p.
 
     scene: the model (a Scene); measurements: Measurement objects or CSV paths; free: names
@@ -652,7 +687,9 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     lattice; one single run per evaluation there, an ensemble on the cheap lattice only at
     the accepted iterates, its sensitivities secant-corrected by the fit lattice's own
     residuals; docs/fitting.md: 1.5x faster on a 3-parameter coarse fit, the 4-parameter
-    benchmark in 231 s).
+    benchmark in 231 s); rival_chi2: the chi2 (same data, same weights) of a rival model
+    that this fit competes with: it stops, status STATUS_OUT_OF_REACH, once it cannot come
+    within RIVAL_FACTOR of it (_Problem._check_reach; the diagnosis's confirmation refits).
     """
     from scipy.optimize import least_squares
 
@@ -685,28 +722,34 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                        f"{', '.join(LATTICE_PRESETS)}")
     if jacobian_lattice and jacobian_lattice != base.lattice.preset:
         jgroups = _groups(_fit_scene(scene, jacobian_lattice, tolerance), ms)
-    prob = _Problem(groups, params, p0, step, quiet, upper=hi, jgroups=jgroups)
+    prob = _Problem(groups, params, p0, step, quiet, upper=hi, jgroups=jgroups,
+                    rival_chi2=rival_chi2, max_iter=max_iter)
     ev0 = prob.evaluate(np.zeros(len(params)))
     if not ev0["ok"]:
         raise FitError(f"the model fails at the start values: {ev0['failed'][:1]}")
     xlo = np.log(np.array(lo) / p0)
     xhi = np.log(np.array(hi) / p0)
-    with np.errstate(divide="ignore"):
-        sol = least_squares(prob.fun, np.zeros(len(params)), jac=prob.jac, bounds=(xlo, xhi),
-                            method="trf", x_scale=1.0, ftol=ftol, xtol=xtol, gtol=gtol,
-                            max_nfev=max(1, int(max_iter)))
-    ev = prob.evaluate(sol.x)                        # cached: the last accepted point
-    prob.jac(sol.x)                                  # records it as the last iterate
-    values = prob.values(sol.x)
+    try:
+        with np.errstate(divide="ignore"):
+            sol = least_squares(prob.fun, np.zeros(len(params)), jac=prob.jac,
+                                bounds=(xlo, xhi), method="trf", x_scale=1.0, ftol=ftol,
+                                xtol=xtol, gtol=gtol, max_nfev=max(1, int(max_iter)))
+        x_end, status, message = sol.x, int(sol.status), str(sol.message)
+    except _OutOfReach as stop:
+        x_end, status, message = stop.x, STATUS_OUT_OF_REACH, str(stop)
+        prob.rival_chi2 = None
+    ev = prob.evaluate(x_end)                        # cached: the last accepted point
+    prob.jac(x_end)                                  # records it as the last iterate
+    values = prob.values(x_end)
     cov, corr, cond, chi2, dof = _uncertainty(ev["J"], ev["r"], len(params))
     se = values * np.sqrt(np.maximum(np.diag(cov), 0.0))
     tol_b = 1e-6
     at_bound = {}
     for j, p in enumerate(params):
-        at_bound[p.name] = ("lower" if sol.x[j] <= xlo[j] + tol_b else
-                            "upper" if sol.x[j] >= xhi[j] - tol_b else "")
+        at_bound[p.name] = ("lower" if x_end[j] <= xlo[j] + tol_b else
+                            "upper" if x_end[j] >= xhi[j] - tol_b else "")
     warnings = prob.warnings + _assess(params, values, p_start, lo, hi, corr, cond, ev["J"],
-                                       at_bound, sol.status, sol.message)
+                                       at_bound, status, message)
     if jgroups is not None:
         warnings.append(f"Jacobian from the {jacobian_lattice} lattice: the residual and the "
                         f"fitted curve are the {base.lattice.preset} lattice's; the steps and "
@@ -742,8 +785,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                      for e in prob.evaluations],
         per_measurement=finals, verdict=verdict, holdout=hold,
         n_evaluations=len(prob.evaluations), n_solves=prob.n_solves,
-        n_member_runs=prob.n_member_runs, wall_s=time.time() - wall0, status=int(sol.status),
-        message=str(sol.message), overrides=ov, fit_overrides=fit_ov)
+        n_member_runs=prob.n_member_runs, wall_s=time.time() - wall0, status=status,
+        message=message, overrides=ov, fit_overrides=fit_ov)
     if check_lattice and check_lattice != base.lattice.preset:
         res.check = lattice_check(scene, ms, ov, check_lattice, finals, tolerance, quiet)
         res.warnings += res.check["warnings"]

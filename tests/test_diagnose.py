@@ -348,7 +348,7 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
         x = start[tied]
         return SimpleNamespace(chi2=chi2_of_start(x), rmse=3e-7 * math.sqrt(
             chi2_of_start(x) / 1000.0), values={tied: x, **{n: 1.0 for n in FREE}},
-            std_error={tied: 0.1}, warnings=[], n_evaluations=5,
+            std_error={tied: 0.1}, warnings=[], n_evaluations=5, status=2,
             per_measurement=[{"data": np.zeros(N), "model": np.zeros(N)}], scene=sc)
 
     monkeypatch.setattr(fitmod, "fit", fake_fit)
@@ -391,19 +391,23 @@ def test_second_refit_start_only_where_it_can_change_the_answer(monkeypatch):
     from types import SimpleNamespace
     from taichi_skin import diagnose as dg
     noise = 0.5e-6
-    calls = []
+    calls, rivals = [], []
 
     def run(rmse_first):
         calls.clear()
+        rivals.clear()
 
         def fake_refit(fp, ana, ms, c, row, lattice, max_iter, quiet, lin=None,
-                       jacobian_lattice=None, which=(0, 1), prior=None):
+                       jacobian_lattice=None, which=(0, 1), prior=None, rival=None):
             calls.append((row["kind"], tuple(which), prior is not None))
+            rivals.append((row["kind"], tuple(which), rival))
             r = rmse_first[row["kind"]]
-            if which == (1,):
-                return {"kind": row["kind"], "status": "ok", "rmse_m": 0.9 * (r or 2 * noise)}
-            return ({"kind": row["kind"], "status": "ok", "no_gain": True, "rmse_m": 2 * noise}
-                    if r is None else {"kind": row["kind"], "status": "ok", "rmse_m": r})
+            r = 0.9 * (r or 2 * noise) if which == (1,) else r
+            e = {"kind": row["kind"], "status": "ok", "rmse_m": r or 2 * noise}
+            e["chi2"] = 1000.0 * (e["rmse_m"] / noise) ** 2
+            if r is None:
+                e["no_gain"] = True
+            return e
         monkeypatch.setattr(dg, "_refit", fake_refit)
         monkeypatch.setattr(dg, "_confirm_linear", lambda *a, **k: [[]])
         monkeypatch.setattr(dg, "_analysed_data", lambda fp, ana: [])
@@ -414,9 +418,14 @@ def test_second_refit_start_only_where_it_can_change_the_answer(monkeypatch):
 
     run({"a": 0.55e-6, "b": 1.5e-6, "c": None})      # a reaches the noise; c ended above
     assert [c for c in calls if c[1] == (1,)] == [("c", (1,), True)]
+    # a, once at the noise, is the later refits' rival (they stop when out of its reach)
+    chi2_a = pytest.approx(1000.0 * 1.1 ** 2)
+    assert rivals == [("a", (0,), None), ("b", (0,), chi2_a), ("c", (0,), chi2_a),
+                      ("c", (1,), chi2_a)]
     out = run({"a": 0.9e-6, "b": 1.5e-6, "c": 2e-6})  # none reaches: all get the other start
     assert sorted(c[0] for c in calls if c[1] == (1,)) == ["a", "b", "c"]
     assert all(c[2] for c in calls if c[1] == (1,))    # each against its first fit
+    assert all(r is None for *_, r in rivals)          # and with no rival to stop it
     assert [e["rmse_m"] for e in out] == pytest.approx([0.81e-6, 1.35e-6, 1.8e-6])
 
 

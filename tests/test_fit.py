@@ -160,6 +160,56 @@ def test_start_at_truth_converges_fast_to_the_noise(fits_at_truth):
         assert res.values[name] == pytest.approx(true, rel=3 * res.std_error[name] / true)
 
 
+def test_a_fit_stops_when_a_rival_is_out_of_reach(fit_off, fits_at_truth, scene, data):
+    """rival_chi2: the 30 %-off fit against a rival 100x better than the noise allows stops
+    (this Gauss-Newton converges in a few steps: where it would have ended) at an accepted
+    iterate, marked; against a reachable rival (its own optimum) a fit runs as without one."""
+    res, _ = fit_off
+    start = {k: res.start[k] for k in FREE}
+    stop = F.fit(scene, [data["A"]], FREE, start=start, max_iter=15,
+                 rival_chi2=0.01 * res.chi2)
+    assert stop.status == F.STATUS_OUT_OF_REACH and "out of reach" in stop.message
+    assert any("stopped without converging" in w for w in stop.warnings)
+    assert 2 <= len(stop.iterations) and stop.n_evaluations <= res.n_evaluations
+    assert stop.rmse == stop.iterations[-1]["rmse_m"]          # the last accepted iterate
+    assert stop.chi2 > 2 * 0.01 * res.chi2
+    near = F.fit(scene, [data["A"]], FREE, max_iter=6, rival_chi2=fits_at_truth["A"].chi2)
+    assert near.status > 0 and near.n_evaluations == fits_at_truth["A"].n_evaluations
+    for k, v in fits_at_truth["A"].values.items():      # reruns agree to round-off
+        assert near.values[k] == pytest.approx(v, rel=1e-9), k
+
+
+def _reach_state(chi2_path, J, r, max_iter, n_ev, rival):
+    """A _Problem at an accepted iterate: its chi2 history, Jacobian and residual there."""
+    prob = object.__new__(F._Problem)
+    prob.rival_chi2, prob.max_iter = rival, max_iter
+    prob.iterations = [{"chi2": c} for c in chi2_path]
+    prob.evaluations = [None] * n_ev
+    return prob, {"J": J, "r": r, "chi2": float(r @ r), "x": np.zeros(J.shape[1]),
+                  "index": n_ev - 1}
+
+
+def test_out_of_reach_needs_both_the_forecast_and_the_pace():
+    """_check_reach: the Gauss-Newton optimum |r + J d|^2 and the pace (chi2 - evaluations
+    left x last gain) must both stay above 2x the rival's chi2 for the fit to stop."""
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(200, 2))
+    stuck = rng.normal(size=200) * 3.0                 # a misfit J cannot absorb: chi2 ~ 1800
+    stuck -= J @ np.linalg.lstsq(J, stuck, rcond=None)[0]
+    c = float(stuck @ stuck)
+    prob, ev = _reach_state([c + 5.0, c], J, stuck, 8, 4, rival=200.0)
+    with pytest.raises(F._OutOfReach, match="out of reach"):
+        prob._check_reach(ev)                          # slow pace, forecast far above: stop
+    prob, ev = _reach_state([c + 2000.0, c], J, stuck, 8, 4, rival=200.0)
+    prob._check_reach(ev)                              # a large last gain: go on
+    movable = stuck + J @ np.array([5.0, -3.0])        # J can take it back to chi2 c
+    prob, ev = _reach_state([float(movable @ movable) + 5.0, float(movable @ movable)], J,
+                            movable, 8, 4, rival=0.6 * c)
+    prob._check_reach(ev)                              # forecast c < 2 x rival: go on
+    prob, ev = _reach_state([c], J, stuck, 8, 1, rival=200.0)
+    prob._check_reach(ev)                              # the start alone: no pace yet
+
+
 def test_evaluate_sets_ranks_the_truth_first(scene, data):
     sets = {"truth": TRUTH, "stiffer_HY": {**TRUTH, "HY.E_inf_MPa": 0.0024},
             "slow": {**TRUTH, "all.eta_d_MPa_s": 6e-3}}
