@@ -973,7 +973,12 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     n_ev = (prior or {}).get("n_evaluations", 0)
     for dtheta, start_vals, sv in [starts[i] for i in which]:
         spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
-        sc = apply_overrides(fp.scene, _with_effect(fp, dtheta, spec))
+        ov = _with_effect(fp, dtheta, spec)
+        # the path's member at this very start: its curves are the refit's first evaluation
+        solved = (lin.get("model") if lin and lin.get("status") == "ok"
+                  and lin.get("scene_overrides") == ov
+                  and lattice in (None, fp.scene.lattice.preset) else None)
+        sc = apply_overrides(fp.scene, ov)
         sc.name, sc.source = fp.scene.name, fp.scene.source
         _say(quiet, f"diagnose: refit with {c.kind} ({', '.join(fit_names)} free) from "
              + ", ".join(f"{q} = {v:.4g}" for q, v in sv.items()))
@@ -983,7 +988,8 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
                             lattice=lattice, max_iter=max_iter, quiet=quiet,
                             tolerance=fp.scene.solver.tolerance,
                             jacobian_lattice=jacobian_lattice,
-                            ftol=float(np.clip(1.0 / N, *REFIT_FTOL)), rival_chi2=rival)
+                            ftol=float(np.clip(1.0 / N, *REFIT_FTOL)), rival_chi2=rival,
+                            start_models=solved if jacobian_lattice else None)
         except (FitError, ValueError) as exc:
             errors.append(str(exc))
             continue
@@ -1151,8 +1157,10 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=F
             k = k0 + len(names)
             aic0, bic0 = _aic_bic(b[0], k0, N)
             aic, bic = _aic_bic(chi[0], k, N)
+            got = {key_m: u for key_m, u, _ in curves[i]}
             entry.update(status="ok", chi2=chi[0], rmse_m=chi[1], k=k, delta_aic=aic - aic0,
-                         delta_bic=bic - bic0, residual=chi[2], scene_overrides=members[i])
+                         delta_bic=bic - bic0, residual=chi[2], scene_overrides=members[i],
+                         model=[got[id(m)] for m in ms])
         out[a].append(entry)
     for a, row in out_of_range:
         c = cands[row["kind"]]

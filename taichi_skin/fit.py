@@ -401,9 +401,10 @@ class _Problem:
     cached by x."""
 
     def __init__(self, groups, params, p_start, h, quiet, upper=None, jgroups=None,
-                 rival_chi2=None, max_iter=None):
+                 rival_chi2=None, max_iter=None, start_models=None):
         self.groups, self.params, self.p0 = groups, params, np.asarray(p_start, float)
         self.rival_chi2, self.max_iter = rival_chi2, max_iter
+        self.start_models = start_models     # {id(m): model at x = 0} (fit's start_models)
         self.jgroups = jgroups
         self.h, self.quiet = h, quiet
         self.upper = np.full(len(params), np.inf) if upper is None else np.asarray(upper, float)
@@ -458,14 +459,19 @@ class _Problem:
         hs = np.where(p * math.exp(self.h) > self.upper, -self.h, self.h)
         members = _member_sets(self.params, p, hs)
         if ev is None:
-            runs, failed = self._solve(self.groups, members if self.jgroups is None
-                                       else members[:1])
+            reuse = self.start_models is not None and self.jgroups is not None and not x.any()
+            if reuse:                         # the start's curves, solved by the caller
+                runs = [[self.start_models[id(m)] / self.sig[id(m)][0] for m in self.ms]]
+                failed = []
+            else:
+                runs, failed = self._solve(self.groups, members if self.jgroups is None
+                                           else members[:1])
             ok = all(u is not None for u in runs[0])
             models = [(u if u is not None else np.full(m.time_s.shape, np.nan))
                       * self.sig[id(m)][0] for u, m in zip(runs[0], self.ms)]
             ev = {"index": len(self.evaluations), "x": x.copy(), "values": p.tolist(),
                   "ok": ok, "failed": failed, "bad_columns": [], "wall_s": 0.0,
-                  "models": models, "jacobian_wall_s": 0.0}
+                  "models": models, "jacobian_wall_s": 0.0, "reused": reuse}
             if ok:
                 r = self.data - np.concatenate(runs[0])
                 scale = np.concatenate([self.sig[id(m)][0] for m in self.ms])
@@ -480,8 +486,8 @@ class _Problem:
             if not self.quiet:
                 txt = ", ".join(f"{q.name}={v:.5g}" for q, v in zip(self.params, p))
                 rm = f"RMSE {ev['rmse_m'] * 1e6:.3f} um" if ok else "model failed"
-                print(f"  evaluation {ev['index'] + 1}: {txt}: {rm} ({ev['wall_s']:.1f} s)",
-                      flush=True)
+                how = "reused" if reuse else f"{ev['wall_s']:.1f} s"
+                print(f"  evaluation {ev['index'] + 1}: {txt}: {rm} ({how})", flush=True)
         if jac and ev["ok"] and "J" not in ev and "J_cheap" not in ev:   # the cheap lattice's
             t1 = time.time()
             runs, failed = self._solve(self.jgroups, members)
@@ -673,7 +679,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         holdout=None, out=None, quiet: bool = True, tolerance: float | None = FIT_TOLERANCE,
         step: float = FD_STEP, ftol: float = 1e-4, xtol: float = 1e-4,
         gtol: float = 1e-8, check_lattice: str | None = None,
-        jacobian_lattice: str | None = None, rival_chi2: float | None = None) -> FitResult:
+        jacobian_lattice: str | None = None, rival_chi2: float | None = None,
+        start_models=None) -> FitResult:
     """Weighted least squares of `free` parameters on measurements (jointly), trf in ln p.
 
     scene: the model (a Scene); measurements: Measurement objects or CSV paths; free: names
@@ -689,7 +696,11 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     residuals; docs/fitting.md: 1.5x faster on a 3-parameter coarse fit, the 4-parameter
     benchmark in 231 s); rival_chi2: the chi2 (same data, same weights) of a rival model
     that this fit competes with: it stops, status STATUS_OUT_OF_REACH, once it cannot come
-    within RIVAL_FACTOR of it (_Problem._check_reach; the diagnosis's confirmation refits).
+    within RIVAL_FACTOR of it (_Problem._check_reach; the diagnosis's confirmation refits);
+    start_models: the model curves (m, one per measurement, at its times) of the start
+    values on the fit lattice at the fit's tolerance, already solved by the caller: the
+    first evaluation takes them instead of a solve (with jacobian_lattice only; the exact
+    Jacobian's ensemble solves the start anyway).
     """
     from scipy.optimize import least_squares
 
@@ -722,8 +733,13 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                        f"{', '.join(LATTICE_PRESETS)}")
     if jacobian_lattice and jacobian_lattice != base.lattice.preset:
         jgroups = _groups(_fit_scene(scene, jacobian_lattice, tolerance), ms)
+    if start_models is not None:
+        if len(start_models) != len(ms) or any(np.shape(u) != m.time_s.shape
+                                                for u, m in zip(start_models, ms)):
+            raise FitError("start_models: one curve per measurement, at its times")
+        start_models = {id(m): np.asarray(u, float) for u, m in zip(start_models, ms)}
     prob = _Problem(groups, params, p0, step, quiet, upper=hi, jgroups=jgroups,
-                    rival_chi2=rival_chi2, max_iter=max_iter)
+                    rival_chi2=rival_chi2, max_iter=max_iter, start_models=start_models)
     ev0 = prob.evaluate(np.zeros(len(params)))
     if not ev0["ok"]:
         raise FitError(f"the model fails at the start values: {ev0['failed'][:1]}")
@@ -780,7 +796,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         covariance_log=cov, correlation=corr, condition_number=cond, chi2=chi2, dof=dof,
         reduced_chi2=chi2 / dof, rmse=ev["rmse_m"], warnings=warnings,
         iterations=[{k: v for k, v in it.items() if k != "x"} for it in prob.iterations],
-        evaluations=[{k: e[k] for k in ("index", "values", "ok", "wall_s")}
+        evaluations=[{k: e[k] for k in ("index", "values", "ok", "wall_s", "reused")}
                      | {"rmse_m": e.get("rmse_m"), "chi2": e.get("chi2")}
                      for e in prob.evaluations],
         per_measurement=finals, verdict=verdict, holdout=hold,

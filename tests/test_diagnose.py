@@ -342,9 +342,12 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     tied = "effects.0.sigma_x_kPa+effects.0.sigma_y_kPa"
     chi2_of_start, calls, jac = {}, [], []
 
+    seen = []
+
     def fake_fit(sc, ms, free, start=None, bounds=None, **kw):
         calls.append((list(free), dict(start), sc.layers[-1].E_inf_MPa))
         jac.append(kw.get("jacobian_lattice"))
+        seen.append(kw.get("start_models"))
         x = start[tied]
         return SimpleNamespace(chi2=chi2_of_start(x), rmse=3e-7 * math.sqrt(
             chi2_of_start(x) / 1000.0), values={tied: x, **{n: 1.0 for n in FREE}},
@@ -371,6 +374,25 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     assert set(jac) == {None}                    # the cheaper Jacobian only when asked for
     dg._refit(fp, ana, [], c, row, None, 8, True, jacobian_lattice="tiny")
     assert jac[-1] == "tiny"
+    # a refit starting at the linearised path's point takes that member's curves as its
+    # first evaluation (built as _confirm_linear builds the member), with the cheap Jacobian
+    est, dth = {"sigma_x_kPa": 3.5, "sigma_y_kPa": 3.5}, [0.05, 0.0, 0.0]
+    spec = {"kind": dg._kind_for_scene(c.kind, Path(scene.source).parent),
+            **dg._clip_values(c, est)}
+    curves = [np.ones(N)]
+    lin = {"status": "ok", "chi2": 900.0, "point": {"estimate": est, "dtheta_ln": dth},
+           "scene_overrides": dg._with_effect(fp, dth, spec), "model": curves}
+    chi2_of_start = lambda x: 800.0                             # noqa: E731
+    seen.clear()
+    dg._refit(fp, ana, [], c, row, None, 8, True, lin, jacobian_lattice="tiny")
+    assert seen[0] is curves and len(seen) == 1                 # reused, one start enough
+    seen.clear()
+    dg._refit(fp, ana, [], c, row, None, 8, True, lin)          # exact Jacobian: no reuse
+    assert seen == [None]
+    seen.clear()
+    other = {**lin, "point": {"estimate": est, "dtheta_ln": [0.06, 0.0, 0.0]}}
+    dg._refit(fp, ana, [], c, row, None, 8, True, other, jacobian_lattice="tiny")
+    assert seen == [None]                                       # another point: solved
     # a tied name is one free parameter over both keys, refused where their values differ
     sc2 = apply_overrides(scene, {"effects": [{"kind": "pretension", "sigma_x_kPa": 3.0,
                                                "sigma_y_kPa": 3.0}]})

@@ -179,6 +179,30 @@ def test_a_fit_stops_when_a_rival_is_out_of_reach(fit_off, fits_at_truth, scene,
         assert near.values[k] == pytest.approx(v, rel=1e-9), k
 
 
+def test_start_models_replace_the_first_solve(scene, data):
+    """The start's curves handed in (the diagnosis's path solve) give the same first
+    evaluation as solving it, one ensemble solve fewer; a wrong shape is refused."""
+    m = data["A"]
+    base = F._fit_scene(scene, None, F.FIT_TOLERANCE)
+    params = [F.resolve_free(base, n) for n in FREE]
+    p0 = np.array([TRUTH[n] for n in FREE])
+    g = F._groups(base, [m])
+    solved = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g)
+    ev = solved.evaluate(np.zeros(len(FREE)))
+    reused = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g,
+                        start_models={id(m): ev["models"][0]})
+    ev2 = reused.evaluate(np.zeros(len(FREE)))
+    assert ev2["reused"] and not ev["reused"]
+    assert reused.n_solves == solved.n_solves - 1 == 1           # the Jacobian's alone
+    assert np.array_equal(ev2["r"], ev["r"])
+    # the Jacobian's ensemble, solved again: the same to the solver's tolerance over the step
+    # (measured 1.4e-10 of the largest entry)
+    dJ = np.abs(ev2["J_cheap"] - ev["J_cheap"]).max() / np.abs(ev["J_cheap"]).max()
+    assert dJ < 1e-8, dJ
+    with pytest.raises(F.FitError, match="start_models: one curve per measurement"):
+        F.fit(scene, [m], FREE, start_models=[np.zeros(3)])
+
+
 def _reach_state(chi2_path, J, r, max_iter, n_ev, rival):
     """A _Problem at an accepted iterate: its chi2 history, Jacobian and residual there."""
     prob = object.__new__(F._Problem)
