@@ -887,8 +887,32 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
                             lin.get(row["kind"]), jacobian_lattice, which=(1,),
                             prior=e if e.get("status") == "ok" else None,
                             rival=_rival(out[:i] + out[i + 1:], noise))
+    # the optimiser's budget must not decide: a refit stopped by its evaluation limit that
+    # its own Gauss-Newton forecast puts within BIC_DECISIVE of the best goes on once from
+    # where it stopped; if it is still unsettled after that, the verdict names it beside
+    # the winner (_inseparable)
+    for i, (row, e) in enumerate(zip(rows, out)):
+        if _unsettled(e, out):
+            out[i] = _refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
+                            None, jacobian_lattice, which=(2,), prior=e)
+            out[i].update(resumed=True, unsettled=_unsettled(out[i], out[:i] + out[i + 1:]))
     return out
 
+
+def _unsettled(e, entries) -> bool:
+    """A refit that hit its evaluation limit (fit status 0) behind the best of `entries`
+    whose Gauss-Newton forecast (FitResult.chi2_forecast, in BIC) comes within
+    BIC_DECISIVE of that best: the comparison is not decided yet."""
+    fr = e.get("fit")
+    if e.get("status") != "ok" or e.get("no_gain") or fr is None or fr.status != 0:
+        return False
+    others = [x for x in entries if x is not e and x.get("status") == "ok"
+              and not x.get("no_gain") and x["kind"] != e["kind"]]
+    if not others:
+        return False
+    best = min(x["delta_bic"] for x in others)
+    gain = e["chi2"] - min(fr.chi2_forecast, e["chi2"])
+    return e["delta_bic"] > best and e["delta_bic"] - gain < best + BIC_DECISIVE
 
 def _rival(entries, noise):
     """The lowest chi2 among refits that reached the noise (None if none did): a refit that
@@ -937,7 +961,8 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     best the extended model was seen to do. Parameters that the chosen column moved
     together are fitted as one tied value (_tie_groups). which: the starts to try, by
     preference (0: the path's point where it beat the base, else the effect switched on a
-    little; 1: the other); prior: an entry of an earlier call whose fit competes with these
+    little; 1: the other; 2: on from the end of prior's fit, confirm's second round for a
+    refit stopped by its evaluation limit); prior: an entry of an earlier call whose fit competes with these
     (confirm runs the second start only where it is needed); rival: the chi2 of another
     candidate's refit that reached the noise (fit.fit stops once this one cannot come near
     it: the entry is marked "out_of_reach", its figures those of the stopping point)."""
@@ -971,16 +996,22 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
         entry["start"] = sv
     best, errors = (prior or {}).get("fit"), []
     n_ev = (prior or {}).get("n_evaluations", 0)
-    for dtheta, start_vals, sv in [starts[i] for i in which]:
-        spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
-        ov = _with_effect(fp, dtheta, spec)
-        # the path's member at this very start: its curves are the refit's first evaluation
-        solved = (lin.get("model") if lin and lin.get("status") == "ok"
-                  and lin.get("scene_overrides") == ov
-                  and lattice in (None, fp.scene.lattice.preset) else None)
-        sc = apply_overrides(fp.scene, ov)
+    for j in which:
+        if j == 2:                     # on from where the prior refit stopped (_unsettled)
+            sc = copy.deepcopy(prior["fit"].scene)
+            sv = {q: prior["fit"].values[gname(g)] for g in groups for q in g}
+            solved, how = None, "on from its evaluation limit at"
+        else:
+            dtheta, start_vals, sv = starts[j]
+            spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
+            ov = _with_effect(fp, dtheta, spec)
+            # the path's member at this very start: its curves are the first evaluation
+            solved = (lin.get("model") if lin and lin.get("status") == "ok"
+                      and lin.get("scene_overrides") == ov
+                      and lattice in (None, fp.scene.lattice.preset) else None)
+            sc, how = apply_overrides(fp.scene, ov), "from"
         sc.name, sc.source = fp.scene.name, fp.scene.source
-        _say(quiet, f"diagnose: refit with {c.kind} ({', '.join(fit_names)} free) from "
+        _say(quiet, f"diagnose: refit with {c.kind} ({', '.join(fit_names)} free) {how} "
              + ", ".join(f"{q} = {v:.4g}" for q, v in sv.items()))
         try:
             fr = fitmod.fit(sc, ms, free2, start={gname(g): sv[g[0]] for g in groups},
@@ -1342,7 +1373,9 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                    "neither refit reaches the noise, so the BIC difference is not decisive")
             text += (" Not separable from it with this protocol: " + ", ".join(
                 f"{cf['kind']} (refit RMSE {um(cf['rmse_m'])}, Delta BIC "
-                f"{cf['delta_bic']:+.4g})" for cf in alts) +
+                f"{cf['delta_bic']:+.4g}" + ("; its refit stopped at the evaluation limit "
+                                            "still gaining" if cf.get("unsettled") else "")
+                + ")" for cf in alts) +
                 f"; {why}. A longer dwell or return, or another probe depth, tells them "
                 "apart" + ("; with linearised refits only (confirm linear) a refit of "
                            "each (confirm fit) may decide." if win["mode"] == "linear"
@@ -1396,12 +1429,15 @@ def _inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED, rmse_ratio=1
     does not reach the noise (RMSE > noise_factor x noise, so both models are misspecified
     and their BIC gap says little), a rival whose refit RMSE is within rmse_ratio of the
     winner's is as plausible. When it does, a rival that reaches the noise as well with a
-    BIC within BIC_DECISIVE of the winner's explains the data as well."""
+    BIC within BIC_DECISIVE of the winner's explains the data as well. A rival whose refit
+    is still unsettled (confirm: at its evaluation limit twice, forecast within reach) is
+    not rejected either."""
     rivals = [cf for cf in confirmed if cf is not win and cf["kind"] != win["kind"]]
     if win["rmse_m"] <= noise_factor * noise:
-        return [cf for cf in rivals if cf["rmse_m"] <= noise_factor * noise
-                and cf["delta_bic"] - win["delta_bic"] < BIC_DECISIVE]
-    return [cf for cf in rivals if cf["rmse_m"] <= rmse_ratio * win["rmse_m"]]
+        return [cf for cf in rivals if (cf["rmse_m"] <= noise_factor * noise
+                and cf["delta_bic"] - win["delta_bic"] < BIC_DECISIVE) or cf.get("unsettled")]
+    return [cf for cf in rivals if cf["rmse_m"] <= rmse_ratio * win["rmse_m"]
+            or cf.get("unsettled")]
 
 
 # ============================================================================ driver
@@ -1498,6 +1534,11 @@ def _status(conf: dict) -> str:
     if conf.get("no_gain"):
         return (f"no gain: both refits ended at {_um(conf['refit_rmse_m'])} µm, above the "
                 "base; shown at the effect off")
+    if conf.get("unsettled"):
+        return (f"{conf['status']} (unsettled: at the evaluation limit twice, its forecast "
+                "within reach of the best)")
+    if conf.get("resumed"):
+        return f"{conf['status']} (run on once from its evaluation limit)"
     if conf.get("out_of_reach"):
         return (f"{conf['status']} (stopped after {conf.get('n_evaluations')} evaluations: "
                 "out of reach of the best refit)")

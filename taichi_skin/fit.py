@@ -361,6 +361,7 @@ class FitResult:
     overrides: dict[str, float]        # fitted values as scene override keys
     fit_overrides: dict = field(default_factory=dict)  # lattice / tolerance used by the fit
     check: dict | None = None          # the fitted set rerun on a finer lattice (check_lattice)
+    chi2_forecast: float = math.nan    # Gauss-Newton optimum at the end point (what is left)
 
     @property
     def holdout_rmse(self) -> float | None:
@@ -555,9 +556,8 @@ class _Problem:
         if self.rival_chi2 is None or len(self.iterations) < 2:
             return
         target = RIVAL_FACTOR * self.rival_chi2
-        J, r, chi2 = ev["J"], ev["r"], ev["chi2"]
-        d = np.linalg.lstsq(J, -r, rcond=None)[0]
-        gn = float(np.sum((r + J @ d) ** 2))
+        chi2 = ev["chi2"]
+        gn = _gauss_newton_optimum(ev["J"], ev["r"])
         gain = max(self.iterations[-2]["chi2"] - chi2, 0.0)
         left = max((self.max_iter or 0) - len(self.evaluations), 0)
         if gn > target and chi2 - left * gain > target:
@@ -565,6 +565,12 @@ class _Problem:
                 f"stopped at evaluation {ev['index'] + 1}: out of reach of the rival's chi2 "
                 f"{self.rival_chi2:.6g} (x {RIVAL_FACTOR:g}): chi2 {chi2:.6g}, Gauss-Newton "
                 f"optimum {gn:.6g}, last step's gain {gain:.3g} x {left} evaluations left"))
+
+
+def _gauss_newton_optimum(J, r) -> float:
+    """min_d |r + J d|^2: the chi2 a Gauss-Newton step from here forecasts (bounds ignored)."""
+    d = np.linalg.lstsq(J, -r, rcond=None)[0]
+    return float(np.sum((r + J @ d) ** 2))
 
 
 def _bounds(params, start, bounds):
@@ -758,6 +764,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     prob.jac(x_end)                                  # records it as the last iterate
     values = prob.values(x_end)
     cov, corr, cond, chi2, dof = _uncertainty(ev["J"], ev["r"], len(params))
+    forecast = _gauss_newton_optimum(ev["J"], ev["r"])
     se = values * np.sqrt(np.maximum(np.diag(cov), 0.0))
     tol_b = 1e-6
     at_bound = {}
@@ -802,7 +809,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         per_measurement=finals, verdict=verdict, holdout=hold,
         n_evaluations=len(prob.evaluations), n_solves=prob.n_solves,
         n_member_runs=prob.n_member_runs, wall_s=time.time() - wall0, status=status,
-        message=message, overrides=ov, fit_overrides=fit_ov)
+        message=message, overrides=ov, fit_overrides=fit_ov, chi2_forecast=forecast)
     if check_lattice and check_lattice != base.lattice.preset:
         res.check = lattice_check(scene, ms, ov, check_lattice, finals, tolerance, quiet)
         res.warnings += res.check["warnings"]

@@ -451,6 +451,46 @@ def test_second_refit_start_only_where_it_can_change_the_answer(monkeypatch):
     assert [e["rmse_m"] for e in out] == pytest.approx([0.81e-6, 1.35e-6, 1.8e-6])
 
 
+def test_a_refit_stopped_by_its_limit_within_reach_runs_on(monkeypatch):
+    """confirm mode "fit" (refits faked): a refit behind the best that hit its evaluation
+    limit (fit status 0) and whose Gauss-Newton forecast comes within 10 BIC units of the
+    best runs on once from where it stopped (and may win); one whose forecast is far, or
+    that converged, does not; one still unsettled after that is named beside the winner."""
+    from types import SimpleNamespace
+    from taichi_skin import diagnose as dg
+    noise = 0.5e-6
+    first = {"a": (-100.0, 2, 1000.0), "b": (-80.0, 0, 1060.0), "c": (-60.0, 0, 1139.0),
+             "d": (-70.0, 2, 1000.0)}          # delta_bic, fit status, chi2 forecast
+    calls = []
+
+    def fake_refit(fp, ana, ms, c, row, lattice, max_iter, quiet, lin=None,
+                   jacobian_lattice=None, which=(0, 1), prior=None, rival=None):
+        kind = row["kind"]
+        calls.append((kind, tuple(which)))
+        dbic, st, fc = first[kind] if which != (2,) else (after, 2 if after < -100 else 0, 1060.0)
+        chi2 = 1100.0 + (dbic + 100.0)
+        return {"kind": kind, "status": "ok", "rmse_m": noise, "chi2": chi2, "delta_bic": dbic,
+                "fit": SimpleNamespace(status=st, chi2=chi2, chi2_forecast=fc)}
+    monkeypatch.setattr(dg, "_refit", fake_refit)
+    monkeypatch.setattr(dg, "_confirm_linear", lambda *a, **k: [[]])
+    monkeypatch.setattr(dg, "_analysed_data", lambda fp, ana: [])
+    rows = [{"kind": k} for k in first]
+    monkeypatch.setattr(dg, "_chosen", lambda ana, top, kinds=None: rows)
+    fp = SimpleNamespace(candidates=[SimpleNamespace(kind=k) for k in first])
+    after = -105.0                               # run on, it overtakes the first
+    out = dg.confirm(fp, {"noise_m": noise}, top=4, mode="fit")
+    assert [c for c in calls if c[1] == (2,)] == [("b", (2,))]
+    b = next(e for e in out if e["kind"] == "b")
+    assert b["resumed"] and not b["unsettled"] and b["delta_bic"] == -105.0
+    calls.clear()
+    after = -82.0                                # run on, still at its limit, still in reach
+    out = dg.confirm(fp, {"noise_m": noise}, top=4, mode="fit")
+    b = next(e for e in out if e["kind"] == "b")
+    assert b["unsettled"]
+    win = next(e for e in out if e["kind"] == "a")
+    assert [cf["kind"] for cf in dg._inseparable(win, out, noise)] == ["b"]
+
+
 def test_rivals_that_both_reach_the_noise_are_reported_inseparable():
     """Two confirmed effects that both reach the noise with BICs less than 10 apart explain
     the data equally well: the verdict names the rival; 10 or more apart, the data decide;

@@ -165,6 +165,8 @@ def test_a_fit_stops_when_a_rival_is_out_of_reach(fit_off, fits_at_truth, scene,
     (this Gauss-Newton converges in a few steps: where it would have ended) at an accepted
     iterate, marked; against a reachable rival (its own optimum) a fit runs as without one."""
     res, _ = fit_off
+    # converged: the Gauss-Newton forecast at the end has (almost) nothing left to gain
+    assert res.chi2 - 1.0 < res.chi2_forecast <= res.chi2 * (1 + 1e-12)
     start = {k: res.start[k] for k in FREE}
     stop = F.fit(scene, [data["A"]], FREE, start=start, max_iter=15,
                  rival_chi2=0.01 * res.chi2)
