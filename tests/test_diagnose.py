@@ -404,13 +404,25 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
         fitmod.resolve_free(sc3, tied)
 
 
+def _confirm_faked(monkeypatch, fake_refit, kinds):
+    """confirm mode "fit" with its refits faked (no solve): the candidates `kinds` in this
+    order; returns the fingerprints stand-in to call it with."""
+    from types import SimpleNamespace
+    from taichi_skin import diagnose as dg
+    monkeypatch.setattr(dg, "_refit", fake_refit)
+    monkeypatch.setattr(dg, "_confirm_linear", lambda *a, **k: [[]])
+    monkeypatch.setattr(dg, "_analysed_data", lambda fp, ana: [])
+    rows = [{"kind": k} for k in kinds]
+    monkeypatch.setattr(dg, "_chosen", lambda ana, top, kinds=None: rows)
+    return SimpleNamespace(candidates=[SimpleNamespace(kind=k) for k in kinds])
+
+
 def test_second_refit_start_only_where_it_can_change_the_answer(monkeypatch):
     """confirm mode "fit" (refits faked): every candidate is refitted from its preferred
     start; the other start follows for a refit that ended above the base (no_gain) or
     failed, and, while no candidate has reached the noise, for those that fell short of it.
     Once one reaches the noise, a rival short of it gets no second start (it cannot become
     the answer by being stuck: it would have to beat a fit at the noise)."""
-    from types import SimpleNamespace
     from taichi_skin import diagnose as dg
     noise = 0.5e-6
     calls, rivals = [], []
@@ -430,12 +442,7 @@ def test_second_refit_start_only_where_it_can_change_the_answer(monkeypatch):
             if r is None:
                 e["no_gain"] = True
             return e
-        monkeypatch.setattr(dg, "_refit", fake_refit)
-        monkeypatch.setattr(dg, "_confirm_linear", lambda *a, **k: [[]])
-        monkeypatch.setattr(dg, "_analysed_data", lambda fp, ana: [])
-        rows = [{"kind": k} for k in rmse_first]
-        monkeypatch.setattr(dg, "_chosen", lambda ana, top, kinds=None: rows)
-        fp = SimpleNamespace(candidates=[SimpleNamespace(kind=k) for k in rmse_first])
+        fp = _confirm_faked(monkeypatch, fake_refit, rmse_first)
         return dg.confirm(fp, {"noise_m": noise}, top=3, mode="fit")
 
     run({"a": 0.55e-6, "b": 1.5e-6, "c": None})      # a reaches the noise; c ended above
@@ -471,12 +478,7 @@ def test_a_refit_stopped_by_its_limit_within_reach_runs_on(monkeypatch):
         chi2 = 1100.0 + (dbic + 100.0)
         return {"kind": kind, "status": "ok", "rmse_m": noise, "chi2": chi2, "delta_bic": dbic,
                 "fit": SimpleNamespace(status=st, chi2=chi2, chi2_forecast=fc)}
-    monkeypatch.setattr(dg, "_refit", fake_refit)
-    monkeypatch.setattr(dg, "_confirm_linear", lambda *a, **k: [[]])
-    monkeypatch.setattr(dg, "_analysed_data", lambda fp, ana: [])
-    rows = [{"kind": k} for k in first]
-    monkeypatch.setattr(dg, "_chosen", lambda ana, top, kinds=None: rows)
-    fp = SimpleNamespace(candidates=[SimpleNamespace(kind=k) for k in first])
+    fp = _confirm_faked(monkeypatch, fake_refit, first)
     after = -105.0                               # run on, it overtakes the first
     out = dg.confirm(fp, {"noise_m": noise}, top=4, mode="fit")
     assert [c for c in calls if c[1] == (2,)] == [("b", (2,))]
