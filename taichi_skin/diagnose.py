@@ -895,7 +895,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
         if _unsettled(e, out):
             out[i] = _refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
                             None, jacobian_lattice, which=(2,), prior=e)
-            out[i].update(resumed=True, unsettled=_unsettled(out[i], out[:i] + out[i + 1:]))
+            out[i].update(resumed=True, unsettled=_unsettled(out[i], out))
     return out
 
 
@@ -906,13 +906,14 @@ def _unsettled(e, entries) -> bool:
     fr = e.get("fit")
     if e.get("status") != "ok" or e.get("no_gain") or fr is None or fr.status != 0:
         return False
-    others = [x for x in entries if x is not e and x.get("status") == "ok"
-              and not x.get("no_gain") and x["kind"] != e["kind"]]
+    others = [x for x in entries if x["kind"] != e["kind"] and x.get("status") == "ok"
+              and not x.get("no_gain")]
     if not others:
         return False
     best = min(x["delta_bic"] for x in others)
     gain = e["chi2"] - min(fr.chi2_forecast, e["chi2"])
     return e["delta_bic"] > best and e["delta_bic"] - gain < best + BIC_DECISIVE
+
 
 def _rival(entries, noise):
     """The lowest chi2 among refits that reached the noise (None if none did): a refit that
