@@ -61,6 +61,7 @@ JAC_STEP = 1e-2                  # ln p step of the free-parameter Jacobian (dir
 LEVELS = (1.0, 0.25, 0.0625)     # "switched on a little": typical size, scaled down
 SCAN_LEVEL = 0.25                # amplitude of the shape-scan members
 SCAN_POINTS = 5
+MIRROR_LEVELS = (1.0, 0.25)      # levels below off of a two-sided ratio (_two_sided_ratio)
 # ln steps of the extra trials of the first candidate's nonlinear parameter (confirm "linear")
 TRIALS = (-0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2)
 MAX_LINEAR_STEP = 0.7            # a linear estimate moving a free parameter by more than x2
@@ -136,6 +137,13 @@ def _one_sided(p: Param, level_value: float) -> bool:
     return p.upper <= p.off
 
 
+def _two_sided_ratio(p: Param) -> bool:
+    """A log parameter whose off value is a positive ratio with room on both sides (the
+    volumetric creep's tau_v / tau_d): switched on above or below off, with responses
+    that are not mirror images (a fast volumetric relaxation saturates, a slow one does not)."""
+    return p.log and p.off > 0 and p.lower < p.off < p.upper and p.typical != p.off
+
+
 def _amplitude_params(cls) -> list[str]:
     """Parameters that switch the effect on by themselves (others at off)."""
     out = []
@@ -200,6 +208,10 @@ def build_candidates(kinds=None, base_dir=None, durations=(), existing=()) -> li
         joint = "+".join(amp)
         for s in LEVELS:
             col(f"{joint} at {s:g} x typical", amp, s, {})
+        if len(amp) == 1 and _two_sided_ratio(cls.params[amp[0]]):
+            for s in MIRROR_LEVELS:       # the other side of off: off * (off / typical)^s
+                v = _level_value(cls.params[amp[0]], -s)
+                col(f"{joint} = {v:.3g} (the other side of off, {s:g} x)", amp, -s, {})
         pairs = []
         if len(amp) > 1:
             alone = [col(f"{a} alone at {SCAN_LEVEL:g} x typical", [a], SCAN_LEVEL, {})
@@ -589,6 +601,10 @@ def _family(c: Candidate, Fp) -> tuple:
             nodes = sorted(((math.log(col.values[a]), Fp[id(col)], col) for col in fam),
                            key=lambda x: x[0])
             return a, nodes
+        if _two_sided_ratio(p):           # x = ln(a / off), the model itself at x = 0: 0
+            nodes = [(math.log(col.values[a] / p.off), Fp[id(col)], col) for col in fam]
+            nodes.append((0.0, np.zeros_like(nodes[0][1]), None))
+            return a, sorted(nodes, key=lambda x: x[0])
     return None, []
 
 
@@ -620,7 +636,9 @@ def _family_fit(c: Candidate, Fp, rp, Fw=None) -> dict | None:
     if q is None or len(nodes) < 3:
         return None
     shape = q in c.shape
-    if not shape:                                   # per unit of the parameter
+    ratio = not shape and _two_sided_ratio(c.cls.params[q])
+    per_unit = not shape and not ratio
+    if per_unit:                                    # per unit of the parameter
         nodes = [(x, g / math.exp(x), col) for x, g, col in nodes]
 
     def chi(x):
@@ -629,12 +647,12 @@ def _family_fit(c: Candidate, Fp, rp, Fw=None) -> dict | None:
             gg = float(G @ G)
             A = max(float(rp @ G) / gg, 0.0) if gg > 0 else 0.0
         else:
-            A = math.exp(x)
+            A = 1.0 if ratio else math.exp(x)
         e = rp - A * G
         return float(e @ e), A
 
     lo, hi = nodes[0][0], nodes[-1][0]
-    if not shape:
+    if per_unit:               # a ratio's end nodes are held beyond them: no extension
         lo, hi = lo - math.log(4.0), hi + math.log(4.0)
     grid = np.linspace(lo, hi, 201)
     vals = [chi(x)[0] for x in grid]
@@ -650,12 +668,13 @@ def _family_fit(c: Candidate, Fp, rp, Fw=None) -> dict | None:
     xs = 0.5 * (a_ + b_)
     if not shape and min(xs - lo, hi - xs) < 1e-3:
         return None            # the amplitude wants to leave the levels: the linear estimate
-    col = nodes[0][2]
+    col = next(n[2] for n in nodes if n[2] is not None)
+    off = c.cls.params[q].off if ratio else 1.0
 
     def estimate_at(x):
         A = chi(x)[1]
         est = dict(col.values)
-        est[q] = float(math.exp(x))
+        est[q] = float(off * math.exp(x))
         if shape:
             for a in c.amp:
                 est[a] = _from_coefficient(c.cls.params[a], col.values[a], A)
@@ -666,7 +685,8 @@ def _family_fit(c: Candidate, Fp, rp, Fw=None) -> dict | None:
     out = {"estimate": estimate_at(xs), "chi2": chi2, "x": float(math.exp(xs)), "param": q,
            "residual": e, "trials": []}
     if Fw is not None:                    # the same interpolation, not projected
-        unp = [(x, Fw[id(col)] / (1.0 if shape else math.exp(x)), col) for x, _, col in nodes]
+        unp = [(x, (Fw[id(col)] if col is not None else 0.0 * g)
+                / (math.exp(x) if per_unit else 1.0), col) for x, g, col in nodes]
         col_at = lambda x: chi(x)[1] * _interp_family(unp, x)  # noqa: E731
         out["column_w"] = col_at(xs)
         out["trials"] = [(estimate_at(xs + d), col_at(xs + d)) for d in TRIALS]
@@ -697,7 +717,7 @@ def _nonlinearity(c: Candidate, Fp) -> list:
     """|F(s1) - (s1/s2) F(s2)| / |F(s1)| between consecutive levels of the joint column."""
     out = []
     lev = [col for col in c.columns if not col.shape and col.amp == tuple(c.amp)
-           and col.status == "ok"]
+           and col.status == "ok" and col.level > 0]
     for a, b in zip(lev[:-1], lev[1:]):
         fa, fb = Fp.get(id(a)), Fp.get(id(b))
         if fa is None or fb is None or not np.any(fa):

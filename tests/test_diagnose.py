@@ -44,6 +44,8 @@ HIDDEN = {"second_maxwell": {"E2_MPa": 3e-4, "tau2_s": 3.0},
           "standoff_jet": {"n": 1.0},
           "valve_lag": {"tau_valve_s": 0.03},
           "sensor_drift": {"drift_um_per_s": -0.8}}
+# volumetric relaxation 20x faster than the deviatoric one: below the ratio's off value
+FAST_VC = {"tau_v_ratio": 0.05}
 SLOW_HIDDEN = {"strain_stiffening": {"beta": 6.0},
                "pretension": {"sigma_x_kPa": 4.0, "sigma_y_kPa": 4.0},
                "volumetric_creep": {"tau_v_ratio": 6.0},
@@ -76,10 +78,11 @@ def model():
     """Fingerprints of the base model (all eight candidates) with the truths solved along."""
     from taichi_skin import diagnose as dg
     template = _meas(np.zeros_like(T), 0, "template")
-    extra = [{}] + [{"effects": [{"kind": k, **v}]} for k, v in HIDDEN.items()]
+    extra = [{}] + [{"effects": [{"kind": k, **v}]} for k, v in HIDDEN.items()] + [
+        {"effects": [{"kind": "volumetric_creep", **FAST_VC}]}]
     fp = dg.fingerprints(_scene(), [template], FREE, extra_members=extra)
     assert all(r.status == "ok" for r in fp.extra[0])
-    return fp, _truths(fp, ["none", *HIDDEN])
+    return fp, _truths(fp, ["none", *HIDDEN, "fast_volumetric_creep"])
 
 
 @pytest.fixture(scope="module")
@@ -124,6 +127,28 @@ def test_hidden_effect_found(cases, kind):
     for k, v_true in HIDDEN[kind].items():
         if k in win["values"]:
             assert win["values"][k] == pytest.approx(v_true, rel=0.2), (k, win["values"])
+
+
+def test_fast_volumetric_creep_is_found_below_off(model):
+    """tau_v << tau_d saturates (the bulk relaxes at once), so it is no mirror image of a slow
+    volumetric creep: its own columns below off rank it first, the estimate lies below 1
+    and one model run at it reaches the noise. The ratio itself is weakly determined by a
+    protocol whose steps are longer than tau_v: no closeness to 0.05 is asserted."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    d = truths["fast_volumetric_creep"] - truths["none"]
+    assert np.sqrt(np.mean(d ** 2)) >= 5 * NOISE
+    ana = dg.analyse(fp, [_meas(truths["fast_volumetric_creep"], 29, "fast_vc")])
+    assert ana["systematic"]
+    top = ana["ranking"][0]
+    assert top["kind"] == "volumetric_creep", [(r["kind"], r["explained"]) for r in
+                                               ana["ranking"]]
+    assert top["estimate"]["tau_v_ratio"] < 0.3
+    confs = dg.confirm(fp, [ana], top=3, mode="linear")[0]
+    v = dg.verdict(ana, confs)
+    assert v["code"] == "missing_physics" and v["winner"] == "volumetric_creep", v["text"]
+    win = next(c for c in confs if c["kind"] == "volumetric_creep")
+    assert win["rmse_m"] <= 1.3 * NOISE and win["values"]["tau_v_ratio"] < 0.3
 
 
 def test_no_hidden_effect_no_effect_needed(model):
@@ -524,8 +549,13 @@ def test_candidate_columns():
     assert cands["pretension"].amp == ["sigma_x_kPa", "sigma_y_kPa"]
     for c in cands.values():
         levels = sorted({col.level for col in c.columns if not col.shape and len(col.amp) ==
-                         len(c.amp)})
+                         len(c.amp) and col.level > 0})
         assert levels == [0.0625, 0.25, 1.0], c.kind
+    # a ratio with off = 1 and room on both sides is switched on below off as well
+    vc = sorted(col.values["tau_v_ratio"] for col in cands["volumetric_creep"].columns)
+    assert vc[0] == pytest.approx(0.1) and vc[1] == pytest.approx(10 ** -0.25) and vc[-1] == 10
+    assert all(col.level > 0 for k, c in cands.items() if k != "volumetric_creep"
+               for col in c.columns)
 
 
 def test_cli_one_line_error(tmp_path, capsys):
