@@ -832,10 +832,18 @@ def _effect_free_params(c: Candidate, row) -> list[str]:
 
 
 def _fit_free(names, est) -> list[str]:
-    """Of those, the ones fit.fit refits (it works in ln p: positive values); a negative one
-    (a signed parameter such as a sensor drift downwards) is held at its joint linear
-    estimate, exact for an effect linear in it."""
-    return [n for n in names if est.get(n, 0) > 0]
+    """Of those, the ones fit.fit refits: every nonzero one (it works in ln(p / p_start),
+    keeping the sign: a downward sensor drift is refitted as a negative value; holding it at
+    its linear estimate froze it for a later round, where a second drift-like effect then
+    could not be found)."""
+    return [n for n in names if est.get(n, 0) != 0]
+
+
+def _a_little(p: Param, like: float) -> float:
+    """The effect switched on a little (the smallest fingerprint level), on the side of off
+    where `like` lies (a signed parameter estimated below 0 is started below 0)."""
+    v = _level_value(p, LEVELS[-1])
+    return p.off - (v - p.off) if like < 0 <= p.off and not p.log else v
 
 
 def _start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
@@ -844,10 +852,14 @@ def _start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
     for k in names:
         p = c.cls.params[k]
         v = row["estimate"][k]
-        lo, hi = max(p.lower, 1e-300), p.upper
-        if not (math.isfinite(v) and v > 0 and v != p.off):
-            v = _level_value(p, LEVELS[-1])
-        v = min(max(v, lo * 1.05), hi / 1.05)
+        if math.isfinite(v) and v < 0:        # a signed parameter below 0 stays below 0
+            lo, hi = p.lower, min(p.upper, 0.0)
+            v = min(max(v, lo / 1.05), hi * 1.05 if hi < 0 else v)
+        else:
+            lo, hi = max(p.lower, 1e-300), p.upper
+            if not (math.isfinite(v) and v > 0 and v != p.off):
+                v = _level_value(p, LEVELS[-1])
+            v = min(max(v, lo * 1.05), hi / 1.05)
         start[k], bounds[k] = v, (lo, hi)
     return start, bounds
 
@@ -963,7 +975,7 @@ def _tie_groups(row, fit_names) -> list[list[str]]:
     only saw them together cannot split them (a degenerate pair stalls the optimiser)."""
     groups = [[q for q in g if q in fit_names] for g in row.get("tied", [])]
     groups = [g for g in groups if len(g) > 1
-              and len({round(math.log(row["estimate"][q]), 9) for q in g}) == 1]
+              and len({round(row["estimate"][q] / row["estimate"][g[0]], 9) for q in g}) == 1]
     tied = {q for g in groups for q in g}
     return groups + [[q] for q in fit_names if q not in tied]
 
@@ -1005,7 +1017,7 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
              "base_chi2": ana["chi2_actual"], "base_rmse_m": ana["rmse_actual_m"],
              "units": {q: c.cls.params[q].unit for q in names}, "start": start_v,
              "tied": [g for g in groups if len(g) > 1]}
-    small = {q: _level_value(c.cls.params[q], LEVELS[-1]) for q in fit_names}
+    small = {q: _a_little(c.cls.params[q], start_v[q]) for q in fit_names}
     starts = [(row["dtheta_ln"], {**vals, **start_v}, start_v),
               ([0.0] * k0, {**vals, **small}, small)]
     if lin and lin.get("status") == "ok" and lin.get("point"):   # the path's best point

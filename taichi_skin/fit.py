@@ -3,9 +3,10 @@
     fit(scene, measurements, free=["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"])
 
 - Free parameters are named `LAYER.KEY` (`HY.E_inf_MPa`), `all.KEY` (that key in every layer;
-  `material.KEY` means the same) or any positive numeric scene key (`jet.width_mm`,
+  `material.KEY` means the same) or any nonzero numeric scene key (`jet.width_mm`,
   `jet.peak_pressure_Pa`, `effects.0.E2_MPa`). They are fitted as x = ln(p / p_start), so every
-  parameter is positive and the steps are relative.
+  parameter keeps its sign (a downward sensor drift stays negative) and the steps are
+  relative.
 - Each measurement is run on its own protocol (ramp, dwell, return, flux from its metadata);
   measurements that share a protocol share a run. One model evaluation is one ensemble solve
   per protocol with 1 + n_free members: the nominal set and one set per parameter with
@@ -137,12 +138,13 @@ def resolve_free(scene: Scene, name: str) -> FreeParam:
         raise FitError(f"free parameter {name!r}: no such scene key; allowed: LAYER.KEY with "
                        f"LAYER in all, {', '.join(layers)} and KEY in {', '.join(MATERIAL_KEYS)}, "
                        "or a numeric scene key such as jet.width_mm") from None
-    ok = [isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+    ok = [isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v != 0
           for v in vals]
-    if not all(ok):
-        raise FitError(f"free parameter {name!r}: scene value {vals} is not a positive finite "
-                       "number; allowed: positive parameters (fitted in log scale)")
-    if max(vals) > min(vals) * (1 + 1e-12):
+    if not all(ok) or len({v > 0 for v in vals}) > 1:
+        raise FitError(f"free parameter {name!r}: scene value {vals} is not a nonzero finite "
+                       "number of one sign; allowed: nonzero parameters (fitted as "
+                       "ln(p / p_start): the sign is kept)")
+    if max(vals) - min(vals) > 1e-12 * max(abs(v) for v in vals):
         raise FitError(f"free parameter {name!r}: the layers differ ({dict(zip(keys, vals))}); "
                        "one value cannot replace them; allowed: per-layer names such as "
                        f"{parts[0] if len(parts) > 1 else 'HY'}.{parts[-1]} -> HY.{parts[-1]}")
@@ -408,7 +410,8 @@ class _Problem:
         self.start_models = start_models     # {id(m): model at x = 0} (fit's start_models)
         self.jgroups = jgroups
         self.h, self.quiet = h, quiet
-        self.upper = np.full(len(params), np.inf) if upper is None else np.asarray(upper, float)
+        # the bound a forward step ln|p| + h moves towards: the upper one, the lower where p < 0
+        self.reach = np.full(len(params), np.inf) if upper is None else np.abs(upper)
         self.ms = [m for g in groups for m in g.measurements]
         self.sig = {id(m): _sigma(m) for m in self.ms}
         self.data = np.concatenate([m.deflection_m / self.sig[id(m)][0] for m in self.ms])
@@ -457,7 +460,7 @@ class _Problem:
         t0 = time.time()
         p = self.values(x)
         # forward differences, backward where the forward step would cross the upper bound
-        hs = np.where(p * math.exp(self.h) > self.upper, -self.h, self.h)
+        hs = np.where(np.abs(p) * math.exp(self.h) > self.reach, -self.h, self.h)
         members = _member_sets(self.params, p, hs)
         if ev is None:
             reuse = self.start_models is not None and self.jgroups is not None and not x.any()
@@ -578,14 +581,16 @@ def _bounds(params, start, bounds):
     for p in params:
         b = (bounds or {}).get(p.name)
         s = start[p.name]
-        a, c = b if b is not None else (s / DEFAULT_BOUND_FACTOR, s * DEFAULT_BOUND_FACTOR)
+        a, c = b if b is not None else sorted((s / DEFAULT_BOUND_FACTOR,
+                                                s * DEFAULT_BOUND_FACTOR))
         if b is None and p.keys[0].endswith(".nu"):       # Poisson ratio: 0 <= nu < 0.5
             c = min(c, 0.4999)
-        a = 0.0 if a is None else float(a)
-        c = math.inf if c is None else float(c)
-        if not (0 <= a < s < c):
+        a = (0.0 if s > 0 else -math.inf) if a is None else float(a)
+        c = (math.inf if s > 0 else 0.0) if c is None else float(c)
+        if not ((0 <= a < s < c) if s > 0 else (a < s < c <= 0)):
             raise FitError(f"bounds of {p.name}: start {s:g} must lie strictly inside "
-                           f"({a:g}, {c:g}); allowed: 0 <= lower < start < upper")
+                           f"({a:g}, {c:g}) on its own side of 0; allowed: 0 <= lower < start "
+                           "< upper, or lower < start < upper <= 0 for a negative start")
         lo.append(a)
         hi.append(c)
     return lo, hi
@@ -744,13 +749,15 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                                                 for u, m in zip(start_models, ms)):
             raise FitError("start_models: one curve per measurement, at its times")
         start_models = {id(m): np.asarray(u, float) for u, m in zip(start_models, ms)}
-    prob = _Problem(groups, params, p0, step, quiet, upper=hi, jgroups=jgroups,
+    prob = _Problem(groups, params, p0, step, quiet, upper=np.where(p0 > 0, hi, lo),
+                    jgroups=jgroups,
                     rival_chi2=rival_chi2, max_iter=max_iter, start_models=start_models)
     ev0 = prob.evaluate(np.zeros(len(params)))
     if not ev0["ok"]:
         raise FitError(f"the model fails at the start values: {ev0['failed'][:1]}")
-    xlo = np.log(np.array(lo) / p0)
-    xhi = np.log(np.array(hi) / p0)
+    with np.errstate(divide="ignore"):           # x = ln(p / p0): reversed where p0 < 0
+        xa, xb = np.log(np.array(lo) / p0), np.log(np.array(hi) / p0)
+    xlo, xhi = np.minimum(xa, xb), np.maximum(xa, xb)
     try:
         with np.errstate(divide="ignore"):
             sol = least_squares(prob.fun, np.zeros(len(params)), jac=prob.jac,
@@ -765,12 +772,13 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     values = prob.values(x_end)
     cov, corr, cond, chi2, dof = _uncertainty(ev["J"], ev["r"], len(params))
     forecast = _gauss_newton_optimum(ev["J"], ev["r"])
-    se = values * np.sqrt(np.maximum(np.diag(cov), 0.0))
+    se = np.abs(values) * np.sqrt(np.maximum(np.diag(cov), 0.0))
     tol_b = 1e-6
     at_bound = {}
     for j, p in enumerate(params):
-        at_bound[p.name] = ("lower" if x_end[j] <= xlo[j] + tol_b else
-                            "upper" if x_end[j] >= xhi[j] - tol_b else "")
+        low, high = ("lower", "upper") if p0[j] > 0 else ("upper", "lower")
+        at_bound[p.name] = (low if x_end[j] <= xlo[j] + tol_b else
+                            high if x_end[j] >= xhi[j] - tol_b else "")
     warnings = prob.warnings + _assess(params, values, p_start, lo, hi, corr, cond, ev["J"],
                                        at_bound, status, message)
     if jgroups is not None:

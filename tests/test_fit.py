@@ -205,6 +205,27 @@ def test_start_models_replace_the_first_solve(scene, data):
         F.fit(scene, [m], FREE, start_models=[np.zeros(3)])
 
 
+def test_a_negative_parameter_keeps_its_sign(scene, data):
+    """A signed effect parameter below 0 (a downward sensor drift) is fitted as
+    ln(p / p_start): from -0.2 um/s it comes back at the data's -0.6 um/s; bounds must lie on
+    its side of 0 (the defaults do)."""
+    from taichi_skin.simulate import apply_overrides
+    m = data["A"]
+    drift = lambda d: apply_overrides(scene, {"effects": [  # noqa: E731
+        {"kind": "sensor_drift", "drift_um_per_s": d}]})
+    u = F.predict(drift(-0.6), [m])[0]
+    noisy = Measurement("drift", "", m.time_s, synth_noise(u, m.time_s, NOISE_UM, seed=5),
+                        protocol=m.protocol)
+    name = "effects.0.drift_um_per_s"
+    start = drift(-0.2)                   # the fixture's scene holds the true material
+    fr = F.fit(start, [noisy], [name], max_iter=8)
+    v, se = fr.values[name], fr.std_error[name]
+    assert v < 0 and se > 0 and abs(v + 0.6) < max(4 * se, 0.01), (v, se, fr.message)
+    assert fr.bounds[name][0] < v < fr.bounds[name][1] <= 0
+    with pytest.raises(F.FitError, match="on its own side of 0"):
+        F.fit(start, [noisy], [name], bounds={name: (-1.0, 0.5)}, max_iter=1)
+
+
 def _reach_state(chi2_path, J, r, max_iter, n_ev, rival):
     """A _Problem at an accepted iterate: its chi2 history, Jacobian and residual there."""
     prob = object.__new__(F._Problem)
