@@ -50,14 +50,24 @@ NOISE_FLOOR_REL = 1e-6             # noise-free (synthetic) data: sigma = 1e-6 x
 # (an RMSE ratio of sqrt 2: beyond the diagnosis's 1.2 for rivals it cannot separate)
 RIVAL_FACTOR = 2.0
 STATUS_OUT_OF_REACH = -2           # FitResult.status of a fit stopped that way
+# a fit has settled when the Gauss-Newton step from an accepted iterate forecasts a chi2 gain
+# below this x the reduced chi2: the iterate lies within sqrt(0.1) = 0.32 standard errors
+# (Mahalanobis) of the forecast optimum, far inside any decision taken on chi2
+SETTLE_GAIN = 0.1
+STATUS_SETTLED = 5                 # FitResult.status of a fit stopped that way
 
 
 class _OutOfReach(Exception):
-    """Raised inside the optimiser to stop a fit that cannot reach its rival (fit(rival_chi2))."""
+    """Raised inside the optimiser to stop a fit that cannot reach its rival (fit(rival_chi2)),
+    or (_Settled) one whose own forecast has nothing left to gain."""
 
     def __init__(self, x, message):
         super().__init__(message)
         self.x = x
+
+
+class _Settled(_OutOfReach):
+    pass
 
 
 class FitError(ValueError):
@@ -407,6 +417,7 @@ class _Problem:
                  rival_chi2=None, max_iter=None, start_models=None):
         self.groups, self.params, self.p0 = groups, params, np.asarray(p_start, float)
         self.rival_chi2, self.max_iter = rival_chi2, max_iter
+        self.settle = None                   # fit's settle_gain while the optimiser runs
         self.start_models = start_models     # {id(m): model at x = 0} (fit's start_models)
         self.jgroups = jgroups
         self.h, self.quiet = h, quiet
@@ -543,6 +554,7 @@ class _Problem:
                                     "x": ev["x"], "values": ev["values"], "rmse_m": ev["rmse_m"],
                                     "chi2": ev["chi2"]})
             self._check_reach(ev)
+            self._check_settled(ev)
         for j in ev["bad_columns"]:
             msg = (f"the perturbed run of {self.params[j].name} failed at evaluation "
                    f"{ev['index'] + 1}: its Jacobian column was set to 0")
@@ -568,6 +580,22 @@ class _Problem:
                 f"stopped at evaluation {ev['index'] + 1}: out of reach of the rival's chi2 "
                 f"{self.rival_chi2:.6g} (x {RIVAL_FACTOR:g}): chi2 {chi2:.6g}, Gauss-Newton "
                 f"optimum {gn:.6g}, last step's gain {gain:.3g} x {left} evaluations left"))
+
+    def _check_settled(self, ev):
+        """Stop (raise _Settled) at an accepted iterate, from the second on (the cheap
+        Jacobian's secant correction needs a step), where the Gauss-Newton forecast gains
+        less than SETTLE_GAIN x the reduced chi2: what is left is below the data's resolution
+        (the optimiser's own ftol tests the gain already made, one evaluation later)."""
+        if self.settle is None or len(self.iterations) < 2:
+            return
+        dof = max(ev["r"].size - len(self.params), 1)
+        gain = ev["chi2"] - _gauss_newton_optimum(ev["J"], ev["r"])
+        if gain < self.settle * ev["chi2"] / dof:
+            raise _Settled(ev["x"].copy(), (
+                f"settled at evaluation {ev['index'] + 1}: the Gauss-Newton forecast gains "
+                f"{gain:.3g} in chi2, below {self.settle:g} x the reduced chi2 "
+                f"{ev['chi2'] / dof:.4g}: within {math.sqrt(self.settle):.2g} standard "
+                "errors of its optimum"))
 
 
 def _gauss_newton_optimum(J, r) -> float:
@@ -691,7 +719,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         step: float = FD_STEP, ftol: float = 1e-4, xtol: float = 1e-4,
         gtol: float = 1e-8, check_lattice: str | None = None,
         jacobian_lattice: str | None = None, rival_chi2: float | None = None,
-        start_models=None) -> FitResult:
+        start_models=None, settle_gain: float | None = SETTLE_GAIN) -> FitResult:
     """Weighted least squares of `free` parameters on measurements (jointly), trf in ln p.
 
     scene: the model (a Scene); measurements: Measurement objects or CSV paths; free: names
@@ -711,7 +739,9 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     start_models: the model curves (m, one per measurement, at its times) of the start
     values on the fit lattice at the fit's tolerance, already solved by the caller: the
     first evaluation takes them instead of a solve (with jacobian_lattice only; the exact
-    Jacobian's ensemble solves the start anyway).
+    Jacobian's ensemble solves the start anyway); settle_gain: stop, status STATUS_SETTLED,
+    at an accepted iterate whose Gauss-Newton forecast gains less than this x the reduced
+    chi2 (None: only the optimiser's own ftol, xtol, gtol).
     """
     from scipy.optimize import least_squares
 
@@ -752,6 +782,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     prob = _Problem(groups, params, p0, step, quiet, upper=np.where(p0 > 0, hi, lo),
                     jgroups=jgroups,
                     rival_chi2=rival_chi2, max_iter=max_iter, start_models=start_models)
+    prob.settle = settle_gain
     ev0 = prob.evaluate(np.zeros(len(params)))
     if not ev0["ok"]:
         raise FitError(f"the model fails at the start values: {ev0['failed'][:1]}")
@@ -765,8 +796,9 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                                 xtol=xtol, gtol=gtol, max_nfev=max(1, int(max_iter)))
         x_end, status, message = sol.x, int(sol.status), str(sol.message)
     except _OutOfReach as stop:
-        x_end, status, message = stop.x, STATUS_OUT_OF_REACH, str(stop)
-        prob.rival_chi2 = None
+        x_end, message = stop.x, str(stop)
+        status = STATUS_SETTLED if isinstance(stop, _Settled) else STATUS_OUT_OF_REACH
+    prob.rival_chi2, prob.settle = None, None        # the checks are the optimiser's only
     ev = prob.evaluate(x_end)                        # cached: the last accepted point
     prob.jac(x_end)                                  # records it as the last iterate
     values = prob.values(x_end)

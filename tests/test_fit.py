@@ -169,10 +169,10 @@ def test_a_fit_stops_when_a_rival_is_out_of_reach(fit_off, fits_at_truth, scene,
     assert res.chi2 - 1.0 < res.chi2_forecast <= res.chi2 * (1 + 1e-12)
     start = {k: res.start[k] for k in FREE}
     stop = F.fit(scene, [data["A"]], FREE, start=start, max_iter=15,
-                 rival_chi2=0.01 * res.chi2)
+                 rival_chi2=0.01 * res.chi2, settle_gain=None)   # (it settles, else)
     assert stop.status == F.STATUS_OUT_OF_REACH and "out of reach" in stop.message
     assert any("stopped without converging" in w for w in stop.warnings)
-    assert 2 <= len(stop.iterations) and stop.n_evaluations <= res.n_evaluations
+    assert 2 <= len(stop.iterations) and stop.n_evaluations < 15     # before its limit
     assert stop.rmse == stop.iterations[-1]["rmse_m"]          # the last accepted iterate
     assert stop.chi2 > 2 * 0.01 * res.chi2
     near = F.fit(scene, [data["A"]], FREE, max_iter=6, rival_chi2=fits_at_truth["A"].chi2)
@@ -224,6 +224,21 @@ def test_a_negative_parameter_keeps_its_sign(scene, data):
     assert fr.bounds[name][0] < v < fr.bounds[name][1] <= 0
     with pytest.raises(F.FitError, match="on its own side of 0"):
         F.fit(start, [noisy], [name], bounds={name: (-1.0, 0.5)}, max_iter=1)
+
+
+def test_a_fit_settles_where_its_forecast_gains_nothing(fit_off, scene, data):
+    """settle_gain: the 30 %-off fit stops at the first accepted iterate whose Gauss-Newton
+    forecast gains less than 0.1 x the reduced chi2, evaluations earlier than the optimiser's
+    own ftol (that tests a gain made) and at the same optimum to well inside its errors."""
+    res, _ = fit_off
+    assert res.status == F.STATUS_SETTLED and "settled" in res.message, res.message
+    dof = len(res.per_measurement[0]["t"]) - len(FREE)
+    assert res.chi2 - res.chi2_forecast < F.SETTLE_GAIN * res.chi2 / dof
+    free_run = F.fit(scene, [data["A"]], FREE, start={k: res.start[k] for k in FREE},
+                     max_iter=15, settle_gain=None)
+    assert free_run.status in (1, 2, 3, 4) and free_run.n_evaluations > res.n_evaluations
+    for k in FREE:
+        assert abs(res.values[k] - free_run.values[k]) < 0.5 * res.std_error[k], k
 
 
 def _reach_state(chi2_path, J, r, max_iter, n_ev, rival):
