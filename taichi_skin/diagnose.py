@@ -76,6 +76,8 @@ BIC_DECISIVE = 10.0              # Delta BIC between two rivals that decides (Ka
 # the noise): a tenth of BIC_DECISIVE, finer than any decision taken on it
 REFIT_FTOL = (1e-4, 1e-3)
 FLOOR_FACTOR = 2.0               # refuse a missing-physics verdict below 2x the floor
+PHI_MAX = 0.9                    # laser noise correlated over at most ~10 samples (AR(1))
+S1_BAND = 1.5                    # its second differences within this factor of AR(1)'s
 FINER = {"tiny": "coarse", "coarse": "standard", "standard": "fine"}
 PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"}
 
@@ -472,8 +474,45 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
             "dtheta_ln": dtheta.tolist(), "residual_lin": resid_lin,
             "residual_actual": np.split(r, splits), "per_measurement": per,
             "systematic": systematic, "ranking": rows, "top": [x["kind"] for x in rows[:top]],
+            "correlated_noise": correlated_noise(resid_lin, [m.time_s for m in ms]),
             "free": list(fp.free), "sigma": np.split(s, splits),
             "data_m": [m.deflection_m for m in ms], "time_s": [m.time_s for m in ms]}
+
+
+def correlated_noise(residuals, times) -> dict:
+    """Is a residual that fails the white-noise test short-range correlated laser noise (a
+    sensor's internal filter: AR(1), e_i = phi e_i-1 + w_i) rather than a misfit?
+
+    Per measurement: phi = the residual's lag-1 autocorrelation, sigma its std. Consistent
+    when 0 < phi <= PHI_MAX (correlation time -dt / ln phi of at most ~10 samples: a creep
+    misfit is smooth, phi -> 1), the prewhitened residual r_i - phi r_i-1 passes the
+    structure test (a smooth misfit or a pulse survives prewhitening), and the variance of
+    the residual's second differences (robust) is within S1_BAND of AR(1)'s
+    sigma^2 (6 - 8 phi + 2 phi^2) (the high frequencies are those of the same process).
+    The second-difference noise estimate of white noise undercounts such noise
+    (by sqrt(1 - 4 phi / 3 + phi^2 / 3)), so its residual looks systematic."""
+    per = []
+    for r, t in zip(residuals, times):
+        r = np.asarray(r, float)
+        rc = r - r.mean()
+        if r.size < 20 or not np.any(rc):
+            per.append({"consistent": False, "phi": 0.0, "why": "too short"})
+            continue
+        phi = float(rc[1:] @ rc[:-1] / (rc @ rc))
+        sigma = float(np.std(r))
+        d2 = r[2:] - 2.0 * r[1:-1] + r[:-2]
+        s1 = (1.4826 * float(np.median(np.abs(d2 - np.median(d2))))) ** 2
+        s1_ratio = s1 / max(sigma ** 2 * (6.0 - 8.0 * phi + 2.0 * phi ** 2), 1e-300)
+        white = cmp.structure_test(r[1:] - phi * r[:-1])
+        dt = float(np.median(np.diff(np.asarray(t, float))))
+        ok = (0.0 < phi <= PHI_MAX and white["verdict"] == "consistent with noise"
+              and 1.0 / S1_BAND <= s1_ratio <= S1_BAND)
+        per.append({"consistent": bool(ok), "phi": phi, "sigma_m": sigma, "s1_ratio": s1_ratio,
+                    "corr_time_s": -dt / math.log(phi) if 0 < phi < 1 else math.inf,
+                    "whitened_ljung_box_p": white["ljung_box_p"],
+                    "whitened_verdict": white["verdict"]})
+    return {"per_measurement": per, "consistent": bool(per) and all(p["consistent"]
+                                                                    for p in per)}
 
 
 def _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits) -> dict:
@@ -1363,6 +1402,19 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                             f"({', '.join(st.get('rejected_by', []))}) no candidate explains "
                             f"(best: {best['kind'] if best else '-'}, "
                             f"{(best or {}).get('explained_excess', 0):.0%} of the excess)."}
+        cn = ana.get("correlated_noise", {})
+        if cn.get("consistent"):
+            p = max(cn["per_measurement"], key=lambda e: e["phi"])
+            return {"code": "no_effect_needed",
+                    "text": f"No effect needed: the residual is correlated noise, not a misfit "
+                            f"(AR(1): lag-1 correlation {p['phi']:.2f}, correlation time "
+                            f"{p['corr_time_s'] * 1e3:.3g} ms, noise {um(p['sigma_m'])}; "
+                            f"prewhitened it passes the structure test, Ljung-Box p "
+                            f"{p['whitened_ljung_box_p']:.2g}); the white-noise estimate from "
+                            f"second differences ({um(noise)}) undercounts it, which is why "
+                            f"the residual looked systematic. No candidate explains it "
+                            f"(best: {best['kind'] if best else '-'}, "
+                            f"{(best or {}).get('explained_excess', 0):.0%} of the excess)."}
         if best is None:
             why = "no candidate changes the model"
         else:
@@ -1418,6 +1470,15 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
                  "confirmed by a refit).")
     complete = None if win is None else bool(win["rmse_m"] <= NOISE_REACHED * noise)
+    if complete is False and win.get("residual") is not None:
+        cn = correlated_noise(win["residual"], ana["time_s"])
+        if cn["consistent"]:             # what is left is the sensor's correlated noise
+            p = max(cn["per_measurement"], key=lambda e: e["phi"])
+            complete = True
+            text += (f" What it leaves is correlated noise (AR(1): lag-1 correlation "
+                     f"{p['phi']:.2f}, noise {um(p['sigma_m'])}; prewhitened it passes the "
+                     f"structure test), which the white-noise estimate ({um(noise)}) "
+                     "undercounts: it reaches the noise.")
     if complete is False:
         rest = [np.asarray(x) for x in win["residual"]] if win.get("residual") is not None \
             else _rest(ana, row)
@@ -1734,6 +1795,16 @@ def _write_ladder(path, ladder, noise, floor):
     plt.close(fig)
 
 
+def _correlated_text(ana) -> str:
+    per = (ana.get("correlated_noise") or {}).get("per_measurement", [])
+    if not per or not any(e.get("phi", 0) > 0.1 for e in per):
+        return ""
+    return " Short-range correlation of the residual (AR(1), correlated_noise): " + "; ".join(
+        f"lag-1 {e['phi']:.2f}, prewhitened {e.get('whitened_verdict', '-')}, second "
+        f"differences {e.get('s1_ratio', math.nan):.2f}x AR(1)'s -> "
+        + ("correlated noise" if e["consistent"] else "not noise alone") for e in per) + "."
+
+
 def _um(x):
     return "-" if x is None or not math.isfinite(x) else f"{x * 1e6:.3g}"
 
@@ -1767,7 +1838,8 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
           f"{_um(ana['rmse_lin_m'])} µm; of the model as given: {_um(ana['rmse_actual_m'])} µm "
           f"(chi2 {ana['chi2_actual']:.4g} -> {ana['chi2_lin']:.4g})."
           + (" The given parameters are not at the least-squares minimum." if
-             ana["chi2_actual"] > 1.05 * ana["chi2_lin"] + 10 else ""), "",
+             ana["chi2_actual"] > 1.05 * ana["chi2_lin"] + 10 else "")
+          + _correlated_text(ana), "",
           "## (ii) Candidate effects ranked by the fraction of the residual they explain", "",
           "Fingerprint = model(effect on a little) - model(base), with the free parameters' "
           "directions projected out (weights 1/noise); explained fraction EF = "

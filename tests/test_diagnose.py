@@ -162,6 +162,53 @@ def test_no_hidden_effect_no_effect_needed(model):
         assert ana["rmse_lin_m"] < 1.1 * NOISE
 
 
+def _ar1(phi, seed, sigma=NOISE):
+    """Correlated laser noise (a sensor's internal filter): AR(1) of marginal std sigma."""
+    rng = np.random.default_rng(seed)
+    e = np.empty(T.size)
+    e[0] = rng.standard_normal()
+    w = rng.standard_normal(T.size) * math.sqrt(1.0 - phi ** 2)
+    for i in range(1, T.size):
+        e[i] = phi * e[i - 1] + w[i]
+    return sigma * e
+
+
+def _with_noise(u, noise, name):
+    from taichi_skin.measurements import Measurement, Protocol
+    return Measurement(name, f"<synthetic {name}>", T.copy(), u + noise,
+                       protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
+
+
+def test_correlated_noise_alone_needs_no_effect(model):
+    """AR(1) noise (lag-1 0.3 to 0.85) fools the white-noise estimate from second differences
+    (0.6 of the truth at 0.6) and the structure test; prewhitened it is noise: "no effect
+    needed", said as correlated noise. A smooth misfit of the noise's size does not pass."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    for i, phi in enumerate((0.3, 0.6, 0.85)):
+        ana = dg.analyse(fp, [_with_noise(truths["none"], _ar1(phi, 60 + i), f"ar_{phi}")])
+        assert ana["systematic"], phi                  # the white-noise test is fooled
+        v = dg.verdict(ana)
+        assert v["code"] == "no_effect_needed" and "correlated noise" in v["text"], v["text"]
+        p = ana["correlated_noise"]["per_measurement"][0]
+        assert abs(p["phi"] - phi) < 0.1 and abs(p["sigma_m"] / NOISE - 1) < 0.2, p
+    smooth = 0.6 * NOISE * np.sin(2 * np.pi * T / T[-1])
+    cn = dg.correlated_noise([smooth + _ar1(0.0, 70)], [T])
+    assert not cn["consistent"], cn
+
+
+def test_an_effect_under_correlated_noise_reaches_it(model, cases):
+    """A valve lag hidden under AR(1) noise (lag-1 0.6): named, and what its refit leaves is
+    recognised as the correlated noise, so it counts as reaching the noise."""
+    from taichi_skin import diagnose as dg
+    fp, truths = model
+    ana = dg.analyse(fp, [_with_noise(truths["valve_lag"], _ar1(0.6, 42), "valve_ar")])
+    confs = dg.confirm(fp, [ana], top=3, mode="linear")[0]
+    v = dg.verdict(ana, confs)
+    assert v["code"] == "missing_physics" and v["winner"] == "valve_lag", v["text"]
+    assert v["complete"] and "correlated noise" in v["text"], v["text"]
+
+
 def _pulse(amp_m=1.5e-6, f_hz=1.1):
     """Physiological motion that no candidate models: the pulse seen by the laser."""
     return amp_m * np.sin(2 * np.pi * f_hz * T + 0.7)
