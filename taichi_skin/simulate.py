@@ -29,6 +29,7 @@ _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
 # scene keys that change the lattice or the load pattern: equal in every ensemble member
 _SHARED = ("size_mm", "lattice", "probes", "schedule")   # one lattice, one time grid
 GROUP_RATIO = 1.5        # members with moduli within this factor share one preconditioner
+REBUILD_MODULI = 0.25    # rebuild the preconditioner when the step's tangent moduli move more
 
 
 @dataclass
@@ -214,7 +215,7 @@ class Simulation:
         Ge, Ke = stiffness.effective_moduli(self.G_inf, self.K_inf, self.G1, self.K1,
                                             self.tau_d, self.tau_v, dt)
         if self._built_for is not None and not self._stale:
-            if np.max(np.abs(Ge / self._built_for - 1.0)) < 0.25:
+            if np.max(np.abs(Ge / self._built_for - 1.0)) < REBUILD_MODULI:
                 return
         t0 = time.time()
         lay = self.lattice.cell_layer_id
