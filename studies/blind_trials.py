@@ -2,14 +2,17 @@
 
     python studies/blind_trials.py [--trials 40] [--pairs 4] [--unknown 0] [--seed 1]
                                    [--lattice tiny] [--noise-um 0.2 2.0] [--size 0.2 5.0]
+                                   [--noise-corr 0 0]
 
 The tests hide each effect once, at one size and one noise level. This study asks how the
 diagnosis does on data it was not tuned on: each trial hides one built-in effect (or none:
 a control) at a random size (its test size times a log-uniform factor in --size, random
 sign where the effect has one, a random time constant for the second Maxwell branch, unequal
-pre-tension along x and y), adds white noise of a random level (log-uniform in --noise-um)
-that the diagnosis is NOT told (it estimates the noise from the data), and diagnoses it
-blind over all eight candidates (linearised confirmation of the top 3). Pairs hide two
+pre-tension along x and y), adds white noise of a random level (log-uniform in --noise-um;
+--noise-corr LO HI: AR(1) noise instead, its lag-1 correlation uniform in LO..HI, a sensor
+that filters internally) that the diagnosis is NOT told (it estimates the noise from the
+data), and diagnoses it blind over all eight candidates (linearised confirmation of the top
+3). Pairs hide two
 effects and run two rounds (diagnose_loop).
 
 Scoring. A hidden effect that the re-fitted base cannot absorb (linearised base RMSE >= 2x
@@ -152,12 +155,15 @@ def draw_trials(n: int, n_pairs: int, rng, n_unknown: int = 0) -> list[dict]:
     for t in trials:
         t["noise_um"] = float(10.0 ** rng.uniform(*np.log10(NOISE_UM)))
         t["seed"] = int(rng.integers(1 << 30))
+        # AR(1) noise only when asked for: white-noise draws of a seed stay as they were
+        t["noise_corr"] = float(rng.uniform(*NOISE_CORR)) if NOISE_CORR[1] > 0 else 0.0
     return trials
 
 
 def measurement(u, trial) -> Measurement:
     return Measurement(f"trial_{trial['id']}", "<synthetic>", T.copy(),
-                       synth_noise(u, T, trial["noise_um"], 0.0, trial["seed"]),
+                       synth_noise(u, T, trial["noise_um"], 0.0, trial["seed"],
+                                   corr=trial.get("noise_corr", 0.0)),
                        protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
 
 
@@ -285,8 +291,9 @@ def summary(rows, wall_s) -> str:
              "", "| id | hidden | parameters | noise um (est) | effect/noise | base/noise | verdict | winner "
              "(alternatives) | refit/noise | outcome |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        corr = f", lag-1 {r['noise_corr']:.2f}" if r.get("noise_corr") else ""
         lines.append(f"| {r['id']} | {r['kinds']} | {r['params']} | {r['noise_um']:.2f} "
-                     f"({r['noise_est_um']:.2f}) | {r['raw_over_noise']:.1f} | {r['rel']:.1f} | {r['code']} | "
+                     f"({r['noise_est_um']:.2f}{corr}) | {r['raw_over_noise']:.1f} | {r['rel']:.1f} | {r['code']} | "
                      f"{r['winner']} ({r['alternatives']}) | {r['refit_over_noise']:.2f} | "
                      f"{r['outcome']} |")
     return "\n".join(lines) + "\n"
@@ -302,7 +309,7 @@ def write(rows, wall_s):
 
 
 def main():
-    global SIZE, NOISE_UM, OUT
+    global SIZE, NOISE_UM, NOISE_CORR, OUT
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=40, help="single-effect trials and controls")
     ap.add_argument("--pairs", type=int, default=4, help="trials with two effects hidden")
@@ -317,6 +324,8 @@ def main():
     ap.add_argument("--confirm", default="auto", choices=("auto", "fit", "linear"),
                     help="confirmation mode of the full pipeline")
     ap.add_argument("--noise-um", type=float, nargs=2, default=(0.2, 2.0))
+    ap.add_argument("--noise-corr", type=float, nargs=2, default=(0.0, 0.0),
+                    help="range of the noise's lag-1 correlation (AR(1), uniform; 0 0: white)")
     ap.add_argument("--size", type=float, nargs=2, default=(0.2, 5.0),
                     help="range of the factor on the tests' effect sizes (log-uniform)")
     ap.add_argument("--only", type=int, nargs="+", help="run these trial ids of the draw")
@@ -332,7 +341,11 @@ def main():
     for key, (lo, hi) in (("--noise-um", args.noise_um), ("--size", args.size)):
         if not 0 < lo <= hi:
             ap.error(f"{key} {lo:g} {hi:g}: allowed two values 0 < low <= high")
+    if not 0 <= args.noise_corr[0] <= args.noise_corr[1] < 1:
+        ap.error(f"--noise-corr {args.noise_corr[0]:g} {args.noise_corr[1]:g}: allowed two "
+                 "values 0 <= low <= high < 1")
     SIZE, NOISE_UM, OUT = tuple(args.size), tuple(args.noise_um), args.out
+    NOISE_CORR = tuple(args.noise_corr)
     t0 = time.time()
     rng = np.random.default_rng(args.seed)
     trials = draw_trials(args.trials, args.pairs, rng, args.unknown)
@@ -379,7 +392,8 @@ def main():
         rows.append(dict(id=t["id"], kinds="+".join(t["kinds"]) or "none",
                          params="; ".join(", ".join(f"{k}={v:.3g}" for k, v in e.items()
                                                     if k != "kind") for e in shown) or "-",
-                         noise_um=t["noise_um"], raw_over_noise=raw / (t["noise_um"] * 1e-6),
+                         noise_um=t["noise_um"], noise_corr=t["noise_corr"],
+                         raw_over_noise=raw / (t["noise_um"] * 1e-6),
                          **s))
         print(f"  {rows[-1]['id']:3d} {rows[-1]['kinds']:36s} base/noise {s['rel']:6.1f} "
               f"{s['code']:17s} {s['winner']:20s} {s['outcome']}", flush=True)

@@ -470,7 +470,7 @@ class _Problem:
             return ev
         t0 = time.time()
         p = self.values(x)
-        # forward differences, backward where the forward step would cross the upper bound
+        # forward differences (ln|p| + h), backward where that would cross the bound it nears
         hs = np.where(np.abs(p) * math.exp(self.h) > self.reach, -self.h, self.h)
         members = _member_sets(self.params, p, hs)
         if ev is None:

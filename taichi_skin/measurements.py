@@ -447,12 +447,22 @@ def detect_onset(m: Measurement) -> tuple[float, str]:
 
 
 # --------------------------------------------------------------------------- synthesis
-def synth_noise(deflection_m, time_s, noise_um, drift_um_per_s=0.0, seed=0) -> np.ndarray:
-    """Add white Gaussian laser noise (std noise_um) and a linear drift from the first time."""
+def synth_noise(deflection_m, time_s, noise_um, drift_um_per_s=0.0, seed=0,
+                corr=0.0) -> np.ndarray:
+    """Add Gaussian laser noise (std noise_um) and a linear drift from the first time. corr:
+    the lag-1 correlation of AR(1) noise, e_i = corr e_i-1 + w_i (a sensor that filters
+    internally), stationary from the first sample; 0: white."""
     u = np.asarray(deflection_m, float)
     t = np.asarray(time_s, float)
+    if not 0.0 <= corr < 1.0:
+        raise ValueError(f"noise correlation {corr:g}; allowed 0 <= corr < 1")
     rng = np.random.default_rng(seed)
-    return u + 1e-6 * (noise_um * rng.standard_normal(u.shape) + drift_um_per_s * (t - t[0]))
+    e = rng.standard_normal(u.shape)
+    if corr > 0.0:
+        from scipy.signal import lfilter
+        b0 = math.sqrt(1.0 - corr ** 2)              # the first sample keeps std 1
+        e = lfilter([b0], [1.0, -corr], e, zi=[(1.0 - b0) * e[0]])[0]
+    return u + 1e-6 * (noise_um * e + drift_um_per_s * (t - t[0]))
 
 
 def smooth_segments(phase) -> list[tuple[int, int]]:

@@ -164,13 +164,8 @@ def test_no_hidden_effect_no_effect_needed(model):
 
 def _ar1(phi, seed, sigma=NOISE):
     """Correlated laser noise (a sensor's internal filter): AR(1) of marginal std sigma."""
-    rng = np.random.default_rng(seed)
-    e = np.empty(T.size)
-    e[0] = rng.standard_normal()
-    w = rng.standard_normal(T.size) * math.sqrt(1.0 - phi ** 2)
-    for i in range(1, T.size):
-        e[i] = phi * e[i - 1] + w[i]
-    return sigma * e
+    from taichi_skin.measurements import synth_noise
+    return synth_noise(np.zeros_like(T), T, sigma * 1e6, 0.0, seed, corr=phi)
 
 
 def _with_noise(u, noise, name):
