@@ -17,7 +17,8 @@ effects and run two rounds (diagnose_loop).
 
 Scoring. A hidden effect that the re-fitted base cannot absorb (linearised base RMSE >= 2x
 the noise) must be found: the winner, or named inseparable from the winner, with a refit at
-<= 1.3x the noise ("found"; "found, strict" when it is the winner itself). One the base
+<= 1.3x the noise (the larger of the estimated and the drawn one: the white-noise estimate
+undercounts correlated noise) ("found"; "found, strict" when it is the winner itself). One the base
 absorbs (or nearly) may be found or get "no effect needed"; naming another effect is a
 "false claim" at any size ("named, refit above the noise": the right one named, its refit
 short of the noise). A control must give "no effect needed". A pair is "found, strict" when both are named and
@@ -174,7 +175,9 @@ def score_single(trial, ana, v, confs) -> dict:
     named = [v.get("winner")] + list(v.get("alternatives", [])) if v["code"] == \
         "missing_physics" else []
     win = next((c for c in confs if c["kind"] == hidden and c.get("status") == "ok"), None)
-    reached = win is not None and win["rmse_m"] <= dg.NOISE_REACHED * noise
+    # against the noise as drawn too: the white-noise estimate undercounts correlated noise
+    reached = win is not None and win["rmse_m"] <= dg.NOISE_REACHED * max(
+        noise, trial["noise_um"] * 1e-6)
     if hidden is None:
         outcome = "ok" if v["code"] == "no_effect_needed" else "false claim"
     elif hidden in named and reached:
@@ -205,7 +208,8 @@ def score_unknown(trial, ana, v, confs) -> dict:
         outcome = "ok (absorbed)"
     elif v["code"] == "unexplained":
         outcome = "ok (unexplained)"
-    elif win is not None and win["rmse_m"] <= dg.NOISE_REACHED * noise:
+    elif win is not None and win["rmse_m"] <= dg.NOISE_REACHED * max(
+            noise, trial["noise_um"] * 1e-6):
         outcome = "look-alike"
     elif v.get("complete") is False:
         outcome = "named, said partial"
@@ -227,7 +231,7 @@ def score_pair(trial, res) -> dict:
     found = [r.winner for r in res if r.code == "missing_physics"]
     last = res[-1].ladder[-1][1] if res[-1].ladder else float("nan")
     noise = res[0].analysis["noise_m"]
-    at_noise = last <= dg.NOISE_REACHED * noise
+    at_noise = last <= dg.NOISE_REACHED * max(noise, trial["noise_um"] * 1e-6)
     outcome = ("found, strict" if set(trial["kinds"]) <= set(found) and at_noise else
                "false claim" if set(found) - set(trial["kinds"]) else
                "found one, the other absorbed" if found and at_noise else "missed")
