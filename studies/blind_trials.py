@@ -15,10 +15,10 @@ data), and diagnoses it blind over all eight candidates (linearised confirmation
 3). Pairs hide two
 effects and run two rounds (diagnose_loop).
 
-Scoring. A hidden effect that the re-fitted base cannot absorb (linearised base RMSE >= 2x
-the noise) must be found: the winner, or named inseparable from the winner, with a refit at
-<= 1.3x the noise (the larger of the estimated and the drawn one: the white-noise estimate
-undercounts correlated noise) ("found"; "found, strict" when it is the winner itself). One the base
+Scoring ("the noise": the larger of the estimated and the drawn one, since the white-noise
+estimate undercounts correlated noise). A hidden effect that the re-fitted base cannot
+absorb (linearised base RMSE >= 2x the noise) must be found: the winner, or named inseparable from the winner, with a refit at
+<= 1.3x the noise ("found"; "found, strict" when it is the winner itself). One the base
 absorbs (or nearly) may be found or get "no effect needed"; naming another effect is a
 "false claim" at any size ("named, refit above the noise": the right one named, its refit
 short of the noise). A control must give "no effect needed". A pair is "found, strict" when both are named and
@@ -170,7 +170,7 @@ def measurement(u, trial) -> Measurement:
 
 def score_single(trial, ana, v, confs) -> dict:
     noise = ana["noise_m"]
-    rel = ana["rmse_lin_m"] / noise
+    rel = ana["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6)
     hidden = trial["kinds"][0] if trial["kinds"] else None
     named = [v.get("winner")] + list(v.get("alternatives", [])) if v["code"] == \
         "missing_physics" else []
@@ -218,7 +218,8 @@ def score_unknown(trial, ana, v, confs) -> dict:
     per = [p for p in (v.get("periodic") or []) if p]
     if not per and "periodic part at" in v["text"]:
         per = [True]
-    return dict(rel=ana["rmse_lin_m"] / noise, code=v["code"], winner=v.get("winner") or "-",
+    return dict(rel=ana["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6), code=v["code"],
+                winner=v.get("winner") or "-",
                 alternatives="+".join(v.get("alternatives", [])) or "-",
                 outcome=outcome + (", periodic found" if per else ""),
                 refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
@@ -235,7 +236,8 @@ def score_pair(trial, res) -> dict:
     outcome = ("found, strict" if set(trial["kinds"]) <= set(found) and at_noise else
                "false claim" if set(found) - set(trial["kinds"]) else
                "found one, the other absorbed" if found and at_noise else "missed")
-    return dict(rel=res[0].analysis["rmse_lin_m"] / noise, code=res[-1].code,
+    return dict(rel=res[0].analysis["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6),
+                code=res[-1].code,
                 winner="+".join(found) or "-", alternatives="-", outcome=outcome,
                 refit_over_noise=last / noise, top=res[0].analysis["ranking"][0]["kind"],
                 noise_est_um=noise * 1e6)
