@@ -1445,6 +1445,7 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         if row["kind"] != best["kind"]:
             text += (f" (First by explained fraction: {best['kind']}, "
                      f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
+        noise, rest_note = _effective_noise(win, ana, noise)
         alts = _inseparable(win, confirmed, noise)
         if win["mode"] == "linear" and win["rmse_m"] > NOISE_REACHED * noise:
             # a linear-mode evaluation holds the other parameters at their linear values: a
@@ -1466,19 +1467,11 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                            "each (confirm fit) may decide." if win["mode"] == "linear"
                            else "."))
     else:
-        alts = []
+        alts, rest_note = [], ""
         text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
                  "confirmed by a refit).")
+    text += rest_note
     complete = None if win is None else bool(win["rmse_m"] <= NOISE_REACHED * noise)
-    if complete is False and win.get("residual") is not None:
-        cn = correlated_noise(win["residual"], ana["time_s"])
-        if cn["consistent"]:             # what is left is the sensor's correlated noise
-            p = max(cn["per_measurement"], key=lambda e: e["phi"])
-            complete = True
-            text += (f" What it leaves is correlated noise (AR(1): lag-1 correlation "
-                     f"{p['phi']:.2f}, noise {um(p['sigma_m'])}; prewhitened it passes the "
-                     f"structure test), which the white-noise estimate ({um(noise)}) "
-                     "undercounts: it reaches the noise.")
     if complete is False:
         rest = [np.asarray(x) for x in win["residual"]] if win.get("residual") is not None \
             else _rest(ana, row)
@@ -1516,6 +1509,24 @@ def _periodic_text(ana, periodic) -> str:
         return ""
     name, p = max(found, key=lambda x: x[1]["z"])
     return f" What is left of {name} holds " + cmp.periodic_words(p)
+
+
+def _effective_noise(win, ana, noise) -> tuple[float, str]:
+    """The noise the winner's refit is judged against, and a sentence: where the refit stays
+    above NOISE_REACHED x the white-noise estimate but leaves correlated noise
+    (correlated_noise), that noise's std (the white estimate undercounts it)."""
+    if win["rmse_m"] <= NOISE_REACHED * noise or win.get("residual") is None:
+        return noise, ""
+    cn = correlated_noise(win["residual"], ana["time_s"])
+    if not cn["consistent"]:
+        return noise, ""
+    p = max(cn["per_measurement"], key=lambda e: e["phi"])
+    sigma = max(noise, max(e["sigma_m"] for e in cn["per_measurement"]))
+    return sigma, (f" What it leaves is correlated noise (AR(1): lag-1 correlation "
+                   f"{p['phi']:.2f}, noise {sigma * 1e6:.2f} um; prewhitened it passes the "
+                   f"structure test), which the white-noise estimate ({noise * 1e6:.2f} um) "
+                   "undercounts: the refit reaches that noise (rivals are judged against it "
+                   "too).")
 
 
 def _inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED, rmse_ratio=1.2):

@@ -202,6 +202,7 @@ def test_an_effect_under_correlated_noise_reaches_it(model, cases):
     v = dg.verdict(ana, confs)
     assert v["code"] == "missing_physics" and v["winner"] == "valve_lag", v["text"]
     assert v["complete"] and "correlated noise" in v["text"], v["text"]
+    assert "neither refit reaches the noise" not in v["text"], v["text"]
 
 
 def _pulse(amp_m=1.5e-6, f_hz=1.1):
