@@ -58,15 +58,21 @@ def _model_run(scene, quiet=True):
 def cmd_synth(args):
     from .measurements import synth_noise, write_measurement
     from .scene import load_scene
+    if not 0.0 <= args.noise_corr < 1.0:
+        print(f"error: --noise-corr {args.noise_corr:g}; allowed 0 <= value < 1 (the lag-1 "
+              "correlation of AR(1) noise; 0: white)", file=sys.stderr)
+        return 2
     scene = load_scene(args.scene, _overrides(args))
     res = _model_run(scene, args.quiet)
     s = scene.schedule
     t = np.arange(0.0, s.total_s + 1e-9, 1.0 / args.rate_hz)
     u = res.deflection_at(t)
-    u = synth_noise(u, t, args.noise_um, args.drift_um_per_s, args.seed)
+    u = synth_noise(u, t, args.noise_um, args.drift_um_per_s, args.seed, corr=args.noise_corr)
     meta = {"subject": scene.name, "ramp_s": s.ramp_s, "dwell_s": s.dwell_s,
             "return_s": s.return_s, "flux_nl_min": scene.jet.flux_nl_min,
-            "notes": f"synthetic: {args.noise_um} um noise, seed {args.seed}"}
+            "notes": f"synthetic: {args.noise_um} um noise"
+                     + (f" (AR(1), lag-1 {args.noise_corr:g})" if args.noise_corr else "")
+                     + f", seed {args.seed}"}
     path = write_measurement(args.o, t, u, meta=meta)
     print(f"wrote {len(t)} samples to {path}")
     return 0
@@ -260,6 +266,8 @@ def build_parser():
     common(q)
     q.add_argument("--noise-um", type=float, default=0.5)
     q.add_argument("--drift-um-per-s", type=float, default=0.0)
+    q.add_argument("--noise-corr", type=float, default=0.0,
+                   help="lag-1 correlation of AR(1) noise (a sensor that filters; 0: white)")
     q.add_argument("--rate-hz", type=float, default=100.0)
     q.add_argument("--seed", type=int, default=1)
     q.add_argument("-o", required=True, help="CSV file to write")

@@ -182,6 +182,13 @@ def test_synth_noise_level_and_drift():
     drift = synth_noise(clean, t, 0.0, drift_um_per_s=2.0)
     assert drift[-1] * 1e6 == pytest.approx(2.0 * t[-1])
     np.testing.assert_array_equal(synth_noise(clean, t, 0.5, seed=1), noisy)
+    # AR(1) laser noise: the same std, the asked lag-1 correlation; white at corr = 0
+    ar = synth_noise(clean, t, 0.5, seed=1, corr=0.6) * 1e6
+    assert np.std(ar) == pytest.approx(0.5, rel=0.1)
+    assert np.corrcoef(ar[1:], ar[:-1])[0, 1] == pytest.approx(0.6, abs=0.05)
+    np.testing.assert_array_equal(synth_noise(clean, t, 0.5, seed=1, corr=0.0), noisy)
+    with pytest.raises(ValueError, match="allowed 0 <= corr < 1"):
+        synth_noise(clean, t, 0.5, corr=1.0)
 
 
 def test_resample_model():
