@@ -197,10 +197,12 @@ def test_start_models_replace_the_first_solve(scene, data):
     assert ev2["reused"] and not ev["reused"]
     assert reused.n_solves == solved.n_solves - 1 == 1           # the Jacobian's alone
     assert np.array_equal(ev2["r"], ev["r"])
-    # the Jacobian's ensemble, solved again: the same to the solver's tolerance over the step
-    # (measured 1.4e-10 of the largest entry)
+    # the Jacobian's ensemble, solved again: the same to within the solver's tolerance over
+    # the step (tol / h = 1e-8 / 1e-3 = 1e-5 of the largest entry; asserted 10x tighter).
+    # Not bit-equal: the multithreaded force sums round differently from run to run
+    # (measured 1.4e-10 and, in a later CI run, 1.03e-8)
     dJ = np.abs(ev2["J_cheap"] - ev["J_cheap"]).max() / np.abs(ev["J_cheap"]).max()
-    assert dJ < 1e-8, dJ
+    assert dJ < 0.1 * F.FIT_TOLERANCE / F.FD_STEP, dJ
     with pytest.raises(F.FitError, match="start_models: one curve per measurement"):
         F.fit(scene, [m], FREE, start_models=[np.zeros(3)])
 
