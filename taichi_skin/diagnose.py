@@ -500,8 +500,7 @@ def correlated_noise(residuals, times) -> dict:
             continue
         phi = float(rc[1:] @ rc[:-1] / (rc @ rc))
         sigma = float(np.std(r))
-        d2 = r[2:] - 2.0 * r[1:-1] + r[:-2]
-        s1 = (1.4826 * float(np.median(np.abs(d2 - np.median(d2))))) ** 2
+        s1 = 6.0 * cmp.estimate_noise(r) ** 2      # robust variance of second differences
         s1_ratio = s1 / max(sigma ** 2 * (6.0 - 8.0 * phi + 2.0 * phi ** 2), 1e-300)
         white = cmp.structure_test(r[1:] - phi * r[:-1])
         dt = float(np.median(np.diff(np.asarray(t, float))))

@@ -414,10 +414,10 @@ class _Problem:
     cached by x."""
 
     def __init__(self, groups, params, p_start, h, quiet, upper=None, jgroups=None,
-                 rival_chi2=None, max_iter=None, start_models=None):
+                 rival_chi2=None, max_iter=None, start_models=None, settle=None):
         self.groups, self.params, self.p0 = groups, params, np.asarray(p_start, float)
         self.rival_chi2, self.max_iter = rival_chi2, max_iter
-        self.settle = None                   # fit's settle_gain while the optimiser runs
+        self.settle = settle                 # fit's settle_gain while the optimiser runs
         self.start_models = start_models     # {id(m): model at x = 0} (fit's start_models)
         self.jgroups = jgroups
         self.h, self.quiet = h, quiet
@@ -781,8 +781,8 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         start_models = {id(m): np.asarray(u, float) for u, m in zip(start_models, ms)}
     prob = _Problem(groups, params, p0, step, quiet, upper=np.where(p0 > 0, hi, lo),
                     jgroups=jgroups,
-                    rival_chi2=rival_chi2, max_iter=max_iter, start_models=start_models)
-    prob.settle = settle_gain
+                    rival_chi2=rival_chi2, max_iter=max_iter, start_models=start_models,
+                    settle=settle_gain)
     ev0 = prob.evaluate(np.zeros(len(params)))
     if not ev0["ok"]:
         raise FitError(f"the model fails at the start values: {ev0['failed'][:1]}")
