@@ -1477,7 +1477,8 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         text += (f" It explains part of the misfit only: with it the RMSE is "
                  f"{um(win['rmse_m'])}, {win['rmse_m'] / noise:.1f}x the noise, so another "
                  "effect is missing as well (or a different one mimics part of it): the rest "
-                 "is drawn in unexplained.png; a second round (diagnose_loop) looks for it."
+                 "is drawn in unexplained.png; a second round (`--rounds 2`, diagnose_loop) "
+                 "looks for it."
                  + _periodic_text(ana, _periodic(ana, rest)))
     if row.get("artefact"):
         text += (" Correct the record for it (or keep the effect in the scene) before reading "

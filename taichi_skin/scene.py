@@ -188,7 +188,8 @@ class Solver:
     max_iterations: int = 3000
     preconditioner: str = "multigrid"
     multigrid_backend: str = "auto"      # taichi (device kernels), host (scipy), auto
-    multigrid_sweeps: int = 4            # z-line Gauss-Seidel sweeps per level and side
+    multigrid_sweeps: int = 0            # z-line Gauss-Seidel sweeps per level and side
+                                         # (0: auto, 2 for one member above 40,000 dofs, else 4)
     dr_backend: str = "auto"             # device (Taichi kernels), host (numpy), auto
     check_every: int = 0                 # device loop: residual norms read every k its
                                          # (0: auto, 1 on the CPU, 4 on a GPU)
@@ -580,8 +581,10 @@ def _check_solver(v: Solver, src):
     _range(0 < v.tolerance < 1, src, "solver.tolerance", v.tolerance, "0 < tolerance < 1")
     _range(0 < v.residual_floor_N < math.inf, src, "solver.residual_floor_N",
            v.residual_floor_N, "> 0")
-    for k in ("max_iterations", "multigrid_sweeps"):
-        _check(getattr(v, k) >= 1, src, f"solver.{k}", f"{getattr(v, k)}", "an integer >= 1")
+    _check(v.max_iterations >= 1, src, "solver.max_iterations", f"{v.max_iterations}",
+           "an integer >= 1")
+    _check(v.multigrid_sweeps >= 0, src, "solver.multigrid_sweeps", f"{v.multigrid_sweeps}",
+           "an integer >= 1, or 0 (auto: 2 for one member above 40,000 dofs, else 4)")
     _check(v.check_every >= 0, src, "solver.check_every", f"{v.check_every}",
            "an integer >= 1, or 0 (auto: 1 on the CPU, 4 on a GPU)")
     _choice(v.preconditioner, PRECONDITIONERS, "solver.preconditioner", src)

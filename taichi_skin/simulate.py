@@ -255,7 +255,7 @@ class Simulation:
             A0 = tangent(r)
             Mg = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed,
                                     backend=self._mg_backend(),
-                                    sweeps=self.base.solver.multigrid_sweeps)
+                                    sweeps=self._mg_sweeps())
             precs.append(Mg)
             rhs = (self.g[r] * self.free).reshape(-1, 1)
             l0, h0 = precondition.lanczos_extremes(A0, Mg, rhs, iters=lz)
@@ -307,6 +307,19 @@ class Simulation:
         return b
 
     DEVICE_LOOP_DOFS = 40_000      # CPU: the device loop above this many dofs
+
+    def _mg_sweeps(self) -> int:
+        """solver.multigrid_sweeps; auto (0): a sweep costs about one sparse product of the
+        level, and on a large lattice the cycle outweighs the force kernel of one member, so
+        fewer sweeps (more, cheaper iterations) pay; with more members the force kernel
+        grows and the stronger cycle pays again. Measured, young in vivo protocol, 2 cores:
+        standard (88,209 dofs), one member: 2 sweeps 356.6 s (2,169 DR iterations), 4 sweeps
+        403.2 s (1,692); coarse (8,619 dofs): 4 sweeps 31.6 s, 2 sweeps 33.2 s; coarse, 8
+        members: 4 sweeps 112.9 s, 8 sweeps 141.9 s (docs/solver.md)."""
+        n = self.base.solver.multigrid_sweeps
+        if n > 0:
+            return n
+        return 2 if self.B == 1 and self.lattice.n_dofs > self.DEVICE_LOOP_DOFS else 4
 
     def _check_every(self) -> int:
         """Iterations between the device loop's convergence checks: on the CPU a check (B

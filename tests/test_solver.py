@@ -563,3 +563,22 @@ def test_auto_backends_follow_the_lattice_size(young_tiny, monkeypatch):
     assert (sim._dr_backend(), sim._mg_backend()) == ("host", "host")
     monkeypatch.setattr(Simulation, "DEVICE_LOOP_DOFS", sim.lattice.n_dofs - 1)
     assert (sim._dr_backend(), sim._mg_backend()) == ("device", "taichi")
+
+
+def test_multigrid_sweeps_auto_rule():
+    """solver.multigrid_sweeps = 0: 2 sweeps for one member above 40,000 dofs, else 4; an
+    explicit count is kept; a negative one is refused naming the key."""
+    from types import SimpleNamespace
+    from taichi_skin.simulate import Simulation
+
+    def sweeps(n, B, dofs):
+        sim = SimpleNamespace(base=SimpleNamespace(solver=SimpleNamespace(multigrid_sweeps=n)),
+                              B=B, lattice=SimpleNamespace(n_dofs=dofs),
+                              DEVICE_LOOP_DOFS=Simulation.DEVICE_LOOP_DOFS)
+        return Simulation._mg_sweeps(sim)
+    assert sweeps(0, 1, 88_209) == 2
+    assert sweeps(0, 8, 88_209) == 4
+    assert sweeps(0, 1, 8_619) == 4
+    assert sweeps(3, 1, 88_209) == 3
+    with pytest.raises(taichi_skin.SceneError, match="solver.multigrid_sweeps"):
+        taichi_skin.load_scene(YOUNG, {"solver.multigrid_sweeps": -1})
