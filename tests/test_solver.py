@@ -582,3 +582,28 @@ def test_multigrid_sweeps_auto_rule():
     assert sweeps(3, 1, 88_209) == 3
     with pytest.raises(taichi_skin.SceneError, match="solver.multigrid_sweeps"):
         taichi_skin.load_scene(YOUNG, {"solver.multigrid_sweeps": -1})
+
+
+def test_taichi_element_tangents_equal_the_numpy_ones(taichi_runtime):
+    """The assembled tangent's element matrices from the Taichi kernel (stiffness_kernels)
+    are the numpy reference's to round-off: at rest, and deformed with an initial stress."""
+    from taichi_skin.solver.stiffness_kernels import element_tangents
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "tiny"})
+    lat = build_lattice(scene)
+    G, detJ = stiffness.element_gradients(lat)
+    C = G.shape[0]
+    rng = np.random.default_rng(3)
+    Gc, Kc = rng.uniform(1.0, 2.0, C), rng.uniform(5.0, 9.0, C)
+    ue = np.ascontiguousarray((0.05 * lat.points.max() * rng.standard_normal(
+        (lat.n_nodes, 3)))[lat.hexes])
+    S = rng.standard_normal((C, 3, 3))
+    S = S + S.transpose(0, 2, 1)
+    for u, s in ((None, None), (ue, S)):
+        ref = stiffness._element_tangents(G, detJ, Gc, Kc, u, s)
+        out = np.zeros((C, 24, 24))
+        dummy = np.zeros((1, 1, 3))
+        element_tangents(np.ascontiguousarray(G), np.ascontiguousarray(detJ), Gc, Kc,
+                         dummy if u is None else u, dummy if s is None else s,
+                         u is not None, s is not None, out)
+        assert np.abs(out - ref).max() <= 1e-12 * np.abs(ref).max()
+        assert np.abs(out - out.transpose(0, 2, 1)).max() <= 1e-12 * np.abs(ref).max()

@@ -57,11 +57,14 @@ def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None, chunk=204
     C = G.shape[0]
     ue = None if u is None else u[lattice.hexes]                    # (C, 8, 3)
     data = np.empty((C, 24, 24))
-    for c0 in range(0, C, chunk):
-        sl = slice(c0, min(c0 + chunk, C))
-        data[sl] = _element_tangents(G[sl], detJ[sl], G_cell[sl], K_cell[sl],
-                                     None if ue is None else ue[sl],
-                                     None if S_cell is None else S_cell[sl])
+    if _taichi_ready():
+        _element_tangents_taichi(G, detJ, G_cell, K_cell, ue, S_cell, data)
+    else:
+        for c0 in range(0, C, chunk):
+            sl = slice(c0, min(c0 + chunk, C))
+            data[sl] = _element_tangents(G[sl], detJ[sl], G_cell[sl], K_cell[sl],
+                                         None if ue is None else ue[sl],
+                                         None if S_cell is None else S_cell[sl])
     n = lattice.n_dofs
     if "csr_of" not in cache:           # the CSR pattern and where each entry goes, once
         keys, inv = np.unique(cache["rows"].astype(np.int64) * n + cache["cols"],
@@ -75,8 +78,26 @@ def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None, chunk=204
     return K, cache
 
 
+def _taichi_ready() -> bool:
+    """The Taichi element tangents once the runtime is up (a simulation started it); the
+    numpy ones otherwise (standalone use, and the reference in the tests)."""
+    from .runtime import info
+    return bool(info())
+
+
+def _element_tangents_taichi(G, detJ, G_cell, K_cell, ue, S_cell, out):
+    """The element tangents by the Taichi kernel (stiffness_kernels, ~10x the numpy ones)."""
+    from .stiffness_kernels import element_tangents
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float64)            # noqa: E731
+    dummy = np.zeros((1, 1, 3))
+    element_tangents(f(G), f(detJ), f(G_cell), f(K_cell),
+                     dummy if ue is None else f(ue), dummy if S_cell is None else f(S_cell),
+                     ue is not None, S_cell is not None, out)
+
+
 def _element_tangents(G, detJ, G_cell, K_cell, ue, S_cell):
-    """(C, 24, 24) element tangents of one chunk of cells (see assemble)."""
+    """(C, 24, 24) element tangents of one chunk of cells (see assemble): the numpy
+    reference of stiffness_kernels.element_tangents."""
     C = G.shape[0]
     I3 = np.eye(3)
     Kd = np.zeros((C, 24, 24))
