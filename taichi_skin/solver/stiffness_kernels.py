@@ -26,7 +26,7 @@ def element_tangents(G: f4, detJ: f2, G_cell: f1, K_cell: f1, ue: f3, S: f3,
     for c in range(G.shape[0]):
         for A, B in ti.ndrange(24, 24):
             out[c, A, B] = 0.0
-        V = 0.0
+        V = ti.f64(0.0)
         bbar = ti.Vector.zero(ti.f64, 24)
         Sm = ti.Matrix.zero(ti.f64, 3, 3)
         if ti.static(stressed):
@@ -50,7 +50,7 @@ def element_tangents(G: f4, detJ: f2, G_cell: f1, K_cell: f1, ue: f3, S: f3,
                     nb = ti.Vector([G[c, g, b, 0], G[c, g, b, 1], G[c, g, b, 2]])
                     fnb = F @ nb
                     nn = na.dot(nb)
-                    geo = 0.0
+                    geo = ti.f64(0.0)
                     if ti.static(stressed):
                         geo = w * na.dot(Sm @ nb)
                     for i, j in ti.static(ti.ndrange(3, 3)):
