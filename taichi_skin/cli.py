@@ -56,11 +56,12 @@ def _model_run(scene, quiet=True):
 
 
 def cmd_synth(args):
-    from .measurements import synth_noise, write_measurement
+    from .measurements import check_noise_corr, synth_noise, write_measurement
     from .scene import load_scene
-    if not 0.0 <= args.noise_corr < 1.0:
-        print(f"error: --noise-corr {args.noise_corr:g}; allowed 0 <= value < 1 (the lag-1 "
-              "correlation of AR(1) noise; 0: white)", file=sys.stderr)
+    try:                                  # before the model run, not after it
+        check_noise_corr(args.noise_corr, "--noise-corr")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     scene = load_scene(args.scene, _overrides(args))
     res = _model_run(scene, args.quiet)

@@ -447,6 +447,13 @@ def detect_onset(m: Measurement) -> tuple[float, str]:
 
 
 # --------------------------------------------------------------------------- synthesis
+def check_noise_corr(corr, what="noise correlation"):
+    """The lag-1 correlation of AR(1) noise must lie in [0, 1) (0: white)."""
+    if not 0.0 <= corr < 1.0:
+        raise ValueError(f"{what} {corr:g}; allowed 0 <= corr < 1 (the lag-1 correlation "
+                         "of AR(1) noise; 0: white)")
+
+
 def synth_noise(deflection_m, time_s, noise_um, drift_um_per_s=0.0, seed=0,
                 corr=0.0) -> np.ndarray:
     """Add Gaussian laser noise (std noise_um) and a linear drift from the first time. corr:
@@ -454,8 +461,7 @@ def synth_noise(deflection_m, time_s, noise_um, drift_um_per_s=0.0, seed=0,
     internally), stationary from the first sample; 0: white."""
     u = np.asarray(deflection_m, float)
     t = np.asarray(time_s, float)
-    if not 0.0 <= corr < 1.0:
-        raise ValueError(f"noise correlation {corr:g}; allowed 0 <= corr < 1")
+    check_noise_corr(corr)
     rng = np.random.default_rng(seed)
     e = rng.standard_normal(u.shape)
     if corr > 0.0:

@@ -307,6 +307,7 @@ class Simulation:
         return b
 
     DEVICE_LOOP_DOFS = 40_000      # CPU: the device loop above this many dofs
+    FEW_SWEEPS_DOFS = 40_000       # one member above this many dofs: 2 V-cycle sweeps
 
     def _mg_sweeps(self) -> int:
         """solver.multigrid_sweeps; auto (0): a sweep costs about one sparse product of the
@@ -319,7 +320,7 @@ class Simulation:
         n = self.base.solver.multigrid_sweeps
         if n > 0:
             return n
-        return 2 if self.B == 1 and self.lattice.n_dofs > self.DEVICE_LOOP_DOFS else 4
+        return 2 if self.B == 1 and self.lattice.n_dofs > self.FEW_SWEEPS_DOFS else 4
 
     def _check_every(self) -> int:
         """Iterations between the device loop's convergence checks: on the CPU a check (B

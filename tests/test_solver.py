@@ -574,7 +574,7 @@ def test_multigrid_sweeps_auto_rule():
     def sweeps(n, B, dofs):
         sim = SimpleNamespace(base=SimpleNamespace(solver=SimpleNamespace(multigrid_sweeps=n)),
                               B=B, lattice=SimpleNamespace(n_dofs=dofs),
-                              DEVICE_LOOP_DOFS=Simulation.DEVICE_LOOP_DOFS)
+                              FEW_SWEEPS_DOFS=Simulation.FEW_SWEEPS_DOFS)
         return Simulation._mg_sweeps(sim)
     assert sweeps(0, 1, 88_209) == 2
     assert sweeps(0, 8, 88_209) == 4
