@@ -213,7 +213,7 @@ def _fresh_members(sim, members: list[dict]) -> bool:
     sim._setup_material()
     sim._setup_load()
     sim._built_for, sim._stale, sim.dr, sim._its_after_build = None, False, None, None
-    sim._lo_prev = None                  # each evaluation estimates its own spectrum
+    sim._bounds_prev = None              # each evaluation estimates its own spectrum
     sim.info.pop("preconditioner_builds", None)
     return True
 

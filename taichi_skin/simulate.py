@@ -245,30 +245,37 @@ class Simulation:
                 reps.append(b)
                 g = len(reps) - 1
             group_of[b] = g
+        # Lanczos Ritz values approach l_min from above. A rebuild of a group whose members
+        # share the first member's moduli (within 5 %) keeps the bounds of the last build: a
+        # Lanczos there never came out lower (coarse protocol, 6 rebuilds: l_min 0.294-0.324
+        # against 0.292 first) and a low l_min only slows the momentum; l_max, the stability
+        # bound, is measured anew on the true tangent below. Other members run a shorter
+        # Lanczos and keep the lower l_min. Both are refined from the iterates as they go.
+        prev = getattr(self, "_bounds_prev", None)
+        if prev is not None and prev[0].shape != (self.B,):
+            prev = None
         lo, hi = np.zeros(self.B), np.zeros(self.B)
-        # Lanczos Ritz values approach l_min from above; a rebuild of the same kind of M on a
-        # nearby tangent runs a shorter Lanczos and keeps the lower of the two estimates (a
-        # low l_min only slows the momentum; l_max, the stability bound, is measured anew)
-        lo_prev = getattr(self, "_lo_prev", None)
-        lz = 24 if lo_prev is None else 12
         for g, r in enumerate(reps):
             A0 = tangent(r)
             Mg = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed,
                                     backend=self._mg_backend(),
                                     sweeps=self._mg_sweeps())
             precs.append(Mg)
+            mem = np.flatnonzero(group_of == g)
+            alike = [b == r or (np.max(np.abs(Ge[b] / Ge[r] - 1)) <= 0.05
+                                and np.max(np.abs(Ke[b] / Ke[r] - 1)) <= 0.05) for b in mem]
+            if prev is not None and all(alike) and np.array_equal(prev[2][mem], group_of[mem]):
+                lo[mem], hi[mem] = prev[0][mem], prev[1][mem]
+                continue
+            lz = 24 if prev is None else 12
             rhs = (self.g[r] * self.free).reshape(-1, 1)
             l0, h0 = precondition.lanczos_extremes(A0, Mg, rhs, iters=lz)
-            for b in np.flatnonzero(group_of == g):   # members with other moduli: own estimate
-                if b == r or (np.max(np.abs(Ge[b] / Ge[r] - 1)) <= 0.05
-                              and np.max(np.abs(Ke[b] / Ke[r] - 1)) <= 0.05):
-                    lo[b], hi[b] = l0[0], h0[0]
-                else:
-                    lb, hb = precondition.lanczos_extremes(tangent(b), Mg, rhs, iters=lz)
-                    lo[b], hi[b] = lb[0], hb[0]
-        if lo_prev is not None and lo_prev.shape == lo.shape:
-            lo = np.minimum(lo, lo_prev)
-        self._lo_prev = lo.copy()
+            for b, same in zip(mem, alike):   # members with other moduli: own estimate
+                lo[b], hi[b] = (l0[0], h0[0]) if same else \
+                    (x[0] for x in precondition.lanczos_extremes(tangent(b), Mg, rhs, iters=lz))
+                if prev is not None:
+                    lo[b] = min(lo[b], prev[0][b])
+        self._bounds_prev = (lo.copy(), hi.copy(), group_of.copy())
         M = precs[0] if len(precs) == 1 else precondition.PerMember(precs, group_of)
         sv = self.base.solver
         if self.dr is None:
