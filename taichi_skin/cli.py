@@ -79,14 +79,26 @@ def cmd_synth(args):
     return 0
 
 
+def _read_data(args, paths=None, say=True):
+    """The measurements named on the command line, screened for isolated spikes (left out
+    unless --keep-spikes; a line for each record that has any)."""
+    from .measurements import read_measurements, spikes_words
+    ms = read_measurements(args.data if paths is None else paths,
+                           drop_spikes=not args.keep_spikes)
+    for m in ms:
+        words = spikes_words(m)
+        if words and say:
+            print(words)
+    return ms
+
+
 def cmd_compare(args):
     from . import compare as cmp
-    from .measurements import read_measurements
     from .scene import load_scene
     base_ov = _overrides(args)
     out_root = Path(args.out) if args.out else None
     worst = 0
-    for m in read_measurements(args.data):
+    for m in _read_data(args):
         ov = dict(base_ov)
         if m.protocol is not None:       # the measurement's own protocol drives the model
             ov.update({"schedule.ramp_s": m.protocol.ramp_s, "schedule.dwell_s": m.protocol.dwell_s,
@@ -99,7 +111,10 @@ def cmd_compare(args):
         st = cmp.structure_test(m.deflection_m - u, m.time_s, cmp.phase_of(m.time_s, proto))
         outdir = (out_root or Path(scene.outputs.directory) / scene.name) / "compare" / m.name
         cmp.plot_compare(outdir, m.time_s, m.deflection_m, u, proto, f"{scene.name} vs {m.name}",
-                         m.sigma_m)
+                         m.sigma_m, m.spikes)
+        if m.spikes is not None:
+            met["spikes"] = {k: np.asarray(m.spikes[k]).tolist() for k in (
+                "time_s", "deflection_m", "threshold_m", "dropped", "note")}
         cmp.write_metrics(outdir, met, st)
         print(f"{m.name}: RMSE {met['rmse'] * 1e6:.2f} um, max |error| "
               f"{met['max_abs_error'] * 1e6:.2f} um, e_rel {met['e_rel']:+.4f}; "
@@ -141,8 +156,9 @@ def cmd_fit(args):
             except ValueError:
                 raise FitError(f"--bound {item!r}: not numbers") from None
         out = Path(args.out) if args.out else Path(scene.outputs.directory) / f"{scene.name}_fit"
-        res = fit(scene, args.data, free, start=start or None, bounds=bounds or None,
-                  lattice=None, max_iter=args.max_iter, holdout=args.holdout, out=out,
+        holdout = _read_data(args, args.holdout, say=False) if args.holdout else None
+        res = fit(scene, _read_data(args), free, start=start or None, bounds=bounds or None,
+                  lattice=None, max_iter=args.max_iter, holdout=holdout, out=out,
                   quiet=args.quiet,
                   check_lattice=_check_lattice(args.check_lattice, scene),
                   jacobian_lattice=args.jacobian_lattice)
@@ -210,13 +226,14 @@ def cmd_diagnose(args):
         cands = [c.strip() for c in args.candidates.split(",")] if args.candidates else None
         floor = False if args.no_floor else True
         out = Path(args.out) if args.out else None
+        data = _read_data(args)
         if args.rounds > 1:
-            results = diagnose_loop(scene, args.data, free, rounds=args.rounds, candidates=cands,
+            results = diagnose_loop(scene, data, free, rounds=args.rounds, candidates=cands,
                                     out=out, fit_base=False, confirm_mode=args.confirm,
                                     floor=floor, max_iter=args.max_iter, quiet=args.quiet,
                                     jacobian_lattice=args.jacobian_lattice)
         else:
-            results = [diagnose(scene, args.data, free, cands, out, top=args.top,
+            results = [diagnose(scene, data, free, cands, out, top=args.top,
                                 confirm_mode=args.confirm, floor=floor,
                                 max_iter=args.max_iter, quiet=args.quiet,
                                 jacobian_lattice=args.jacobian_lattice)]
@@ -256,6 +273,11 @@ def build_parser():
                        help="override a scene key, e.g. --set schedule.dwell_s=2.0")
         q.add_argument("--quiet", action="store_true", help="no progress line")
 
+    def keep_spikes(q):
+        q.add_argument("--keep-spikes", action="store_true",
+                       help="keep the isolated laser spikes in the data (default: left out "
+                            "and listed; measurements.find_spikes)")
+
     q = sub.add_parser("run", help="run a scene and write outputs/<scene>/")
     common(q)
     q.add_argument("--out", help="output folder (default outputs/<scene name>)")
@@ -276,6 +298,7 @@ def build_parser():
     q = sub.add_parser("compare", help="run the model on each measurement's protocol")
     common(q)
     q.add_argument("data", nargs="+", help="measurement CSV files or folders")
+    keep_spikes(q)
     q.add_argument("--out")
     q.set_defaults(func=cmd_compare)
     q = sub.add_parser("fit", help="fit parameters to measurements (weighted least squares)")
@@ -303,6 +326,7 @@ def build_parser():
     q.add_argument("--jacobian-lattice", choices=("tiny", "coarse", "standard"),
                    help="compute the Jacobian on this cheaper lattice, secant-corrected "
                         "(residual and fitted curve stay on --lattice): fewer member runs")
+    keep_spikes(q)
     q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
     q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
     q.set_defaults(func=cmd_fit)
@@ -331,6 +355,7 @@ def build_parser():
                         "(as in fit): fewer member runs per refit")
     q.add_argument("--no-floor", action="store_true",
                    help="skip the numerical error floor (finer steps, tolerance, lattice)")
+    keep_spikes(q)
     q.add_argument("--out", help="report folder (default outputs/<scene>/diagnose)")
     q.set_defaults(func=cmd_diagnose)
     q = sub.add_parser("study", help="the paper's dwell-time study (report with figures)")

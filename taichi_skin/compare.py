@@ -228,8 +228,11 @@ def _shade_phases(ax, t, protocol):
                 ha="center", va="bottom", fontsize=9)
 
 
-def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None) -> list[Path]:
-    """overlay.png (data points, model line, mm) and residual.png (um, +-noise band)."""
+def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None,
+                 spikes=None) -> list[Path]:
+    """overlay.png (data points, model line, mm) and residual.png (um, +-noise band).
+    spikes: Measurement.spikes; those left out are drawn as crosses (overlay) and as thin
+    lines at their times (residual: their size would hide the noise band)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -245,6 +248,11 @@ def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None) -> lis
     _shade_phases(ax, t, protocol)
     ax.plot(t, d * 1e3, ".", ms=2.5, color="0.25", label="measured", zorder=2)
     ax.plot(t, m * 1e3, "-", lw=1.6, color="tab:red", label="model", zorder=3)
+    out_t = (np.asarray(spikes["time_s"], float) if spikes and spikes.get("dropped")
+             else np.zeros(0))
+    if out_t.size:
+        ax.plot(out_t, np.asarray(spikes["deflection_m"]) * 1e3, "x", ms=6, color="tab:orange",
+                label=f"spikes left out ({out_t.size})", zorder=4)
     ax.set(xlabel="time (s)", ylabel="deflection (mm, into the skin)", xlim=(t[0], t[-1]))
     ax.set_title(title, pad=16)
     ax.legend(loc="upper right")
@@ -259,6 +267,9 @@ def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None) -> lis
                label=f"±noise ({noise * 1e6:.2g} µm)")
     ax.axhline(0.0, color="0.3", lw=0.8, zorder=1)
     ax.plot(t, r_um, ".", ms=2.5, color="tab:blue", label="measured − model", zorder=2)
+    for k, ts in enumerate(out_t):
+        ax.axvline(ts, color="tab:orange", lw=0.8, alpha=0.8, zorder=1,
+                   label="spike left out" if k == 0 else None)
     ax.set(xlabel="time (s)", ylabel="residual (µm)", xlim=(t[0], t[-1]))
     ax.set_title(f"{title}: residual", pad=16)
     ax.legend(loc="upper right", fontsize=8)

@@ -53,6 +53,7 @@ from .effects.base import Param, effect_class, registry
 from .scene import Scene, load_scene, scene_to_toml
 
 # The fit module's building blocks (taichi_skin/fit.py).
+from .measurements import spikes_words
 from .fit import (FIT_TOLERANCE, FitError, _as_measurements, _fit_scene, _groups, _sigma,
                   resolve_free, run_members, sample_model)
 from . import fit as fitmod
@@ -427,13 +428,15 @@ def _structure(ms, resid, fp):
 def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
     """Rank the candidates against the data (linear algebra on the fingerprints, no solves).
 
-    measurements: data on the same times and protocols as the fingerprints' (default theirs).
+    measurements: data on the same times and protocols as the fingerprints' (default theirs;
+    their spikes are listed, not dropped: that would change the times).
     Per candidate: `explained` (EF, the fraction of the residual after projection),
     `explained_excess` (the fraction of its part above the noise: chi2 - (N - n_free)),
     the chosen columns and coefficients, `estimate` (effect parameters, linear) with
     `estimate_se`, the predicted RMSE, the linearised Delta BIC and `nonlinearity`.
     """
-    ms = _as_measurements(measurements) if measurements is not None else fp.measurements
+    ms = (_as_measurements(measurements, drop_spikes=False) if measurements is not None
+          else fp.measurements)
     if len(ms) != len(fp.measurements) or any(
             a.time_s.shape != b.time_s.shape or not np.allclose(a.time_s, b.time_s)
             for a, b in zip(ms, fp.measurements)):
@@ -1373,7 +1376,10 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                 "text": f"No effect needed: the residual of the fitted base model is consistent "
                         f"with noise (RMS {um(ana['rmse_lin_m'])}, noise {um(noise)}, chi2 per "
                         f"point {chi2n:.2f}; Ljung-Box p {st['ljung_box_p']:.2g}, runs z "
-                        f"{st['runs_z']:.2f})."}
+                        f"{st['runs_z']:.2f})." + (
+                            " It is white but larger than the noise estimated from the "
+                            "data's second differences: outliers or heavy-tailed noise, not "
+                            "a missing effect." if chi2n > band + 1.0 else "")}
     near_floor = floor is not None and ana["rmse_lin_m"] < FLOOR_FACTOR * floor["floor_m"]
     share = floor_share(ana, floor) if near_floor else None
     if near_floor and share["rms_after_m"] <= NOISE_REACHED * noise:
@@ -1611,6 +1617,9 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
                                                  if c.get("status") == "ok" else c["status"])
             for c in confs))
     v = verdict(ana, confs, fl)
+    spikes = [w for w in map(spikes_words, ms) if w]
+    if spikes:                     # what the data lost (or kept) before the analysis
+        v["text"] += " Data screening: " + "; ".join(spikes) + "."
     here = "base" + "".join(f" + {e.kind}" for e in fp.scene.effects)
     lad = list(ladder) if ladder else [(here, ana["rmse_actual_m"])]
     winner_conf = None

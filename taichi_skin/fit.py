@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import compare as cmp
-from .measurements import Measurement, read_measurements
+from .measurements import Measurement, read_measurements, screen_spikes, spikes_words
 from .scene import LATTICE_PRESETS, MATERIAL_KEYS, Scene, scene_to_toml
 
 # The fit's own solves use at least this tolerance (relative residual of the DR solve): the
@@ -300,14 +300,17 @@ def _sigma(m: Measurement) -> tuple[np.ndarray, str]:
     return np.full(m.time_s.shape, s), "estimated: " + cmp.NOISE_ESTIMATOR
 
 
-def _as_measurements(items) -> list[Measurement]:
+def _as_measurements(items, drop_spikes=True) -> list[Measurement]:
+    """Measurement objects, CSV paths or folders -> screened Measurements (screen_spikes)."""
     if items is None:
         return []
     if isinstance(items, (Measurement, str, Path)):
         items = [items]
     out = []
     for x in items:                       # a folder stands for its *.csv files, sorted
-        out += [x] if isinstance(x, Measurement) else read_measurements([x])
+        # objects made in Python are screened for spikes as a file is when it is read
+        out += ([screen_spikes(x, drop_spikes)] if isinstance(x, Measurement) else
+                read_measurements([x], drop_spikes))
     return out
 
 
@@ -673,7 +676,7 @@ def _final_entry(m, scene, u, sigma, noise_source):
     st = cmp.structure_test(m.deflection_m - u, m.time_s, cmp.phase_of(m.time_s, proto))
     return {"name": m.name, "path": m.path, "scene": scene, "protocol": proto, "t": m.time_s,
             "data": m.deflection_m, "model": u, "sigma": sigma, "weight_source": noise_source,
-            "metrics": met, "structure": st}
+            "metrics": met, "structure": st, "spikes": m.spikes}
 
 
 def _predict(groups, overrides, quiet):
@@ -813,6 +816,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
                             high if x_end[j] >= xhi[j] - tol_b else "")
     warnings = prob.warnings + _assess(params, values, p_start, lo, hi, corr, cond, ev["J"],
                                        at_bound, status, message)
+    warnings += [w for w in map(spikes_words, ms) if w]
     if jgroups is not None:
         warnings.append(f"Jacobian from the {jacobian_lattice} lattice: the residual and the "
                         f"fitted curve are the {base.lattice.preset} lattice's; the steps and "
@@ -908,7 +912,7 @@ def _write_entries(root: Path, entries, title):
         outdir.mkdir(parents=True, exist_ok=True)
         paths += cmp.plot_compare(outdir, e["t"], e["data"], e["model"], e["protocol"],
                                   f"{title}: {e['name']}", e["sigma"] if e["weight_source"]
-                                  .startswith("sigma") else None)
+                                  .startswith("sigma") else None, e.get("spikes"))
         paths += cmp.write_metrics(outdir, e["metrics"], e["structure"])
         (outdir / "scene.toml").write_text(scene_to_toml(e["scene"]), encoding="utf-8")
         with open(outdir / "model.csv", "w", newline="", encoding="utf-8") as fh:

@@ -3,7 +3,8 @@
 The format is documented in docs/measurements.md. Every problem raises `MeasurementError`
 with a one-line message `<file>:<line>: <what>: <problem>; allowed: <...>`. Nothing is
 resampled, shifted or dropped silently: `detect_onset` only reports a shift, the caller
-decides whether to apply it.
+decides whether to apply it; `screen_spikes` leaves isolated laser spikes out and keeps
+their times and values on the measurement (`Measurement.spikes`) for every report.
 """
 from __future__ import annotations
 
@@ -62,6 +63,9 @@ class Measurement:
     sigma_m: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     protocol: Protocol | None = None
+    # isolated spikes found by screen_spikes: None (not screened yet) or a dict with their
+    # time_s and deflection_m, the threshold_m used and whether they were dropped
+    spikes: dict | None = None
 
     @property
     def load(self) -> tuple[str, np.ndarray] | None:
@@ -291,8 +295,9 @@ def _split_lines(path, text):
     return meta, header, rows
 
 
-def read_measurement(path) -> Measurement:
-    """Read and validate one measurement CSV (plus its optional sidecar .toml)."""
+def read_measurement(path, drop_spikes=True) -> Measurement:
+    """Read and validate one measurement CSV (plus its optional sidecar .toml), then screen
+    it for isolated spikes (screen_spikes: dropped, or only listed with drop_spikes=False)."""
     path = Path(path)
     if not path.is_file():
         _fail(path, None, "file", "not found", "an existing CSV file")
@@ -320,20 +325,21 @@ def read_measurement(path) -> Measurement:
     def si(col):
         return data[col] * COLUMNS[col][2] if col in data else None
 
-    return Measurement(name=path.stem, path=str(path), time_s=data["time_s"],
-                       deflection_m=si("deflection_mm"), flux_nl_min=si("flux_nl_min"),
-                       pressure_Pa=si("pressure_Pa"), sigma_m=si("sigma_mm"),
-                       meta=meta, protocol=protocol)
+    m = Measurement(name=path.stem, path=str(path), time_s=data["time_s"],
+                    deflection_m=si("deflection_mm"), flux_nl_min=si("flux_nl_min"),
+                    pressure_Pa=si("pressure_Pa"), sigma_m=si("sigma_mm"),
+                    meta=meta, protocol=protocol)
+    return screen_spikes(m, drop=drop_spikes)
 
 
-def read_measurements(paths) -> list[Measurement]:
+def read_measurements(paths, drop_spikes=True) -> list[Measurement]:
     """Read several files; a directory stands for the *.csv files in it (sorted)."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     files = []
     for p in map(Path, paths):
         files.extend(sorted(p.glob("*.csv")) if p.is_dir() else [p])
-    return [read_measurement(p) for p in files]
+    return [read_measurement(p, drop_spikes) for p in files]
 
 
 # --------------------------------------------------------------------------- writing
@@ -368,7 +374,7 @@ def write_measurement(path, time_s, deflection_m, meta=None, flux_nl_min=None,
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     try:
-        read_measurement(path)  # the file we wrote must satisfy the reader
+        read_measurement(path, drop_spikes=False)  # the file must satisfy the reader
     except MeasurementError:
         path.unlink()  # leave no invalid file behind
         raise
@@ -389,6 +395,136 @@ def noise_from_second_differences(u) -> float:
     d2 = u[2:] - 2.0 * u[1:-1] + u[:-2]
     mad = np.median(np.abs(d2 - np.median(d2)))
     return float(1.4826 * mad / math.sqrt(6.0))
+
+
+# --------------------------------------------------------------------------- spikes
+SPIKE_SIGMAS = 12.0       # a spike stands out of its neighbourhood by this many noise sigmas
+SPIKE_RUN = 3             # at most this many consecutive samples (longer: a feature)
+SPIKE_SHARE = 0.05        # more than this share of the samples: heavy-tailed noise, kept
+
+
+def _running_median(u, half):
+    pad = np.concatenate([np.full(half, u[0]), u, np.full(half, u[-1])])
+    return np.median(np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1), axis=1)
+
+
+def _stick_out(t, u, k):
+    """For every run of k consecutive samples: by how much all of them stand out, on one
+    side, of the straight lines through the two samples on either side of the run (the
+    smaller of the two, signed by the side; 0 where the sides disagree or the run touches
+    an end)."""
+    n = u.size
+    out = np.zeros(n)
+    if n < k + 4:
+        return out
+    i = np.arange(2, n - k - 1)                       # run i .. i+k-1
+    worst = np.full(i.size, np.inf)
+    sign = np.zeros(i.size)
+    for j in range(k):
+        c = i + j
+        left = u[i - 1] + (u[i - 1] - u[i - 2]) * (t[c] - t[i - 1]) / (t[i - 1] - t[i - 2])
+        right = u[i + k] + (u[i + k] - u[i + k + 1]) * (t[i + k] - t[c]) / (t[i + k + 1] - t[i + k])
+        el, er = u[c] - left, u[c] - right
+        same = np.sign(el) * np.sign(er) > 0
+        s = np.where(same, np.sign(el), 0.0)
+        sign = s if j == 0 else np.where(sign == s, sign, 0.0)
+        worst = np.minimum(worst, np.where(same, np.minimum(abs(el), abs(er)), 0.0))
+    out[i] = np.where(sign != 0, sign * worst, 0.0)
+    return out
+
+
+def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarray, float]:
+    """Isolated spikes of a laser record (speckle, a hair, a lost return): runs of at most
+    `run` samples that all stand out, on one side, by more than `sigmas` noise sigmas of the
+    straight lines through the two samples on either side of the run (so a slope, a kink,
+    the peak at the release and the release jump are not: one of the lines follows them),
+    and by half as much of the running median of 2 run + 1 samples (which passes monotone
+    pieces unchanged: a sharp but monotone transient, such as a valve-lagged release, is
+    not a spike). The strongest run is taken out and the rest looked at again (a spike
+    next to a spike); more than `run` flagged samples within 10 are a feature (a ringing),
+    kept. Returns the mask and the threshold (m). The sigma is the white-noise level from
+    second differences, at least the record's quantisation step and 1e-6 of its peak."""
+    u = np.asarray(u, float)
+    n = u.size
+    t = np.arange(n, dtype=float) if t is None else np.asarray(t, float)
+    mask = np.zeros(n, dtype=bool)
+    if n < 2 * run + 5:
+        return mask, float("inf")
+    steps = np.abs(np.diff(u))
+    quantum = float(steps[steps > 0].min()) if np.any(steps > 0) else 0.0
+    sig = noise_from_second_differences(u)
+    thr = sigmas * max(sig, quantum, 1e-6 * float(np.max(np.abs(u))), 1e-15)
+    d = u - _running_median(u, run)
+    keep = np.arange(n)
+    for _ in range(int(SPIKE_SHARE * n) + 1):
+        tk, uk, dk = t[keep], u[keep], d[keep]
+        best, where = thr, None
+        for k in range(1, run + 1):
+            so = _stick_out(tk, uk, k)
+            off = np.full(so.size, np.inf)           # the run's least excursion off the median
+            for j in range(k):
+                off[:so.size - j] = np.minimum(off[:so.size - j], np.sign(so[:so.size - j])
+                                               * dk[j:])
+            so = np.where(off > 0.5 * thr, np.abs(so), 0.0)
+            j = int(np.argmax(so))
+            if so[j] > best * (1 + 1e-9 * (k - 1)):     # a shorter run wins a tie
+                best, where = so[j], (j, k)
+        if where is None:
+            break
+        j, k = where
+        mask[keep[j:j + k]] = True
+        keep = np.delete(keep, np.arange(j, j + k))
+    idx = np.flatnonzero(mask)
+    for i in idx:                                     # a cluster is a feature, not spikes
+        near = idx[np.abs(idx - i) <= 10]
+        if near.size > run:
+            mask[near] = False
+    return mask, thr
+
+
+def _take(m: Measurement, keep) -> dict:
+    cut = {}
+    for name in ("time_s", "deflection_m", "flux_nl_min", "pressure_Pa", "sigma_m"):
+        arr = getattr(m, name)
+        cut[name] = None if arr is None else np.asarray(arr)[keep]
+    return cut
+
+
+def screen_spikes(m: Measurement, drop=True, sigmas=SPIKE_SIGMAS) -> Measurement:
+    """The measurement with its isolated spikes (find_spikes) left out (drop=False: kept
+    and only listed), the spikes' times and values in `spikes`. A record already screened
+    is returned as it is; one where more than 5 % of the samples stand out keeps them all
+    (heavy-tailed noise, not spikes), said in `spikes["note"]`."""
+    if m.spikes is not None:
+        return m
+    mask, thr = find_spikes(m.deflection_m, m.time_s, sigmas)
+    info = {"time_s": m.time_s[mask].copy(), "deflection_m": m.deflection_m[mask].copy(),
+            "threshold_m": thr, "sigmas": sigmas, "dropped": False, "note": ""}
+    if mask.sum() > SPIKE_SHARE * mask.size:
+        info["note"] = (f"{int(mask.sum())} samples stand out by > {sigmas:g} sigma: "
+                        "heavy-tailed noise rather than spikes; kept")
+    elif drop and mask.any():
+        info["dropped"] = True
+        return Measurement(m.name, m.path, meta=m.meta, protocol=m.protocol, spikes=info,
+                           **_take(m, ~mask))
+    out = Measurement(m.name, m.path, m.time_s, m.deflection_m, m.flux_nl_min, m.pressure_Pa,
+                      m.sigma_m, m.meta, m.protocol, info)
+    return out
+
+
+def spikes_words(m: Measurement) -> str:
+    """One sentence on the spikes of a screened measurement ('' if none)."""
+    sp = m.spikes
+    if not sp or not len(sp["time_s"]):
+        return sp["note"] if sp else ""
+    n = len(sp["time_s"])
+    at = ", ".join(f"{t:.3g}" for t in sp["time_s"][:6]) + (", ..." if n > 6 else "")
+    how = "left out" if sp["dropped"] else "kept (--keep-spikes)"
+    what = f"{n} isolated spike{'s' if n > 1 else ''}"
+    if sp["note"]:
+        return f"{m.name}: {sp['note']}"
+    return (f"{m.name}: {what} (> {sp['sigmas']:g} noise sigmas, "
+            f"{sp['threshold_m'] * 1e6:.2g} um, off their neighbours) {how}, at t = {at} s")
 
 
 def _hinge(t, b, c, t0, k):

@@ -243,6 +243,42 @@ def test_partial_explanation_is_said_and_its_rest_drawn(model, tmp_path):
     assert not (tmp_path / "alone" / "unexplained.png").exists()
 
 
+def test_laser_spikes_are_left_out_not_taken_for_physics(model, tmp_path):
+    """Six isolated spikes of 10-30 um (speckle, a hair) on the control and on a hidden valve
+    lag. Kept (--keep-spikes), they leave the valve lag's refit at 4x the noise ("part of
+    the misfit only": another effect would be sought) and the control white but 4x the
+    noise; left out (the default), the control needs no effect and the valve lag's refit
+    reaches the noise. Both verdicts list the spikes."""
+    from taichi_skin import diagnose as dg
+    from taichi_skin.measurements import screen_spikes
+    fp0, truths = model
+    rng = np.random.default_rng(9)
+    at = rng.choice(T.size, 6, replace=False)
+    spikes = np.zeros_like(T)
+    spikes[at] = 20e-6 * rng.choice([-1, 1], 6) * (0.5 + rng.random(6))
+    data = {k: _meas(truths[k] + spikes, 21, k) for k in ("none", "valve_lag")}
+    kept = screen_spikes(data["valve_lag"], drop=False)
+    res = dg.diagnose(fp0.scene, [kept], FREE, fp=fp0, confirm_mode="linear", floor=False,
+                      out=tmp_path / "kept")
+    assert res.winner == "valve_lag" and res.complete is False, res.verdict
+    assert "6 isolated spikes" in res.verdict and "kept" in res.verdict, res.verdict
+    ana = dg.analyse(fp0, [screen_spikes(data["none"], drop=False)])
+    assert "heavy-tailed" in dg.verdict(ana)["text"]
+    screened = [screen_spikes(m) for m in data.values()]
+    for m in screened:
+        assert sorted(m.spikes["time_s"]) == sorted(T[at]), m.spikes["time_s"]
+    fp = dg.fingerprints(_scene(), [screened[0]], FREE)     # on the times that are left
+    control = dg.diagnose(fp.scene, [screened[0]], FREE, fp=fp, confirm_mode="linear",
+                          floor=False, out=tmp_path / "control")
+    assert control.code == "no_effect_needed", control.verdict
+    assert "6 isolated spikes" in control.verdict and "left out" in control.verdict
+    assert "heavy-tailed" not in control.verdict
+    valve = dg.diagnose(fp.scene, [screened[1]], FREE, fp=fp, confirm_mode="linear",
+                        floor=False, out=tmp_path / "valve")
+    assert valve.winner == "valve_lag" and valve.complete is True, valve.verdict
+    assert valve.ladder[-1][1] <= 1.3 * NOISE
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", HIDDEN)
 def test_hidden_effect_refit_with_fit(model, cases, kind):

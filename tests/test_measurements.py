@@ -244,3 +244,97 @@ def test_write_rejects_bad_data_and_leaves_no_file(tmp_path):
     with pytest.raises(MeasurementError, match="column 'time_s'"):
         write_measurement(path, [0.0, 0.0], [0.0, 1e-3])
     assert not path.exists()
+
+
+# ---------------------------------------------------------------- isolated laser spikes
+T6 = np.round(np.arange(0.0, 6.0 + 1e-9, 0.01), 10)
+
+
+def _creep(t, lag_s=0.0):
+    """A creep-like record: 2 s ramp, 1 s dwell, a release at 3 s (optionally through a
+    first-order lag: a sharp but monotone transient), recovery with 0.3 s and 3 s parts."""
+    u = np.where(t < 2, 1e-3 * (t / 2) ** 1.3, 1e-3 * (1 + 0.03 * (t - 2)))
+    x = np.maximum(t - 3, 0)
+    drop = 1.0 - np.exp(-x / lag_s) if lag_s else (t >= 3).astype(float)
+    rec = 0.4e-3 * np.exp(-x / 0.3) + 0.2e-3 * np.exp(-x / 3)
+    return np.where(t >= 3, u * (1 - drop) + rec * drop, u)
+
+
+def test_no_spikes_in_clean_records():
+    """Noise-free, white (0.2-2 um), AR(1) (lag-1 0.6, 0.9), quantised to 1 um, a pulse, a
+    valve-lagged release, 1 kHz sampling: nothing is taken for a spike."""
+    from taichi_skin.measurements import find_spikes
+    t1k = np.round(np.arange(0.0, 6.0 + 1e-9, 0.001), 10)
+    cases = [("noise-free", T6, _creep(T6)), ("noise-free lag", T6, _creep(T6, 0.03))]
+    for seed in range(5):
+        for noise, corr in ((0.2, 0), (0.5, 0), (2.0, 0), (0.5, 0.6), (0.5, 0.9)):
+            cases.append((f"{noise} um corr {corr}", T6,
+                          synth_noise(_creep(T6), T6, noise, 0.0, seed, corr=corr)))
+        y = synth_noise(_creep(T6, 0.03), T6, 0.5, 0.0, seed)
+        cases += [("lag", T6, y), ("quantised", T6, np.round(y / 1e-6) * 1e-6),
+                  ("pulse", T6, y + 1.5e-6 * np.sin(2 * np.pi * 1.1 * T6)),
+                  ("1 kHz", t1k, synth_noise(_creep(t1k), t1k, 0.5, 0.0, seed))]
+    for what, t, u in cases:
+        mask, thr = find_spikes(u, t)
+        assert not mask.any(), (what, t[mask])
+        assert np.isfinite(thr) and thr > 0
+
+
+def test_spikes_found_features_kept():
+    """Runs of 1-3 samples, up or down, on the ramp, the dwell and the return are found; a
+    decaying ringing after the release and a 10-sample dropout are features, not spikes."""
+    from taichi_skin.measurements import find_spikes
+    y = synth_noise(_creep(T6), T6, 0.5, 0.0, 3)
+    where = {50: 1, 120: 2, 250: 1, 330: 3, 420: 1, 560: 2}       # first sample: run length
+    spiked = y.copy()
+    for k, (i, n) in enumerate(where.items()):
+        spiked[i:i + n] += (-1) ** k * 20e-6
+    mask, thr = find_spikes(spiked, T6)
+    expect = np.zeros(T6.size, bool)
+    for i, n in where.items():
+        expect[i:i + n] = True
+    assert np.array_equal(mask, expect), (T6[mask], T6[expect])
+    assert 5e-6 < thr < 8e-6                                       # 12 sigma of 0.5 um
+    ring = y.copy()
+    k = np.arange(20)
+    ring[301:321] += 20e-6 * (-1.0) ** k * np.exp(-k / 8)
+    drop = y.copy()
+    drop[400:410] = 0.0
+    for what, u in (("ringing", ring), ("dropout", drop)):
+        assert not find_spikes(u, T6)[0].any(), what
+
+
+def test_screen_spikes_drops_lists_and_keeps(tmp_path):
+    """screen_spikes leaves the spikes out of every column and lists them; drop=False keeps
+    them listed; a screened record is not screened again; a CSV is screened when read."""
+    from taichi_skin.measurements import screen_spikes, spikes_words
+    y = synth_noise(_creep(T6), T6, 0.5, 0.0, 4)
+    y[[100, 400]] += [30e-6, -25e-6]
+    m = Measurement("s", "<s>", T6.copy(), y, flux_nl_min=np.full(T6.size, 5.0),
+                    sigma_m=np.full(T6.size, 0.5e-6), protocol=Protocol(2, 1, 3, 5.0))
+    c = screen_spikes(m)
+    assert c.time_s.size == T6.size - 2 and c.sigma_m.size == c.flux_nl_min.size == c.time_s.size
+    assert np.allclose(c.spikes["time_s"], [1.0, 4.0]) and c.spikes["dropped"]
+    assert 1.0 not in c.time_s and c.protocol is m.protocol
+    assert screen_spikes(c) is c
+    words = spikes_words(c)
+    assert "2 isolated spikes" in words and "left out" in words and "1, 4 s" in words, words
+    k = screen_spikes(m, drop=False)
+    assert k.time_s.size == T6.size and "kept" in spikes_words(k)
+    clean = screen_spikes(Measurement("c", "<c>", T6.copy(), synth_noise(_creep(T6), T6, 0.5)))
+    assert spikes_words(clean) == "" and clean.spikes["time_s"].size == 0
+    path = write_measurement(tmp_path / "spiky.csv", T6, y, meta={"ramp_s": 2.0, "dwell_s": 1.0,
+                                                                  "return_s": 3.0})
+    assert read_measurement(path).time_s.size == T6.size - 2
+    assert read_measurement(path, drop_spikes=False).time_s.size == T6.size
+
+
+def test_heavy_tails_are_not_dropped_as_spikes():
+    """More than 5 % of the samples standing out is heavy-tailed noise: kept, and said."""
+    from taichi_skin.measurements import screen_spikes, spikes_words
+    y = synth_noise(_creep(T6), T6, 0.5, 0.0, 5)
+    idx = np.arange(10, 590, 15)                      # 39 of 601 samples, 6.5 %
+    y[idx] += 20e-6 * (-1.0) ** np.arange(idx.size)
+    c = screen_spikes(Measurement("h", "<h>", T6.copy(), y))
+    assert c.time_s.size == T6.size and not c.spikes["dropped"]
+    assert "heavy-tailed" in spikes_words(c)
