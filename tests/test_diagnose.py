@@ -267,7 +267,10 @@ def test_laser_spikes_are_left_out_not_taken_for_physics(model, tmp_path):
     screened = [screen_spikes(m) for m in data.values()]
     for m in screened:
         assert sorted(m.spikes["time_s"]) == sorted(T[at]), m.spikes["time_s"]
-    fp = dg.fingerprints(_scene(), [screened[0]], FREE)     # on the times that are left
+    # on the times that are left; four candidates keep the solve short (the ranking over
+    # all eight is the other tests')
+    fp = dg.fingerprints(_scene(), [screened[0]], FREE, candidates=[
+        "valve_lag", "second_maxwell", "standoff_jet", "sensor_drift"])
     control = dg.diagnose(fp.scene, [screened[0]], FREE, fp=fp, confirm_mode="linear",
                           floor=False, out=tmp_path / "control")
     assert control.code == "no_effect_needed", control.verdict
