@@ -2,7 +2,7 @@
 
     python studies/blind_trials.py [--trials 40] [--pairs 4] [--unknown 0] [--seed 1]
                                    [--lattice tiny] [--noise-um 0.2 2.0] [--size 0.2 5.0]
-                                   [--noise-corr 0 0]
+                                   [--noise-corr 0 0] [--spikes 0 0]
 
 The tests hide each effect once, at one size and one noise level. This study asks how the
 diagnosis does on data it was not tuned on: each trial hides one built-in effect (or none:
@@ -10,8 +10,9 @@ a control) at a random size (its test size times a log-uniform factor in --size,
 sign where the effect has one, a random time constant for the second Maxwell branch, unequal
 pre-tension along x and y), adds white noise of a random level (log-uniform in --noise-um;
 --noise-corr LO HI: AR(1) noise instead, its lag-1 correlation uniform in LO..HI, a sensor
-that filters internally) that the diagnosis is NOT told (it estimates the noise from the
-data), and diagnoses it blind over all eight candidates (linearised confirmation of the top
+that filters internally; --spikes LO HI: that many isolated laser spikes of 15-60x the
+noise on top, which the screening must leave out) that the diagnosis is NOT told (it
+estimates the noise from the data), and diagnoses it blind over all eight candidates (linearised confirmation of the top
 3). Pairs hide two
 effects and run two rounds (diagnose_loop).
 
@@ -158,14 +159,48 @@ def draw_trials(n: int, n_pairs: int, rng, n_unknown: int = 0) -> list[dict]:
         t["seed"] = int(rng.integers(1 << 30))
         # AR(1) noise only when asked for: white-noise draws of a seed stay as they were
         t["noise_corr"] = float(rng.uniform(*NOISE_CORR)) if NOISE_CORR[1] > 0 else 0.0
+        t["spikes"] = draw_spikes(t) if SPIKES[1] > 0 else []
     return trials
+
+
+def draw_spikes(trial) -> list:
+    """Isolated laser spikes (speckle, a hair): a count uniform in --spikes, each 1-3 samples
+    of +-15..40x the trial's noise, at least 10 samples apart, anywhere in the record. Drawn
+    from the trial's own seed, so the other draws of a seed stay as they were."""
+    rng = np.random.default_rng(trial["seed"] + 7)
+    n = int(rng.integers(SPIKES[0], SPIKES[1] + 1))
+    at = []
+    while len(at) < n:
+        i = int(rng.integers(5, len(T) - 8))
+        if all(abs(i - j) >= 10 for j in at):
+            at.append(i)
+    return [(i, int(rng.integers(1, 4)),
+             float(rng.choice([-1.0, 1.0]) * rng.uniform(15.0, 60.0) * trial["noise_um"] * 1e-6))
+            for i in sorted(at)]
+
+
+def spiked(u, trial):
+    out = u.copy()
+    for i, n, a in trial.get("spikes", []):
+        out[i:i + n] += a
+    return out
 
 
 def measurement(u, trial) -> Measurement:
     return Measurement(f"trial_{trial['id']}", "<synthetic>", T.copy(),
-                       synth_noise(u, T, trial["noise_um"], 0.0, trial["seed"],
-                                   corr=trial.get("noise_corr", 0.0)),
+                       spiked(synth_noise(u, T, trial["noise_um"], 0.0, trial["seed"],
+                                          corr=trial.get("noise_corr", 0.0)), trial),
                        protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
+
+
+def spike_score(m, trial) -> str:
+    """'found/injected' spike samples left out by the screening, and '+k' samples wrongly
+    taken for spikes (none is right on a clean record)."""
+    from taichi_skin.measurements import screen_spikes
+    flagged = {round(float(t), 6) for t in screen_spikes(m, drop=False).spikes["time_s"]}
+    true = {round(float(T[i + k]), 6) for i, n, _ in trial.get("spikes", []) for k in range(n)}
+    extra = len(flagged - true)
+    return f"{len(flagged & true)}/{len(true)}" + (f"+{extra}" if extra else "")
 
 
 def score_single(trial, ana, v, confs) -> dict:
@@ -255,17 +290,18 @@ def run_full(scene, trial, u, confirm_mode: str, tmp: Path) -> dict:
     from taichi_skin.fit import fit
     from taichi_skin.simulate import apply_overrides
     m = measurement(u, trial)
+    spikes = spike_score(m, trial)
     fr = fit(scene, [m], FREE, max_iter=12)
     fitted = apply_overrides(scene, fr.overrides)
     if len(trial["kinds"]) > 1:
-        return score_pair(trial, dg.diagnose_loop(
+        return dict(score_pair(trial, dg.diagnose_loop(
             fitted, [m], FREE, rounds=2, fit_base=False, confirm_mode=confirm_mode,
-            out=tmp / f"trial_{trial['id']}"))
+            out=tmp / f"trial_{trial['id']}")), spikes=spikes)
     res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm_mode, floor=False,
                       out=tmp / f"trial_{trial['id']}")
     score = score_unknown if trial.get("unknown") else score_single
-    return score(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
-                 res.confirmations)
+    return dict(score(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
+                      res.confirmations), spikes=spikes)
 
 
 def summary(rows, wall_s) -> str:
@@ -298,6 +334,7 @@ def summary(rows, wall_s) -> str:
              "(alternatives) | refit/noise | outcome |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         corr = f", lag-1 {r['noise_corr']:.2f}" if r.get("noise_corr") else ""
+        corr += f", spikes {r['spikes']}" if r.get("spikes", "0/0") != "0/0" else ""
         lines.append(f"| {r['id']} | {r['kinds']} | {r['params']} | {r['noise_um']:.2f} "
                      f"({r['noise_est_um']:.2f}{corr}) | {r['raw_over_noise']:.1f} | {r['rel']:.1f} | {r['code']} | "
                      f"{r['winner']} ({r['alternatives']}) | {r['refit_over_noise']:.2f} | "
@@ -315,7 +352,7 @@ def write(rows, wall_s):
 
 
 def main():
-    global SIZE, NOISE_UM, NOISE_CORR, OUT
+    global SIZE, NOISE_UM, NOISE_CORR, SPIKES, OUT
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=40, help="single-effect trials and controls")
     ap.add_argument("--pairs", type=int, default=4, help="trials with two effects hidden")
@@ -332,6 +369,9 @@ def main():
     ap.add_argument("--noise-um", type=float, nargs=2, default=(0.2, 2.0))
     ap.add_argument("--noise-corr", type=float, nargs=2, default=(0.0, 0.0),
                     help="range of the noise's lag-1 correlation (AR(1), uniform; 0 0: white)")
+    ap.add_argument("--spikes", type=int, nargs=2, default=(0, 0),
+                    help="range of the number of isolated laser spikes per trial (uniform; "
+                         "each 1-3 samples of 15-60x the noise; 0 0: none)")
     ap.add_argument("--size", type=float, nargs=2, default=(0.2, 5.0),
                     help="range of the factor on the tests' effect sizes (log-uniform)")
     ap.add_argument("--only", type=int, nargs="+", help="run these trial ids of the draw")
@@ -352,6 +392,10 @@ def main():
                  "values 0 <= low <= high < 1")
     SIZE, NOISE_UM, OUT = tuple(args.size), tuple(args.noise_um), args.out
     NOISE_CORR = tuple(args.noise_corr)
+    if not 0 <= args.spikes[0] <= args.spikes[1] <= 40:
+        ap.error(f"--spikes {args.spikes[0]} {args.spikes[1]}: allowed two counts "
+                 "0 <= low <= high <= 40")
+    SPIKES = tuple(args.spikes)
     t0 = time.time()
     rng = np.random.default_rng(args.seed)
     trials = draw_trials(args.trials, args.pairs, rng, args.unknown)
