@@ -433,6 +433,26 @@ def _stick_out(t, u, k):
     return out
 
 
+def _off_chord(t, u, k, side):
+    """For every run of k samples (i .. i+k-1): its least excursion, on `side`, off the chord
+    through its two neighbours u[i-1] and u[i+k]. A smooth bend lies on one side of the
+    lines extrapolated from either side of the run (its tangents) and on the other side of
+    the chord; a spike lies on the same side of both, even on a steep slope in the slope's
+    direction, where the running median cannot tell it from a monotone piece."""
+    n = u.size
+    out = np.full(n, -np.inf)
+    i = np.arange(1, n - k)
+    if i.size == 0:
+        return out
+    lo = np.full(i.size, np.inf)
+    for j in range(k):
+        c = i + j
+        chord = u[i - 1] + (u[i + k] - u[i - 1]) * (t[c] - t[i - 1]) / (t[i + k] - t[i - 1])
+        lo = np.minimum(lo, side[i] * (u[c] - chord))
+    out[i] = lo
+    return out
+
+
 def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarray, float]:
     """Isolated spikes of a laser record (speckle, a hair, a lost return): runs of at most
     `run` samples that all stand out, on one side, by more than `sigmas` noise sigmas of the
@@ -440,7 +460,8 @@ def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarr
     the peak at the release and the release jump are not: one of the lines follows them),
     and by half as much of the running median of 2 run + 1 samples (which passes monotone
     pieces unchanged: a sharp but monotone transient, such as a valve-lagged release, is
-    not a spike). The strongest run is taken out and the rest looked at again (a spike
+    not a spike) or of the chord through the run's neighbours (_off_chord: a spike on a
+    steep slope, in the slope's direction, is monotone but off the chord). The strongest run is taken out and the rest looked at again (a spike
     next to a spike); more than `run` flagged samples within 10 are a feature (a ringing),
     kept. Returns the mask and the threshold (m). The sigma is the white-noise level from
     second differences, at least the record's quantisation step and 1e-6 of its peak."""
@@ -465,6 +486,7 @@ def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarr
             for j in range(k):
                 off[:so.size - j] = np.minimum(off[:so.size - j], np.sign(so[:so.size - j])
                                                * dk[j:])
+            off = np.maximum(off, _off_chord(tk, uk, k, np.sign(so)))
             so = np.where(off > 0.5 * thr, np.abs(so), 0.0)
             j = int(np.argmax(so))
             if so[j] > best * (1 + 1e-9 * (k - 1)):     # a shorter run wins a tie

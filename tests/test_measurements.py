@@ -304,6 +304,24 @@ def test_spikes_found_features_kept():
         assert not find_spikes(u, T6)[0].any(), what
 
 
+def test_spikes_on_a_steep_slope_are_found():
+    """Runs of 2-3 samples of 15 um (30 sigma) at the steep end of the ramp and in the fast
+    recovery after a lagged release (0.12 and 0.3 s after it, past the 30 ms bend), in the
+    direction the curve moves: monotone there, so the running median alone passes them (the
+    detector before the chord test missed all four). Found, five noise draws; the lagged
+    release beside them is not marked."""
+    from taichi_skin.measurements import find_spikes
+    where = {170: (3, 1), 190: (2, 1), 312: (2, -1), 330: (3, -1)}   # run length, sign
+    for seed in range(5):
+        u = synth_noise(_creep(T6, 0.03), T6, 0.5, 0.0, seed)
+        expect = np.zeros(T6.size, bool)
+        for i, (n, sign) in where.items():
+            u[i:i + n] += sign * 15e-6
+            expect[i:i + n] = True
+        mask, _ = find_spikes(u, T6)
+        assert np.array_equal(mask, expect), (seed, T6[mask ^ expect])
+
+
 def test_screen_spikes_drops_lists_and_keeps(tmp_path):
     """screen_spikes leaves the spikes out of every column and lists them; drop=False keeps
     them listed; a screened record is not screened again; a CSV is screened when read."""
