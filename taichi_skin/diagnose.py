@@ -73,6 +73,10 @@ BIC_MIN = 10.0                   # and lower the BIC by at least this ("very str
 NOISE_REACHED = 1.3              # a refit RMSE within 1.3x the noise explains the data
 CLOSE_FACTOR = 2.0               # a rival's linear estimate this near the noise may reach it
 BIC_DECISIVE = 10.0              # Delta BIC between two rivals that decides (Kass-Raftery)
+# a candidate whose linear estimate lies this many times beyond its largest fingerprint
+# level, where that fingerprint is this nonlinear, has an untrustworthy linear rank
+EXTRAPOLATED_LEVEL, NONLINEAR_ETA = 2.0, 0.5
+EXTRA_REFITS = 2                 # at most this many such candidates confirmed beyond the top
 # a confirmation refit stops when a step gains under ~1 chi2 unit (ftol x chi2, chi2 ~ N at
 # the noise): a tenth of BIC_DECISIVE, finer than any decision taken on it
 REFIT_FTOL = (1e-4, 1e-3)
@@ -589,6 +593,7 @@ def _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits) -> dict:
             "rmse_pred_m": float(np.sqrt(np.mean((e_w * s) ** 2))),
             "estimate": est, "estimate_se": se, "singles": singles,
             "dtheta_ln": beta_J.tolist(), "nonlinearity": _nonlinearity(c, Fp),
+            "level_of_estimate": _level_of_estimate(c, est),
             "explained_curve_m": np.split(s * (rp - e_w), splits), "status": "ok",
             "trials": [{"estimate": est_t, "dtheta_ln": (np.linalg.lstsq(
                 Jw, rw - col_t, rcond=None)[0].tolist() if Jw.shape[1] else [])}
@@ -752,6 +757,31 @@ def _estimate_se(c: Candidate, combo, coef, cov_c, est) -> dict:
     for i, k in enumerate(keys):
         out[k] = float(math.sqrt(max(var[i], 0.0))) if np.any(G[i]) else math.nan
     return out
+
+
+def _level_of_estimate(c: Candidate, est) -> float:
+    """How far out the linear estimate lies, in units of the typical size (the largest
+    fingerprint level, 1): the largest |s| of its amplitude parameters (_level_value's s)."""
+    out = 0.0
+    for q in c.amp:
+        p, v = c.cls.params[q], est.get(q)
+        if v is None or not math.isfinite(v) or p.typical == p.off:
+            continue
+        if p.log and p.off > 0 and p.typical > 0:
+            sv = math.log(v / p.off) / math.log(p.typical / p.off) if v > 0 else math.inf
+        else:
+            sv = (v - p.off) / (p.typical - p.off)
+        out = max(out, abs(sv))
+    return out
+
+
+def _rank_untrustworthy(row) -> bool:
+    """A linear rank that says little: the estimate extrapolates a strongly nonlinear
+    fingerprint far beyond its levels (a pre-tension of 18 kPa seen through columns of
+    1.25-5 kPa explained 4 % where its refit may explain all)."""
+    eta = max((x["eta"] for x in row.get("nonlinearity", [])), default=0.0)
+    return (row.get("level_of_estimate", 0.0) > EXTRAPOLATED_LEVEL
+            and eta > NONLINEAR_ETA)
 
 
 def _nonlinearity(c: Candidate, Fp) -> list:
@@ -1147,15 +1177,16 @@ def _usable(entries) -> list:
 
 def _close_rivals(entries, noise) -> list:
     """Linear entries other than the lowest-BIC one whose estimate is within CLOSE_FACTOR x
-    the noise: their own refit may reach the noise too. So may a candidate whose linear
-    estimate could not be evaluated (out of range: a large, nonlinear effect) when the
-    ranking predicted that close."""
+    the noise: their own refit may reach the noise too. So may one whose ranking predicted
+    that close but whose linear estimate could not be evaluated (out of range: a large,
+    nonlinear effect) or evaluated far worse than predicted: the linearisation failed there
+    (a standoff exponent of 1.28 predicted at the noise, evaluated at 2.9x it, whose refit
+    reaches it), so only a refit can tell."""
     ok = _usable(entries)
     win = min(ok, key=lambda e: e["delta_bic"])
-    unverified = [e for e in entries if e not in ok
-                  and e.get("rmse_pred_m", math.inf) <= CLOSE_FACTOR * noise]
-    return [e for e in ok if e["kind"] != win["kind"] and e["rmse_m"] <= CLOSE_FACTOR * noise] \
-        + unverified
+    return [e for e in entries if e["kind"] != win["kind"]
+            and min(e["rmse_m"] if e in ok else math.inf,
+                    e.get("rmse_pred_m", math.inf)) <= CLOSE_FACTOR * noise]
 
 
 def _linear_decisive(entries, noise) -> bool:
@@ -1181,10 +1212,16 @@ def _refit_kinds(entries, noise) -> list:
 
 
 def _chosen(ana, top, kinds=None) -> list:
+    """The candidates to confirm: the top ones by explained fraction; and, when even the
+    first explains less than half of the residual (the ranking has not found its cause),
+    up to EXTRA_REFITS more whose linear rank is untrustworthy (_rank_untrustworthy)."""
     ok = [r for r in ana["ranking"] if r.get("status") == "ok"]
     if kinds:
         return [r for r in ok if r["kind"] in kinds]
-    return ok[:max(top, 1)]
+    rows = ok[:max(top, 1)]
+    if ok and ok[0]["explained"] < 0.5:
+        rows += [r for r in ok[len(rows):] if _rank_untrustworthy(r)][:EXTRA_REFITS]
+    return rows
 
 
 def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=False) -> list:
@@ -1255,7 +1292,8 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=F
                  "std_error": {k: row["estimate_se"].get(k, math.nan) for k in names},
                  "units": {k: c.cls.params[k].unit for k in names},
                  "base_chi2": b[0], "base_rmse_m": b[1], "points_tried": n_tried,
-                 "point": {"estimate": dict(est), "dtheta_ln": dth}}
+                 "point": {"estimate": dict(est), "dtheta_ln": dth},
+                 "rmse_pred_m": row.get("rmse_pred_m", math.nan)}
         if chi is None:
             entry.update(status=f"the model with this effect failed: {status}", rmse_m=math.nan)
         else:

@@ -425,6 +425,43 @@ def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise(monk
     assert dg._linear_decisive(ok + [{**oor, "rmse_pred_m": 1.2e-6}], 0.5e-6)
     assert not dg._linear_decisive([dict(kind="a", status="ok", rmse_m=math.nan)], 0.5e-6)
     assert not dg._linear_decisive([], 0.5e-6)
+    # evaluated far worse than the ranking predicted (the linearisation failed there, as for
+    # a standoff exponent of 1.28 in a blind trial): only a refit can tell, with the winner
+    poor = dict(kind="s", status="ok", rmse_m=2.3e-6, delta_bic=-100.0, rmse_pred_m=0.8e-6)
+    assert not dg._linear_decisive(ok + [poor], 0.5e-6)
+    assert dg._refit_kinds(ok + [poor], 0.5e-6) == ["a", "s"]
+    assert dg._linear_decisive(ok + [{**poor, "rmse_pred_m": 1.5e-6}], 0.5e-6)
+
+
+def test_untrustworthy_linear_ranks_are_confirmed_beyond_the_top():
+    """When even the first candidate explains less than half of the residual, up to two
+    more beyond the top 3 are confirmed whose linear estimate extrapolates a strongly
+    nonlinear fingerprint far beyond its levels (a pre-tension of 24 kPa from columns of at
+    most 5 kPa, nonlinearity 1.5); not a nonlinear one within its levels, not a linear one
+    far out, and none when the first explains most of the residual."""
+    from taichi_skin import diagnose as dg
+
+    def row(kind, ef, level, eta):
+        return dict(kind=kind, status="ok", explained=ef, level_of_estimate=level,
+                    nonlinearity=[{"eta": eta}, {"eta": eta / 2}])
+    ranking = [row("a", 0.16, 0.5, 0.1), row("b", 0.15, 0.3, 0.7), row("c", 0.07, 0.1, 0.0),
+               row("d", 0.05, 0.9, 0.0), row("p", 0.04, 4.8, 1.5), row("v", 0.03, 0.003, 2.7),
+               row("f", 0.02, 6.0, 0.1), row("q", 0.01, 3.0, 0.9), row("r", 0.01, 9.0, 2.0),
+               row("x", 0.0, 0.0, 0.0), dict(kind="bad", status="failed")]
+    ana = {"ranking": ranking}
+    assert [r["kind"] for r in dg._chosen(ana, 3)] == ["a", "b", "c", "p", "q"]
+    ana["ranking"] = [{**ranking[0], "explained": 0.9}] + ranking[1:]
+    assert [r["kind"] for r in dg._chosen(ana, 3)] == ["a", "b", "c"]
+    assert [r["kind"] for r in dg._chosen(ana, 3, kinds=["p"])] == ["p"]
+    from taichi_skin.effects import effect_class
+    c = dg.Candidate("pretension", effect_class("pretension"), "", ["sigma_x_kPa", "sigma_y_kPa"],
+                     [], [], [])
+    assert dg._level_of_estimate(c, {"sigma_x_kPa": 24.2, "sigma_y_kPa": 24.2}) == \
+        pytest.approx(24.2 / 5.0)
+    c = dg.Candidate("volumetric_creep", effect_class("volumetric_creep"), "", ["tau_v_ratio"],
+                     [], [], [])
+    assert dg._level_of_estimate(c, {"tau_v_ratio": 100.0}) == pytest.approx(2.0)
+    assert dg._level_of_estimate(c, {"tau_v_ratio": 0.1}) == pytest.approx(1.0)
 
 
 def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
