@@ -21,9 +21,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--lattice", default="coarse")
+    ap.add_argument("--lattice", default="coarse", choices=("tiny", "coarse", "standard"))
     ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--subjects", nargs="+", default=["young", "elderly"])
+    ap.add_argument("--subjects", nargs="+", default=["young", "elderly"],
+                    choices=("young", "elderly"))
     ap.add_argument("--json", default=str(ROOT / "outputs" / "benchmarks" / "peer.json"))
     args = ap.parse_args()
     try:

@@ -130,6 +130,13 @@ def _level_value(p: Param, s: float) -> float:
     return p.off + s * (p.typical - p.off)
 
 
+def _level_of(p: Param, v: float) -> float:
+    """The inverse of _level_value: the fraction s of the way from off to typical at v."""
+    if p.log and p.off > 0 and p.typical > 0:
+        return math.log(v / p.off) / math.log(p.typical / p.off) if v > 0 else math.inf
+    return (v - p.off) / (p.typical - p.off)
+
+
 def _from_coefficient(p: Param, level_value: float, c: float) -> float:
     """Linear estimate: the column at level_value, scaled by c."""
     if p.log and p.off > 0 and level_value > 0:
@@ -762,17 +769,10 @@ def _estimate_se(c: Candidate, combo, coef, cov_c, est) -> dict:
 def _level_of_estimate(c: Candidate, est) -> float:
     """How far out the linear estimate lies, in units of the typical size (the largest
     fingerprint level, 1): the largest |s| of its amplitude parameters (_level_value's s)."""
-    out = 0.0
-    for q in c.amp:
-        p, v = c.cls.params[q], est.get(q)
-        if v is None or not math.isfinite(v) or p.typical == p.off:
-            continue
-        if p.log and p.off > 0 and p.typical > 0:
-            sv = math.log(v / p.off) / math.log(p.typical / p.off) if v > 0 else math.inf
-        else:
-            sv = (v - p.off) / (p.typical - p.off)
-        out = max(out, abs(sv))
-    return out
+    levels = [abs(_level_of(c.cls.params[q], est[q])) for q in c.amp
+              if math.isfinite(est.get(q, math.nan))
+              and c.cls.params[q].typical != c.cls.params[q].off]
+    return max(levels, default=0.0)
 
 
 def _rank_untrustworthy(row) -> bool:
