@@ -284,7 +284,7 @@ def run_pair(scene, trial, u, tmp: Path) -> dict:
         out=tmp / f"pair_{trial['id']}"))
 
 
-def run_full(scene, trial, u, confirm_mode: str, tmp: Path) -> dict:
+def run_full(scene, trial, u, confirm_mode: str, tmp: Path, quiet=True) -> dict:
     """The user's pipeline: fit the base (fit.fit), then diagnose (one round, or two for a
     pair) with the confirmation mode of the CLI."""
     from taichi_skin.fit import fit
@@ -296,9 +296,9 @@ def run_full(scene, trial, u, confirm_mode: str, tmp: Path) -> dict:
     if len(trial["kinds"]) > 1:
         return dict(score_pair(trial, dg.diagnose_loop(
             fitted, [m], FREE, rounds=2, fit_base=False, confirm_mode=confirm_mode,
-            out=tmp / f"trial_{trial['id']}")), spikes=spikes)
+            out=tmp / f"trial_{trial['id']}", quiet=quiet)), spikes=spikes)
     res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm_mode, floor=False,
-                      out=tmp / f"trial_{trial['id']}")
+                      out=tmp / f"trial_{trial['id']}", quiet=quiet)
     score = score_unknown if trial.get("unknown") else score_single
     return dict(score(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
                       res.confirmations), spikes=spikes)
@@ -375,6 +375,8 @@ def main():
     ap.add_argument("--size", type=float, nargs=2, default=(0.2, 5.0),
                     help="range of the factor on the tests' effect sizes (log-uniform)")
     ap.add_argument("--only", type=int, nargs="+", help="run these trial ids of the draw")
+    ap.add_argument("--verbose", action="store_true",
+                    help="the full pipeline's diagnosis stages and refits as they run")
     ap.add_argument("--out", type=Path, default=OUT, help=f"folder (default {OUT})")
     args = ap.parse_args()
     for key, n in (("--trials", args.trials), ("--pairs", args.pairs),
@@ -433,7 +435,7 @@ def main():
             score = score_unknown if t.get("unknown") else score_single
             s = score(t, anas[i], dg.verdict(anas[i], confs[i]), confs[i])
         elif args.pipeline == "full":
-            s = run_full(scene, t, truths[i], args.confirm, OUT / "full")
+            s = run_full(scene, t, truths[i], args.confirm, OUT / "full", not args.verbose)
         else:
             print(f"pair trial {t['id']}: {'+'.join(t['kinds'])} ...", flush=True)
             s = run_pair(scene, t, truths[i], OUT / "pairs")
