@@ -80,6 +80,9 @@ EXTRA_REFITS = 2                 # at most this many such candidates confirmed b
 # a confirmation refit stops when a step gains under ~1 chi2 unit (ftol x chi2, chi2 ~ N at
 # the noise): a tenth of BIC_DECISIVE, finer than any decision taken on it
 REFIT_FTOL = (1e-4, 1e-3)
+PROFILE_SCALES = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0)   # effect sizes x typical _profile visits
+PROFILE_ITER = 4                 # free-parameter iterations at each profile point
+START_BACKOFFS = 2               # a refit start where the model fails: moved back this often
 FLOOR_FACTOR = 2.0               # refuse a missing-physics verdict below 2x the floor
 PHI_MAX = 0.9                    # laser noise correlated over at most ~10 samples (AR(1))
 S1_BAND = 1.5                    # its second differences within this factor of AR(1)'s
@@ -596,6 +599,7 @@ def _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits) -> dict:
             "explained_excess": (float(min(gain / excess, 1.0)) if excess > 0 else 0.0),
             "columns": [col.label for col in combo], "coef": coef.tolist(), "k": len(combo),
             "tied": [list(col.amp) for col in combo if len(col.amp) > 1],
+            "interchangeable": _interchangeable(c, Fw),
             "delta_bic_lin": best["bic_lin"] - chi2_lin,
             "rmse_pred_m": float(np.sqrt(np.mean((e_w * s) ** 2))),
             "estimate": est, "estimate_se": se, "singles": singles,
@@ -605,6 +609,22 @@ def _rank_candidate(c, Q, Jw, rw, rp, s, N, chi2_lin, excess, splits) -> dict:
             "trials": [{"estimate": est_t, "dtheta_ln": (np.linalg.lstsq(
                 Jw, rw - col_t, rcond=None)[0].tolist() if Jw.shape[1] else [])}
                 for est_t, col_t in (fam["trials"] if fam is not None else [])]}
+
+
+def _interchangeable(c: Candidate, Fw) -> list:
+    """Amplitude parameters whose own ("alone") columns at one level give the same curves
+    (within 1e-3): the data cannot tell them apart, only their pattern (sigma_x and sigma_y
+    seen from the jet axis of a lattice symmetric in x and y)."""
+    alone = [col for col in c.columns if len(col.amp) == 1 and not col.shape
+             and len(c.amp) > 1 and id(col) in Fw]
+    out = []
+    for i, a in enumerate(alone):
+        for b in alone[i + 1:]:
+            fa, fb = Fw[id(a)], Fw[id(b)]
+            if a.level == b.level and np.linalg.norm(fa) > 0 and \
+                    np.linalg.norm(fa - fb) <= 1e-3 * np.linalg.norm(fa):
+                out.append([a.amp[0], b.amp[0]])
+    return out
 
 
 def _estimate(c: Candidate, combo, coef) -> dict:
@@ -990,6 +1010,32 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
                             lin.get(row["kind"]), jacobian_lattice, which=(1,),
                             prior=e if e.get("status") == "ok" else None,
                             rival=_rival(out[:i] + out[i + 1:], noise))
+    # a nonlinear effect whose linear estimate lies far beyond its fingerprints and whose
+    # refit did not win: its starts were guesses (a 20 kPa pre-tension that the moduli had
+    # absorbed sits in another basin than any of them); profile its size (_profile) and
+    # refit from the profile's best point
+    profiled = set()
+    for i, (row, e) in enumerate(zip(rows, out)):
+        if _rank_untrustworthy(row) and e is not _bic_best(out):
+            profiled.add(i)
+            alt = _profiled_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter,
+                                  quiet, jacobian_lattice, _rival(out[:i] + out[i + 1:], noise))
+            if alt is not None and (e.get("status") != "ok" or e.get("no_gain")
+                                    or alt["chi2"] < e["chi2"]):
+                out[i] = alt
+    # a tied refit (sigma_x = sigma_y: its column moved them together) that is not the
+    # winner: the data may want them unequal, which the tied fit cannot reach and an untied
+    # one started equal cannot leave (a response symmetric in them has no first-order
+    # difference there): once more untied, from a one-sided start (_untied_start)
+    for i, (row, e) in enumerate(zip(rows, out)):
+        if e.get("tied") and i not in profiled and e is not _bic_best(out):
+            alt = _refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
+                         None, jacobian_lattice, which=(0,), untie=True,
+                         rival=_rival(out[:i] + out[i + 1:], noise))
+            if alt.get("status") == "ok" and not alt.get("no_gain") and \
+                    (e.get("status") != "ok" or alt["chi2"] < e["chi2"]):
+                alt["tied_refit_rmse_m"] = e.get("rmse_m", math.nan)
+                out[i] = alt
     # the optimiser's budget must not decide: a refit stopped by its evaluation limit that
     # its own Gauss-Newton forecast puts within BIC_DECISIVE of the best goes on once from
     # where it stopped; if it is still unsettled after that, the verdict names it beside
@@ -1016,6 +1062,12 @@ def _unsettled(e, entries) -> bool:
     best = min(x["delta_bic"] for x in others)
     gain = e["chi2"] - min(fr.chi2_forecast, e["chi2"])
     return e["delta_bic"] > best and e["delta_bic"] - gain < best + BIC_DECISIVE
+
+
+def _bic_best(entries):
+    """The entry with the lowest Delta BIC among usable refits (None if none)."""
+    ok = [e for e in _usable(entries) if not e.get("no_gain")]
+    return min(ok, key=lambda e: e["delta_bic"]) if ok else None
 
 
 def _rival(entries, noise):
@@ -1051,8 +1103,112 @@ def _tie_groups(row, fit_names) -> list[list[str]]:
     return groups + [[q] for q in fit_names if q not in tied]
 
 
+def _profile(fp: Fingerprints, ms, c: Candidate, row, lead, lattice, quiet,
+             jacobian_lattice) -> dict | None:
+    """The misfit along the size of an effect (profile likelihood): the amplitude
+    parameters `lead` at PROFILE_SCALES x typical, on the estimate's side of off (the other
+    amplitudes a little on, shape parameters at the estimate), the free parameters refitted at each (PROFILE_ITER
+    iterations) from the previous size's values: a continuation that follows the basin
+    where the moduli take up what the effect does not. Up to 1.5x the linear estimate's
+    size; stops where the model fails or the misfit has risen twice. Returns the best
+    point: chi2, effect values, the free parameters' step (dtheta_ln)."""
+    from .simulate import apply_overrides
+    base_dir = Path(fp.scene.source).parent if fp.scene.source else None
+    top = max(1.5 * row.get("level_of_estimate", 0.0), 2.0)
+    est = row["estimate"]        # on the side of off where the estimate lies
+    side = {q: -1.0 if math.isfinite(est.get(q, math.nan))
+            and c.cls.params[q].typical != c.cls.params[q].off
+            and _level_of(c.cls.params[q], est[q]) < 0 else 1.0 for q in lead}
+    theta = [0.0] * len(fp.free)
+    best, rises = None, 0
+    for s in [x for x in PROFILE_SCALES if x <= top]:
+        vals = dict(_clip_values(c, row["estimate"]))
+        for q in c.amp:
+            p = c.cls.params[q]
+            vals[q] = _level_value(p, side[q] * s) if q in lead else _a_little(p, 1.0)
+        if any(not (c.cls.params[q].lower <= vals[q] <= c.cls.params[q].upper) for q in lead):
+            break
+        spec = {"kind": _kind_for_scene(c.kind, base_dir), **vals}
+        sc = apply_overrides(fp.scene, _with_effect(fp, theta, spec))
+        sc.name, sc.source = fp.scene.name, fp.scene.source
+        try:
+            fr = fitmod.fit(sc, ms, list(fp.free), lattice=lattice, max_iter=PROFILE_ITER,
+                            quiet=True, tolerance=fp.scene.solver.tolerance,
+                            jacobian_lattice=jacobian_lattice)
+        except (FitError, ValueError):
+            break
+        theta = [math.log(fr.values[n] / p.value) for n, p in zip(fp.free, fp.params)]
+        _say(quiet, f"diagnose: profile of {c.kind} at {s:g} x typical ("
+             + ", ".join(f"{q} = {vals[q]:.4g}" for q in c.amp)
+             + f"): RMSE {fr.rmse * 1e6:.3f} um")
+        if best is None or fr.chi2 < best["chi2"]:
+            best, rises = {"chi2": fr.chi2, "rmse_m": fr.rmse, "values": vals,
+                           "dtheta_ln": list(theta),
+                           "lead": list(lead), "scale": s}, 0
+        else:
+            rises += 1
+            if rises >= 2:
+                break
+    return best
+
+
+def _profiled_refit(fp, ana, ms, c: Candidate, row, lattice, max_iter, quiet,
+                    jacobian_lattice, rival) -> dict | None:
+    """_profile along the estimate's direction (all amplitudes together) and, for
+    amplitudes a column tied, along each alone; _refit from the best point (untied when
+    that was an alone direction; of parameters the data see alike, one only). None when
+    no profile point ran."""
+    dirs, alike = [list(c.amp)], row.get("interchangeable", [])
+    for q in [q for g in row.get("tied", []) for q in g if len(c.amp) > 1]:
+        if not any(q in g and d[0] in g for g in alike for d in dirs[1:]):
+            dirs.append([q])
+    pts = [pt for pt in (_profile(fp, ms, c, row, d, lattice, quiet, jacobian_lattice)
+                         for d in dirs) if pt is not None]
+    if not pts:
+        return None
+    pt = min(pts, key=lambda x: x["chi2"])
+    e = _refit(fp, ana, ms, c, {**row, "estimate": {**row["estimate"], **pt["values"]}},
+               lattice, max_iter, quiet, None, jacobian_lattice, which=(0,), rival=rival,
+               untie=len(pt["lead"]) < len(c.amp) and bool(row.get("tied")),
+               start_at=(pt["dtheta_ln"], pt["values"]))
+    if e.get("status") == "ok":
+        e["profiled"] = {"scale": pt["scale"], "lead": pt["lead"], "rmse_m": pt["rmse_m"]}
+    return e
+
+
+def _toward(sv: dict, small: dict) -> dict:
+    """Each start value halfway toward its "a little" value."""
+    return {q: 0.5 * (v + small[q]) for q, v in sv.items()}
+
+
+def _untied_start(c: Candidate, row, start_v: dict) -> dict:
+    """One-sided start of an untied refit: in each group a column tied, the parameter whose
+    own ("alone") column explains most, at that column's linear estimate (else the group's
+    sum), the others switched on a little."""
+    singles = {s["column"]: s for s in row.get("singles", [])}
+    alone = {col.amp[0]: (col, singles[col.label]) for col in c.columns
+             if len(col.amp) == 1 and not col.shape and col.label in singles}
+    out = dict(start_v)
+    for g in row.get("tied", []):
+        g = [q for q in g if q in start_v]
+        if len(g) < 2:
+            continue
+        lead = max(g, key=lambda q: alone[q][1]["explained"] if q in alone else -1.0)
+        p = c.cls.params[lead]
+        if lead in alone and alone[lead][1]["coef"] > 0:
+            col, single = alone[lead]
+            out[lead] = _from_coefficient(p, col.values[lead], single["coef"])
+        else:
+            out[lead] = sum(start_v[q] for q in g)
+        for q in g:
+            if q != lead:
+                out[q] = _a_little(c.cls.params[q], out[lead])
+    return _start_and_bounds(c, {"estimate": out}, list(out))[0]
+
+
 def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quiet,
-           lin=None, jacobian_lattice=None, which=(0, 1), prior=None, rival=None) -> dict:
+           lin=None, jacobian_lattice=None, which=(0, 1), prior=None, rival=None,
+           untie=False, start_at=None) -> dict:
     """fit.fit with the free parameters plus the candidate's (mode "fit" of confirm).
 
     Start: the best point of the linearised path (`lin`, from _confirm_linear), else the
@@ -1066,7 +1222,9 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     together are fitted as one tied value (_tie_groups). which: the starts to try, by
     preference (0: the path's point where it beat the base, else the effect switched on a
     little; 1: the other; 2: on from the end of prior's fit, confirm's second round for a
-    refit stopped by its evaluation limit); prior: an entry of an earlier call whose fit competes with these
+    refit stopped by its evaluation limit); untie: every parameter fitted on its own, the
+    only start _untied_start's (or start_at); start_at: (dtheta_ln, effect values), the
+    only start (a _profile point); prior: an entry of an earlier call whose fit competes with these
     (confirm runs the second start only where it is needed); rival: the chi2 of another
     candidate's refit that reached the noise (fit.fit stops once this one cannot come near
     it: the entry is marked "out_of_reach", its figures those of the stopping point)."""
@@ -1076,8 +1234,13 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     aic0, bic0 = _aic_bic(ana["chi2_actual"], k0, N)
     names = _effect_free_params(c, row)
     fit_names = _fit_free(names, row["estimate"])
-    groups = _tie_groups(row, fit_names)
+    groups = [[q] for q in fit_names] if untie else _tie_groups(row, fit_names)
     start_v, bnds = _start_and_bounds(c, row, fit_names)
+    if start_at is not None:
+        start_v = _start_and_bounds(c, {"estimate": {q: start_at[1][q] for q in fit_names}},
+                                    fit_names)[0]
+    elif untie:
+        start_v = _untied_start(c, row, start_v)
     vals = _clip_values(c, row["estimate"])
     vals.update(start_v)
     i = len(fp.scene.effects)
@@ -1091,7 +1254,14 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     small = {q: _a_little(c.cls.params[q], start_v[q]) for q in fit_names}
     starts = [(row["dtheta_ln"], {**vals, **start_v}, start_v),
               ([0.0] * k0, {**vals, **small}, small)]
-    if lin and lin.get("status") == "ok" and lin.get("point"):   # the path's best point
+    entry["untied"] = untie
+    if start_at is not None:
+        starts[0] = (list(start_at[0]), {**vals, **start_v}, start_v)
+        which = (0,)
+    elif untie:          # from the base's free values; a start with all a little on is
+        starts[0] = ([0.0] * k0, {**vals, **start_v}, start_v)    # equal again: not tried
+        which = (0,)
+    elif lin and lin.get("status") == "ok" and lin.get("point"):   # the path's best point
         pt = lin["point"]
         sv = _start_and_bounds(c, {"estimate": pt["estimate"]}, fit_names)[0]
         first = (pt["dtheta_ln"], {**_clip_values(c, pt["estimate"]), **sv}, sv)
@@ -1101,32 +1271,43 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
     best, errors = (prior or {}).get("fit"), []
     n_ev = (prior or {}).get("n_evaluations", 0)
     for j in which:
-        if j == 2:                     # on from where the prior refit stopped (_unsettled)
-            sc = copy.deepcopy(prior["fit"].scene)
-            sv = {q: prior["fit"].values[gname(g)] for g in groups for q in g}
-            solved, how = None, "on from its evaluation limit at"
-        else:
-            dtheta, start_vals, sv = starts[j]
-            spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
-            ov = _with_effect(fp, dtheta, spec)
-            # the path's member at this very start: its curves are the first evaluation
-            solved = (lin.get("model") if lin and lin.get("status") == "ok"
-                      and lin.get("scene_overrides") == ov
-                      and lattice in (None, fp.scene.lattice.preset) else None)
-            sc, how = apply_overrides(fp.scene, ov), "from"
-        sc.name, sc.source = fp.scene.name, fp.scene.source
-        _say(quiet, f"diagnose: refit with {c.kind} ({', '.join(fit_names)} free) {how} "
-             + ", ".join(f"{q} = {v:.4g}" for q, v in sv.items()))
-        try:
-            fr = fitmod.fit(sc, ms, free2, start={gname(g): sv[g[0]] for g in groups},
-                            bounds={gname(g): bnds[g[0]] for g in groups},
-                            lattice=lattice, max_iter=max_iter, quiet=quiet,
-                            tolerance=fp.scene.solver.tolerance,
-                            jacobian_lattice=jacobian_lattice,
-                            ftol=float(np.clip(1.0 / N, *REFIT_FTOL)), rival_chi2=rival,
-                            start_models=solved if jacobian_lattice else None)
-        except (FitError, ValueError) as exc:
-            errors.append(str(exc))
+        for _ in range(START_BACKOFFS + 1):
+            if j == 2:                 # on from where the prior refit stopped (_unsettled)
+                sc = copy.deepcopy(prior["fit"].scene)
+                sv = {q: prior["fit"].values[gname(g)] for g in groups for q in g}
+                solved, how = None, "on from its evaluation limit at"
+            else:
+                dtheta, start_vals, sv = starts[j]
+                spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
+                ov = _with_effect(fp, dtheta, spec)
+                # the path's member at this very start: its curves are the first evaluation
+                solved = (lin.get("model") if lin and lin.get("status") == "ok"
+                          and lin.get("scene_overrides") == ov
+                          and lattice in (None, fp.scene.lattice.preset) else None)
+                sc, how = apply_overrides(fp.scene, ov), "from"
+            sc.name, sc.source = fp.scene.name, fp.scene.source
+            _say(quiet, f"diagnose: refit with {c.kind} ({', '.join(fit_names)} free) {how} "
+                 + ", ".join(f"{q} = {v:.4g}" for q, v in sv.items()))
+            try:
+                fr = fitmod.fit(sc, ms, free2, start={gname(g): sv[g[0]] for g in groups},
+                                bounds={gname(g): bnds[g[0]] for g in groups},
+                                lattice=lattice, max_iter=max_iter, quiet=quiet,
+                                tolerance=fp.scene.solver.tolerance,
+                                jacobian_lattice=jacobian_lattice,
+                                ftol=float(np.clip(1.0 / N, *REFIT_FTOL)), rival_chi2=rival,
+                                start_models=solved if jacobian_lattice else None)
+                break
+            except (FitError, ValueError) as exc:
+                fr = None
+                errors.append(str(exc))
+                # a start beyond where the model runs (an extrapolated linear estimate of a
+                # nonlinear effect: a 30 kPa uniaxial pre-tension diverges at once) is moved
+                # halfway toward the effect switched on a little, at most twice
+                if j == 2 or "at the start values" not in str(exc) or sv == small:
+                    break
+                sv = _toward(sv, small)
+                starts[j] = (starts[j][0], {**starts[j][1], **sv}, sv)
+        if fr is None:
             continue
         n_ev += fr.n_evaluations
         if best is None or fr.chi2 < best.chi2:
@@ -1485,6 +1666,11 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         how = "refit" if win["mode"] == "fit" else "linearised refit"
         text += (f"; {how} RMSE {um(win['base_rmse_m'])} -> {um(win['rmse_m'])} against a "
                  f"noise of {um(noise)} (Delta BIC {win['delta_bic']:+.4g}); {pars}.")
+        swap = [g for g in row.get("interchangeable", [])
+                if len({round(win["values"].get(q, 0.0), 12) for q in g}) > 1]
+        if swap:
+            text += (" " + "; ".join(" and ".join(g) for g in swap) + " act alike on these "
+                     "data: which one is the larger is not determined, only the pair.")
         if row["kind"] != best["kind"]:
             text += (f" (First by explained fraction: {best['kind']}, "
                      f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
@@ -1696,6 +1882,14 @@ def _status(conf: dict) -> str:
                 "out of reach of the best refit)")
     if conf.get("tied"):
         return f"{conf['status']} (tied: {'; '.join(' = '.join(g) for g in conf['tied'])})"
+    if conf.get("profiled"):
+        pr = conf["profiled"]
+        return (f"{conf['status']} (from a profile of its size: best at {pr['scale']:g} x "
+                f"typical of {' + '.join(pr['lead'])}, RMSE {_um(pr['rmse_m'])} µm"
+                + ("; untied)" if conf.get("untied") else ")"))
+    if conf.get("untied"):
+        return (f"{conf['status']} (untied, from a one-sided start: the tied refit ended at "
+                f"{_um(conf.get('tied_refit_rmse_m', math.nan))} µm)")
     return conf["status"]
 
 

@@ -371,6 +371,16 @@ def test_verdict_rules_pure():
     v = dg.verdict(dict(ana, ranking=[row, ir]), [dict(c, mode="fit") for c in lin])
     assert v["alternatives"] == []                   # fit refits: their RMSEs decide
     assert dg.verdict(ana, [dict(conf[0], delta_bic=+3.0)])["code"] == "unexplained"
+    # parameters the data see alike (their own columns equal): an unequal pair is said to
+    # be determined as a pair only
+    pt = {**row, "kind": "pretension", "interchangeable": [["sigma_x_kPa", "sigma_y_kPa"]]}
+    unequal = dict(conf[0], kind="pretension", free_added=["sigma_x_kPa", "sigma_y_kPa"],
+                   values={"sigma_x_kPa": 1.0, "sigma_y_kPa": 20.0}, std_error={},
+                   units={"sigma_x_kPa": "kPa", "sigma_y_kPa": "kPa"})
+    text = dg.verdict(dict(ana, ranking=[pt]), [unequal])["text"]
+    assert "sigma_x_kPa and sigma_y_kPa act alike" in text, text
+    equal = dict(unequal, values={"sigma_x_kPa": 5.0, "sigma_y_kPa": 5.0})
+    assert "act alike" not in dg.verdict(dict(ana, ranking=[pt]), [equal])["text"]
     art = dg.verdict(dict(ana, ranking=[dict(row, artefact=True)]), conf)
     assert "measurement artefact" in art["text"] and "Most likely missing" not in art["text"]
     weak = dict(ana, ranking=[dict(row, explained=0.3, explained_excess=0.3)])
@@ -548,6 +558,86 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
         fitmod.resolve_free(sc3, tied)
 
 
+def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
+    """_profile (fit.fit faked): the effect held at 0.5, 1, 2, 4 ... x typical up to 1.5x
+    the linear estimate's size, the free parameters refitted at each from the previous
+    size's values (a continuation); it stops where the model fails or after two rises and
+    returns the best point. _profiled_refit profiles the joint direction and, for a tied
+    pair, each alone, then refits from the best point (untied when an alone one won)."""
+    from types import SimpleNamespace
+    from taichi_skin import diagnose as dg, fit as fitmod
+    scene = _scene()
+    fp = SimpleNamespace(scene=scene, free=FREE, params=[fitmod.resolve_free(scene, n)
+                                                         for n in FREE])
+    c = dg.build_candidates(["pretension"])[0]
+    row = {"kind": "pretension", "estimate": {"sigma_x_kPa": 27.0, "sigma_y_kPa": 27.0},
+           "estimate_se": {}, "dtheta_ln": [0.1, 0.0, 0.0], "level_of_estimate": 5.4,
+           "tied": [["sigma_x_kPa", "sigma_y_kPa"]], "singles": []}
+    seen = []
+
+    def fake_fit(sc, ms, free, start=None, bounds=None, **kw):
+        e = sc.effects[-1].params
+        sx, sy = e["sigma_x_kPa"], e["sigma_y_kPa"]
+        hy = sc.layers[-1].E_inf_MPa
+        seen.append((sx, sy, hy, list(free)))
+        if sx + sy > 45.0:
+            raise fitmod.FitError("the model fails at the start values: diverged")
+        chi2 = 1000.0 - 3.0 * min(sy, 20.0) + sx + 2.0 * max(sy - 20.0, 0)    # best: 0 / 20
+        return SimpleNamespace(chi2=chi2, rmse=math.sqrt(chi2 / 1000.0) * 3e-7,
+                               values={n: (hy * 0.9 if n == "HY.E_inf_MPa" else 1.0)
+                                       for n in free}, std_error={}, warnings=[])
+    monkeypatch.setattr(fitmod, "fit", fake_fit)
+    pt = dg._profile(fp, [], c, row, ["sigma_y_kPa"], None, True, None)
+    ys = [y for _, y, _, _ in seen]
+    assert ys == pytest.approx([2.5, 5.0, 10.0, 20.0, 40.0])          # 16 x > 1.5 x 5.4
+    assert all(f == FREE for *_, f in seen)                  # only the free parameters
+    hys = [h for _, _, h, _ in seen]
+    assert hys[1:] == pytest.approx([0.9 * h for h in hys[:-1]])    # each from the last
+    assert pt["values"]["sigma_y_kPa"] == 20.0 and pt["lead"] == ["sigma_y_kPa"]
+    assert pt["values"]["sigma_x_kPa"] == pytest.approx(
+        dg._level_value(c.cls.params["sigma_x_kPa"], dg.LEVELS[-1]))    # a little on
+    seen.clear()
+    pt = dg._profile(fp, [], c, row, ["sigma_x_kPa", "sigma_y_kPa"], None, True, None)
+    assert [x for x, _, _, _ in seen] == pytest.approx([2.5, 5.0, 10.0, 20.0, 40.0])
+    assert pt["scale"] == 4.0 and pt["chi2"] == 960.0        # 40 + 40 failed: stopped there
+    seen.clear()
+    pt = dg._profile(fp, [], c, row, ["sigma_x_kPa"], None, True, None)
+    assert len(seen) == 3 and pt["scale"] == 0.5             # rose twice: stopped
+    seen.clear()                        # an estimate below off: profiled on that side
+    dg._profile(fp, [], c, dict(row, estimate={"sigma_x_kPa": -9.0, "sigma_y_kPa": -9.0},
+                                level_of_estimate=1.8), ["sigma_y_kPa"], None, True, None)
+    assert [y for _, y, _, _ in seen] == pytest.approx([-2.5, -5.0, -10.0])
+    calls = []
+    monkeypatch.setattr(dg, "_refit", lambda *a, **k: calls.append(k) or {"status": "ok"})
+    ana = {"n_points": 1000, "noise_m": 3e-7}
+    e = dg._profiled_refit(fp, ana, [], c, row, None, 8, True, None, None)
+    assert len(calls) == 1 and calls[0]["untie"] and calls[0]["which"] == (0,)
+    dtheta, vals = calls[0]["start_at"]
+    assert vals["sigma_y_kPa"] == 20.0 and len(dtheta) == len(FREE)
+    assert e["profiled"]["lead"] == ["sigma_y_kPa"]
+    assert "from a profile of its size: best at 4 x typical of sigma_y_kPa" in dg._status(
+        {"status": "ok", "untied": True, "profiled": dict(e["profiled"], rmse_m=3e-7)})
+    seen.clear()                                # seen alike: one alone direction only
+    dg._profiled_refit(fp, ana, [], c, dict(row, interchangeable=[["sigma_x_kPa",
+                                                                  "sigma_y_kPa"]]),
+                       None, 8, True, None, None)
+    assert any(x > y for x, y, _, _ in seen) and not any(y > x for x, y, _, _ in seen)
+
+
+def test_interchangeable_amplitudes_are_those_with_equal_own_columns():
+    """_interchangeable: two amplitude parameters whose own ("alone") columns give the same
+    curve within 1e-3 (sigma_x, sigma_y on the axis of a lattice symmetric in x and y)."""
+    from taichi_skin import diagnose as dg
+    c = dg.build_candidates(["pretension"])[0]
+    alone = [col for col in c.columns if len(col.amp) == 1]
+    f = np.sin(np.linspace(0.0, 3.0, 50))
+    assert dg._interchangeable(c, {id(alone[0]): f, id(alone[1]): f * (1 + 5e-4)}) == \
+        [["sigma_x_kPa", "sigma_y_kPa"]]
+    assert dg._interchangeable(c, {id(alone[0]): f, id(alone[1]): f * 1.01}) == []
+    sm = dg.build_candidates(["second_maxwell"])[0]               # one amplitude: none
+    assert dg._interchangeable(sm, {id(col): f for col in sm.columns}) == []
+
+
 def _confirm_faked(monkeypatch, fake_refit, kinds):
     """confirm mode "fit" with its refits faked (no solve): the candidates `kinds` in this
     order; returns the fingerprints stand-in to call it with."""
@@ -600,6 +690,98 @@ def test_second_refit_start_only_where_it_can_change_the_answer(monkeypatch):
     assert all(c[2] for c in calls if c[1] == (1,))    # each against its first fit
     assert all(r is None for *_, r in rivals)          # and with no rival to stop it
     assert [e["rmse_m"] for e in out] == pytest.approx([0.81e-6, 1.35e-6, 1.8e-6])
+
+
+def test_a_tied_refit_that_loses_is_run_untied_from_a_one_sided_start(monkeypatch):
+    """A pre-tension of 1 / 20 kPa on the axis: its tied refit (sigma_x = sigma_y) cannot
+    reach it, and an untied one started equal cannot leave sigma_x = sigma_y (the axis
+    response is symmetric in them, so their difference has no first-order effect there).
+    A tied refit that is not the BIC winner is run once more untied, the parameter whose
+    own column explains most started at that column's estimate, the other a little on; the
+    better of the two is kept (marked untied, the tied one's RMSE beside it)."""
+    from types import SimpleNamespace
+    from taichi_skin import diagnose as dg, fit as fitmod
+    c = dg.build_candidates(["pretension"])[0]
+    lab = {col.amp: col.label for col in c.columns if len(col.amp) == 1}
+    row = {"kind": "pretension", "estimate": {"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0},
+           "estimate_se": {}, "dtheta_ln": [0.1, 0.0, 0.0],
+           "tied": [["sigma_x_kPa", "sigma_y_kPa"]],
+           "singles": [{"column": lab[("sigma_x_kPa",)], "explained": 0.5, "coef": 3.0},
+                       {"column": lab[("sigma_y_kPa",)], "explained": 0.6, "coef": 2.0}]}
+    start = dg._untied_start(c, row, {"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0})
+    level = dg._level_value(c.cls.params["sigma_y_kPa"], dg.SCAN_LEVEL)
+    assert start["sigma_y_kPa"] == pytest.approx(2.0 * level)       # the better single
+    assert start["sigma_x_kPa"] == pytest.approx(
+        dg._level_value(c.cls.params["sigma_x_kPa"], dg.LEVELS[-1]))  # a little on
+    # _refit untie=True: each parameter its own free name, from the base's free values
+    scene = _scene()
+    fp = SimpleNamespace(scene=scene, free=FREE, params=[fitmod.resolve_free(scene, n)
+                                                         for n in FREE])
+    N = 600
+    ana = {"n_points": N, "chi2_actual": 1000.0, "rmse_actual_m": 3e-7, "noise_m": 3e-7,
+           "residual_actual": [np.zeros(N)]}
+    calls = []
+
+    def fake_fit(sc, ms, free, start=None, bounds=None, **kw):
+        calls.append((list(free), dict(start), sc.layers[-1].E_inf_MPa))
+        return SimpleNamespace(chi2=700.0, rmse=2.5e-7, values={**start, **{n: 1.0 for n in FREE}},
+                               std_error={k: 0.1 for k in start}, warnings=[], n_evaluations=5,
+                               status=2, per_measurement=[{"data": np.zeros(N),
+                                                           "model": np.zeros(N)}], scene=sc)
+    monkeypatch.setattr(fitmod, "fit", fake_fit)
+    e = dg._refit(fp, ana, [], c, row, None, 8, True, untie=True)
+    assert len(calls) == 1 and calls[0][0][len(FREE):] == ["effects.0.sigma_x_kPa",
+                                                            "effects.0.sigma_y_kPa"]
+    assert calls[0][1]["effects.0.sigma_y_kPa"] == pytest.approx(start["sigma_y_kPa"])
+    assert calls[0][2] == pytest.approx(scene.layers[-1].E_inf_MPa)
+    assert e["untied"] and e["tied"] == [] and e["values"]["sigma_y_kPa"] != \
+        e["values"]["sigma_x_kPa"]
+    # a start where the model fails is moved halfway toward a little on, at most twice
+    calls.clear()
+    real_fit = fake_fit
+
+    def failing_fit(sc, ms, free, start=None, bounds=None, **kw):
+        if start["effects.0.sigma_y_kPa"] > 0.4 * start_y:
+            calls.append((list(free), dict(start), None))
+            raise fitmod.FitError("the model fails at the start values: diverged")
+        return real_fit(sc, ms, free, start, bounds, **kw)
+    start_y, little = start["sigma_y_kPa"], start["sigma_x_kPa"]
+    monkeypatch.setattr(fitmod, "fit", failing_fit)
+    e = dg._refit(fp, ana, [], c, row, None, 8, True, untie=True)
+    ys = [cl[1]["effects.0.sigma_y_kPa"] for cl in calls]
+    assert ys == pytest.approx([start_y, 0.5 * (start_y + little),
+                                0.25 * (start_y + 3 * little)])
+    assert e["status"] == "ok" and e["start"]["sigma_y_kPa"] == pytest.approx(start_y)
+    start_y = 0.0                                            # never runs: reported failed
+    calls.clear()
+    e = dg._refit(fp, ana, [], c, row, None, 8, True, untie=True)
+    assert len(calls) == 3 and e["status"].startswith("refit failed")
+    monkeypatch.setattr(fitmod, "fit", fake_fit)
+    # confirm: only a tied entry that is not the winner; the better refit kept
+    noise = 0.5e-6
+    log = []
+
+    def run(bic, untied_chi2):
+        log.clear()
+
+        def fake_refit(fp, ana, ms, c, row, lattice, max_iter, quiet, lin=None,
+                       jacobian_lattice=None, which=(0, 1), prior=None, rival=None,
+                       untie=False):
+            kind = row["kind"]
+            log.append((kind, untie))
+            chi2 = untied_chi2 if untie else 1000.0 + bic[kind]
+            return {"kind": kind, "status": "ok", "rmse_m": noise, "chi2": chi2,
+                    "delta_bic": chi2 - 1100.0, "tied": [] if untie or kind != "p" else
+                    [["sigma_x_kPa", "sigma_y_kPa"]], "untied": untie}
+        fp = _confirm_faked(monkeypatch, fake_refit, bic)
+        return {e["kind"]: e for e in dg.confirm(fp, {"noise_m": noise}, top=2, mode="fit")}
+    out = run({"v": -50.0, "p": -10.0}, 900.0)         # the tied one loses: untied, wins
+    assert ("p", True) in log and out["p"]["untied"] and out["p"]["chi2"] == 900.0
+    assert out["p"]["tied_refit_rmse_m"] == noise
+    out = run({"v": -50.0, "p": -10.0}, 995.0)         # untied no better: the tied kept
+    assert ("p", True) in log and not out["p"]["untied"] and out["p"]["chi2"] == 990.0
+    run({"v": -5.0, "p": -10.0}, 900.0)                # the tied one wins: left as it is
+    assert ("p", True) not in log
 
 
 def test_a_refit_stopped_by_its_limit_within_reach_runs_on(monkeypatch):
