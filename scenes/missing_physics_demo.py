@@ -71,7 +71,7 @@ results = dg.diagnose_loop(start, [data], FREE, rounds=args.rounds, fit_base=Tru
                            confirm_mode=args.confirm,
                            floor=("steps", "solver") if args.floor else False, out=args.out)
 for k, res in enumerate(results):
-    print(f"\nround {k + 1}: {res.verdict}")
+    print(f"\n{'revision' if res.replaces else f'round {k + 1}'}: {res.verdict}")
     for r in res.ranking:
         print(f"   {r['rank']}. {r['kind']:20s} explains {r['explained']:6.1%}")
     print(f"   report: {res.report}")

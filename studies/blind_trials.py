@@ -264,7 +264,8 @@ def score_unknown(trial, ana, v, confs) -> dict:
 def score_pair(trial, res) -> dict:
     """Two effects hidden: both named with the ladder at the noise, or one named and the
     ladder at the noise (the other absorbed by the fit), or a false claim, or missed."""
-    found = [r.winner for r in res if r.code == "missing_physics"]
+    gone = {r.replaces for r in res if getattr(r, "replaces", None)}   # stepwise revision
+    found = [r.winner for r in res if r.code == "missing_physics" and r.winner not in gone]
     last = res[-1].ladder[-1][1] if res[-1].ladder else float("nan")
     noise = res[0].analysis["noise_m"]
     at_noise = last <= dg.NOISE_REACHED * max(noise, trial["noise_um"] * 1e-6)

@@ -241,7 +241,8 @@ def cmd_diagnose(args):
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for k, res in enumerate(results):
-        head = f"round {k + 1}: " if len(results) > 1 else ""
+        head = ("revision: " if res.replaces else f"round {k + 1}: ") if len(results) > 1 \
+            else ""
         ranking = ", ".join(f"{r['kind']} {r['explained']:.0%}" for r in res.ranking[:4])
         print(f"{head}{res.verdict}")
         print(f"{head}ranking (explained fraction): {ranking}; report {res.report}")

@@ -1791,6 +1791,7 @@ class DiagnoseResult:
     scene_with_winner: Scene | None = None
     free_with_winner: list | None = None
     complete: bool | None = None          # missing_physics: does the winner's refit reach the noise
+    replaces: str | None = None           # a stepwise revision: the round-1 effect it replaces
 
     @property
     def ranking(self) -> list:
@@ -1940,9 +1941,82 @@ def diagnose_loop(scene, measurements, free: list[str], rounds=2, candidates=Non
         if res.code != "missing_physics" or res.scene_with_winner is None:
             break
         sc, free = res.scene_with_winner, res.free_with_winner
+    if _pair_short(results):
+        rev = _revise_first(results, ms, candidates, root / "revision", confirm_mode,
+                            max_iter, quiet, jacobian_lattice)
+        if rev is not None:
+            results.append(rev)
+            ladder = rev.ladder
     _write_ladder(root / "ladder.png", ladder, results[-1].analysis["noise_m"],
                   results[-1].floor)
     return results
+
+
+def _pair_short(results) -> bool:
+    """Two rounds named two effects and the pair's refit still falls short of the noise."""
+    if len(results) != 2 or any(r.code != "missing_physics" or r.scene_with_winner is None
+                                for r in results):
+        return False
+    return results[1].ladder[-1][1] > NOISE_REACHED * results[1].analysis["noise_m"]
+
+
+def _without_effect(scene: Scene, free: list, i: int) -> tuple:
+    """The scene without its effect i, the free names re-indexed (effects.j.q with j > i
+    -> effects.(j-1).q, effect i's own dropped; tied names "a+b" alike)."""
+    sc = copy.deepcopy(scene)
+    del sc.effects[i]
+
+    def rename(name):
+        keys = []
+        for k in name.split("+"):
+            if k.startswith("effects."):
+                _, j, q = k.split(".", 2)
+                if int(j) == i:
+                    return None
+                k = f"effects.{int(j) - (int(j) > i)}.{q}"
+            keys.append(k)
+        return "+".join(keys)
+    return sc, [n for n in map(rename, free) if n]
+
+
+def _revise_first(results, ms, candidates, out, confirm_mode, max_iter, quiet,
+                  jacobian_lattice):
+    """Stepwise selection's backward step. Round 1 chose its effect while round 2's was
+    missing from the model, so its ranking saw both misfits at once (blind trial
+    `--seed 18` #9: incomplete recovery + a standoff exponent of 1.5, round 1 named a sensor
+    drift, the pair ended at 2.4x the noise). Round 1's effect is dropped, the model with
+    round 2's alone refitted and diagnosed again; a different winner whose pair ends below
+    the first pair's RMSE replaces round 1's (the result marked `replaces`), else None."""
+    from .simulate import apply_overrides
+    first, second = results
+    sc, free = _without_effect(second.scene_with_winner, second.free_with_winner, 0)
+    _say(quiet, f"diagnose: {first.winner} + {second.winner} leave the data unexplained; "
+         f"{first.winner} was chosen before {second.winner} was in the model: "
+         f"{second.winner} alone refitted and diagnosed again")
+    try:
+        fr = fitmod.fit(sc, ms, free, max_iter=max_iter, quiet=quiet,
+                        jacobian_lattice=jacobian_lattice)
+    except (FitError, ValueError) as exc:
+        _say(quiet, f"diagnose: revision not possible: {exc}")
+        return None
+    sc = apply_overrides(sc, fr.overrides)
+    lad = list(second.ladder) + [(f"base + {second.winner}", fr.rmse)]
+    res = diagnose(sc, ms, free, candidates, out, confirm_mode=confirm_mode, floor=False,
+                   max_iter=max_iter, quiet=quiet, ladder=lad,
+                   jacobian_lattice=jacobian_lattice)
+    before, after = second.ladder[-1][1], res.ladder[-1][1]
+    if res.code != "missing_physics" or res.winner in (None, first.winner) \
+            or res.scene_with_winner is None or not after < before:
+        _say(quiet, f"diagnose: revision kept {first.winner} ({res.code}, "
+             f"{res.winner or '-'})")
+        return None
+    res.replaces = first.winner
+    res.verdict = (f"Stepwise revision: with {second.winner} in the model, {res.winner} "
+                   f"replaces {first.winner} (chosen in round 1 while {second.winner} was "
+                   f"missing); the pair's RMSE {before * 1e6:.3g} um -> {after * 1e6:.3g} um. "
+                   + res.verdict)
+    res.report = write_report(res, out)
+    return res
 
 
 # ============================================================================ report

@@ -624,6 +624,56 @@ def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
     assert any(x > y for x, y, _, _ in seen) and not any(y > x for x, y, _, _ in seen)
 
 
+def test_a_pair_short_of_the_noise_revises_its_first_choice(monkeypatch, tmp_path):
+    """Stepwise revision (fit and diagnose faked): when two rounds named two effects and the
+    pair still falls short of the noise, round 1's effect is dropped (the free names
+    re-indexed), the model with round 2's alone refitted and diagnosed again; a different
+    winner whose pair ends lower replaces round 1's, else the greedy answer stands."""
+    from types import SimpleNamespace
+    from taichi_skin import diagnose as dg, fit as fitmod
+    from taichi_skin.simulate import apply_overrides
+    sc2 = apply_overrides(_scene(), {"effects": [
+        {"kind": "sensor_drift", "drift_um_per_s": 1.0}, {"kind": "standoff_jet", "n": 1.5}]})
+    free2 = FREE + ["effects.0.drift_um_per_s", "effects.1.n"]
+    sc, free = dg._without_effect(sc2, free2, 0)
+    assert [e.kind for e in sc.effects] == ["standoff_jet"] and len(sc2.effects) == 2
+    assert free == FREE + ["effects.0.n"]
+    assert dg._without_effect(sc2, ["effects.1.a+effects.1.b", "effects.0.c"], 0)[1] == \
+        ["effects.0.a+effects.0.b"]
+    noise = 0.5e-6
+
+    def result(winner, last, code="missing_physics", scene=sc2):
+        return SimpleNamespace(code=code, winner=winner, scene_with_winner=scene,
+                               free_with_winner=free2, ladder=[("base", 9e-6), ("x", last)],
+                               analysis={"noise_m": noise}, verdict="v.", replaces=None,
+                               report=None)
+    greedy = [result("sensor_drift", 3e-6), result("standoff_jet", 1.2e-6)]
+    assert dg._pair_short(greedy)
+    assert not dg._pair_short([greedy[0], result("standoff_jet", 0.6e-6)])    # at the noise
+    assert not dg._pair_short(greedy[:1])
+    seen = {}
+    monkeypatch.setattr(fitmod, "fit", lambda sc, ms, free, **kw: seen.update(
+        fit=(len(sc.effects), list(free))) or SimpleNamespace(rmse=2e-6, overrides={}))
+    again = {"r": result("incomplete_recovery", 0.55e-6)}
+
+    def fake_diagnose(sc, ms, free, candidates, out, **kw):
+        seen["diagnose"] = ([e.kind for e in sc.effects], list(free), kw["ladder"])
+        return again["r"]
+    monkeypatch.setattr(dg, "diagnose", fake_diagnose)
+    monkeypatch.setattr(dg, "write_report", lambda res, out: out)
+    rev = dg._revise_first(greedy, [], None, tmp_path, "fit", 8, True, None)
+    assert seen["fit"] == (1, FREE + ["effects.0.n"])
+    assert seen["diagnose"][0] == ["standoff_jet"]
+    assert seen["diagnose"][2][-1] == ("base + standoff_jet", 2e-6)    # the ladder goes on
+    assert rev.replaces == "sensor_drift" and rev.verdict.startswith("Stepwise revision")
+    again["r"] = result("sensor_drift", 0.55e-6)                 # the same choice: kept
+    assert dg._revise_first(greedy, [], None, tmp_path, "fit", 8, True, None) is None
+    again["r"] = result("incomplete_recovery", 1.3e-6)           # no lower: kept
+    assert dg._revise_first(greedy, [], None, tmp_path, "fit", 8, True, None) is None
+    again["r"] = result(None, 2e-6, code="no_effect_needed", scene=None)
+    assert dg._revise_first(greedy, [], None, tmp_path, "fit", 8, True, None) is None
+
+
 def test_interchangeable_amplitudes_are_those_with_equal_own_columns():
     """_interchangeable: two amplitude parameters whose own ("alone") columns give the same
     curve within 1e-3 (sigma_x, sigma_y on the axis of a lattice symmetric in x and y)."""
