@@ -1020,8 +1020,8 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
             profiled.add(i)
             alt = _profiled_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter,
                                   quiet, jacobian_lattice, _rival(out[:i] + out[i + 1:], noise))
-            if alt is not None and (e.get("status") != "ok" or e.get("no_gain")
-                                    or alt["chi2"] < e["chi2"]):
+            if alt is not None and alt.get("status") == "ok" and (
+                    e.get("status") != "ok" or e.get("no_gain") or alt["chi2"] < e["chi2"]):
                 out[i] = alt
     # a tied refit (sigma_x = sigma_y: its column moved them together) that is not the
     # winner: the data may want them unequal, which the tied fit cannot reach and an untied
@@ -1107,11 +1107,12 @@ def _profile(fp: Fingerprints, ms, c: Candidate, row, lead, lattice, quiet,
              jacobian_lattice) -> dict | None:
     """The misfit along the size of an effect (profile likelihood): the amplitude
     parameters `lead` at PROFILE_SCALES x typical, on the estimate's side of off (the other
-    amplitudes a little on, shape parameters at the estimate), the free parameters refitted at each (PROFILE_ITER
-    iterations) from the previous size's values: a continuation that follows the basin
-    where the moduli take up what the effect does not. Up to 1.5x the linear estimate's
-    size; stops where the model fails or the misfit has risen twice. Returns the best
-    point: chi2, effect values, the free parameters' step (dtheta_ln)."""
+    amplitudes a little on, shape parameters at the estimate), the free parameters refitted
+    at each (PROFILE_ITER iterations) from the previous size's values: a continuation that
+    follows the basin where the moduli take up what the effect does not. Up to 1.5x the
+    linear estimate's size; stops where the model fails or the misfit has risen twice.
+    Returns the best point: chi2, RMSE, effect values, the free parameters' step
+    (dtheta_ln), the lead and the scale."""
     from .simulate import apply_overrides
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
     top = max(1.5 * row.get("level_of_estimate", 0.0), 2.0)

@@ -674,6 +674,40 @@ def test_a_pair_short_of_the_noise_revises_its_first_choice(monkeypatch, tmp_pat
     assert dg._revise_first(greedy, [], None, tmp_path, "fit", 8, True, None) is None
 
 
+def test_confirm_profiles_only_an_untrustworthy_loser_and_keeps_the_better(monkeypatch):
+    """confirm mode "fit" (refits and profiles faked): a candidate whose linear rank is
+    untrustworthy (estimate > 2x typical, nonlinearity > 0.5) and that lost is profiled;
+    the profiled refit replaces it only when it is better; a failed one changes nothing;
+    the winner, and a trustworthy loser, are not profiled."""
+    from taichi_skin import diagnose as dg
+    noise = 0.5e-6
+    far = {"level_of_estimate": 5.0, "nonlinearity": [{"eta": 1.5}]}
+
+    def fake_refit(fp, ana, ms, c, row, lattice, max_iter, quiet, lin=None,
+                   jacobian_lattice=None, which=(0, 1), prior=None, rival=None, **kw):
+        chi2 = {"w": 900.0, "p": 1000.0, "t": 1100.0}[row["kind"]]
+        return {"kind": row["kind"], "status": "ok", "rmse_m": noise, "chi2": chi2,
+                "delta_bic": chi2 - 1200.0}
+    fp = _confirm_faked(monkeypatch, fake_refit, ["w", "p", "t"])
+    rows = [{"kind": "w", **far}, {"kind": "p", **far}, {"kind": "t"}]
+    monkeypatch.setattr(dg, "_chosen", lambda ana, top, kinds=None: rows)
+    profiled, answer = [], {}
+
+    def fake_profiled(fp, ana, ms, c, row, *a):
+        profiled.append(row["kind"])
+        return answer["p"]
+    monkeypatch.setattr(dg, "_profiled_refit", fake_profiled)
+    for alt, chi2 in (({"kind": "p", "status": "ok", "chi2": 800.0, "delta_bic": -400.0,
+                        "rmse_m": noise}, 800.0),
+                      ({"kind": "p", "status": "ok", "chi2": 1050.0, "delta_bic": -150.0,
+                        "rmse_m": noise}, 1000.0),
+                      ({"kind": "p", "status": "refit failed: diverged"}, 1000.0), (None, 1000.0)):
+        profiled.clear()
+        answer["p"] = alt
+        out = {e["kind"]: e for e in dg.confirm(fp, {"noise_m": noise}, top=3, mode="fit")}
+        assert profiled == ["p"] and out["p"]["chi2"] == chi2
+
+
 def test_interchangeable_amplitudes_are_those_with_equal_own_columns():
     """_interchangeable: two amplitude parameters whose own ("alone") columns give the same
     curve within 1e-3 (sigma_x, sigma_y on the axis of a lattice symmetric in x and y)."""
