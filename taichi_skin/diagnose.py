@@ -1110,7 +1110,7 @@ def _profile(fp: Fingerprints, ms, c: Candidate, row, lead, lattice, quiet,
     amplitudes a little on, shape parameters at the estimate), the free parameters refitted
     at each (PROFILE_ITER iterations) from the previous size's values: a continuation that
     follows the basin where the moduli take up what the effect does not. Up to 1.5x the
-    linear estimate's size; stops where the model fails or the misfit has risen twice.
+    linear estimate's size; stops where the model fails or the misfit rises (past its best).
     Returns the best point: chi2, RMSE, effect values, the free parameters' step
     (dtheta_ln), the lead and the scale."""
     from .simulate import apply_overrides
@@ -1121,7 +1121,7 @@ def _profile(fp: Fingerprints, ms, c: Candidate, row, lead, lattice, quiet,
             and c.cls.params[q].typical != c.cls.params[q].off
             and _level_of(c.cls.params[q], est[q]) < 0 else 1.0 for q in lead}
     theta = [0.0] * len(fp.free)
-    best, rises = None, 0
+    best = None
     for s in [x for x in PROFILE_SCALES if x <= top]:
         vals = dict(_clip_values(c, row["estimate"]))
         for q in c.amp:
@@ -1143,13 +1143,10 @@ def _profile(fp: Fingerprints, ms, c: Candidate, row, lead, lattice, quiet,
              + ", ".join(f"{q} = {vals[q]:.4g}" for q in c.amp)
              + f"): RMSE {fr.rmse * 1e6:.3f} um")
         if best is None or fr.chi2 < best["chi2"]:
-            best, rises = {"chi2": fr.chi2, "rmse_m": fr.rmse, "values": vals,
-                           "dtheta_ln": list(theta),
-                           "lead": list(lead), "scale": s}, 0
-        else:
-            rises += 1
-            if rises >= 2:
-                break
+            best = {"chi2": fr.chi2, "rmse_m": fr.rmse, "values": vals,
+                    "dtheta_ln": list(theta), "lead": list(lead), "scale": s}
+        else:                # a continuation is smooth: one rise is past the minimum
+            break
     return best
 
 

@@ -561,7 +561,7 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
 def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
     """_profile (fit.fit faked): the effect held at 0.5, 1, 2, 4 ... x typical up to 1.5x
     the linear estimate's size, the free parameters refitted at each from the previous
-    size's values (a continuation); it stops where the model fails or after two rises and
+    size's values (a continuation); it stops where the model fails or the misfit rises and
     returns the best point. _profiled_refit profiles the joint direction and, for a tied
     pair, each alone, then refits from the best point (untied when an alone one won)."""
     from types import SimpleNamespace
@@ -602,11 +602,11 @@ def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
     assert pt["scale"] == 4.0 and pt["chi2"] == 960.0        # 40 + 40 failed: stopped there
     seen.clear()
     pt = dg._profile(fp, [], c, row, ["sigma_x_kPa"], None, True, None)
-    assert len(seen) == 3 and pt["scale"] == 0.5             # rose twice: stopped
+    assert len(seen) == 2 and pt["scale"] == 0.5             # rose: stopped
     seen.clear()                        # an estimate below off: profiled on that side
     dg._profile(fp, [], c, dict(row, estimate={"sigma_x_kPa": -9.0, "sigma_y_kPa": -9.0},
                                 level_of_estimate=1.8), ["sigma_y_kPa"], None, True, None)
-    assert [y for _, y, _, _ in seen] == pytest.approx([-2.5, -5.0, -10.0])
+    assert [y for _, y, _, _ in seen] == pytest.approx([-2.5, -5.0])
     calls = []
     monkeypatch.setattr(dg, "_refit", lambda *a, **k: calls.append(k) or {"status": "ok"})
     ana = {"n_points": 1000, "noise_m": 3e-7}
