@@ -1013,13 +1013,18 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     # a nonlinear effect whose linear estimate lies far beyond its fingerprints and whose
     # refit did not win: its starts were guesses (a 20 kPa pre-tension that the moduli had
     # absorbed sits in another basin than any of them); profile its size (_profile) and
-    # refit from the profile's best point
+    # refit from the profile's best point. Not where another refit reached the noise and
+    # this one ended beyond fit's RIVAL_FACTOR of it: at its best it could tie with that
+    # one, not replace it (the diagnosis benchmark: a volumetric creep at 3.55 um against
+    # second Maxwell's 0.50 um, profiled for 5 min in vain)
     profiled = set()
     for i, (row, e) in enumerate(zip(rows, out)):
-        if _rank_untrustworthy(row) and e is not _bic_best(out):
+        rival = _rival(out[:i] + out[i + 1:], noise)
+        if _rank_untrustworthy(row) and e is not _bic_best(out) and not (
+                rival is not None and e.get("chi2", math.inf) > fitmod.RIVAL_FACTOR * rival):
             profiled.add(i)
             alt = _profiled_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter,
-                                  quiet, jacobian_lattice, _rival(out[:i] + out[i + 1:], noise))
+                                  quiet, jacobian_lattice, rival)
             if alt is not None and alt.get("status") == "ok" and (
                     e.get("status") != "ok" or e.get("no_gain") or alt["chi2"] < e["chi2"]):
                 out[i] = alt

@@ -706,6 +706,19 @@ def test_confirm_profiles_only_an_untrustworthy_loser_and_keeps_the_better(monke
         answer["p"] = alt
         out = {e["kind"]: e for e in dg.confirm(fp, {"noise_m": noise}, top=3, mode="fit")}
         assert profiled == ["p"] and out["p"]["chi2"] == chi2
+    # a winner at the noise (rmse_m <= 1.3 noise) and this loser beyond 2x its chi2: a tie
+    # at best, not profiled
+    profiled.clear()
+    answer["p"] = None
+    far_chi2 = {"w": 900.0, "p": 1900.0, "t": 1100.0}
+    monkeypatch.setattr(dg, "_refit", lambda fp, ana, ms, c, row, *a, **k: {
+        "kind": row["kind"], "status": "ok", "rmse_m": noise, "chi2": far_chi2[row["kind"]],
+        "delta_bic": far_chi2[row["kind"]] - 1200.0})
+    dg.confirm(fp, {"noise_m": noise}, top=3, mode="fit")
+    assert profiled == []
+    far_chi2["p"] = 1700.0                                   # within 2x: profiled
+    dg.confirm(fp, {"noise_m": noise}, top=3, mode="fit")
+    assert profiled == ["p"]
 
 
 def test_interchangeable_amplitudes_are_those_with_equal_own_columns():
