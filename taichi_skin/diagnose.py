@@ -1070,7 +1070,8 @@ def _unsettled(e, entries) -> bool:
 
 
 def _bic_best(entries):
-    """The entry with the lowest Delta BIC among usable refits (None if none)."""
+    """The entry with the lowest Delta BIC among usable confirmations that gained (None if
+    none; linear ones never carry no_gain)."""
     ok = [e for e in _usable(entries) if not e.get("no_gain")]
     return min(ok, key=lambda e: e["delta_bic"]) if ok else None
 
@@ -1367,7 +1368,7 @@ def _close_rivals(entries, noise) -> list:
     (a standoff exponent of 1.28 predicted at the noise, evaluated at 2.9x it, whose refit
     reaches it), so only a refit can tell."""
     ok = _usable(entries)
-    win = min(ok, key=lambda e: e["delta_bic"])
+    win = _bic_best(entries)
     return [e for e in entries if e["kind"] != win["kind"]
             and min(e["rmse_m"] if e in ok else math.inf,
                     e.get("rmse_pred_m", math.inf)) <= CLOSE_FACTOR * noise]
@@ -1377,21 +1378,18 @@ def _linear_decisive(entries, noise) -> bool:
     """The linearised confirmations settle the question when the one with the lowest BIC
     reaches the noise and no rival comes close to it: the data are explained, a refit could
     only confirm it."""
-    ok = _usable(entries)
-    if not ok:
+    win = _bic_best(entries)
+    if win is None:
         return False
-    win = min(ok, key=lambda e: e["delta_bic"])
     return win["rmse_m"] <= NOISE_REACHED * noise and not _close_rivals(entries, noise)
 
 
 def _refit_kinds(entries, noise) -> list:
     """What auto mode refits when the linear answer is not decisive: every entry when no
     linear estimate reaches the noise, else the winner and its close rivals."""
-    ok = _usable(entries)
-    if ok:
-        win = min(ok, key=lambda e: e["delta_bic"])
-        if win["rmse_m"] <= NOISE_REACHED * noise:
-            return [win["kind"]] + [e["kind"] for e in _close_rivals(entries, noise)]
+    win = _bic_best(entries)
+    if win is not None and win["rmse_m"] <= NOISE_REACHED * noise:
+        return [win["kind"]] + [e["kind"] for e in _close_rivals(entries, noise)]
     return [e["kind"] for e in entries]
 
 
