@@ -412,9 +412,9 @@ class _Problem:
     set and one forward-difference member per parameter). With jgroups (the same protocols
     on a cheaper lattice) the residual comes from a single run on the fit lattice and the
     Jacobian, only where the optimiser asks for one, from an ensemble on the cheap lattice:
-    a Gauss-Newton with the cheap lattice's sensitivities, corrected by Broyden secant
-    updates from the fit lattice's own residuals (_secant; docs/fitting.md). Evaluations are
-    cached by x."""
+    a Gauss-Newton with the cheap lattice's sensitivities (scaled by the ratio of the two
+    lattices' curves), corrected by Broyden secant updates from the fit lattice's own
+    residuals (_secant; docs/fitting.md). Evaluations are cached by x."""
 
     def __init__(self, groups, params, p_start, h, quiet, upper=None, jgroups=None,
                  rival_chi2=None, max_iter=None, start_models=None, settle=None):
@@ -513,7 +513,14 @@ class _Problem:
                 runs[0] = [u if u is not None else np.zeros(m.time_s.shape)
                            for u, m in zip(runs[0], self.ms)]
                 failed.append((0, "nominal run of the Jacobian lattice"))
-            ev["J_cheap"] = self._columns(runs, hs)
+            # the cheap lattice is stiffer (tiny deflects ~0.7x coarse on the young protocol)
+            # and its sensitivities with it: scaled by the least-squares ratio of the two
+            # lattices' curves here, the first steps do not overshoot by its inverse; the
+            # secant correction takes what a common factor leaves
+            fine, cheap = self.data - ev["r"], np.concatenate(runs[0])
+            ok0 = not any(b == 0 for b, _ in failed) and float(cheap @ cheap) > 0
+            ev["cheap_scale"] = float(fine @ cheap / (cheap @ cheap)) if ok0 else 1.0
+            ev["J_cheap"] = ev["cheap_scale"] * self._columns(runs, hs)
             bad = {b - 1 for b, _ in failed if b > 0}
             ev["bad_columns"] = sorted(range(len(hs)) if any(b == 0 for b, _ in failed)
                                        else bad)

@@ -349,3 +349,29 @@ def test_jacobian_from_a_cheaper_lattice(scene, tmp_path):
     # and its standard errors near the exact Jacobian's (measured: 0.83-1.13 of them)
     cov = F._uncertainty(ev["J"], ev["r"], len(FREE))[0]
     assert np.all(np.abs(np.log(se_ln / np.sqrt(np.diag(cov)))) < math.log(1.33)), se_ln
+
+
+def test_a_cheap_jacobian_is_scaled_by_the_ratio_of_the_two_lattices_curves(scene, data):
+    """A stiffer cheap lattice whose curve and changes are both half the fit lattice's: its
+    Jacobian handed to the optimiser is the fit lattice's (scaled by 2, the least-squares
+    ratio of the two nominal curves), not half of it."""
+    m = data["A"]
+    base = F._fit_scene(scene, None, F.FIT_TOLERANCE)
+    params = [F.resolve_free(base, n) for n in FREE]
+    p0 = np.array([TRUTH[n] for n in FREE])
+    g = F._groups(base, [m])
+    s = F._sigma(m)[0]
+    t = m.time_s
+    fine = 1e-3 * np.sin(np.pi * t / t[-1]) ** 2                  # any curve and changes
+    d = [1e-6 * (j + 1) * (t / t[-1]) ** (j + 1) for j in range(len(FREE))]
+
+    def solve(groups, members):
+        if len(members) == 1:                                     # the fit lattice's run
+            return [[fine / s]], []
+        return [[0.5 * fine / s]] + [[0.5 * (fine + dj) / s] for dj in d], []
+    prob = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g)
+    prob._solve = solve
+    ev = prob.evaluate(np.zeros(len(FREE)))
+    assert ev["cheap_scale"] == pytest.approx(2.0, rel=1e-12)
+    want = np.column_stack([-(dj / s) / F.FD_STEP for dj in d])
+    assert np.allclose(ev["J_cheap"], want, rtol=1e-10, atol=0)
