@@ -14,7 +14,8 @@ Synthetic measurements of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 
   2. the diagnosis benchmark: a curve with an effect hidden in it (--hidden), the base
      (HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s) fitted, then diagnosed over the 8 built-in
      candidates with fit.py refits of the top 3 (no error floor): wall time, ranking, verdict
-     (with --jacobian-lattice the base fit and the refits take their Jacobian from it).
+     (with --jacobian-lattice the base fit, the fingerprints and the refits take their
+     Jacobian from it).
 Writes outputs/benchmarks/fit_diagnose.json. Not a test: the figures go in the issue notes.
 """
 from __future__ import annotations

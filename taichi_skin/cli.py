@@ -352,8 +352,9 @@ def build_parser():
                    help="add the winner, refit and diagnose again, up to N rounds")
     q.add_argument("--max-iter", type=int, default=12, help="model evaluations per refit (12)")
     q.add_argument("--jacobian-lattice", choices=("tiny", "coarse", "standard"),
-                   help="the refits' Jacobian on this cheaper lattice, secant-corrected "
-                        "(as in fit): fewer member runs per refit")
+                   help="the fingerprints (effect columns, free-parameter Jacobian) and "
+                        "the refits' Jacobian (secant-corrected, as in fit) on this cheaper "
+                        "lattice; the residual and every refitted curve stay on --lattice")
     q.add_argument("--no-floor", action="store_true",
                    help="skip the numerical error floor (finer steps, tolerance, lattice)")
     keep_spikes(q)

@@ -312,14 +312,20 @@ class Fingerprints:
     wall_s: float
     failed: list = field(default_factory=list)
     extra: list = field(default_factory=list)   # per protocol: RunResults of extra_members
+    column_lattice: str | None = None           # the preset of jac and the columns if not
+    #                                             the scene's (fingerprints' jacobian_lattice)
+    column_scale: list = field(default_factory=list)   # per measurement: their scale factor
 
 
 def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None,
-                 quiet=True, tolerance=FIT_TOLERANCE, extra_members=None) -> Fingerprints:
+                 quiet=True, tolerance=FIT_TOLERANCE, extra_members=None,
+                 jacobian_lattice=None) -> Fingerprints:
     """One ensemble solve per protocol: the fitted base, its free-parameter perturbations and
-    every candidate column (measurement-hook effects are applied to the base curve after the
-    run: they only transform it). extra_members (override dicts) are solved along and
-    returned in `extra` (synthetic truths for tests and demos: one solve instead of two)."""
+    every candidate column (measurement-hook effects are applied to the base curve after
+    the run: they only transform it). extra_members (override dicts) are solved along and returned in `extra`
+    (synthetic truths for tests and demos: one solve instead of two). jacobian_lattice: the
+    free-parameter Jacobian and the columns (changes of the curve, like the fit's Jacobian)
+    from this cheaper preset, the base curve (the residual) on the scene's lattice."""
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
     ms = _as_measurements(measurements)
@@ -343,36 +349,54 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
                 members.append({"effects": have + [{"kind": _kind_for_scene(c.kind, base_dir),
                                                     **col.values}]})
     n_own = len(members)
-    members += [dict(m) for m in (extra_members or [])]
-    failed, extra, per_m = [], [], {}
+    extra_m = [dict(m) for m in (extra_members or [])]
+    cheap = jacobian_lattice if jacobian_lattice not in (None, base.lattice.preset) else None
+    failed, extra, per_m, scale = [], [], {}, {}
+    from .simulate import apply_overrides
     for g in _groups(base, ms):
-        res = _solve(g.scene, members, quiet)
-        extra.append(res[n_own:])
-        if res[0].status != "ok":
-            raise DiagnoseError(f"the fitted base model fails on the protocol of "
-                                f"{g.measurements[0].name}: {res[0].status}")
+        if cheap:
+            head = _solve(g.scene, [{}] + extra_m, quiet)
+            res = _solve(apply_overrides(g.scene, {"lattice.preset": cheap}), members, quiet)
+            r0, extra_g = head[0], head[1:]
+        else:
+            res = _solve(g.scene, members + extra_m, quiet)
+            r0, extra_g = res[0], res[n_own:]
+        extra.append(extra_g)
+        for r, where in ((r0, ""), (res[0], f" (the {cheap} lattice of the fingerprints)")):
+            if r.status != "ok":
+                raise DiagnoseError(f"the fitted base model fails on the protocol of "
+                                    f"{g.measurements[0].name}{where}: {r.status}")
         failed += [(b, r.status) for b, r in enumerate(res[:n_own]) if r.status != "ok"]
         for m in g.measurements:
-            u0 = sample_model(res[0], m)
-            J = [((sample_model(res[1 + j], m) if res[1 + j].status == "ok" else u0) - u0)
+            u0, ur = sample_model(r0, m), sample_model(res[0], m)
+            # a cheaper lattice is stiffer: its changes of the curve are scaled by the ratio
+            # of the two base curves (least squares), so that the linear estimates' sizes
+            # are the scene lattice's to first order (one common factor: the explained
+            # fractions stay the cheap columns')
+            scale[id(m)] = float(u0 @ ur / (ur @ ur)) if cheap and ur @ ur > 0 else 1.0
+
+            def change(i):
+                return (sample_model(res[i], m) - ur) * scale[id(m)]
+            J = [(change(1 + j) if res[1 + j].status == "ok" else np.zeros_like(u0))
                  / JAC_STEP for j in range(len(params))]
             per_m[id(m)] = (u0, np.column_stack(J) if J else np.zeros((u0.size, 0)))
             for c in cands:
                 for col in c.columns:
                     if col.member is None:
-                        curve = _observe_post_hoc(c.cls, col.values, res[0], g.scene, m)
+                        curve = _observe_post_hoc(c.cls, col.values, r0, g.scene, m)
                     elif res[col.member].status != "ok":
                         col.status = res[col.member].status
                         curve = np.zeros_like(u0)
                     else:
-                        curve = sample_model(res[col.member], m) - u0
+                        curve = change(col.member)
                     col.curve.append((id(m), curve))
     for c in cands:                              # measurement order
         for col in c.columns:
             got = dict(col.curve)
             col.curve = [got[id(m)] for m in ms]
     return Fingerprints(base, list(free), params, cands, ms, [per_m[id(m)][0] for m in ms],
-                        [per_m[id(m)][1] for m in ms], n_own, time.time() - t0, failed, extra)
+                        [per_m[id(m)][1] for m in ms], n_own, time.time() - t0, failed, extra,
+                        cheap, [scale[id(m)] for m in ms])
 
 
 def _kind_for_scene(kind: str, base_dir) -> str:
@@ -1813,7 +1837,8 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     "none"; floor: True (steps, solver, lattice), False, or a tuple of those names;
     lattice: preset for the solves (default the scene's); fp: fingerprints to reuse (same
     scene, free parameters and measurement times); ladder: the error ladder so far;
-    jacobian_lattice: the confirmation refits' Jacobian from this cheaper preset."""
+    jacobian_lattice: the fingerprints (the free-parameter Jacobian and the effect columns)
+    and the confirmation refits' Jacobian from this cheaper preset."""
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
     if lattice:
@@ -1822,7 +1847,8 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     ms = _as_measurements(measurements)
     if fp is None:
         _say(quiet, f"diagnose: fingerprints of {scene.name} (one ensemble solve per protocol)")
-        fp = fingerprints(scene, ms, free, candidates, None, quiet)
+        fp = fingerprints(scene, ms, free, candidates, None, quiet,
+                          jacobian_lattice=jacobian_lattice)
         _say(quiet, f"diagnose: {fp.n_members} members in {fp.wall_s:.0f} s")
     ana = analyse(fp, ms, top)
     _say(quiet, "diagnose: ranking " + ", ".join(f"{r['kind']} {r['explained']:.0%}"
@@ -2149,8 +2175,11 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
         _write_unexplained(outdir / "unexplained.png", res)
     L = [f"# Diagnosis of {fp.scene.name}", "", f"**{res.verdict}**", "",
          f"Free parameters: {', '.join(fp.free) or '-'}; {len(fp.measurements)} measurement(s), "
-         f"{ana['n_points']} points; one ensemble solve of {fp.n_members} members per protocol "
-         f"({fp.wall_s:.0f} s); {res.wall_s:.0f} s in all.", "",
+         f"{ana['n_points']} points; the fingerprints: {fp.n_members} members per protocol"
+         + (f", the Jacobian and the effect columns on the {fp.column_lattice} lattice "
+            f"(scaled by {', '.join(f'{x:.3g}' for x in fp.column_scale)} to this one's)"
+            if fp.column_lattice else "")
+         + f" ({fp.wall_s:.0f} s); {res.wall_s:.0f} s in all.", "",
          "## (i) Where the fitted base model fails", "",
          "| measurement | RMSE (µm) | ramp | dwell | return | noise (µm) | lag-1 | runs z | "
          "Ljung-Box p | verdict |", "|---|---|---|---|---|---|---|---|---|---|"]

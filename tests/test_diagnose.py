@@ -956,6 +956,33 @@ def test_candidate_columns():
                for col in c.columns)
 
 
+def test_fingerprints_on_a_cheaper_lattice_keep_the_base_curve_on_the_scenes():
+    """jacobian_lattice: the residual's base curve is the scene lattice's; the Jacobian and
+    the effect columns are the cheaper lattice's own, scaled by the least-squares ratio of
+    the two base curves; a measurement-side column stays exact (the scene lattice's base)."""
+    from taichi_skin import diagnose as dg
+    from taichi_skin.fit import run_members
+    template = _meas(np.zeros_like(T), 0, "template")
+    kinds = ["second_maxwell", "sensor_drift"]
+    cheap = dg.fingerprints(_scene(), [template], FREE, candidates=kinds)
+    fp = dg.fingerprints(_scene("coarse"), [template], FREE, candidates=kinds,
+                         jacobian_lattice="tiny")
+    assert fp.column_lattice == "tiny" and cheap.column_lattice is None
+    assert fp.scene.lattice.preset == "coarse"
+    run = run_members(fp.scene, [{}])[0]
+    assert np.max(np.abs(fp.base[0] - run.deflection_at(T))) < 1e-9
+    uc, ut = fp.base[0], cheap.base[0]
+    assert np.max(np.abs(uc - ut)) > 0.05 * uc.max()          # the lattices differ
+    scale = fp.column_scale[0]
+    assert scale == pytest.approx(uc @ ut / (ut @ ut), rel=1e-12) and scale > 1.05
+    assert np.allclose(fp.jac[0], scale * cheap.jac[0], rtol=0, atol=1e-12)
+    for ca, cb in zip(fp.candidates, cheap.candidates):
+        for x, y in zip(ca.columns, cb.columns):
+            want = (dg._observe_post_hoc(ca.cls, x.values, run, fp.scene, template)
+                    if ca.cls.hook == "measurement" else scale * y.curve[0])
+            assert np.allclose(x.curve[0], want, rtol=0, atol=1e-12), x.label
+
+
 def test_cli_one_line_error(tmp_path, capsys):
     """taichi-skin diagnose with an unknown free parameter: one line, exit 2 (no solve)."""
     from taichi_skin.cli import main
