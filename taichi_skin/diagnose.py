@@ -50,7 +50,7 @@ import numpy as np
 
 from . import compare as cmp
 from .effects.base import Param, effect_class, registry
-from .scene import Scene, load_scene, scene_to_toml
+from .scene import LATTICE_PRESETS, Scene, load_scene, scene_to_toml
 
 # The fit module's building blocks (taichi_skin/fit.py).
 from .measurements import spikes_words
@@ -350,6 +350,9 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
                                                     **col.values}]})
     n_own = len(members)
     extra_m = [dict(m) for m in (extra_members or [])]
+    if jacobian_lattice and jacobian_lattice not in LATTICE_PRESETS:
+        raise DiagnoseError(f"jacobian_lattice: unknown preset {jacobian_lattice!r}; allowed: "
+                            f"{', '.join(LATTICE_PRESETS)}")
     cheap = jacobian_lattice if jacobian_lattice not in (None, base.lattice.preset) else None
     failed, extra, per_m, scale = [], [], {}, {}
     from .simulate import apply_overrides

@@ -981,6 +981,8 @@ def test_fingerprints_on_a_cheaper_lattice_keep_the_base_curve_on_the_scenes():
             want = (dg._observe_post_hoc(ca.cls, x.values, run, fp.scene, template)
                     if ca.cls.hook == "measurement" else scale * y.curve[0])
             assert np.allclose(x.curve[0], want, rtol=0, atol=1e-12), x.label
+    with pytest.raises(dg.DiagnoseError, match="jacobian_lattice: unknown preset 'huge'"):
+        dg.fingerprints(_scene(), [template], FREE, candidates=kinds, jacobian_lattice="huge")
 
 
 def test_cli_one_line_error(tmp_path, capsys):
