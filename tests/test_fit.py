@@ -380,4 +380,5 @@ def test_a_cheap_jacobian_is_scaled_by_the_ratio_of_the_two_lattices_curves(scen
     ev = prob.evaluate(np.zeros(len(FREE)))
     assert ev["cheap_scale"] == pytest.approx(2.0, rel=1e-12)
     want = np.column_stack([-(dj / s) / F.FD_STEP for dj in d])
-    assert np.allclose(ev["J_cheap"], want, rtol=1e-10, atol=0)
+    # to rounding: the columns are differences of curves 1e3x larger than the changes
+    assert np.allclose(ev["J_cheap"], want, rtol=0, atol=1e-9 * np.abs(want).max())
