@@ -322,10 +322,11 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
                  jacobian_lattice=None) -> Fingerprints:
     """One ensemble solve per protocol: the fitted base, its free-parameter perturbations and
     every candidate column (measurement-hook effects are applied to the base curve after
-    the run: they only transform it). extra_members (override dicts) are solved along and returned in `extra`
-    (synthetic truths for tests and demos: one solve instead of two). jacobian_lattice: the
-    free-parameter Jacobian and the columns (changes of the curve, like the fit's Jacobian)
-    from this cheaper preset, the base curve (the residual) on the scene's lattice."""
+    the run: they only transform it). extra_members (override dicts) are solved along and
+    returned in `extra` (synthetic truths for tests and demos: one solve instead of two).
+    jacobian_lattice: the free-parameter Jacobian and the columns (changes of the curve,
+    like the fit's Jacobian) from this cheaper preset, scaled by fit.lattice_scale; the base
+    curve (the residual) on the scene's lattice."""
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
     ms = _as_measurements(measurements)
@@ -376,7 +377,7 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
             # of the two base curves (least squares), so that the linear estimates' sizes
             # are the scene lattice's to first order (one common factor: the explained
             # fractions stay the cheap columns')
-            scale[id(m)] = float(u0 @ ur / (ur @ ur)) if cheap and ur @ ur > 0 else 1.0
+            scale[id(m)] = fitmod.lattice_scale(u0, ur) if cheap else 1.0
 
             def change(i):
                 return (sample_model(res[i], m) - ur) * scale[id(m)]

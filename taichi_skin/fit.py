@@ -405,6 +405,13 @@ def _member_sets(params, values, h):
     return members
 
 
+def lattice_scale(fine, cheap) -> float:
+    """The least-squares factor that maps a cheaper lattice's curve onto the fit lattice's
+    (1 where the cheap curve is zero): a stiffer lattice's sensitivities scale with it."""
+    cc = float(cheap @ cheap)
+    return float(fine @ cheap) / cc if cc > 0 else 1.0
+
+
 class _Problem:
     """The weighted residual r(x) = (data - model)/sigma and its Jacobian, x = ln(p/p_start).
 
@@ -517,9 +524,9 @@ class _Problem:
             # and its sensitivities with it: scaled by the least-squares ratio of the two
             # lattices' curves here, the first steps do not overshoot by its inverse; the
             # secant correction takes what a common factor leaves
-            fine, cheap = self.data - ev["r"], np.concatenate(runs[0])
-            ok0 = not any(b == 0 for b, _ in failed) and float(cheap @ cheap) > 0
-            ev["cheap_scale"] = float(fine @ cheap / (cheap @ cheap)) if ok0 else 1.0
+            ok0 = not any(b == 0 for b, _ in failed)
+            ev["cheap_scale"] = (lattice_scale(self.data - ev["r"], np.concatenate(runs[0]))
+                                 if ok0 else 1.0)
             ev["J_cheap"] = ev["cheap_scale"] * self._columns(runs, hs)
             bad = {b - 1 for b, _ in failed if b > 0}
             ev["bad_columns"] = sorted(range(len(hs)) if any(b == 0 for b, _ in failed)
