@@ -67,12 +67,14 @@ def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None, chunk=204
                                          None if S_cell is None else S_cell[sl])
     n = lattice.n_dofs
     if "csr_of" not in cache:           # the CSR pattern and where each entry goes, once
-        keys, inv = np.unique(cache["rows"].astype(np.int64) * n + cache["cols"],
-                              return_inverse=True)
-        r = keys // n
-        cache["csr_of"] = inv.ravel()
-        cache["indices"] = (keys % n).astype(np.int32)
-        cache["indptr"] = np.searchsorted(r, np.arange(n + 1)).astype(np.int32)
+        rows, cols = cache["rows"], cache["cols"]
+        pattern = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        pattern.sum_duplicates()        # sorted, unique: the entries' keys ascend
+        keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr)) * n \
+            + pattern.indices
+        cache["csr_of"] = np.searchsorted(keys, rows.astype(np.int64) * n + cols)
+        cache["indices"] = pattern.indices.astype(np.int32)
+        cache["indptr"] = pattern.indptr.astype(np.int32)
     vals = np.bincount(cache["csr_of"], weights=data.ravel(), minlength=cache["indices"].size)
     K = sp.csr_matrix((vals, cache["indices"].copy(), cache["indptr"].copy()), shape=(n, n))
     return K, cache
