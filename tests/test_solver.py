@@ -439,6 +439,32 @@ def test_taichi_vcycle_equals_host_vcycle(taichi_runtime, sweeps):
     assert np.all(np.einsum("ij,ij->j", R, Zd) > 0)
 
 
+@pytest.mark.parametrize("members", [1, 5])
+def test_host_vcycle_in_member_chunks_equals_the_scipy_cycle(taichi_runtime, members):
+    """The host V-cycle for several members as Taichi kernels on 4-member chunks (5 members:
+    one chunk padded) is the scipy cycle to round-off, column by column, and each column is
+    the cycle of that column alone."""
+    from taichi_skin.solver import precondition
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "coarse"})
+    lat = build_lattice(scene)
+    G, K = effective_moduli(scene, DT)
+    fixed = lat.fixed_mask()
+    A, _ = stiffness.assemble(lat, G[lat.cell_layer_id], K[lat.cell_layer_id])
+    A = stiffness.apply_dirichlet(A, fixed)
+    M = precondition.Multigrid(A, lat.node_shape, (lat.x_m, lat.y_m), fixed, sweeps=2,
+                               backend="host")
+    R = np.random.default_rng(5).standard_normal((A.shape[0], members)) * (~fixed.ravel())[:, None]
+    M.chunk_min_members = 10 ** 9
+    Zs = M.apply(R)
+    one = np.column_stack([M.apply(R[:, [j]]) for j in range(members)])
+    M.chunk_min_members = 1
+    Zc = M.apply(R)
+    assert rel(Zc, Zs) <= 1e-9 and rel(one, Zs) <= 1e-9      # round-off, amplified by the
+                                                              # 7000:1 stiffness contrast
+    assert rel(M.apply(R[:, ::-1]), Zc[:, ::-1]) <= 1e-13     # reused work arrays, no leaks
+    assert np.all(np.einsum("ij,ij->j", R, Zc) > 0)
+
+
 def test_multigrid_backend_choice_is_checked():
     with pytest.raises(taichi_skin.SceneError, match="solver.multigrid_backend.*allowed"):
         taichi_skin.load_scene(YOUNG, {"solver.multigrid_backend": "gpu"})

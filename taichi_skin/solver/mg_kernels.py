@@ -98,3 +98,76 @@ def dense_solve(Ainv: f2, b: f2, x: f2, act: i1):
             for k in range(b.shape[1]):
                 s += Ainv[i, k] * b[j, k]
             x[j, i] = s
+
+
+# --- the host cycle for several members (PHYSICS.md section 6): vectors (n, mc) of 4-member
+# chunks, member-minor, so that one pass over a row of A serves 4 members in SIMD lanes. The
+# level is in its colour order (precondition._Level.perm): the lines of a colour are the
+# consecutive lines l0:l1, and the operator is stored negated (t = b + (-A) x).
+
+v4 = ti.types.vector(4, ti.f64)
+c2 = ti.types.ndarray(dtype=v4, ndim=2)
+
+
+@ti.func
+def _row4(ip: ti.template(), ix: ti.template(), a: ti.template(), x: ti.template(), i, jc):
+    s = v4(0.0)
+    for p in range(ip[i], ip[i + 1]):
+        s += a[p] * x[ix[p], jc]
+    return s
+
+
+@ti.func
+def _line4(ip: ti.template(), ix: ti.template(), na: ti.template(), ub: ti.template(), line,
+           line_dofs, x: ti.template(), b: ti.template(), t: ti.template(), jc):
+    """x_L += A_LL^-1 (b - A x)_L on one z-line for 4 members (section 6)."""
+    d0 = line * line_dofs
+    d1 = d0 + line_dofs
+    for d in range(d0, d1):                              # local residual
+        t[d, jc] = b[d, jc] + _row4(ip, ix, na, x, d, jc)
+    for d in range(d0, d1):                              # U^T y = r
+        s = t[d, jc]
+        for k in ti.static(range(1, BAND + 1)):
+            if d - k >= d0:
+                s -= ub[d, k] * t[d - k, jc]
+        t[d, jc] = s / ub[d, 0]
+    for dd in range(line_dofs):                          # U dx = y
+        d = d1 - 1 - dd
+        s = t[d, jc]
+        for k in ti.static(range(1, BAND + 1)):
+            if d + k < d1:
+                s -= ub[d + k, k] * t[d + k, jc]
+        t[d, jc] = s / ub[d, 0]
+    for d in range(d0, d1):
+        x[d, jc] += t[d, jc]
+
+
+@ti.kernel
+def down4(ip: i1, ix: i1, na: f1, ub: f2, l0: ti.i32, l1: ti.i32, l2: ti.i32, l3: ti.i32,
+          l4: ti.i32, line_dofs: ti.i32, x: c2, b: c2, t: c2, rp: i1, rx: i1, ra: f1, bc: c2,
+          sweeps: ti.template()):
+    """One level on the way down (section 6), as `down`: x = 0, the z-line Gauss-Seidel
+    sweeps over the colours (lines l_k:l_k+1), r = b - A x, bc = P^T r."""
+    for i, jc in x:
+        x[i, jc] = v4(0.0)
+    cuts = ti.Vector([l0, l1, l2, l3, l4])
+    for _s, c in ti.static(ti.ndrange(sweeps, 4)):
+        for q, jc in ti.ndrange((cuts[c], cuts[c + 1]), x.shape[1]):
+            _line4(ip, ix, na, ub, q, line_dofs, x, b, t, jc)
+    for i, jc in x:
+        t[i, jc] = b[i, jc] + _row4(ip, ix, na, x, i, jc)
+    for i, jc in bc:
+        bc[i, jc] = _row4(rp, rx, ra, t, i, jc)
+
+
+@ti.kernel
+def up4(ip: i1, ix: i1, na: f1, ub: f2, l0: ti.i32, l1: ti.i32, l2: ti.i32, l3: ti.i32,
+        l4: ti.i32, line_dofs: ti.i32, x: c2, b: c2, t: c2, pp: i1, px: i1, pa: f1, xc: c2,
+        sweeps: ti.template()):
+    """One level on the way up (section 6), as `up`: x += P xc, the sweeps in reverse order."""
+    for i, jc in x:
+        x[i, jc] += _row4(pp, px, pa, xc, i, jc)
+    cuts = ti.Vector([l0, l1, l2, l3, l4])
+    for _s, c in ti.static(ti.ndrange(sweeps, 4)):
+        for q, jc in ti.ndrange((cuts[3 - c], cuts[4 - c]), x.shape[1]):
+            _line4(ip, ix, na, ub, q, line_dofs, x, b, t, jc)

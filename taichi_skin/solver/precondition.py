@@ -16,6 +16,17 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 NAMES = ("diagonal", "line", "multigrid")
+# From this many members the host V-cycle runs as Taichi kernels on 4-member chunks
+# (_ChunkCycle; measured on the coarse lattice, 2 cores: 8 members 25 ms against 47 ms
+# with scipy, one member 24 ms against 8 ms)
+CHUNK_MIN_MEMBERS = 2
+
+
+def _cpu_taichi() -> bool:
+    """The chunk kernels take the host's numpy arrays: only with Taichi running on the CPU
+    (on a GPU the Taichi cycle of the device loop is the fast path)."""
+    from .runtime import info
+    return info().get("arch") == "cpu"
 
 
 class Diagonal:
@@ -75,30 +86,77 @@ class ZLine:
         return self.lu.solve(np.asfortranarray(R))
 
 
+try:                                      # scipy's C kernels for y += A x, called directly: the
+    from scipy.sparse import _sparsetools as _spt   # operator's dispatch costs as much as a
+except ImportError:                       # product on the small per-colour blocks
+    _spt = None
+
+
+class _Rows:
+    """Rows r0:r1 of a CSR matrix as views of its arrays (no copy), for y += M x."""
+
+    def __init__(self, M, r0, r1):
+        p = M.indptr
+        self.shape = (r1 - r0, M.shape[1])
+        self.indptr = (p[r0:r1 + 1] - p[r0]).astype(p.dtype)
+        self.indices, self.data = M.indices[p[r0]:p[r1]], M.data[p[r0]:p[r1]]
+
+    def matvec_add(self, x, y):
+        """y += M x (x, y C-contiguous, (n, m) or (n,))."""
+        n, k = self.shape
+        if _spt is None:
+            y += sp.csr_matrix((self.data, self.indices, self.indptr), shape=self.shape) @ x
+        elif x.ndim == 1 or x.shape[1] == 1:
+            _spt.csr_matvec(n, k, self.indptr, self.indices, self.data, x.ravel(), y.ravel())
+        else:
+            _spt.csr_matvecs(n, k, x.shape[1], self.indptr, self.indices, self.data,
+                             x.ravel(), y.ravel())
+
+
 class _Level:
-    """One multigrid level: operator and its 4-colour z-line Gauss-Seidel smoother."""
+    """One multigrid level of the host cycle: operator and its 4-colour z-line Gauss-Seidel
+    smoother. The dofs are renumbered colour by colour (`perm`), so that a colour is a slice
+    of the level's vectors and its rows a slice of the operator: no gathers in the sweeps."""
 
     def __init__(self, A, node_shape):
-        self.A, self.node_shape = A.tocsr(), node_shape
+        A = A.tocsr()
+        self.node_shape, self.n = node_shape, A.shape[0]
         nx1, ny1, nz1 = node_shape
-        line = 3 * nz1
         I, J = np.meshgrid(np.arange(nx1), np.arange(ny1), indexing="ij")
         colour_of_line = ((I % 2) * 2 + (J % 2)).ravel()
-        dof_line = np.arange(A.shape[0]) // line
-        self.sets, self.rows, self.lus = [], [], []
+        dof_colour = colour_of_line[np.arange(self.n) // (3 * nz1)]
+        self.perm = np.argsort(dof_colour, kind="stable")       # lines keep their order
+        cuts = np.searchsorted(dof_colour[self.perm], np.arange(5))
+        self.line_cuts = tuple(int(c) // (3 * nz1) for c in cuts)   # colour k: lines k:k+1
+        Ap = A[self.perm][:, self.perm].tocsr()
+        Ap.sort_indices()
+        self.negA = -Ap                                         # r = b + (-A) x
+        self.all_rows = _Rows(self.negA, 0, self.n)
+        self.slices, self.rows, self.lus = [], [], []
         for c in range(4):
-            S = np.flatnonzero(colour_of_line[dof_line] == c)
-            if S.size == 0:
+            r0, r1 = int(cuts[c]), int(cuts[c + 1])
+            if r1 == r0:
                 continue
-            self.sets.append(S)
-            self.rows.append(self.A[S])
-            self.lus.append(_lu(self.A[S][:, S]))     # block diagonal: same-colour lines
-                                                      # share no cell
+            self.slices.append(slice(r0, r1))
+            self.rows.append(_Rows(self.negA, r0, r1))
+            self.lus.append(_lu(Ap[r0:r1, r0:r1]))   # block diagonal: same-colour lines
+                                                     # share no cell
 
-    def smooth(self, x, b, order):
+    def residual(self, x, b):
+        r = b.copy()
+        self.all_rows.matvec_add(x, r)
+        return r
+
+    def smooth(self, x, b, order, x_is_zero=False):
+        """Colour-by-colour block Gauss-Seidel on A x = b, x updated in place."""
         for c in order:
-            S = self.sets[c]
-            x[S] += self.lus[c].solve(np.asfortranarray(b[S] - self.rows[c] @ x), True)
+            sl = self.slices[c]
+            y = b[sl].copy()
+            if not x_is_zero:
+                self.rows[c].matvec_add(x, y)
+            x_is_zero = False
+            y = self.lus[c].solve(y if y.shape[1] == 1 else np.asfortranarray(y), True)
+            x[sl] += y
         return x
 
 
@@ -134,6 +192,7 @@ class Multigrid:
         if backend not in ("taichi", "host"):
             raise ValueError(f"multigrid backend {backend!r}; allowed: taichi, host")
         self.sweeps, self.backend = sweeps, backend
+        self.chunk_min_members = CHUNK_MIN_MEMBERS
         coarse_dofs = coarse_dofs or 1200
         self.levels, self.P = [], []
         xs, ys = coords_xy
@@ -158,50 +217,68 @@ class Multigrid:
             self.P.append(P)
             A, fixed, xs, ys = Ac, fixed_c, xs[kx], ys[ky]
             node_shape = (len(kx), len(ky), nz1)
-        coarsest = sp.csc_matrix(self.levels[-1].A)
+        coarsest = sp.csc_matrix(A)
         if backend == "taichi" and coarsest.shape[0] <= 3000:
             self.device = _DeviceCycle(self)
-        else:
-            self.device = None
-            # a few hundred dofs: the inverse (one BLAS product, fast for many members);
-            # larger (a very tall lattice): sparse LU
-            self.coarse_inv = (np.linalg.inv(coarsest.toarray())
-                               if coarsest.shape[0] <= 3000 else None)
-            if self.coarse_inv is None:
-                self.coarse = spla.splu(coarsest, permc_spec="MMD_AT_PLUS_A")
-            if backend == "taichi":                   # a very tall lattice: host fallback
-                self.levels = [_Level(lev.A, lev.node_shape) for lev in self.levels]
+            return
+        self.device = None
+        if backend == "taichi":                       # a very tall lattice: host fallback
+            self.levels = [_Level(lev.A, lev.node_shape) for lev in self.levels]
+        # the host cycle works in each level's colour order (_Level.perm)
+        perm = [lev.perm for lev in self.levels]
+        self.Pp = [P[perm[l]][:, perm[l + 1]].tocsr() for l, P in enumerate(self.P)]
+        self.PTp = [P.T.tocsr() for P in self.Pp]
+        coarsest = coarsest[perm[-1]][:, perm[-1]].tocsc()
+        # a few hundred dofs: the inverse (one BLAS product, fast for many members);
+        # larger (a very tall lattice): sparse LU
+        self.coarse_inv = (np.linalg.inv(coarsest.toarray())
+                           if coarsest.shape[0] <= 3000 else None)
+        if self.coarse_inv is None:
+            self.coarse = spla.splu(coarsest, permc_spec="MMD_AT_PLUS_A")
 
     def _vcycle(self, l, b):
+        """x = M^-1 b on level l, b (n_l, m) C-ordered in the level's colour order."""
         if l == len(self.levels) - 1:
             if self.coarse_inv is not None:
                 return self.coarse_inv @ b
             return self.coarse.solve(np.asfortranarray(b))
         lev = self.levels[l]
+        colours = range(len(lev.slices))
         x = np.zeros_like(b)
+        for k in range(self.sweeps):
+            lev.smooth(x, b, colours, x_is_zero=(k == 0))
+        r = lev.residual(x, b)
+        x += self.Pp[l] @ self._vcycle(l + 1, self.PTp[l] @ r)
         for _ in range(self.sweeps):
-            lev.smooth(x, b, range(len(lev.sets)))
-        r = b - lev.A @ x
-        x += self.P[l] @ self._vcycle(l + 1, self.P[l].T @ r)
-        for _ in range(self.sweeps):
-            lev.smooth(x, b, reversed(range(len(lev.sets))))
+            lev.smooth(x, b, reversed(colours))
         return x
 
     def apply(self, R):
         if self.device is not None:
             return self.device.apply(R)
-        return self._vcycle(0, np.ascontiguousarray(R))
+        p = self.levels[0].perm
+        Z = np.empty_like(R, dtype=np.float64)
+        if R.shape[1] >= self.chunk_min_members and _cpu_taichi():
+            Z[p] = self._chunks().apply(R[p])
+        else:
+            Z[p] = self._vcycle(0, np.ascontiguousarray(R[p], dtype=np.float64))
+        return Z
+
+    def _chunks(self):
+        if getattr(self, "_chunk_cycle", None) is None:
+            self._chunk_cycle = _ChunkCycle(self)
+        return self._chunk_cycle
 
     def describe(self):
         where = "Taichi" if self.device is not None else "host"
-        return " -> ".join(str(lev.A.shape[0]) for lev in self.levels) + f" dofs ({where})"
+        return " -> ".join(str(lev.n) for lev in self.levels) + f" dofs ({where})"
 
 
 class _LineColours:
     """A level of the Taichi cycle: operator, node shape and the lines of each colour."""
 
     def __init__(self, A, node_shape):
-        self.A, self.node_shape = A, node_shape
+        self.A, self.node_shape, self.n = A, node_shape, A.shape[0]
         nx1, ny1, _ = node_shape
         I, J = np.meshgrid(np.arange(nx1), np.arange(ny1), indexing="ij")
         colour = ((I % 2) * 2 + (J % 2)).ravel()
@@ -282,6 +359,47 @@ class _DeviceCycle:
         for l in reversed(range(L)):                      # up: prolong, smooth
             mk.up(*self.A[l], self.ub[l], self.lines[l], *self.cuts[l], self.mg.line_dofs,
                   *W[l], *self.P[l], W[l + 1][0], self.mg.sweeps, act)
+
+
+
+class _ChunkCycle:
+    """The host V-cycle of a Multigrid for several members as Taichi kernels on numpy arrays
+    (mg_kernels.down4/up4: members in chunks of 4 SIMD lanes, lines of a colour in parallel;
+    the coarsest level by the BLAS product with its inverse). Same hierarchy, colour order
+    and arithmetic as `Multigrid._vcycle`, in another summation order."""
+
+    def __init__(self, mg):
+        i32 = lambda a: np.ascontiguousarray(a, dtype=np.int32)           # noqa: E731
+        csr = lambda M: (i32(M.indptr), i32(M.indices), np.ascontiguousarray(M.data))  # noqa
+        self.mg = mg
+        self.A = [csr(lev.negA) for lev in mg.levels[:-1]]
+        self.ub = [_band_factor(-lev.negA, mg.line_dofs) for lev in mg.levels[:-1]]
+        self.P = [csr(P) for P in mg.Pp]
+        self.PT = [csr(P) for P in mg.PTp]
+        self.n = [lev.n for lev in mg.levels]
+        self.work = {}
+
+    def apply(self, R):
+        """Z = M^-1 R for R (n, m) in the fine level's colour order."""
+        from . import mg_kernels as mk
+        m = R.shape[1]
+        mc = -(-m // 4)
+        if mc not in self.work:                          # x, b, t per level
+            self.work[mc] = [tuple(np.zeros((n, mc, 4)) for _ in range(3)) for n in self.n]
+        W, mg, L = self.work[mc], self.mg, len(self.n) - 1
+        b0 = W[0][1].reshape(self.n[0], 4 * mc)
+        b0[:, :m] = R
+        b0[:, m:] = 0.0
+        for l in range(L):                               # down: smooth, restrict
+            mk.down4(*self.A[l], self.ub[l], *mg.levels[l].line_cuts, mg.line_dofs, *W[l],
+                     *self.PT[l], W[l + 1][1], mg.sweeps)
+        bL = W[L][1].reshape(self.n[L], 4 * mc)
+        W[L][0].reshape(self.n[L], 4 * mc)[:] = (mg.coarse_inv @ bL if mg.coarse_inv is not None
+                                                 else mg.coarse.solve(np.asfortranarray(bL)))
+        for l in reversed(range(L)):                     # up: prolong, smooth
+            mk.up4(*self.A[l], self.ub[l], *mg.levels[l].line_cuts, mg.line_dofs, *W[l],
+                   *self.P[l], W[l + 1][0], mg.sweeps)
+        return W[0][0].reshape(self.n[0], 4 * mc)[:, :m].copy()
 
 
 class PerMember:
