@@ -101,7 +101,7 @@ def dense_solve(Ainv: f2, b: f2, x: f2, act: i1):
 
 
 # --- the host cycle for several members (PHYSICS.md section 6): vectors (n, mc) of 4-member
-# chunks, member-minor, so that one pass over a row of A serves 4 members in SIMD lanes. The
+# chunks, member-minor, so that one pass over a row of A serves 4 members. The
 # level is in its colour order (precondition._Level.perm): the lines of a colour are the
 # consecutive lines l0:l1, and the operator is stored negated (t = b + (-A) x).
 

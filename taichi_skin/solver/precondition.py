@@ -102,7 +102,9 @@ class _Rows:
         self.indices, self.data = M.indices[p[r0]:p[r1]], M.data[p[r0]:p[r1]]
 
     def matvec_add(self, x, y):
-        """y += M x (x, y C-contiguous, (n, m) or (n,))."""
+        """y += M x (x, y C-contiguous, (n, m) or (n,): the C routine writes through ravel)."""
+        if not (x.flags.c_contiguous and y.flags.c_contiguous):
+            raise ValueError("_Rows.matvec_add: C-contiguous vectors expected")
         n, k = self.shape
         if _spt is None:
             y += sp.csr_matrix((self.data, self.indices, self.indptr), shape=self.shape) @ x
@@ -361,12 +363,12 @@ class _DeviceCycle:
                   *W[l], *self.P[l], W[l + 1][0], self.mg.sweeps, act)
 
 
-
 class _ChunkCycle:
     """The host V-cycle of a Multigrid for several members as Taichi kernels on numpy arrays
-    (mg_kernels.down4/up4: members in chunks of 4 SIMD lanes, lines of a colour in parallel;
-    the coarsest level by the BLAS product with its inverse). Same hierarchy, colour order
-    and arithmetic as `Multigrid._vcycle`, in another summation order."""
+    (mg_kernels.down4/up4: members in chunks of 4, so that one pass over a row of A serves
+    4 members; the lines of a colour in parallel; the coarsest level by the BLAS product with
+    its inverse). Same hierarchy, colour order and arithmetic as `Multigrid._vcycle`, in
+    another summation order."""
 
     def __init__(self, mg):
         i32 = lambda a: np.ascontiguousarray(a, dtype=np.int32)           # noqa: E731
