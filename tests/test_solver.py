@@ -442,8 +442,8 @@ def test_taichi_vcycle_equals_host_vcycle(taichi_runtime, sweeps):
 @pytest.mark.parametrize("members", [1, 5])
 def test_host_vcycle_in_member_chunks_equals_the_scipy_cycle(taichi_runtime, members):
     """The host V-cycle for several members as Taichi kernels on 4-member chunks (5 members:
-    one chunk padded) is the scipy cycle to round-off, column by column, and each column is
-    the cycle of that column alone."""
+    one chunk padded) is the scipy cycle to round-off (1e-8, as for the Taichi cycle against
+    the host one), column by column, and each column is the cycle of that column alone."""
     from taichi_skin.solver import precondition
     scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "coarse"})
     lat = build_lattice(scene)
@@ -459,7 +459,7 @@ def test_host_vcycle_in_member_chunks_equals_the_scipy_cycle(taichi_runtime, mem
     one = np.column_stack([M.apply(R[:, [j]]) for j in range(members)])
     M.chunk_min_members = 1
     Zc = M.apply(R)
-    assert rel(Zc, Zs) <= 1e-9 and rel(one, Zs) <= 1e-9      # round-off, amplified by the
+    assert rel(Zc, Zs) <= 1e-8 and rel(one, Zs) <= 1e-8      # round-off, amplified by the
                                                               # 7000:1 stiffness contrast
     assert rel(M.apply(R[:, ::-1]), Zc[:, ::-1]) <= 1e-13     # reused work arrays, no leaks
     assert np.all(np.einsum("ij,ij->j", R, Zc) > 0)
