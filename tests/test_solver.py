@@ -413,18 +413,23 @@ def test_stalled_limit_cycle_restarts_with_larger_lmax(stall):
         np.testing.assert_allclose(f[0, 0], 1e-3, rtol=1e-7)      # equilibrium reached
 
 
+def _coarse_rest_tangent():
+    """The coarse young lattice, its tangent at rest with the step's moduli, Dirichlet rows."""
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "coarse"})
+    lat = build_lattice(scene)
+    G, K = effective_moduli(scene, DT)
+    fixed = lat.fixed_mask()
+    A, _ = stiffness.assemble(lat, G[lat.cell_layer_id], K[lat.cell_layer_id])
+    return lat, stiffness.apply_dirichlet(A, fixed), fixed
+
+
 @pytest.mark.parametrize("sweeps", [1, 4])
 def test_taichi_vcycle_equals_host_vcycle(taichi_runtime, sweeps):
     """The multigrid V-cycle as Taichi kernels (parallel over lines and members) is the host
     (scipy) cycle: same hierarchy, same colour order; only the coarsest solve differs
     (inverse against LU). Three members at once; M^-1 symmetric positive definite."""
     from taichi_skin.solver import precondition
-    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "coarse"})
-    lat = build_lattice(scene)
-    G, K = effective_moduli(scene, DT)
-    fixed = lat.fixed_mask()
-    A, _ = stiffness.assemble(lat, G[lat.cell_layer_id], K[lat.cell_layer_id])
-    A = stiffness.apply_dirichlet(A, fixed)
+    lat, A, fixed = _coarse_rest_tangent()
     xy = (lat.x_m, lat.y_m)
     dev = precondition.Multigrid(A, lat.node_shape, xy, fixed, sweeps=sweeps, backend="taichi")
     host = precondition.Multigrid(A, lat.node_shape, xy, fixed, sweeps=sweeps, backend="host")
@@ -445,12 +450,7 @@ def test_host_vcycle_in_member_chunks_equals_the_scipy_cycle(taichi_runtime, mem
     one chunk padded) is the scipy cycle to round-off (1e-8, as for the Taichi cycle against
     the host one), column by column, and each column is the cycle of that column alone."""
     from taichi_skin.solver import precondition
-    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "coarse"})
-    lat = build_lattice(scene)
-    G, K = effective_moduli(scene, DT)
-    fixed = lat.fixed_mask()
-    A, _ = stiffness.assemble(lat, G[lat.cell_layer_id], K[lat.cell_layer_id])
-    A = stiffness.apply_dirichlet(A, fixed)
+    lat, A, fixed = _coarse_rest_tangent()
     M = precondition.Multigrid(A, lat.node_shape, (lat.x_m, lat.y_m), fixed, sweeps=2,
                                backend="host")
     R = np.random.default_rng(5).standard_normal((A.shape[0], members)) * (~fixed.ravel())[:, None]

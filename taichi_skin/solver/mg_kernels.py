@@ -100,10 +100,10 @@ def dense_solve(Ainv: f2, b: f2, x: f2, act: i1):
             x[j, i] = s
 
 
-# --- the host cycle for several members (PHYSICS.md section 6): vectors (n, mc) of 4-member
-# chunks, member-minor, so that one pass over a row of A serves 4 members. The
-# level is in its colour order (precondition._Level.perm): the lines of a colour are the
-# consecutive lines l0:l1, and the operator is stored negated (t = b + (-A) x).
+# --- the host cycle for several members (PHYSICS.md section 6; `_line` in the other layout):
+# vectors (n, mc) of 4-member chunks, member-minor, so that one pass over a row of A serves
+# 4 members. The level is in its colour order (precondition._Level.perm): the lines of a
+# colour are the consecutive lines l0:l1, and the operator is stored negated (t = b + (-A) x).
 
 v4 = ti.types.vector(4, ti.f64)
 c2 = ti.types.ndarray(dtype=v4, ndim=2)
