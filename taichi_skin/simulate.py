@@ -389,6 +389,11 @@ class Simulation:
     # ---- time loop ---------------------------------------------------------------------
     def run(self, recorders=None, dt_scale=1.0, adaptive=None, max_steps=200000):
         """Run the schedule for all members. recorders: list of B Recorder or None."""
+        from .solver.runtime import blas_one_thread
+        with blas_one_thread():
+            return self._run(recorders, dt_scale, adaptive, max_steps)
+
+    def _run(self, recorders, dt_scale, adaptive, max_steps):
         sched = self.base.schedule
         adaptive = sched.adaptive if adaptive is None else adaptive
         wall0 = time.time()

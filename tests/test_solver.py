@@ -633,3 +633,17 @@ def test_taichi_element_tangents_equal_the_numpy_ones(taichi_runtime):
                          u is not None, s is not None, out)
         assert np.abs(out - ref).max() <= 1e-12 * np.abs(ref).max()
         assert np.abs(out - out.transpose(0, 2, 1)).max() <= 1e-12 * np.abs(ref).max()
+
+
+def test_blas_runs_on_one_thread_while_a_solve_runs(taichi_runtime):
+    """The context Simulation.run holds: numpy's BLAS at one thread on the CPU (its spinning
+    workers took the cores from the Taichi kernels, docs/solver.md), the threads given back
+    after."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    from taichi_skin.solver.runtime import blas_one_thread
+    blas = lambda: [p["num_threads"] for p in threadpoolctl.threadpool_info()   # noqa: E731
+                    if p["user_api"] == "blas"]
+    before = blas()
+    with blas_one_thread():
+        assert blas() and all(n == 1 for n in blas())
+    assert blas() == before

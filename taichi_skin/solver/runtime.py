@@ -1,6 +1,7 @@
 """Taichi is initialised once per process; every later request must agree with the first."""
 from __future__ import annotations
 
+import contextlib
 import os
 
 _STATE: dict = {}
@@ -39,3 +40,20 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None):
 
 def info() -> dict:
     return dict(_STATE)
+
+
+def blas_one_thread():
+    """Context for a solve on the CPU: numpy's BLAS on one thread. OpenBLAS's workers keep
+    spinning after each call (the coarsest level's product, the relaxation's dot products)
+    and take the cores from the Taichi kernel that follows: measured on 2 cores (coarse
+    lattice, 8 members), the force kernel right after a V-cycle 30-41 ms, against 20-22 ms
+    in a loop of its own and 20-22 ms after the V-cycle with one BLAS thread. The solver's
+    BLAS calls are small, so one thread costs them nothing. A no-op on a GPU or without
+    threadpoolctl."""
+    if _STATE.get("arch") != "cpu":
+        return contextlib.nullcontext()
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
