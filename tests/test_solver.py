@@ -473,13 +473,17 @@ def test_multigrid_backend_choice_is_checked():
 def test_device_relaxation_takes_the_host_loops_path(young_short):
     """solver.dr_backend = "device" (the iteration on Taichi arrays, residual norms read every
     check_every iterations): with check_every = 1 the same iterates as the host loop with the
-    Taichi V-cycle (deflection to 1e-12, same iteration counts) for a 2-member ensemble; with
+    Taichi V-cycle for a 2-member ensemble, up to the order of the sums: the host loop's dot
+    products are numpy's (BLAS, one thread during a run), the device loop's Taichi
+    reductions, so a residual within round-off of the tolerance may take one iteration more
+    in one loop (seen once in 197, deflections then 2e-12 apart; the two orders agreed here
+    only with 2 BLAS threads): at most one such step per member, deflection to 1e-10; with
     check_every = 4 a member may run up to 3 iterations past convergence: equal to the solver
     tolerance (1e-7 relative) at no more than 4 extra iterations per step and member. (The
     spectral bounds refined from the iterates move at the checks only, so the k = 4 path is
     compared with them off in both loops, the k = 1 path with them on.)"""
     members = [MEMBERS[0], MEMBERS[2]]
-    for k, tol, bounds in ((1, 1e-12, True), (4, 1e-7, False)):
+    for k, tol, bounds in ((1, 1e-10, True), (4, 1e-7, False)):
         host = Simulation(apply_overrides(young_short, {"solver.dr_backend": "host",
                                                         "solver.multigrid_backend": "taichi",
                                                         "solver.adaptive_bounds": bounds}),
@@ -497,7 +501,7 @@ def test_device_relaxation_takes_the_host_loops_path(young_short):
             assert rel(b.deflection_m, a.deflection_m) <= tol, k
             extra = np.asarray(b.iterations) - np.asarray(a.iterations)
             # per step: at most k - 1 extra per attempt (the release is walked in 4 parts)
-            assert (extra == 0).all() if k == 1 else 0 <= extra.min() <= extra.max() <= 12
+            assert np.abs(extra).sum() <= 1 if k == 1 else 0 <= extra.min() <= extra.max() <= 12
 
 
 def test_device_loop_checks_every_iteration_on_the_cpu(young_short):
