@@ -48,9 +48,8 @@ def blas_one_thread():
     and take the cores from the Taichi kernel that follows: measured on 2 cores (coarse
     lattice, 8 members), the force kernel right after a V-cycle 30-41 ms, against 20-22 ms
     in a loop of its own and 20-22 ms after the V-cycle with one BLAS thread. The solver's
-    BLAS calls are small, so one thread costs them nothing. A no-op on a GPU or without
-    threadpoolctl."""
-    if _STATE.get("arch") != "cpu":
+    BLAS calls are small (whole runs got faster). A no-op on a GPU or without threadpoolctl."""
+    if _STATE.get("actual") not in ("Arch.x64", "Arch.arm64"):      # "auto" may be the CPU
         return contextlib.nullcontext()
     try:
         from threadpoolctl import threadpool_limits
