@@ -15,18 +15,13 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .runtime import on_cpu
+
 NAMES = ("diagonal", "line", "multigrid")
 # From this many members the host V-cycle runs as Taichi kernels on 4-member chunks
 # (_ChunkCycle; measured on the coarse lattice, 2 cores: 8 members 25 ms against 47 ms
 # with scipy, one member 24 ms against 8 ms)
 CHUNK_MIN_MEMBERS = 2
-
-
-def _cpu_taichi() -> bool:
-    """The chunk kernels take the host's numpy arrays: only with Taichi running on the CPU
-    (on a GPU the Taichi cycle of the device loop is the fast path)."""
-    from .runtime import info
-    return info().get("arch") == "cpu"
 
 
 class Diagonal:
@@ -260,7 +255,9 @@ class Multigrid:
             return self.device.apply(R)
         p = self.levels[0].perm
         Z = np.empty_like(R, dtype=np.float64)
-        if R.shape[1] >= self.chunk_min_members and _cpu_taichi():
+        # the chunk kernels take the host's numpy arrays: only with Taichi on the CPU (on a
+        # GPU the Taichi cycle of the device loop is the fast path)
+        if R.shape[1] >= self.chunk_min_members and on_cpu():
             Z[p] = self._chunks().apply(R[p])
         else:
             Z[p] = self._vcycle(0, np.ascontiguousarray(R[p], dtype=np.float64))

@@ -42,6 +42,11 @@ def info() -> dict:
     return dict(_STATE)
 
 
+def on_cpu() -> bool:
+    """Taichi runs on the CPU (arch "cpu", or "auto" without a GPU)."""
+    return _STATE.get("actual") in ("Arch.x64", "Arch.arm64")
+
+
 def blas_one_thread():
     """Context for a solve on the CPU: numpy's BLAS on one thread. OpenBLAS's workers keep
     spinning after each call (the coarsest level's product, the relaxation's dot products)
@@ -49,7 +54,7 @@ def blas_one_thread():
     lattice, 8 members), the force kernel right after a V-cycle 30-41 ms, against 20-22 ms
     in a loop of its own and 20-22 ms after the V-cycle with one BLAS thread. The solver's
     BLAS calls are small (whole runs got faster). A no-op on a GPU or without threadpoolctl."""
-    if _STATE.get("actual") not in ("Arch.x64", "Arch.arm64"):      # "auto" may be the CPU
+    if not on_cpu():
         return contextlib.nullcontext()
     try:
         from threadpoolctl import threadpool_limits
