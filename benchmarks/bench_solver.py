@@ -7,6 +7,9 @@ cached), seconds per DR iteration, cell-updates per second of the force kernel (
 deformed state; also at rest) and its share of this machine's memory bandwidth, the time of one
 preconditioner application (measured with a copy in the same run), DR iterations per step
 for ramp, dwell and return, and the wall time of the young in vivo protocol (9.1/1/14 s).
+On the coarse lattice also an ensemble of identical members (every member relaxed in full)
+and a fit's Jacobian ensemble of as many members (anchored: the perturbed members start each
+step from the first member's correction, as fit.py runs them).
 """
 from __future__ import annotations
 
@@ -79,12 +82,26 @@ def force_kernel(sim, reps=30, deformed=True):
     return dt, sim.B * C / dt, nbytes / dt / 1e9
 
 
-def protocol(lattice, preconditioner="multigrid", members=1, max_steps=200000):
+# a fit's Jacobian ensemble: the fitted set and one member per free parameter at ln p + 1e-3
+JACOBIAN_FREE = ("HY.E_inf_MPa", "DE.E_inf_MPa", "VE.E_inf_MPa", "HY.E1_MPa", "DE.E1_MPa",
+                 "HY.eta_d_MPa_s", "DE.eta_d_MPa_s")
+
+
+def jacobian_members(scene, n):
+    """The members of a fit's forward-difference Jacobian of n - 1 parameters (fit.py)."""
+    from taichi_skin import fit
+    params = [fit.resolve_free(scene, name) for name in JACOBIAN_FREE[: n - 1]]
+    return fit._member_sets(params, [q.value for q in params], fit.FD_STEP)
+
+
+def protocol(lattice, preconditioner="multigrid", members=1, max_steps=200000, jacobian=False):
     import taichi_skin as ts
     from taichi_skin.simulate import Simulation
     s = ts.load_scene(SCENE, {"lattice.preset": lattice, "solver.preconditioner": preconditioner})
     mem = None if members == 1 else [{} for _ in range(members)]
-    sim = Simulation(s, mem, quiet=True)
+    if jacobian:                          # as a fit runs it: anchored on the first member
+        mem = jacobian_members(s, members)
+    sim = Simulation(s, mem, quiet=True, anchor=jacobian)
     t = time.time()
     res = sim.run(max_steps=max_steps)[0]
     wall = time.time() - t
@@ -142,6 +159,13 @@ def main():
             _, _, wall_b, _ = protocol(lat, members=args.ensemble)
             r["ensemble"] = {"members": args.ensemble, "wall_s": wall_b, "ratio_to_one": wall_b / wall}
             print(f"  ensemble of {args.ensemble}: {wall_b:.1f} s = {wall_b / wall:.2f} x one member")
+            if args.ensemble <= len(JACOBIAN_FREE) + 1:
+                _, _, wall_j, _ = protocol(lat, members=args.ensemble, jacobian=True)
+                r["jacobian_ensemble"] = {"members": args.ensemble, "wall_s": wall_j,
+                                          "ratio_to_one": wall_j / wall}
+                print(f"  a fit's Jacobian ensemble of {args.ensemble} (anchored, "
+                      f"{', '.join(JACOBIAN_FREE[:args.ensemble - 1])} at ln p + 1e-3): "
+                      f"{wall_j:.1f} s = {wall_j / wall:.2f} x one member")
         if args.compare_line:
             for pc in ("line", "multigrid"):
                 _, resl, wl, perl = protocol(lat, pc, max_steps=5)
