@@ -462,8 +462,8 @@ def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarr
     pieces unchanged: a sharp but monotone transient, such as a valve-lagged release, is
     not a spike) or of the chord through the run's neighbours (_off_chord: a spike on a
     steep slope, in the slope's direction, is monotone but off the chord). The strongest run is taken out and the rest looked at again (a spike
-    next to a spike); more than `run` flagged samples within 10 are a feature (a ringing),
-    kept. Returns the mask and the threshold (m). The sigma is the white-noise level from
+    next to a spike); runs within 10 samples of each other that swing up and down two or
+    more times are a feature (a ringing), kept. Returns the mask and the threshold (m). The sigma is the white-noise level from
     second differences, at least the record's quantisation step and 1e-6 of its peak."""
     u = np.asarray(u, float)
     n = u.size
@@ -477,31 +477,49 @@ def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarr
     thr = sigmas * max(sig, quantum, 1e-6 * float(np.max(np.abs(u))), 1e-15)
     d = u - _running_median(u, run)
     keep = np.arange(n)
+    runs = []                                         # (samples, side) of each marked run
     for _ in range(int(SPIKE_SHARE * n) + 1):
         tk, uk, dk = t[keep], u[keep], d[keep]
         best, where = thr, None
         for k in range(1, run + 1):
             so = _stick_out(tk, uk, k)
+            side = np.sign(so)
             off = np.full(so.size, np.inf)           # the run's least excursion off the median
             for j in range(k):
-                off[:so.size - j] = np.minimum(off[:so.size - j], np.sign(so[:so.size - j])
-                                               * dk[j:])
-            off = np.maximum(off, _off_chord(tk, uk, k, np.sign(so)))
+                off[:so.size - j] = np.minimum(off[:so.size - j], side[:so.size - j] * dk[j:])
+            off = np.maximum(off, _off_chord(tk, uk, k, side))
             so = np.where(off > 0.5 * thr, np.abs(so), 0.0)
             j = int(np.argmax(so))
             if so[j] > best * (1 + 1e-9 * (k - 1)):     # a shorter run wins a tie
-                best, where = so[j], (j, k)
+                best, where = so[j], (j, k, side[j])
         if where is None:
             break
-        j, k = where
-        mask[keep[j:j + k]] = True
+        j, k, s = where
+        runs.append((keep[j:j + k], s))
         keep = np.delete(keep, np.arange(j, j + k))
-    idx = np.flatnonzero(mask)
-    for i in idx:                                     # a cluster is a feature, not spikes
-        near = idx[np.abs(idx - i) <= 10]
-        if near.size > run:
-            mask[near] = False
+    for cluster in _clusters(runs, 10):
+        if _alternations(cluster) < 2:                 # isolated spikes, even close ones
+            for samples, _ in cluster:
+                mask[samples] = True
     return mask, thr
+
+
+def _clusters(runs, gap):
+    """Marked runs grouped where one starts within `gap` samples of the last's end."""
+    out = []
+    for r in sorted(runs, key=lambda r: r[0][0]):
+        if out and r[0][0] - out[-1][-1][0][-1] <= gap:
+            out[-1].append(r)
+        else:
+            out.append([r])
+    return out
+
+
+def _alternations(cluster) -> int:
+    """Sign changes between consecutive runs of a cluster: a ringing (a feature, kept)
+    swings up and down, two or more times within a few samples; spikes, even two next to
+    each other, do not."""
+    return sum(a[1] != b[1] for a, b in zip(cluster, cluster[1:]))
 
 
 def _take(m: Measurement, keep) -> dict:

@@ -304,6 +304,22 @@ def test_spikes_found_features_kept():
         assert not find_spikes(u, T6)[0].any(), what
 
 
+def test_spikes_close_together_are_found():
+    """Two spikes 10-12 samples apart, of the same or opposite signs (blind trial seed 41 #0:
+    a 3-sample run of -74 um and, 10 samples on, a single sample of -43 um, both kept before
+    as a 'cluster', which spoiled the fit), are found; the ringing beside them is kept
+    (test_spikes_found_features_kept)."""
+    from taichi_skin.measurements import find_spikes
+    for seed, (gap, signs) in enumerate([(10, (-1, -1)), (11, (1, -1)), (12, (-1, 1))]):
+        u = synth_noise(_creep(T6), T6, 0.5, 0.0, seed)
+        u[61:64] += signs[0] * 30e-6
+        u[63 + gap] += signs[1] * 20e-6
+        expect = np.zeros(T6.size, bool)
+        expect[61:64] = expect[63 + gap] = True
+        mask, _ = find_spikes(u, T6)
+        assert np.array_equal(mask, expect), (gap, signs, T6[mask ^ expect])
+
+
 def test_spikes_on_a_steep_slope_are_found():
     """Runs of 2-3 samples of 15 um (30 sigma) at the steep end of the ramp and in the fast
     recovery after a lagged release (0.12 and 0.3 s after it, past the 30 ms bend), in the
