@@ -1646,6 +1646,14 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         best["delta_bic_lin"] < -BIC_MIN
     confirmed = [cf for cf in (confirmations or []) if cf.get("status") == "ok"
                  and cf["delta_bic"] < -BIC_MIN]
+    # a large or strongly nonlinear effect defeats the linear screening, not a solve: a
+    # confirmation that reaches the noise explains the misfit whatever its linear fraction
+    reached = [cf for cf in confirmed
+               if cf["rmse_m"] <= NOISE_REACHED * _effective_noise(cf, ana, noise)[0]]
+    screened_out = not explains and bool(reached) and chi2n > band
+    explains = explains or screened_out
+    if screened_out:
+        confirmed = reached
     if not explains or (confirmations is not None and not confirmed):
         if chi2n <= band:
             return {"code": "no_effect_needed",
@@ -1689,6 +1697,10 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
     text = (f"{where} {what}: {row['description'][0].lower()}"
             f"{row['description'][1:]} ({row['kind']}); it explains {row['explained']:.0%} "
             f"of the residual")
+    if screened_out:
+        text += (" as a linear fingerprint, under the screening's "
+                 f"{EF_MIN:.0%} (a large or strongly nonlinear effect: its change is not "
+                 "proportional to its size), but the model with it reaches the noise")
     if win is not None:
         pars = "; ".join(_fmt_param(k, win["values"][k], win["std_error"].get(k),
                                     win["units"].get(k)) for k in win["free_added"])
@@ -1864,7 +1876,8 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
         fl = error_floor(fp, which, quiet)
     confs = None
     pre = verdict(ana, None, fl)           # would the linear analysis name an effect?
-    if pre["code"] == "missing_physics" and confirm_mode not in (None, "none"):
+    if confirm_mode not in (None, "none") and (
+            pre["code"] == "missing_physics" or _screened_out(pre, ana)):
         _say(quiet, f"diagnose: confirming the top candidates ({confirm_mode})")
         confs = confirm(fp, ana, max(top, min(3, len(fp.candidates))), confirm_mode, None,
                         max_iter, quiet, jacobian_lattice=jacobian_lattice)
@@ -1892,6 +1905,17 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name / "diagnose"
     res.report = write_report(res, outdir)
     return res
+
+
+def _screened_out(pre, ana) -> bool:
+    """An "unexplained" linear verdict that the confirmation must still test: a misfit
+    well above the noise (RMSE > CLOSE_FACTOR x noise) with candidates that change the
+    model. Linear fingerprints, built at sizes up to `typical`, underrate an effect much
+    larger than that (blind trials, sizes 5-20x the tests': standoff exponents of 6.7-15
+    ranked first but under 50 %); a refit of it does not."""
+    ranked = [r for r in ana["ranking"] if r.get("status") == "ok"]
+    return (pre["code"] == "unexplained" and bool(ranked)
+            and ana["rmse_lin_m"] > CLOSE_FACTOR * ana["noise_m"])
 
 
 def _say(quiet, msg):

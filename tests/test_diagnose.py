@@ -385,6 +385,16 @@ def test_verdict_rules_pure():
     assert "measurement artefact" in art["text"] and "Most likely missing" not in art["text"]
     weak = dict(ana, ranking=[dict(row, explained=0.3, explained_excess=0.3)])
     assert dg.verdict(weak)["code"] == "unexplained"
+    # ... a linear screening that a large, nonlinear effect defeats: the confirmation still
+    # runs (the misfit is 16x the noise), and a model with the effect that reaches the noise
+    # names it; one that does not leaves the misfit unexplained
+    assert dg._screened_out(dg.verdict(weak), weak)
+    assert not dg._screened_out(dg.verdict(ana), ana)
+    v = dg.verdict(weak, conf)
+    assert v["code"] == "missing_physics" and v["winner"] == "second_maxwell"
+    assert "as a linear fingerprint, under the screening's 50%" in v["text"], v["text"]
+    assert v["complete"] is True
+    assert dg.verdict(weak, [dict(conf[0], rmse_m=1.6e-6)])["code"] == "unexplained"
     assert dg.verdict(dict(ana, systematic=False))["code"] == "no_effect_needed"
 
 
