@@ -1910,9 +1910,10 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
 def _screened_out(pre, ana) -> bool:
     """An "unexplained" linear verdict that the confirmation must still test: a misfit
     well above the noise (RMSE > CLOSE_FACTOR x noise) with candidates that change the
-    model. Linear fingerprints, built at sizes up to `typical`, underrate an effect much
-    larger than that (blind trials, sizes 5-20x the tests': standoff exponents of 6.7-15
-    ranked first but under 50 %); a refit of it does not."""
+    model. Linear fingerprints, built at sizes up to `typical`, can underrate an effect much
+    larger than that (the blind trials' linear screening at the true base, sizes 5-20x the
+    tests': standoff exponents of 6.7-15 ranked first but under 50 %); a refit does not. A
+    safeguard: after a fit of the base those two explained 99 % and were named anyway."""
     ranked = [r for r in ana["ranking"] if r.get("status") == "ok"]
     return (pre["code"] == "unexplained" and bool(ranked)
             and ana["rmse_lin_m"] > CLOSE_FACTOR * ana["noise_m"])
