@@ -461,10 +461,12 @@ def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarr
     and by half as much of the running median of 2 run + 1 samples (which passes monotone
     pieces unchanged: a sharp but monotone transient, such as a valve-lagged release, is
     not a spike) or of the chord through the run's neighbours (_off_chord: a spike on a
-    steep slope, in the slope's direction, is monotone but off the chord). The strongest run is taken out and the rest looked at again (a spike
-    next to a spike); runs within 10 samples of each other that swing up and down two or
-    more times are a feature (a ringing), kept. Returns the mask and the threshold (m). The sigma is the white-noise level from
-    second differences, at least the record's quantisation step and 1e-6 of its peak."""
+    steep slope, in the slope's direction, is monotone but off the chord). The strongest
+    run is taken out and the rest looked at again (a spike next to a spike); runs within 10
+    samples of each other that swing up and down two or more times are a feature (a
+    ringing), kept. Returns the mask and the threshold (m). The sigma is the white-noise
+    level from second differences, at least the record's quantisation step and 1e-6 of its
+    peak."""
     u = np.asarray(u, float)
     n = u.size
     t = np.arange(n, dtype=float) if t is None else np.asarray(t, float)
