@@ -98,9 +98,9 @@ def protocol(lattice, preconditioner="multigrid", members=1, max_steps=200000, j
     import taichi_skin as ts
     from taichi_skin.simulate import Simulation
     s = ts.load_scene(SCENE, {"lattice.preset": lattice, "solver.preconditioner": preconditioner})
-    mem = None if members == 1 else [{} for _ in range(members)]
-    if jacobian:                          # as a fit runs it: anchored on the first member
-        mem = jacobian_members(s, members)
+    # identical members relaxed in full, or a fit's Jacobian anchored on the first member
+    mem = (jacobian_members(s, members) if jacobian else
+           None if members == 1 else [{} for _ in range(members)])
     sim = Simulation(s, mem, quiet=True, anchor=jacobian)
     t = time.time()
     res = sim.run(max_steps=max_steps)[0]

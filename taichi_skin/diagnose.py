@@ -1648,9 +1648,10 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
                  and cf["delta_bic"] < -BIC_MIN]
     # a large or strongly nonlinear effect defeats the linear screening, not a solve: a
     # confirmation that reaches the noise explains the misfit whatever its linear fraction
-    reached = [cf for cf in confirmed
-               if cf["rmse_m"] <= NOISE_REACHED * _effective_noise(cf, ana, noise)[0]]
-    screened_out = not explains and bool(reached) and chi2n > band
+    reached = [] if explains or chi2n <= band else [
+        cf for cf in confirmed
+        if cf["rmse_m"] <= NOISE_REACHED * _effective_noise(cf, ana, noise)[0]]
+    screened_out = bool(reached)
     explains = explains or screened_out
     if screened_out:
         confirmed = reached
