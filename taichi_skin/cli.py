@@ -11,6 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .scene import LATTICE_PRESETS, LOOP_LATTICE
+
+
+LATTICES = tuple(LATTICE_PRESETS)
+LATTICE_HELP = ("lattice preset; the quarter: tiny, coarse, standard, fine; axisymmetric: "
+                "axi_tiny, axi_coarse, axi_converged, axi_fine (synth, compare, fit and "
+                "diagnose default to axi_converged; run uses the scene's)")
+
 
 def _overrides(args) -> dict:
     ov = {}
@@ -28,6 +36,22 @@ def _overrides(args) -> dict:
         except tomllib.TOMLDecodeError:
             ov[key.strip()] = val
     return ov
+
+
+def _loop_scene(args):
+    """The scene of a measurement-loop command: --lattice if given, else the converged
+    axisymmetric lattice, or the scene's own quarter lattice when an effect needs it."""
+    from .effects import axisymmetric_problems
+    from .scene import LOOP_LATTICE, load_scene
+    scene = load_scene(args.scene, _overrides(args))
+    if getattr(args, "lattice", None):
+        return scene
+    why = axisymmetric_problems([scene])
+    if why:
+        print(f"note: {why[0]}: running on the quarter lattice {scene.lattice.preset}",
+              file=sys.stderr)
+        return scene
+    return load_scene(args.scene, {**_overrides(args), "lattice.preset": LOOP_LATTICE})
 
 
 def cmd_run(args):
@@ -63,7 +87,7 @@ def cmd_synth(args):
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    scene = load_scene(args.scene, _overrides(args))
+    scene = _loop_scene(args)
     res = _model_run(scene, args.quiet)
     s = scene.schedule
     t = np.arange(0.0, s.total_s + 1e-9, 1.0 / args.rate_hz)
@@ -95,7 +119,7 @@ def _read_data(args, paths=None, say=True):
 def cmd_compare(args):
     from . import compare as cmp
     from .scene import load_scene
-    base_ov = _overrides(args)
+    base_ov = {**_overrides(args), "lattice.preset": _loop_scene(args).lattice.preset}
     out_root = Path(args.out) if args.out else None
     worst = 0
     for m in _read_data(args):
@@ -127,8 +151,7 @@ def cmd_fit(args):
     """Weighted least squares of --free parameters on the measurements (taichi_skin.fit)."""
     from .fit import FitError, fit
     from .scene import load_scene
-    ov = _overrides(args)
-    scene = load_scene(args.scene, ov)
+    scene = _loop_scene(args)
 
     def pair(item, what):
         key, sep, val = item.partition("=")
@@ -187,13 +210,13 @@ def cmd_fit(args):
 
 
 def _check_lattice(choice: str, scene) -> str | None:
-    """--check-lattice: "finer" is the next preset above the scene's (none above fine)."""
+    """--check-lattice: "finer" is the next preset above the scene's, of its geometry (none
+    above fine and axi_fine)."""
+    from .scene import FINER_PRESET
     if choice == "none":
         return None
     if choice == "finer":
-        order = ("tiny", "coarse", "standard", "fine")
-        i = order.index(scene.lattice.preset) if scene.lattice.preset in order else 0
-        return order[i + 1] if i + 1 < len(order) else None
+        return FINER_PRESET.get(scene.lattice.preset)
     return choice
 
 
@@ -203,7 +226,7 @@ def cmd_diagnose(args):
     from .fit import FitError
     from .scene import load_scene
     from .simulate import apply_overrides
-    scene = load_scene(args.scene, _overrides(args))
+    scene = _loop_scene(args)
     try:
         free = [n.strip() for item in args.free for n in item.split(",") if n.strip()]
         added = []
@@ -267,7 +290,7 @@ def build_parser():
 
     def common(q):
         q.add_argument("scene", help="scene TOML file")
-        q.add_argument("--lattice", choices=("tiny", "coarse", "standard", "fine"))
+        q.add_argument("--lattice", choices=LATTICES, help=LATTICE_HELP)
         q.add_argument("--arch", choices=("cpu", "cuda", "vulkan", "auto"))
         q.add_argument("--precision", choices=("f64", "f32"))
         q.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -313,18 +336,18 @@ def build_parser():
                    help="bounds of a free parameter (default start/100 .. start*100)")
     q.add_argument("--holdout", action="append", metavar="DATA",
                    help="measurement predicted with the fitted values, not fitted")
-    q.add_argument("--lattice", choices=("tiny", "coarse", "standard", "fine"), default="coarse")
+    q.add_argument("--lattice", choices=LATTICES, help=LATTICE_HELP)
     q.add_argument("--arch", choices=("cpu", "cuda", "vulkan", "auto"))
     q.add_argument("--precision", choices=("f64", "f32"))
     q.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scene key, e.g. --set solver.preconditioner=line")
     q.add_argument("--max-iter", type=int, default=20, help="most model evaluations (20)")
     q.add_argument("--check-lattice", default="finer",
-                   choices=("finer", "none", "coarse", "standard", "fine"),
+                   choices=("finer", "none", *LATTICES),
                    help="rerun the fitted set once on a finer lattice (default: the next "
-                        "finer than the fit's: tiny -> coarse, coarse -> standard, "
-                        "standard -> fine; none to skip)")
-    q.add_argument("--jacobian-lattice", choices=("tiny", "coarse", "standard"),
+                        "finer than the fit's, of its geometry: axi_converged -> axi_fine, "
+                        "coarse -> standard, ...; none to skip)")
+    q.add_argument("--jacobian-lattice", choices=LATTICES,
                    help="compute the Jacobian on this cheaper lattice, secant-corrected "
                         "(residual and fitted curve stay on --lattice): fewer member runs")
     keep_spikes(q)
@@ -351,7 +374,7 @@ def build_parser():
     q.add_argument("--rounds", type=int, default=1,
                    help="add the winner, refit and diagnose again, up to N rounds")
     q.add_argument("--max-iter", type=int, default=12, help="model evaluations per refit (12)")
-    q.add_argument("--jacobian-lattice", choices=("tiny", "coarse", "standard"),
+    q.add_argument("--jacobian-lattice", choices=LATTICES,
                    help="the fingerprints (effect columns, free-parameter Jacobian) and "
                         "the refits' Jacobian (secant-corrected, as in fit) on this cheaper "
                         "lattice; the residual and every refitted curve stay on --lattice")
@@ -362,8 +385,8 @@ def build_parser():
     q.set_defaults(func=cmd_diagnose)
     q = sub.add_parser("study", help="the paper's dwell-time study (report with figures)")
     q.add_argument("which", choices=("dwell",))
-    q.add_argument("--lattice", choices=("tiny", "coarse", "standard", "fine"),
-                   default="standard", help="standard (default) or coarse for a quick version")
+    q.add_argument("--lattice", choices=LATTICES, default=LOOP_LATTICE,
+                   help=f"{LOOP_LATTICE} (default), or a quarter lattice (coarse, standard)")
     q.add_argument("--out", default="outputs/dwell_study")
     q.add_argument("--dwells", type=float, nargs="+", help="subset of 0.1 0.5 1 2 100")
     q.add_argument("--variant-dwells", type=float, nargs="+",

@@ -50,7 +50,7 @@ import numpy as np
 
 from . import compare as cmp
 from .effects.base import Param, effect_class, registry
-from .scene import LATTICE_PRESETS, Scene, load_scene, scene_to_toml
+from .scene import FINER_PRESET, LATTICE_PRESETS, Scene, load_scene, scene_to_toml
 
 # The fit module's building blocks (taichi_skin/fit.py).
 from .measurements import spikes_words
@@ -86,7 +86,7 @@ START_BACKOFFS = 2               # a refit start where the model fails: moved ba
 FLOOR_FACTOR = 2.0               # refuse a missing-physics verdict below 2x the floor
 PHI_MAX = 0.9                    # laser noise correlated over at most ~10 samples (AR(1))
 S1_BAND = 1.5                    # its second differences within this factor of AR(1)'s
-FINER = {"tiny": "coarse", "coarse": "standard", "standard": "fine"}
+FINER = FINER_PRESET          # the floor's lattice: the next finer preset of the geometry
 PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"}
 
 

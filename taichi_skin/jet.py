@@ -53,7 +53,10 @@ def quarter_resultant(a, Lx, Ly) -> float:
 
 def nodal_load(lattice, a_m: float, order: int = 6) -> np.ndarray:
     """Consistent nodal forces (n_nodes, 3) of the unit-peak Gaussian pressure on the top
-    reference surface, pointing down (-z): f_n = -e_z int p N_n dA (Gauss order^2 per face)."""
+    reference surface, pointing down (-z): f_n = -e_z int p N_n dA (Gauss order^2 per face;
+    on the ring lattice dA = r dr per radian, order points per edge)."""
+    if lattice.geometry == "axisymmetric":
+        return _ring_load(lattice, np.zeros((lattice.n_nodes, 3)), a_m, order, follower=False)
     pts, wts = np.polynomial.legendre.leggauss(order)
     x, y = lattice.x_m, lattice.y_m
     nx, ny, nz = lattice.shape
@@ -111,6 +114,8 @@ def follower_load(lattice, u, a_m: float, order: int = 6) -> np.ndarray:
     """Nodal forces (n_nodes, 3) of the unit-peak Gaussian pressure acting normal to the
     DEFORMED top surface, the jet fixed in space (p evaluated at the current radius):
     f_n = -int p(r(x)) N_n n da, with n da = dx/dxi x dx/deta dxi deta (PHYSICS.md 2)."""
+    if lattice.geometry == "axisymmetric":
+        return _ring_load(lattice, u, a_m, order, follower=True)
     pts, wts = np.polynomial.legendre.leggauss(order)
     faces = lattice.top_faces                              # (n_faces, 4), counter-clockwise
     x = lattice.points[faces] + u[faces]                   # current corners (n_faces, 4, 3)
@@ -126,4 +131,27 @@ def follower_load(lattice, u, a_m: float, order: int = 6) -> np.ndarray:
             p = gaussian_profile(np.hypot(X[:, 0], X[:, 1]), a_m) * wi * wj
             contrib = -(p[:, None] * nda)[:, None, :] * N[None, :, None]    # (faces, 4, 3)
             np.add.at(f, faces.ravel(), contrib.reshape(-1, 3))
+    return f
+
+
+def _ring_load(lattice, u, a_m: float, order: int, follower: bool) -> np.ndarray:
+    """The same pressure on the ring lattice's top edges, per radian: f_n = -int p(r) N_n
+    n r ds with n ds = (-dz, dr) along the edge (the deformed one for a follower), the
+    current radius r; dead load: n = e_z on the reference edge."""
+    pts, wts = np.polynomial.legendre.leggauss(order)
+    edges = lattice.top_edges                              # (n_edges, 2), axis outwards
+    x = lattice.points[edges][:, :, [0, 2]]                # (n_edges, 2, 2) corners (r, z)
+    if follower:
+        x = x + np.asarray(u)[edges][:, :, [0, 2]]
+    f = np.zeros((lattice.n_nodes, 3))
+    half = 0.5 * (x[:, 1] - x[:, 0])                       # d(r, z)/dxi
+    normal = np.stack([-half[:, 1], half[:, 0]], axis=1) if follower else \
+        np.stack([np.zeros(len(half)), half[:, 0]], axis=1)
+    for xi, wi in zip(pts, wts):
+        N = np.array([0.5 * (1 - xi), 0.5 * (1 + xi)])
+        r = N[0] * x[:, 0, 0] + N[1] * x[:, 1, 0]
+        p = gaussian_profile(np.abs(r), a_m) * np.abs(r) * wi
+        for c in range(2):
+            np.add.at(f[:, 0], edges[:, c], -N[c] * p * normal[:, 0])
+            np.add.at(f[:, 2], edges[:, c], -N[c] * p * normal[:, 1])
     return f

@@ -10,7 +10,10 @@ Files written by :class:`Recorder` (see ``outputs/README.md`` for every column):
 - ``lattice.npz``      the structured lattice (points, hexes, cell_layer_id, x_m, y_m, z_m, ...)
 - ``lattice.vtu``      the same mesh for ParaView (with ``layer_id`` cell data)
 - ``fields.xdmf``      meshio XDMF time series of the field snapshots (``fields.h5`` beside it
-  when h5py is installed; otherwise the arrays are inline XML in ``fields.xdmf``)
+  when h5py is installed; otherwise the arrays are inline XML in ``fields.xdmf``); on the
+  axisymmetric lattice the r-z section (quads; displacement (u_r, 0, u_z), stress in the
+  (r, theta, z) frame), and ``fields_3d.xdmf`` the same fields revolved over the quarter
+  0 <= theta <= 90 deg (x, y, z components), to lay beside the quarter's pictures
 - ``snapshots/<label>.npz``  each snapshot again, compressed numpy (t_s, u_m, cauchy_Pa)
 - ``summary.json``     written atomically by :meth:`Recorder.close`
 
@@ -58,6 +61,7 @@ DEFAULT_PROBE_DEPTH_MM = [0.0, 0.005, 0.01, 0.11, 0.61, 1.11, 6.11]
 
 TIMESERIES = "timeseries.csv"
 SUMMARY = "summary.json"
+FIELDS_3D = "fields_3d.xdmf"
 FIELDS = "fields.xdmf"
 LATTICE_NPZ = "lattice.npz"
 LATTICE_VTU = "lattice.vtu"
@@ -211,14 +215,54 @@ def cell_layer_ids(lattice: Any) -> np.ndarray:
     return np.asarray(rows, dtype=np.int32)[hexes[:, 0] % (nz + 1)]
 
 
+def _cell_type(lattice: Any) -> str:
+    return getattr(lattice, "cell_type", "hexahedron")
+
+
 def lattice_to_meshio(lattice: Any):
-    """The lattice as a ``meshio.Mesh`` of hexahedra, with ``layer_id`` cell data."""
+    """The lattice as a ``meshio.Mesh`` of its cells (hexahedra, or the ring lattice's r-z
+    quads), with ``layer_id`` cell data."""
     import meshio
 
     points = np.asarray(lattice.points, dtype=float)
     hexes = np.asarray(lattice.hexes, dtype=np.int64)
     layer = cell_layer_ids(lattice)
-    return meshio.Mesh(points, [("hexahedron", hexes)], cell_data={"layer_id": [layer]})
+    return meshio.Mesh(points, [(_cell_type(lattice), hexes)], cell_data={"layer_id": [layer]})
+
+
+REVOLVE_SEGMENTS = 12                      # hexahedra over the quarter turn of fields_3d.xdmf
+
+
+def revolved_mesh(lattice: Any, segments: int = REVOLVE_SEGMENTS):
+    """The ring lattice revolved over 0 <= theta <= pi/2: points (n_theta * n_nodes, 3) and
+    hexahedra (segments * n_cells, 8); the axis nodes repeat (degenerate, wedge-like cells)."""
+    pts = np.asarray(lattice.points, dtype=float)
+    quads = np.asarray(lattice.hexes, dtype=np.int64)
+    th = np.linspace(0.0, 0.5 * np.pi, segments + 1)
+    n = len(pts)
+    P = np.concatenate([np.stack([pts[:, 0] * np.cos(t), pts[:, 0] * np.sin(t), pts[:, 2]], 1)
+                        for t in th])
+    # VTK hexahedron: bottom face (z low) counter-clockwise, then the top face
+    a, b, c, d = (quads[:, i] for i in range(4))       # (r,z) (r+,z) (r+,z+) (r,z+)
+    hexes = [np.stack([a + s * n, b + s * n, b + (s + 1) * n, a + (s + 1) * n,
+                       d + s * n, c + s * n, c + (s + 1) * n, d + (s + 1) * n], 1)
+             for s in range(segments)]
+    return P, np.concatenate(hexes), th
+
+
+def revolve_fields(lattice: Any, u: np.ndarray, c6: np.ndarray, th: np.ndarray):
+    """Nodal displacement (u_r, 0, u_z) and cell Cauchy stress in (r, theta, z) (Voigt rr,
+    tt, zz, tz, rz, rt) on the revolved mesh: x-y components at each theta (cells at their
+    mid-angle)."""
+    ux = np.concatenate([np.stack([u[:, 0] * np.cos(t), u[:, 0] * np.sin(t), u[:, 2]], 1)
+                         for t in th])
+    out = []
+    for t in 0.5 * (th[1:] + th[:-1]):
+        c, s = np.cos(t), np.sin(t)
+        rr, tt, zz, rz = c6[:, 0], c6[:, 1], c6[:, 2], c6[:, 4]
+        out.append(np.stack([c * c * rr + s * s * tt, s * s * rr + c * c * tt, zz,
+                             s * rz, c * rz, c * s * (rr - tt)], 1))
+    return ux, np.concatenate(out)
 
 
 def _series_writer_class():
@@ -341,6 +385,7 @@ class Recorder:
             points=points, hexes=hexes, cell_layer_id=layer,
             x_m=np.asarray(lattice.x_m, dtype=float), y_m=np.asarray(lattice.y_m, dtype=float),
             z_m=np.asarray(lattice.z_m, dtype=float),
+            geometry=np.array(getattr(lattice, "geometry", "quarter")),
             scene_name=np.array(m["scene"]),
             layer_names=np.array([l["name"] for l in m["layers"]], dtype=str),
             layer_thickness_mm=np.array([l["thickness_mm"] for l in m["layers"]], dtype=float),
@@ -404,8 +449,11 @@ class Recorder:
             self._series = cls(self.outdir / FIELDS, data_format=self.xdmf_format)
             self._series.__enter__()
             self._series.write_points_cells(np.asarray(self.lattice.points, dtype=float),
-                                            [("hexahedron", np.asarray(self.lattice.hexes, dtype=np.int64))])
+                                            [(_cell_type(self.lattice),
+                                              np.asarray(self.lattice.hexes, dtype=np.int64))])
         layer = cell_layer_ids(self.lattice)
+        if getattr(self.lattice, "geometry", "quarter") == "axisymmetric":
+            self._write_xdmf_3d(t, u, c6, layer)
         self._series.write_data(
             t,
             point_data={"displacement_m": u},
@@ -413,6 +461,22 @@ class Recorder:
                        "mean_stress_Pa": [mean], "layer_id": [layer]},
         )
         self._series.flush()
+
+    def _write_xdmf_3d(self, t, u, c6, layer):
+        """The ring lattice's snapshot revolved over the quarter turn (fields_3d.xdmf)."""
+        if getattr(self, "_series3d", None) is None:
+            P, H, self._theta = revolved_mesh(self.lattice)
+            self._series3d = _series_writer_class()(self.outdir / FIELDS_3D,
+                                                    data_format=self.xdmf_format)
+            self._series3d.__enter__()
+            self._series3d.write_points_cells(P, [("hexahedron", H)])
+        ux, s6 = revolve_fields(self.lattice, u, c6, self._theta)
+        seg = len(self._theta) - 1
+        self._series3d.write_data(t, point_data={"displacement_m": ux},
+                                  cell_data={"cauchy_Pa": [voigt_to_tensor9(s6)],
+                                             "sigma_zz_Pa": [s6[:, 2].copy()],
+                                             "layer_id": [np.tile(layer, seg)]})
+        self._series3d.flush()
 
     # -- summary
     def summary(self) -> dict:
@@ -431,12 +495,13 @@ class Recorder:
                 self._csv_file.close()
         except Exception as e:  # pragma: no cover
             errors.append(f"csv: {e}")
-        try:
-            if self._series is not None:
-                self._series.__exit__(None, None, None)
-        except Exception as e:  # pragma: no cover
-            errors.append(f"xdmf: {e}")
-        self._series = None
+        for name in ("_series", "_series3d"):
+            try:
+                if getattr(self, name, None) is not None:
+                    getattr(self, name).__exit__(None, None, None)
+            except Exception as e:  # pragma: no cover
+                errors.append(f"xdmf: {e}")
+            setattr(self, name, None)
         try:
             summ = self.summary()
         except Exception as e:  # pragma: no cover

@@ -367,15 +367,21 @@ class _Grid:
         self.points = np.asarray(lat["points"], dtype=float)
         self.hexes = np.asarray(lat["hexes"], dtype=np.int64)
         self.layer = np.asarray(lat["cell_layer_id"], dtype=np.int64)
+        self.axisymmetric = str(lat.get("geometry", "quarter")) == "axisymmetric"
         self.ix = self._nearest(self.x, self.points[:, 0])
-        self.iy = self._nearest(self.y, self.points[:, 1])
         self.iz = self._nearest(self.z, self.points[:, 2])
         c = self.points[self.hexes].mean(axis=1)
         self.cx = np.searchsorted(self.x, c[:, 0]) - 1
-        self.cy = np.searchsorted(self.y, c[:, 1]) - 1
         self.cz = np.searchsorted(self.z, c[:, 2]) - 1
+        if self.axisymmetric:             # one r-z section: every node and cell on it
+            self.iy = np.zeros(len(self.points), dtype=np.int64)
+            self.cy = np.zeros(len(self.hexes), dtype=np.int64)
+        else:
+            self.iy = self._nearest(self.y, self.points[:, 1])
+            self.cy = np.searchsorted(self.y, c[:, 1]) - 1
         self.z_top = float(self.z[-1])
         self.nx, self.ny, self.nz = len(self.x) - 1, len(self.y) - 1, len(self.z) - 1
+        self.section = "the r-z section" if self.axisymmetric else "the section y = 0"
 
     @staticmethod
     def _nearest(axis, v):
@@ -526,7 +532,7 @@ def _plot_uz_section(outdir, data, grid, snap, zoom) -> Path:
     surf = (grid.x * 1e3, -top)
     lv = _levels(float(np.nanmin(uz)), float(np.nanmax(uz)))
     fig = _section_figure(data, grid, X, D, uz, lv, "viridis", "$u_z$ (mm), z up",
-                          _snapshot_title(data, "vertical displacement on the section y = 0", snap),
+                          _snapshot_title(data, f"vertical displacement on {grid.section}", snap),
                           surf, zoom, note="Fields on the undeformed coordinates; red dashed line: "
                           "deformed top surface (depth = -u_z); white lines: layer interfaces.")
     path = outdir / f"uz_section_{snap['stem']}.png"
@@ -558,7 +564,7 @@ def _plot_mean_stress_section(outdir, data, grid, snap, zoom) -> Path:
     fig = _section_figure(data, grid, None, None, V, lv, "RdBu_r",
                           "Mean Cauchy stress $(\\sigma_{xx}+\\sigma_{yy}+\\sigma_{zz})/3$ (kPa), "
                           "compression < 0",
-                          _snapshot_title(data, "mean stress on the section y = 0", snap),
+                          _snapshot_title(data, f"mean stress on {grid.section}", snap),
                           None, zoom, cell_edges=(xe, de), extend=extend,
                           note=f"Cell values of the first cell row along y (centre y = {y_row:.3g} mm), "
                                "undeformed coordinates; colour scale: area-weighted 99th percentile "
@@ -569,14 +575,35 @@ def _plot_mean_stress_section(outdir, data, grid, snap, zoom) -> Path:
     return path
 
 
-def _plot_uz_top(outdir, data, grid, snap, extent_mm) -> Path:
-    uz = grid.node_plane_xy(snap["u_m"][:, 2]) * 1e3          # (nx+1, ny+1), x >= 0, y >= 0
+def _top_map_revolved(grid, uz_top):
+    """The axisymmetric top-surface u_z(r) drawn on a square grid by revolution."""
+    r = grid.x * 1e3
+    xf = np.concatenate([-r[:0:-1], r])
+    X, Y = np.meshgrid(xf, xf, indexing="ij")
+    uf = np.interp(np.hypot(X, Y), r, uz_top, right=np.nan)
+    return X, Y, uf, "axisymmetric r-z solution\nrevolved about the jet axis"
+
+
+def _top_map_mirrored(grid, uz):
+    """The quarter's top-surface u_z mirrored about x = 0 and y = 0."""
     x, y = grid.x * 1e3, grid.y * 1e3
     xf = np.concatenate([-x[:0:-1], x]) if x[0] == 0 else np.concatenate([-x[::-1], x])
     yf = np.concatenate([-y[:0:-1], y]) if y[0] == 0 else np.concatenate([-y[::-1], y])
     ux = np.concatenate([uz[:0:-1], uz], axis=0) if x[0] == 0 else np.concatenate([uz[::-1], uz], axis=0)
     uf = np.concatenate([ux[:, :0:-1], ux], axis=1) if y[0] == 0 else np.concatenate([ux[:, ::-1], ux], axis=1)
     X, Y = np.meshgrid(xf, yf, indexing="ij")
+    return X, Y, uf, "computed quarter: x, y ≥ 0\nmirrored by symmetry"
+
+
+def _plot_uz_top(outdir, data, grid, snap, extent_mm) -> Path:
+    uz = grid.node_plane_xy(snap["u_m"][:, 2]) * 1e3          # (nx+1, ny+1), x >= 0, y >= 0
+    if grid.axisymmetric:
+        X, Y, uf, how = _top_map_revolved(grid, uz[:, 0])
+        y = grid.x * 1e3
+    else:
+        X, Y, uf, how = _top_map_mirrored(grid, uz)
+        y = grid.y * 1e3
+    x = grid.x * 1e3
     lv = _levels(float(np.nanmin(uz)), float(np.nanmax(uz)))
     fig, ax = plt.subplots(figsize=(4.4, 4.0), constrained_layout=True)
     cs = ax.contourf(X, Y, uf, levels=lv, cmap="viridis")
@@ -587,7 +614,7 @@ def _plot_uz_top(outdir, data, grid, snap, extent_mm) -> Path:
     ax.set_aspect("equal")
     ax.axhline(0, color="w", lw=0.6, ls=":")
     ax.axvline(0, color="w", lw=0.6, ls=":")
-    ax.text(0.98, 0.02, "computed quarter: x, y ≥ 0\nmirrored by symmetry", transform=ax.transAxes,
+    ax.text(0.98, 0.02, how, transform=ax.transAxes,
             ha="right", va="bottom", fontsize=7, color="w")
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")

@@ -186,7 +186,7 @@ class Solver:
     tolerance: float = 1e-6
     residual_floor_N: float = 1e-9
     max_iterations: int = 3000
-    preconditioner: str = "multigrid"
+    preconditioner: str = "auto"     # "auto": direct on the axisymmetric lattice, else multigrid
     multigrid_backend: str = "auto"      # taichi (device kernels), host (scipy), auto
     multigrid_sweeps: int = 0            # z-line Gauss-Seidel sweeps per level and side
                                          # (0: auto, 2 for one member above 40,000 dofs, else 4)
@@ -218,6 +218,7 @@ class Scene:
     outputs: Outputs
     solver: Solver
     effects: list[EffectSpec]
+    geometry: str = "quarter"       # "quarter" (3-D box) | "axisymmetric" (ring lattice)
 
     @property
     def depth_m(self) -> float:
@@ -240,12 +241,36 @@ LATTICE_PRESETS = {
     "coarse": dict(nx=12, dx0_mm=0.35, cells_z=dict(SC=2, VE=2, DE=4, HY=8), hy_growth=1.35),
     "standard": dict(nx=32, dx0_mm=0.12, cells_z=dict(SC=2, VE=2, DE=6, HY=16), hy_growth=1.18),
     "fine": dict(nx=48, dx0_mm=0.08, cells_z=dict(SC=2, VE=4, DE=10, HY=24), hy_growth=1.12),
+    # axisymmetric ring lattices (rev.geometry "axisymmetric"); nx = cells along r
+    "axi_tiny": dict(nx=6, dx0_mm=0.5, cells_z=dict(SC=2, VE=1, DE=2, HY=4), hy_growth=1.5),
+    "axi_coarse": dict(nx=24, dx0_mm=0.12, cells_z=dict(SC=2, VE=2, DE=6, HY=16),
+                       hy_growth=1.18),
+    "axi_converged": dict(nx=64, dx0_mm=0.04, cells_z=dict(SC=2, VE=4, DE=12, HY=32),
+                          hy_growth=1.09),
+    "axi_fine": dict(nx=96, dx0_mm=0.027, cells_z=dict(SC=2, VE=6, DE=18, HY=48),
+                     hy_growth=1.06),
 }
 LATTICE_PRESET_NAMES = (*LATTICE_PRESETS, "custom")
+GEOMETRIES = ("quarter", "axisymmetric")
+
+
+# each geometry's presets from coarse to fine: the fit's check and the diagnosis's floor
+# use the next one
+LATTICE_LADDERS = {"quarter": ("tiny", "coarse", "standard", "fine"),
+                   "axisymmetric": ("axi_tiny", "axi_coarse", "axi_converged", "axi_fine")}
+FINER_PRESET = {a: b for ladder in LATTICE_LADDERS.values() for a, b in zip(ladder, ladder[1:])}
+LOOP_LATTICE = "axi_converged"     # the measurement loop's default lattice (converged)
+
+
+def preset_geometry(preset: str) -> str | None:
+    """The geometry a lattice preset is made for (None for custom: rev.geometry says)."""
+    if preset == "custom":
+        return None
+    return "axisymmetric" if preset.startswith("axi_") else "quarter"
 PROFILES = ("gaussian",)
 WIDTH_CONVENTIONS = ("a", "sigma")
 RAMP_SHAPES = ("linear_flux", "linear_pressure", "table")
-PRECONDITIONERS = ("diagonal", "line", "multigrid")
+PRECONDITIONERS = ("auto", "diagonal", "line", "multigrid", "direct")
 MG_BACKENDS = ("auto", "taichi", "host")
 DR_BACKENDS = ("auto", "device", "host")
 ARCHS = ("cpu", "cuda", "vulkan", "auto")
@@ -413,7 +438,7 @@ def _default_probes(names: list[str], thickness_mm) -> Probes:
 def _rev(raw, src) -> tuple[list[str], tuple[float, float], float | None]:
     _check("rev" in raw, src, "rev", "missing", "a [rev] table with size_mm and layers")
     tbl = _table(raw["rev"], "rev", src)
-    _no_unknown(tbl, ("size_mm", "layers"), "rev", src)
+    _no_unknown(tbl, ("size_mm", "layers", "geometry"), "rev", src)
     for k in ("size_mm", "layers"):
         _check(k in tbl, src, f"rev.{k}", "missing", "size_mm = [x, y] and layers = [top, ...]")
     names = _coerce(tbl["layers"], list[str], "rev.layers", src)
@@ -428,6 +453,22 @@ def _rev(raw, src) -> tuple[list[str], tuple[float, float], float | None]:
     for i, s in enumerate(size):
         _check(0 < s < math.inf, src, f"rev.size_mm[{i}]", f"{s} mm", "a positive finite size")
     return names, (size[0], size[1]), (size[2] if len(size) == 3 else None)
+
+
+def _geometry(raw, preset: str, src) -> str:
+    """rev.geometry: the preset's geometry unless given; a named preset of the other
+    geometry is refused (custom lattices take rev.geometry, default quarter)."""
+    made_for = preset_geometry(preset)
+    given = raw["rev"].get("geometry")
+    if given is None:
+        return made_for or "quarter"
+    geometry = _str(given, "rev.geometry", src)
+    _choice(geometry, GEOMETRIES, "rev.geometry", src)
+    if made_for is not None and made_for != geometry:
+        fits = [p for p in LATTICE_PRESETS if preset_geometry(p) == geometry]
+        _fail(src, "lattice.preset", f"{_show(preset)} is a {made_for} lattice but rev.geometry "
+              f"is {_show(geometry)}", f"for {geometry}: {', '.join(fits)}, custom")
+    return geometry
 
 
 def _lattice(raw, names, size_xy, src) -> LatticeSpec:
@@ -651,6 +692,7 @@ def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
     name = _str(name, "name", src)
     names, size_xy, size_z = _rev(raw, src)
     lattice = _lattice(raw, names, size_xy, src)
+    geometry = _geometry(raw, lattice.preset, src)
     layers = _layers(raw, names, lattice.cells_z, src)
     depth_mm = _bounds_mm([l.thickness_mm for l in layers])[-1]
     if size_z is not None:
@@ -667,7 +709,7 @@ def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
     return Scene(name=name, source=source, size_mm=(size_xy[0], size_xy[1], depth_mm),
                  layers=layers, lattice=lattice, jet=jet, schedule=schedule,
                  probes=_probes(raw, layers, lattice.hy_growth, src), outputs=outputs,
-                 solver=solver, effects=_effects(raw, src))
+                 solver=solver, effects=_effects(raw, src), geometry=geometry)
 
 
 # --- files: extends, overrides ---------------------------------------------------------------
@@ -803,8 +845,10 @@ def scene_to_toml(scene: Scene) -> str:
     s = scene
     lines = [f"# Scene {s.name}: self-contained, written by taichi_skin.scene.scene_to_toml",
              f"name = {_toml_value(s.name)}"]
-    lines += _toml_table("[rev]", [("size_mm", list(s.size_mm[:2])),
-                                   ("layers", [l.name for l in s.layers])])
+    rev = [("size_mm", list(s.size_mm[:2])), ("layers", [l.name for l in s.layers])]
+    if preset_geometry(s.lattice.preset) is None:   # a named preset carries its geometry
+        rev.append(("geometry", s.geometry))
+    lines += _toml_table("[rev]", rev)
     for l in s.layers:
         lines += _toml_table(f"[layers.{_toml_key(l.name)}]",
                              [(k, v) for k, v in _dataclass_items(l) if k not in ("name", "cells")])

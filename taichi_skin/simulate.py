@@ -19,6 +19,7 @@ import numpy as np
 from . import jet as jetmod
 from .lattice import build_lattice
 from .effects import build_effects
+from .effects.base import axisymmetric_problems
 from .scene import Scene, SceneError, load_scene, scene_to_toml
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
@@ -149,6 +150,8 @@ class Simulation:
             self.effects = build_effects(self.scenes, self)
         except ValueError as exc:
             raise SceneError(f"{scene.source or scene.name}: {exc}") from None
+        if self.lattice.geometry == "axisymmetric":
+            self._check_axisymmetric(scene)
         for e in self.effects:
             if e.hook == "material":
                 e.material(self.__dict__)
@@ -171,6 +174,13 @@ class Simulation:
         self.dr = None
 
     # ---- set-up ------------------------------------------------------------------------
+    def _check_axisymmetric(self, scene):
+        """Refuse, before any solve, an effect that breaks the symmetry about the jet axis."""
+        for why in axisymmetric_problems(self.scenes):
+            raise SceneError(f"{scene.source or scene.name}: effects: {why}; allowed: "
+                             "axisymmetric effects, or rev.geometry = \"quarter\" "
+                             "(lattice.preset standard, coarse, ...)")
+
     def _material_arrays(self):
         """Per-member, per-layer Zener parameters (B, L), SI (PHYSICS.md section 5)."""
         arr = lambda attr: np.array([[getattr(l, attr) for l in s.layers] for s in self.scenes])

@@ -10,5 +10,9 @@ one), and one hook into the simulation:
 - "measurement": a transform of the predicted deflection before it meets the data.
 A user effect is one Python file with a class deriving from `Effect`, named in a scene as
 `[[effects]] kind = "my_effects.py:Crosslinks"` (path relative to the scene file).
+On the axisymmetric lattice an effect runs only if its class sets `axisymmetric = True` (its
+stress keeps the (r, theta, z) frame's symmetry: components [0, 0] = rr, [1, 1] = theta theta,
+no rt or theta z shear); `axisymmetric_problem()` may refuse particular values.
 """
-from .base import Effect, Param, build_effects, effect_class, registry  # noqa: F401
+from .base import (Effect, Param, axisymmetric_problems, build_effects,  # noqa: F401
+                   effect_class, registry)

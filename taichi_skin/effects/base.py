@@ -24,6 +24,8 @@ class Effect:
     name = "effect"
     hook = "stress"              # "stress" | "load" | "material" | "measurement"
     artefact = False             # True: an artefact of the measurement, not skin physics
+    axisymmetric = False         # True: runs on the axisymmetric lattice (a user effect says
+                                 # so only when its stress, load or output keeps the symmetry)
     params: dict[str, Param] = {}
     __doc__ = "An effect."
 
@@ -59,6 +61,12 @@ class Effect:
     def observe(self, t, u, sched, b):
         """Deflection (positive into the skin) as the laser would see it, member b."""
         return u
+
+    def axisymmetric_problem(self) -> str | None:
+        """Why this effect cannot run on the axisymmetric lattice (None: it can)."""
+        if not self.axisymmetric:
+            return "does not declare itself axisymmetric (class attribute axisymmetric = True)"
+        return None
 
     def is_off(self, b) -> bool:
         return all(self.v[k][b] == p.off for k, p in self.params.items())
@@ -115,3 +123,10 @@ def build_effects(scenes, sim) -> list[Effect]:
 
 def finite(x):
     return math.isfinite(x)
+
+
+def axisymmetric_problems(scenes) -> list[str]:
+    """One line per effect of the scenes (the ensemble members) that cannot run on the
+    axisymmetric lattice, naming the effect and why (empty: all can)."""
+    return [f"{e.name} {why}" for e in build_effects(scenes, None)
+            if (why := e.axisymmetric_problem())]

@@ -25,6 +25,7 @@ class SecondMaxwell(Effect):
     b2 = 2 G2 tau2/dt (1 - a2), G2 = E2 / (2 (1 + nu)). Off: E2 = 0."""
     name = "second_maxwell"
     hook = "stress"
+    axisymmetric = True
     params = {"E2_MPa": Param("MPa", 0.0, 1e-6, 1.0, 1e-3),
               "tau2_s": Param("s", 100.0, 0.05, 1e5, 100.0)}
 
@@ -78,6 +79,7 @@ class StrainStiffening(Effect):
     The extra stress 2 G (exp(beta |dev H|^2) - 1) dev H vanishes at beta = 0 (off)."""
     name = "strain_stiffening"
     hook = "stress"
+    axisymmetric = True
     params = {"beta": Param("-", 0.0, 1e-3, 200.0, 10.0)}
 
     def term(self):
@@ -112,9 +114,18 @@ class Pretension(Effect):
     use such a prestress on the forearm). Off: sigma_x = sigma_y = 0."""
     name = "pretension"
     hook = "stress"
+    axisymmetric = True
     params = {"sigma_x_kPa": Param("kPa", 0.0, -50.0, 200.0, 5.0, log=False),
               "sigma_y_kPa": Param("kPa", 0.0, -50.0, 200.0, 5.0, log=False)}
     layers = ("SC", "VE", "DE")
+
+    def axisymmetric_problem(self):
+        """Unequal sigma_x, sigma_y (Langer lines) break the symmetry about the jet axis."""
+        sx, sy = self.v["sigma_x_kPa"], self.v["sigma_y_kPa"]
+        if np.any(sx != sy):
+            return (f"sigma_x_kPa {sx.tolist()} != sigma_y_kPa {sy.tolist()} is not "
+                    "axisymmetric")
+        return None
 
     def term(self):
         ti = _ti()
@@ -150,6 +161,7 @@ class VolumetricCreep(Effect):
     tau_v >> tau_d). The base model has tau_v = tau_d (ratio 1, off)."""
     name = "volumetric_creep"
     hook = "material"
+    axisymmetric = True
     params = {"tau_v_ratio": Param("-", 1.0, 0.01, 1e3, 10.0)}
 
     def material(self, arrays):
@@ -164,6 +176,7 @@ class StandoffJet(Effect):
     so p0 ~ x^-2 (Beltaos & Rajaratnam 1974): p = p0 (h0 / (h0 + w))^n. Off: n = 0."""
     name = "standoff_jet"
     hook = "load"
+    axisymmetric = True
     params = {"n": Param("-", 0.0, 1e-3, 20.0, 2.0)}
 
     def load_factor(self, deflection_m):
@@ -178,6 +191,7 @@ class ValveLag(Effect):
     not cut the jet at once). p0 ~ Q^2 as in PHYSICS.md 2. Off: tau = 0."""
     name = "valve_lag"
     hook = "load"
+    axisymmetric = True
     params = {"tau_valve_s": Param("s", 0.0, 1e-3, 10.0, 0.3)}
 
     def load_fraction(self, t, frac, sched):
@@ -221,6 +235,7 @@ class IncompleteRecovery(Effect):
     the release. Off: c = 0."""
     name = "incomplete_recovery"
     hook = "measurement"
+    axisymmetric = True
     params = {"flow_um_per_s": Param("um/s", 0.0, 1e-4, 100.0, 1.0)}
 
     def observe(self, t, u, sched, b):
@@ -243,6 +258,7 @@ class SensorDrift(Effect):
     linear in d, so its linearised estimate is exact. Off: d = 0."""
     name = "sensor_drift"
     hook = "measurement"
+    axisymmetric = True
     artefact = True              # of the measurement, not of the skin (diagnosis wording)
     params = {"drift_um_per_s": Param("um/s", 0.0, -50.0, 50.0, 0.5, log=False)}
 

@@ -12,6 +12,11 @@ Constitutive law: corotated Hencky-strain Zener (Latorre & Montans), per quadrat
     q_vol(n+1) = a_v q_vol(n) + b_v (ln J(n+1) - ln J(n)),   b_v = K1 tau_v/dt (1-a_v)
     P = F U^-1 T U^-1  (= tau F^-T with tau = R T R^T),  f_a = - sum_g P grad_X N_a w_g det J_g.
 
+The ring element of the axisymmetric lattice is the same routine over its 4 Gauss points, with
+4 real rows (dN/dr, 0, dN/dz) and 4 hoop rows (0, N/r, 0) acting on (0, u_r, 0): F in the
+(r, theta, z) frame with F_theta_theta = 1 + u_r / r, the hoop rows' theta forces folded back
+onto u_r (lattice.py), every integral per radian (weights r det J).
+
 Every field carries a leading ensemble (batch) axis b: B parameter sets of one lattice.
 Extra stress terms (effects) plug in through `terms`: objects with @ti.func methods
 `stress(b, e, g, lay, H, devH, lnJ, commit) -> 3x3` (rotated Kirchhoff, added to T).
@@ -23,27 +28,8 @@ import weakref
 
 import numpy as np
 
-from ..lattice import HEX_CORNERS
+from ..lattice import HEX_CORNERS, shape_gradients_ref  # noqa: F401  (the element's)
 from .runtime import init
-
-# Gauss points of the 2x2x2 rule, then the centre point (index 8)
-_G = 1.0 / np.sqrt(3.0)
-XI = np.array([[(2 * di - 1) * _G, (2 * dj - 1) * _G, (2 * dk - 1) * _G]
-               for di, dj, dk in HEX_CORNERS] + [[0.0, 0.0, 0.0]])
-
-
-def shape_gradients_ref() -> np.ndarray:
-    """dN_a/dxi at the 9 points: (9, 8, 3)."""
-    s = 2.0 * HEX_CORNERS - 1.0                       # corner signs (8, 3)
-    out = np.zeros((9, 8, 3))
-    for g, (x, y, z) in enumerate(XI):
-        for a in range(8):
-            sx, sy, sz = s[a]
-            out[g, a] = 0.125 * np.array([sx * (1 + sy * y) * (1 + sz * z),
-                                          sy * (1 + sx * x) * (1 + sz * z),
-                                          sz * (1 + sx * x) * (1 + sy * y)])
-    return out
-
 
 def build_kernels(lattice, batch: int = 1, n_layers: int | None = None, arch="cpu",
                   precision="f64", small_strain: bool = False, terms=(), owner=None):
@@ -56,7 +42,8 @@ def build_kernels(lattice, batch: int = 1, n_layers: int | None = None, arch="cp
     cls = _make_class(ti, real)
     if terms or owner is None:
         return cls(lattice, batch, L, small_strain, list(terms))
-    key = (real, lattice.n_nodes, lattice.n_cells, batch, L, bool(small_strain))
+    key = (real, lattice.geometry, lattice.n_nodes, lattice.n_cells, batch, L,
+           bool(small_strain))
     pool = _POOL.setdefault(key, [])
     for attempt in range(2):
         for k in pool:
@@ -168,22 +155,25 @@ def _make_class(ti, real):
         def __init__(self, lattice, B, n_layers, small_strain, terms):
             self.B, self.C, self.N, self.L = B, lattice.n_cells, lattice.n_nodes, n_layers
             self.small = small_strain
+            self.ring = lattice.geometry == "axisymmetric"
+            self.NG = lattice.points_per_cell            # Gauss points per cell
             self.terms = terms
             self.real = real
             self.np_real = np.float64 if real == ti.f64 else np.float32
             N, C = self.N, self.C
             self.hexes = ti.Vector.field(8, ti.i32, C)
             self.layer = ti.field(ti.i32, C)
-            self.Gp = ti.Matrix.field(8, 3, real, (C, 8))    # grad_X N at the Gauss points
-            self.wp = ti.field(real, (C, 8))                 # det(dX/dxi) there
+            NG = self.NG
+            self.Gp = ti.Matrix.field(8, 3, real, (C, NG))   # grad_X N at the Gauss points
+            self.wp = ti.field(real, (C, NG))                # det(dX/dxi) there (ring: r det)
             self.u = ti.Vector.field(3, real, (B, N))
             self.f = ti.Vector.field(3, real, (B, N))
             self.active = ti.field(ti.i32, B)
             self.bad_cell = ti.field(ti.i32, B)          # 1 + first cell with det F <= 0
             for name in ("G_inf", "K_inf", "a_d", "b_d", "a_v", "b_v"):
                 setattr(self, name, ti.field(real, (B, n_layers)))
-            self.Qd = ti.Matrix.field(3, 3, real, (B, C, 8))    # Maxwell deviatoric overstress
-            self.Hd = ti.Matrix.field(3, 3, real, (B, C, 8))    # dev H at the last step
+            self.Qd = ti.Matrix.field(3, 3, real, (B, C, NG))   # Maxwell deviatoric overstress
+            self.Hd = ti.Matrix.field(3, 3, real, (B, C, NG))   # dev H at the last step
             self.qv = ti.field(real, (B, C))                     # Maxwell volumetric overstress
             self.lnJ = ti.field(real, (B, C))                    # ln J_c at the last step
             self.sig = ti.Vector.field(6, real, (B, C))          # cell-mean Cauchy stress
@@ -195,9 +185,8 @@ def _make_class(ti, real):
         # ---- host helpers --------------------------------------------------------------
         def load_lattice(self, lattice):
             """Geometry and layer map of a lattice of this shape (thicknesses may differ)."""
-            self.hexes.from_numpy(lattice.hexes.astype(np.int32))
-            from .stiffness import element_gradients        # one host computation per lattice
-            G, detJ = element_gradients(lattice)
+            self.hexes.from_numpy(lattice.element_nodes.astype(np.int32))
+            G, detJ = lattice.element_gradients()           # one host computation per lattice
             self.Gp.from_numpy(np.ascontiguousarray(G, dtype=np.float64))
             self.wp.from_numpy(np.ascontiguousarray(detJ, dtype=np.float64))
             self.layer.from_numpy(lattice.cell_layer_id.astype(np.int32))
@@ -228,7 +217,10 @@ def _make_class(ti, real):
             av, bv = self.a_v[b, lay], self.b_v[b, lay]
             Ue = ti.Matrix.zero(real, 8, 3)
             for a in ti.static(range(8)):
-                Ue[a, :] = u[b, self.hexes[e][a]]
+                if ti.static(self.ring and a >= 4):        # hoop row: (0, u_r, 0)
+                    Ue[a, 1] = u[b, self.hexes[e][a]][0]
+                else:
+                    Ue[a, :] = u[b, self.hexes[e][a]]
             I = ti.Matrix.identity(real, 3)
             fe = ti.Matrix.zero(real, 8, 3)
             sig = ti.Matrix.zero(real, 3, 3)
@@ -236,8 +228,8 @@ def _make_class(ti, real):
             V0 = 0.0
             dvol = 0.0                                   # v - V, summed without cancellation
             dv = ti.Matrix.zero(real, 8, 3)
-            # deviatoric terms at the 8 Gauss points
-            for g in range(8):
+            # deviatoric terms at the Gauss points
+            for g in range(ti.static(self.NG)):
                 Gg, detJ = self.Gp[e, g], self.wp[e, g]
                 A = Ue.transpose() @ Gg                  # displacement gradient
                 F = I + A
@@ -278,9 +270,9 @@ def _make_class(ti, real):
                     self.Hd[b, e, g] = devH
                 if mode == 2:
                     if ti.static(self.small):
-                        sig += 0.125 * P
+                        sig += (1.0 / self.NG) * P
                     else:
-                        sig += (0.125 / Jg) * (P @ F.transpose())
+                        sig += (1.0 / (self.NG * Jg)) * (P @ F.transpose())
             # volumetric term, one pressure per cell (PHYSICS.md section 4)
             Jbm1 = dvol / V0
             Jb = 1.0 + Jbm1
@@ -305,9 +297,12 @@ def _make_class(ti, real):
                 self.sig[b, e] = ti.Vector([sig[0, 0], sig[1, 1], sig[2, 2],
                                             sig[1, 2], sig[0, 2], sig[0, 1]])
             elif mode != 3:
-                for a in ti.static(range(8)):
+                for a in ti.static(range(4 if self.ring else 8)):
                     n = self.hexes[e][a]
-                    f[b, n] += fe[a, :]
+                    fa = fe[a, :]
+                    if ti.static(self.ring):               # the hoop row's force acts on u_r
+                        fa = ti.Vector([fa[0] + fe[a + 4, 1], 0.0, fa[2]])
+                    f[b, n] += fa
 
         # ---- kernels ----------------------------------------------------------------------
         # Each kernel exists twice: on the fields (u, f) and on external arrays (numpy on the

@@ -4,6 +4,7 @@ Each is one replaceable object with `apply(R) -> Z` (R, Z: (n_dofs, m), m ensemb
 - `Diagonal`: per-dof (Jacobi) masses, the classical DR choice; does not converge on skin.
 - `ZLine`: one block per vertical column of nodes (the lattice keeps them contiguous), solved
   exactly: the "line mass" that removes the 10 um stratum-corneum stiffness from the spectrum.
+- `Direct`: the exact inverse (banded Cholesky), for the 2-D axisymmetric lattice;
 - `Multigrid`: one symmetric V-cycle with 4-colour z-line Gauss-Seidel smoothing and x-y
   semi-coarsening (coarsen x and y by 2, keep every z plane), Galerkin coarse operators and a
   direct solve on the coarsest level. Nearly mesh-independent iteration counts.
@@ -17,7 +18,7 @@ import scipy.sparse.linalg as spla
 
 from .runtime import on_cpu
 
-NAMES = ("diagonal", "line", "multigrid")
+NAMES = ("auto", "diagonal", "line", "multigrid", "direct")
 # From this many members the host V-cycle runs as Taichi kernels on 4-member chunks
 # (_ChunkCycle; measured on the coarse lattice, 2 cores: 8 members 25 ms against 47 ms
 # with scipy, one member 24 ms against 8 ms)
@@ -401,6 +402,55 @@ class _ChunkCycle:
         return W[0][0].reshape(self.n[0], 4 * mc)[:, :m].copy()
 
 
+class Direct:
+    """The exact inverse of the assembled tangent, M^-1 = K^-1 (PHYSICS.md 6), for the
+    axisymmetric lattice: a banded Cholesky factor of its free dofs (node order i (nz+1) + k
+    keeps the half-bandwidth near 2 (nz+1)), so one factorisation per tangent build (~15 ms
+    at 7,000 free dofs) makes a DR iteration's preconditioner two banded triangular solves
+    (~0.5 ms), leaving only the drift of the tangent for the iterations to remove. A lattice
+    whose band would not fit (the 3-D quarter) falls back to a sparse LU."""
+    name = "direct"
+    MAX_BAND_ENTRIES = 60_000_000          # 480 MB of f64: beyond it the sparse LU
+
+    def __init__(self, A, fixed=None, **_):
+        from scipy.linalg import lapack
+        A = sp.csr_matrix(A)
+        self.n = A.shape[0]
+        fixed = np.zeros(self.n, bool) if fixed is None else np.asarray(fixed).ravel()
+        self.free = np.flatnonzero(~fixed)
+        Aff = A[self.free][:, self.free]
+        T = sp.triu(Aff).tocoo()
+        band = int((T.col - T.row).max()) if T.nnz else 0
+        self.lu = None
+        if (band + 1) * len(self.free) <= self.MAX_BAND_ENTRIES:
+            ab = np.zeros((band + 1, len(self.free)))
+            ab[band + T.row - T.col, T.col] = T.data
+            self.cb, info = lapack.dpbtrf(ab)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"direct preconditioner: tangent not positive "
+                                            f"definite (LAPACK info {info})")
+            self._pbtrs = lapack.dpbtrs
+        else:
+            self.lu = spla.splu(sp.csc_matrix(Aff), permc_spec="MMD_AT_PLUS_A")
+        self.band = band
+
+    def apply(self, R):
+        Z = np.array(R, dtype=np.float64, copy=True)     # fixed dofs: unit rows (Dirichlet)
+        Rf = np.asfortranarray(R[self.free], dtype=np.float64)
+        if self.lu is not None:
+            Z[self.free] = self.lu.solve(Rf)
+        else:
+            x, info = self._pbtrs(self.cb, Rf, overwrite_b=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"direct preconditioner: solve failed ({info})")
+            Z[self.free] = x
+        return Z
+
+    def describe(self):
+        how = "sparse LU" if self.lu is not None else f"banded Cholesky (band {self.band})"
+        return f"{how} of {len(self.free)} free dofs"
+
+
 class PerMember:
     """One preconditioner per group of ensemble members whose moduli differ too much to share
     one (a homogeneous slab beside a layered skin); `apply_members(R, idx)` routes the columns
@@ -433,6 +483,10 @@ def build(name, A, lattice, fixed, backend="taichi", sweeps=1):
         return Diagonal(A)
     if name == "line":
         return ZLine(A, lattice.node_shape)
+    if name == "auto":             # exact on the ring lattice, the V-cycle on the quarter
+        name = "direct" if lattice.geometry == "axisymmetric" else "multigrid"
+    if name == "direct":
+        return Direct(A, fixed)
     if name == "multigrid":
         return Multigrid(A, lattice.node_shape, (lattice.x_m, lattice.y_m), fixed,
                          backend=backend, sweeps=sweeps)

@@ -10,18 +10,11 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .kernels import shape_gradients_ref
-
 
 def element_gradients(lattice):
-    """grad_X N at the 8 Gauss points (n_cells, 8 gp, 8 nodes, 3) and det J (n_cells, 8)."""
-    dN = shape_gradients_ref()[:8]                              # (8 gp, 8 nodes, 3)
-    Xe = lattice.points[lattice.hexes]                          # (C, 8, 3)
-    J = np.einsum("cai,gaj->cgij", Xe, dN)                      # dX_i / dxi_j
-    detJ = np.linalg.det(J)
-    Jinv = np.linalg.inv(J)
-    G = np.einsum("gaj,cgji->cgai", dN, Jinv)                   # dN/dX_i = dN/dxi_j dxi_j/dX_i
-    return G, detJ
+    """grad_X N of the element rows at the Gauss points (n_cells, n_gp, 8, 3) and the
+    integration weights (n_cells, n_gp): the lattice's own (hexahedron or ring cell)."""
+    return lattice.element_gradients()
 
 
 def effective_moduli(G_inf, K_inf, G1, K1, tau_d, tau_v, dt):
@@ -38,7 +31,7 @@ def _geometry(lattice, cache):
     if "G" not in cache:
         G, detJ = element_gradients(lattice)
         cache["G"], cache["detJ"] = G, detJ
-        dofs = (3 * lattice.hexes[:, :, None] + np.arange(3)[None, None, :]).reshape(-1, 24)
+        dofs = lattice.element_dofs()
         cache["rows"] = np.repeat(dofs, 24, axis=1).ravel()
         cache["cols"] = np.tile(dofs, (1, 24)).ravel()
     return cache["G"], cache["detJ"]
@@ -55,7 +48,7 @@ def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None, chunk=204
     cache = {} if cache is None else cache
     G, detJ = _geometry(lattice, cache)
     C = G.shape[0]
-    ue = None if u is None else u[lattice.hexes]                    # (C, 8, 3)
+    ue = None if u is None else lattice.element_displacements(u)    # (C, 8, 3)
     data = np.empty((C, 24, 24))
     if _taichi_ready():
         _element_tangents_taichi(G, detJ, G_cell, K_cell, ue, S_cell, data)
@@ -105,7 +98,7 @@ def _element_tangents(G, detJ, G_cell, K_cell, ue, S_cell):
     Kd = np.zeros((C, 24, 24))
     Kg = np.zeros((C, 24, 24))
     bbar = np.zeros((C, 24))
-    for g in range(8):
+    for g in range(G.shape[1]):
         Bg = G[:, g]                                                # (C, 8, 3)
         w = detJ[:, g]
         F = np.broadcast_to(I3, (C, 3, 3)) if ue is None else \
@@ -131,12 +124,8 @@ def _element_tangents(G, detJ, G_cell, K_cell, ue, S_cell):
 
 def second_piola(lattice, u, cauchy6, cache):
     """Tensile part of the cell 2nd Piola-Kirchhoff stress S = J F^-1 sigma F^-T."""
-    from .kernels import shape_gradients_ref
-    dN = shape_gradients_ref()[8]
-    Xe = lattice.points[lattice.hexes]
-    J = np.einsum("cai,aj->cij", Xe, dN)
-    Gc = np.einsum("aj,cji->cai", dN, np.linalg.inv(J))
-    F = np.eye(3) + np.einsum("cai,caj->cij", u[lattice.hexes], Gc)
+    Gc = lattice.element_gradients(centre=True)                     # (C, 8, 3)
+    F = np.eye(3) + np.einsum("cai,caj->cij", lattice.element_displacements(u), Gc)
     s = cauchy6
     sig = np.stack([np.stack([s[:, 0], s[:, 5], s[:, 4]], -1),
                     np.stack([s[:, 5], s[:, 1], s[:, 3]], -1),

@@ -22,7 +22,7 @@ def element_tangents(G: f4, detJ: f2, G_cell: f1, K_cell: f1, ue: f3, S: f3,
     """PHYSICS.md 6: out[c] = G_c Kd + K_c bbar bbar^T / V + Kg, with the deviatoric part
     Kd = sum_g 2 w (dE_A : dE_B - tr dE_A tr dE_B / 3), the mean dilatation bbar = sum_g w
     tr dE, and (stressed) the initial-stress part Kg = sum_g w (n_a . S n_b) delta_ij.
-    G (C, 8 gp, 8 nodes, 3), detJ (C, 8), ue (C, 8, 3) (deformed), S (C, 3, 3) (stressed)."""
+    G (C, n_gp, 8 rows, 3), detJ (C, n_gp), ue (C, 8, 3) (deformed), S (C, 3, 3) (stressed)."""
     for c in range(G.shape[0]):
         for A, B in ti.ndrange(24, 24):
             out[c, A, B] = 0.0
@@ -32,7 +32,7 @@ def element_tangents(G: f4, detJ: f2, G_cell: f1, K_cell: f1, ue: f3, S: f3,
         if ti.static(stressed):
             for k, m in ti.static(ti.ndrange(3, 3)):
                 Sm[k, m] = S[c, k, m]
-        for g in range(8):
+        for g in range(G.shape[1]):
             w = detJ[c, g]
             V += w
             F = ti.Matrix.identity(ti.f64, 3)
