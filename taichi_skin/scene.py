@@ -241,14 +241,16 @@ LATTICE_PRESETS = {
     "coarse": dict(nx=12, dx0_mm=0.35, cells_z=dict(SC=2, VE=2, DE=4, HY=8), hy_growth=1.35),
     "standard": dict(nx=32, dx0_mm=0.12, cells_z=dict(SC=2, VE=2, DE=6, HY=16), hy_growth=1.18),
     "fine": dict(nx=48, dx0_mm=0.08, cells_z=dict(SC=2, VE=4, DE=10, HY=24), hy_growth=1.12),
-    # axisymmetric ring lattices (rev.geometry "axisymmetric"); nx = cells along r
+    # axisymmetric ring lattices (rev.geometry "axisymmetric"), nx = cells along r: nested
+    # refinements by 2 in r and z (the 10 um top layer keeps 2 cells), grading ratios by
+    # square roots (docs/verification.md (f): convergence, the converged preset's error)
     "axi_tiny": dict(nx=6, dx0_mm=0.5, cells_z=dict(SC=2, VE=1, DE=2, HY=4), hy_growth=1.5),
-    "axi_coarse": dict(nx=24, dx0_mm=0.12, cells_z=dict(SC=2, VE=2, DE=6, HY=16),
-                       hy_growth=1.18),
-    "axi_converged": dict(nx=64, dx0_mm=0.04, cells_z=dict(SC=2, VE=4, DE=12, HY=32),
-                          hy_growth=1.09),
-    "axi_fine": dict(nx=96, dx0_mm=0.027, cells_z=dict(SC=2, VE=6, DE=18, HY=48),
-                     hy_growth=1.06),
+    "axi_coarse": dict(nx=32, dx0_mm=0.12, cells_z=dict(SC=2, VE=2, DE=8, HY=16),
+                       hy_growth=1.4 ** 0.5),
+    "axi_converged": dict(nx=64, dx0_mm=0.06, cells_z=dict(SC=2, VE=4, DE=16, HY=32),
+                          hy_growth=1.4 ** 0.25),
+    "axi_fine": dict(nx=128, dx0_mm=0.03, cells_z=dict(SC=2, VE=8, DE=32, HY=64),
+                     hy_growth=1.4 ** 0.125),
 }
 LATTICE_PRESET_NAMES = (*LATTICE_PRESETS, "custom")
 GEOMETRIES = ("quarter", "axisymmetric")

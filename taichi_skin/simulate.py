@@ -305,7 +305,12 @@ class Simulation:
         self.dr.adaptive_bounds = sv.adaptive_bounds
         if u is not None and sv.kinematics == "large":
             # the assembled tangent is approximate: measure l_max on the true one
-            self.dr.hi = np.maximum(hi, 1.15 * self.dr.estimate_lmax(u))
+            # with the exact (direct) inverse the Lanczos bounds are 1: everything rests on
+            # this estimate, so it starts afresh (warm, it stayed on an old mode at the
+            # release of a fine ring lattice: l_max 1.1 against 4.7, and the step diverged)
+            exact = getattr(M, "name", "") == "direct"
+            self.dr.hi = np.maximum(hi, 1.15 * self.dr.estimate_lmax(
+                u, iters=24 if exact else 12, fresh=exact))
         self._built_for = Ge
         self._stale = False
         self._its_after_build = None
@@ -584,22 +589,34 @@ class Simulation:
         if slow or its > self.rebuild_iterations or st.restarts.max() > 0 or jump:
             self._stale = True
 
-    def _continuation(self, u, fext, t_new, members, parts=4):
-        """Retry a step that failed by walking its load increment in `parts` sub-increments
-        (same dt and history, so the equilibrium sought is the same; only the start improves).
-        Needed at the release, where the whole load vanishes in one instant."""
-        sched = self.base.schedule
+    def _continuation(self, u, fext, t_new, members, parts=4, min_part=1.0 / 256):
+        """Retry a step that failed by walking its load increment in sub-increments (same
+        dt and history, so the equilibrium sought is the same; only the start improves),
+        from 1/parts of it, halving a sub-increment that fails down to min_part, the
+        tangent rebuilt at each converged sub-state. Needed at the release, where the whole
+        load vanishes in one instant and the stratum corneum's stress changes sign."""
         f_old = self._fext_prev if self._fext_prev is not None else np.zeros_like(fext)
-        uc = u.copy()
+        uc, lam, part, st = u.copy(), 0.0, 1.0 / parts, None
+        while lam < 1.0 - 1e-12:
+            self._rebuild_at(uc)
+            target = min(1.0, lam + part)
+            fl = f_old + target * (fext - f_old)
+            un, st = self.dr.solve(uc, fl, members, self._load_fn(fl))
+            if st.converged[members].all():
+                uc, lam = un, target
+                continue
+            part *= 0.5
+            if part < min_part:
+                return un, st
+        return uc, st
+
+    def _rebuild_at(self, u):
+        """The preconditioner rebuilt at state u (not at a failed solve's last iterate)."""
+        self.k.u.from_numpy(np.ascontiguousarray(u, dtype=self.k.np_real))
+        self.k.cauchy()
+        self._last_sig = self.k.sig.to_numpy()
         self._stale = True
         self._ensure_preconditioner(self._dt_now)
-        for j in range(1, parts + 1):
-            lam = j / parts
-            fl = f_old + lam * (fext - f_old)
-            uc, st = self.dr.solve(uc, fl, members, self._load_fn(fl))
-            if not st.converged[members].all():
-                return uc, st
-        return uc, st
 
     def _snapshot_times(self):
         s = self.base.schedule

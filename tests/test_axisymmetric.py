@@ -341,3 +341,28 @@ def test_direct_preconditioner_is_the_exact_inverse(taichi_runtime):
     assert M.name == "direct"
     x = np.random.default_rng(2).standard_normal((lat.n_dofs, 2))
     assert np.abs(M.apply(A @ x) - x).max() <= 1e-8 * np.abs(x).max()
+
+
+def test_ring_hencky_matches_eigh(taichi_runtime):
+    """The ring element's block Hencky routine against numpy's eigh, on block-form Green
+    strains with distinct, nearly equal (1e-9 apart) and equal r-z eigenvalues, and a hoop
+    strain equal to one of them: H and U^-1 to 1e-12."""
+    from taichi_skin.solver.kernels import hencky_strain
+    rng = np.random.default_rng(7)
+    E = []
+    for gap in (0.3, 1e-3, 1e-9, 0.0):
+        for _ in range(6):
+            a, t = rng.uniform(-0.3, 0.6, 2)
+            th = rng.uniform(0, np.pi)
+            R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+            B2 = R @ np.diag([a, a + gap]) @ R.T
+            M = np.zeros((3, 3))
+            M[np.ix_([0, 2], [0, 2])] = B2
+            M[1, 1] = t if gap else a
+            E.append(M)
+    E = np.array(E)
+    H, Ui = hencky_strain(E, ring=True)
+    for e, h, ui in zip(E, H, Ui):
+        w, V = np.linalg.eigh(np.eye(3) + 2 * e)
+        assert np.abs(h - V @ np.diag(0.5 * np.log(w)) @ V.T).max() < 1e-12
+        assert np.abs(ui - V @ np.diag(w ** -0.5) @ V.T).max() < 1e-12

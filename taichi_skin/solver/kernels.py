@@ -137,6 +137,31 @@ def _make_class(ti, real):
         return H, Uinv
 
     @ti.func
+    def hencky_ring(E):
+        """hencky() for the block form of a ring cell's Green strain (E_rt = E_tz = 0): the
+        r-z block by the same divided differences over its two eigenvalues
+        w1,2 = m +- d (f(E) = f[w2] I + f[w1,w2] (E - w2 I), exact for a 2x2 block), the hoop
+        part E_tt on its own: no trigonometric eigen-solve."""
+        I = ti.Matrix.identity(real, 3)
+        p, q, s, t = E[0, 0], E[0, 2], E[2, 2], E[1, 1]
+        m = 0.5 * (p + s)
+        d = ti.sqrt(0.25 * (p - s) ** 2 + q * q)
+        w1, w2 = m + d, m - d
+        y1 = ti.max(1.0 + 2.0 * w1, 1e-30)
+        y2 = ti.max(1.0 + 2.0 * w2, 1e-30)
+        L12 = log1p_over_x(2.0 * d * 2.0 / y2) / y2        # h[w1, w2], y1 - y2 = 4 d
+        s1, s2 = ti.sqrt(y1), ti.sqrt(y2)
+        R12 = -2.0 / (s1 * s2 * (s1 + s2))                 # r[w1, w2] of r = y^(-1/2)
+        B = E - w2 * I                                     # the block minus w2 (its t entry
+        B[1, 1] = 0.0                                      # is handled apart)
+        H = 0.5 * log1p(ti.max(2.0 * w2, -1.0 + 1e-30)) * I + L12 * B
+        Uinv = (1.0 / s2) * I + R12 * B
+        yt = ti.max(1.0 + 2.0 * t, 1e-30)
+        H[1, 1] = 0.5 * log1p(ti.max(2.0 * t, -1.0 + 1e-30))
+        Uinv[1, 1] = 1.0 / ti.sqrt(yt)
+        return H, Uinv
+
+    @ti.func
     def det_minus_one(A):
         """det(I + A) - 1 without cancellation: tr A + (tr^2 A - tr A^2) / 2 + det A."""
         tr = A.trace()
@@ -149,6 +174,12 @@ def _make_class(ti, real):
         """hencky() on an array of Green strains (for the tests: against numpy's eigh)."""
         for i in E:
             H[i], Uinv[i] = hencky(E[i])
+
+    @ti.kernel
+    def hencky_ring_nd(E: m3, H: m3, Uinv: m3):
+        """hencky_ring() on an array of block-form Green strains (for the tests)."""
+        for i in E:
+            H[i], Uinv[i] = hencky_ring(E[i])
 
     @ti.data_oriented
     class LatticeKernels:
@@ -251,7 +282,11 @@ def _make_class(ti, real):
                 else:
                     if Jg <= 0:
                         ti.atomic_max(self.bad_cell[b], e + 1)
-                    H, Uinv = hencky(0.5 * (A + A.transpose() + A.transpose() @ A))  # Green E
+                    E = 0.5 * (A + A.transpose() + A.transpose() @ A)            # Green E
+                    if ti.static(self.ring):
+                        H, Uinv = hencky_ring(E)
+                    else:
+                        H, Uinv = hencky(E)
                     lnJ = H.trace()
                 devH = H - (lnJ / 3.0) * I
                 Q = ad * self.Qd[b, e, g] + bd * (devH - self.Hd[b, e, g])
@@ -357,16 +392,18 @@ def _make_class(ti, real):
             self.state(2)
 
     LatticeKernels.hencky_nd = staticmethod(hencky_nd)
+    LatticeKernels.hencky_ring_nd = staticmethod(hencky_ring_nd)
     _CLASS[real] = LatticeKernels
     return LatticeKernels
 
 
-def hencky_strain(E, arch="cpu", precision="f64"):
-    """(H, U^-1) of the kernels' spectral routine for Green strains E (n, 3, 3)."""
+def hencky_strain(E, arch="cpu", precision="f64", ring=False):
+    """(H, U^-1) of the kernels' spectral routine for Green strains E (n, 3, 3); ring: the
+    ring element's block routine (E_rt = E_tz = 0)."""
     ti, real = init(arch, precision)
     cls = _make_class(ti, real)
     dt = np.float64 if real == ti.f64 else np.float32
     E = np.ascontiguousarray(E, dtype=dt)
     H, Ui = np.zeros_like(E), np.zeros_like(E)
-    cls.hencky_nd(E, H, Ui)
+    (cls.hencky_ring_nd if ring else cls.hencky_nd)(E, H, Ui)
     return H, Ui

@@ -123,15 +123,17 @@ class DynamicRelaxation:
         self.load_scale = None
         self.adaptive_bounds = True   # refine l_min, l_max from the iterates (refine_spectrum)
 
-    def estimate_lmax(self, u, iters=12):
+    def estimate_lmax(self, u, iters=12, fresh=False):
         """Largest eigenvalue of M^-1 J(u) for every member by power iteration, J the true
         tangent of the kernels (finite-difference directional derivatives of f_int). A later
-        call starts from the last dominant vector (plus noise) and needs half the iterations."""
+        call starts from the last dominant vector (plus noise) and needs half the iterations,
+        unless `fresh` (the spectrum may have moved to another mode: a warm start then stays
+        on the old one)."""
         B = u.shape[0]
         rng = np.random.default_rng(0)
         z = rng.standard_normal(u.shape) * self.free
         zlast = getattr(self, "_zmax", None)
-        if zlast is not None and zlast.shape == z.shape:
+        if zlast is not None and zlast.shape == z.shape and not fresh:
             z = zlast + 0.1 * z / np.sqrt(z[0].size)
             iters = max(iters // 2, 4)
         real = self.k.np_real
