@@ -1,8 +1,8 @@
 """The paper's dwell-time study: ten creep tests, two in vivo protocols, the open modelling
 choices, and outputs/dwell_study/report.md with its figures (docs/study.md).
 
-    python scenes/dwell_study.py                    # standard lattice
-    python scenes/dwell_study.py --lattice coarse   # the quick version
+    python scenes/dwell_study.py                         # axi_converged (the default)
+    python scenes/dwell_study.py --lattice standard      # the 3-D quarter
 """
 import sys
 

@@ -1,6 +1,6 @@
 """Scene script: the young subject's in vivo protocol (9.1 s ramp, 1 s dwell, 14 s return).
 
-    python scenes/young_in_vivo.py [--lattice coarse]
+    python scenes/young_in_vivo.py [--lattice axi_converged]
 
 Same Python API as the command line: load a scene, override keys, run, read the result.
 """
@@ -11,7 +11,7 @@ import taichi_skin
 
 here = Path(__file__).parent
 ap = argparse.ArgumentParser()
-ap.add_argument("--lattice", default="coarse")
+ap.add_argument("--lattice", default="axi_converged")
 ap.add_argument("--quiet", action="store_true")
 args = ap.parse_args()
 

@@ -1,6 +1,6 @@
 """The paper's dwell-time study (seed paper section 3.2, Tables 1-2, Figs. 3, 7, 10-12).
 
-    run_dwell_study(lattice="standard", out="outputs/dwell_study")
+    run_dwell_study(lattice="axi_converged", out="outputs/dwell_study")
 
 Runs the ten numerical creep tests (young set 5, elderly set 111; dwells 0.1, 0.5, 1, 2, 100 s;
 9.1 s ramp; 3600 s free return, adaptive steps) and the two in vivo protocols, each with its own
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import records
-from .scene import SceneError, load_scene
+from .scene import LOOP_LATTICE, SceneError, load_scene
 
 DWELLS = (0.1, 0.5, 1.0, 2.0, 100.0)
 SUBJECTS = ("young", "elderly")
@@ -205,7 +205,7 @@ def calibration_dwells(dwells, variant_dwells):
     return sorted(dwells)
 
 
-def run_dwell_study(lattice: str = "standard", out: str | Path = "outputs/dwell_study",
+def run_dwell_study(lattice: str = LOOP_LATTICE, out: str | Path = "outputs/dwell_study",
                     dwells=DWELLS, variant_dwells=None, do_variants: bool = True,
                     fresh: bool = False, quiet: bool = False) -> dict:
     """The whole study; returns the numbers of the report (also in study.json)."""
