@@ -5,6 +5,7 @@ code (felupe), the large-deflection effect of the stratum corneum and lattice co
     python studies/verification.py                    # full study (standard and fine lattices)
     python studies/verification.py --parts a,b        # only some parts; merged into results.json
     python studies/verification.py --doc-only         # rewrite docs/verification.md from results.json
+    python studies/verification.py --only f           # only part f; rewrites section (f) only
 
 Parts (docs/verification.md explains every formula):
   a  small-strain homogeneous slab against the bonded-layer closed form (taichi_skin.analytic):
@@ -18,6 +19,11 @@ Parts (docs/verification.md explains every formula):
      felupe axisymmetric reference curves of shared/reference/
   d  the stratum corneum in large deflection: with / without SC, small / large strain (2x2)
   e  lattice convergence coarse -> standard -> fine, Richardson extrapolation
+  f  the axisymmetric ring lattice (rev.geometry = "axisymmetric"): (a)'s slab closed form on
+     it (levels 1-5, cylinders of 15 and 45 mm), the quarter against the ring on the same r-z
+     nodes (15 and 45 mm: the discretisation and the box-against-cylinder shares), felupe's
+     FieldAxisymmetric on the same ring lattice (our Hencky law and mean dilatation, dead
+     load, relaxed sets), and (c)'s reference curves on the axi_coarse / axi_converged presets
 
 Writes outputs/verification/ (results.json, one CSV and one Markdown table per part, PNG
 plots) and regenerates docs/verification.md. Functions are importable (tests/test_verification.py
@@ -48,7 +54,7 @@ from taichi_skin.records import hysteresis_area  # noqa: E402
 
 SCENE = ROOT / "scenes" / "young_in_vivo.toml"
 OUT = Path(os.environ.get("TAICHI_SKIN_VERIFICATION_OUT", ROOT / "outputs" / "verification"))
-DOC = ROOT / "docs" / "verification.md"
+DOC = Path(os.environ.get("TAICHI_SKIN_VERIFICATION_DOC", ROOT / "docs" / "verification.md"))
 LAYERS = ("SC", "VE", "DE", "HY")
 THICK_MM = (0.01, 0.1, 1.0, 10.0)
 NU = 0.45
@@ -134,7 +140,10 @@ def top_profile(sim, b=0):
     lat = sim.lattice
     u = sim.k.u.to_numpy()[b]
     nz = lat.shape[2]
-    ids = lat.node_id(np.arange(len(lat.x_m)), 0, nz)
+    if lat.geometry == "axisymmetric":                 # the ring lattice: the r-z section
+        ids = lat.node_id(np.arange(len(lat.x_m)), nz)
+    else:
+        ids = lat.node_id(np.arange(len(lat.x_m)), 0, nz)
     return np.asarray(lat.x_m), -u[ids, 2]
 
 
@@ -155,9 +164,10 @@ def slab_analytic(r_m, depth_m=sum(THICK_MM) * 1e-3):
     return analytic.layer_deflection(r_m, SLAB_P0, A_MM * 1e-3, depth_m, SLAB_E_MPA * 1e6, NU)
 
 
-def run_slab(level, width_mm=15.0):
-    """One homogeneous-slab solve: centre deflection, profile and the analytic values."""
-    sc = scene(slab_overrides(level, width_mm))
+def run_slab(level, width_mm=15.0, extra=None):
+    """One homogeneous-slab solve: centre deflection, profile and the analytic values
+    (extra: more overrides, e.g. AXI for the ring lattice)."""
+    sc = scene({**slab_overrides(level, width_mm), **(extra or {})})
     t0 = time.time()
     sim = simulation(sc)
     res, wall = run_sim(sim)
@@ -185,13 +195,13 @@ def richardson(f_coarse, f_fine, p, ratio=2.0):
     return f_fine + (f_fine - f_coarse) / (ratio ** p - 1.0)
 
 
-def part_a(levels, widths=(15.0, 45.0)):
+def part_a(levels, widths=(15.0, 45.0), extra=None, tag="(a)"):
     rows = []
     for w in widths:
         for lev in levels:
-            r = run_slab(lev, w)
+            r = run_slab(lev, w, extra)
             rows.append(r)
-            log(f"  (a) level {lev} width {w:g} mm: {r['lattice']} w0 = {r['w0_m'] * 1e3:.6f} mm, "
+            log(f"  {tag} level {lev} width {w:g} mm: {r['lattice']} w0 = {r['w0_m'] * 1e3:.6f} mm, "
                 f"analytic {r['w0_analytic_m'] * 1e3:.6f} mm, error {100 * r['rel_error']:+.3f} % "
                 f"({r['wall_s']:.1f} s run, {r['total_s']:.1f} s with set-up)")
     out = dict(rows=rows, levels=list(levels), widths=list(widths), E_MPa=SLAB_E_MPA, nu=NU,
@@ -385,16 +395,25 @@ class LogMeanDilatation:
         self.fem = fem
         self.field = field
         self.bulk = np.asarray(bulk, dtype=float)
-        self.V = field.region.dV.sum(0)
+        self.V = self._dV().sum(0)
         self.assemble = SimpleNamespace(vector=self._vector, matrix=self._matrix, multiplier=None)
         self.results = SimpleNamespace(update_statevars=lambda: None)
+
+    def _dV(self):
+        """The volume element of the field's integral forms: dV, or 2 pi R dA on an
+        axisymmetric field (felupe's IntegralFormAxisymmetric and SolidBody weighting), so
+        that V, v and the forms below are all per 2 pi."""
+        dV = self.field.region.dV
+        if isinstance(self.field[0], self.fem.FieldAxisymmetric):
+            dV = 2.0 * np.pi * self.field[0].radius * dV
+        return dV
 
     def _kinematics(self):
         m = self.fem.math
         F = self.field.extract()[0]
         J = m.det(F)
         iFT = m.transpose(m.inv(F))
-        Jb = (J * self.field.region.dV).sum(0) / self.V
+        Jb = (J * self._dV()).sum(0) / self.V
         lnJ = np.log(Jb)
         dU = self.bulk * lnJ / Jb
         d2U = self.bulk * (1.0 - lnJ) / Jb ** 2
@@ -424,7 +443,8 @@ class LogMeanDilatation:
 def nested_dissection(node_shape):
     """Geometric nested-dissection order of the nodes of a structured grid (node id
     (i*ny1 + j)*nz1 + k): halves, then the separating plane, recursively. Used to order the
-    sparse LU of the felupe peer (SuperLU's own orderings fill 2-4x more on this lattice)."""
+    sparse LU of the felupe peer (SuperLU's own orderings fill 2-4x more on this lattice).
+    The ring lattice's node id i*(nz+1) + k is the case ny1 = 1."""
     nx1, ny1, nz1 = node_shape
     out = []
 
@@ -453,10 +473,10 @@ class OrderedLU:
     """solver(A, b) for felupe: SuperLU on the matrix permuted to nested-dissection order,
     without pivoting (symmetric positive definite tangent), counting its time."""
 
-    def __init__(self, lattice, dof1):
+    def __init__(self, lattice, dof1, dim=3):
         nodes = nested_dissection(lattice.node_shape)
-        dofs = (3 * nodes[:, None] + np.arange(3)).ravel()
-        pos = -np.ones(lattice.n_dofs, dtype=np.int64)
+        dofs = (dim * nodes[:, None] + np.arange(dim)).ravel()
+        pos = -np.ones(dim * lattice.n_nodes, dtype=np.int64)
         pos[np.asarray(dof1)] = np.arange(len(dof1))
         p = pos[dofs]
         self.perm = p[p >= 0]
@@ -485,6 +505,8 @@ def felupe_solve(lattice, E_layers_MPa, p0, law="hencky", nsteps=5, tol=1e-9, a_
     mean-dilatation volumetric item) or "neo-hooke" (felupe's NeoHooke with felupe's
     SolidBodyNearlyIncompressible, U = K/2 (J - 1)^2). Returns the top-centre deflection per
     increment, Newton iterations and timings."""
+    if lattice.geometry == "axisymmetric":
+        return felupe_solve_ring(lattice, E_layers_MPa, p0, law, nsteps, tol, a_m, nu, maxiter)
     import felupe as fem
     E = np.array([E_layers_MPa[n] for n in LAYERS]) * 1e6
     G, K = E / (2 * (1 + nu)), E / (3 * (1 - 2 * nu))
@@ -536,6 +558,79 @@ def felupe_solve(lattice, E_layers_MPa, p0, law="hencky", nsteps=5, tol=1e-9, a_
                 steps=steps, newton_iterations=its, wall_s=wall, setup_s=t_setup,
                 s_per_newton_iteration=wall / its, s_per_step=wall / nsteps,
                 linear_solve_s=solver.seconds, felupe_version=felupe.__version__)
+
+
+RING_TO_FELUPE = [2, 0]        # felupe's axisymmetric components (axial, radial) = our (z, r)
+
+
+def felupe_ring_mesh(lattice):
+    """felupe's axisymmetric mesh of a RingLattice: points (z, r) (felupe: coordinate 1
+    axial, 2 radial), our counter-clockwise (r, z) quads reversed to stay counter-clockwise
+    in (z, r) (swapping the axes is a reflection); cell ids unchanged."""
+    import felupe as fem
+    pts = lattice.points[:, RING_TO_FELUPE]
+    return fem.Mesh(np.ascontiguousarray(pts), lattice.cells[:, [0, 3, 2, 1]].copy(), "quad")
+
+
+def felupe_solve_ring(lattice, E_layers_MPa, p0, law="hencky", nsteps=5, tol=1e-9,
+                      a_m=A_MM * 1e-3, nu=NU, maxiter=30):
+    """felupe_solve on the ring lattice: felupe's FieldAxisymmetric on the same quads
+    (RegionQuad, 2x2 Gauss points; F in felupe's (axial, radial, hoop) frame, F_33 =
+    1 + u_r/R), the same fixed dofs (fixed_mask's u_z, u_r columns), the consistent dead
+    load jet.nodal_load (per radian) times 2 pi, since felupe's axisymmetric forms integrate
+    over dV = 2 pi R dA (LogMeanDilatation uses the same weighting for V and v)."""
+    import felupe as fem
+    E = np.array([E_layers_MPa[n] for n in LAYERS]) * 1e6
+    G, K = E / (2 * (1 + nu)), E / (3 * (1 - 2 * nu))
+    lay = lattice.cell_layer_id
+    t_setup = time.time()
+    region = fem.RegionQuad(felupe_ring_mesh(lattice))
+    field = fem.FieldContainer([fem.FieldAxisymmetric(region, dim=2)])
+    if law == "hencky":
+        items = [fem.SolidBody(HenckyIsochoric(G[lay]), field), LogMeanDilatation(field, K[lay])]
+    elif law == "neo-hooke":
+        nh = fem.NeoHooke(mu=G[lay])
+        nh.chunksize = None
+        items = [fem.SolidBodyNearlyIncompressible(nh, field, bulk=K[lay])]
+    else:
+        raise ValueError(law)
+    mask = lattice.fixed_mask()[:, RING_TO_FELUPE]
+    bounds = {"fixed": fem.Boundary(field[0], mask=mask)}
+    dof0, dof1 = fem.dof.partition(field, bounds)
+    ext0 = fem.dof.apply(field, bounds, dof0)
+    g = 2.0 * np.pi * jet.nodal_load(lattice, a_m)[:, RING_TO_FELUPE]     # per 2 pi
+    top = np.flatnonzero(np.abs(g).sum(1) > 0)
+    load = fem.PointLoad(field, points=top, values=np.zeros((top.size, 2)))
+    items.append(load)
+    solver = OrderedLU(lattice, dof1, dim=2)
+    fnorm = [1.0]
+
+    def check(dx, x, f, xtol, ftol, dof1=None, dof0=None, items=None, **kw):
+        r = float(np.linalg.norm(f[dof1]) / fnorm[0])
+        return float(np.linalg.norm(dx)), r, r < ftol
+
+    t_setup = time.time() - t_setup
+    steps, x = [], field
+    t_all = time.time()
+    for s in range(1, nsteps + 1):
+        lam = s / nsteps
+        load.update(lam * p0 * g[top])
+        fnorm[0] = lam * p0 * float(np.linalg.norm(g[top]))
+        t0 = time.time()
+        res = fem.newtonraphson(x0=x, items=items, dof1=dof1, dof0=dof0, ext0=ext0, check=check,
+                                tol=tol, solver=solver, verbose=0, maxiter=maxiter)
+        x = res.x
+        steps.append(dict(load_fraction=lam, iterations=int(res.iterations),
+                          residuals=[float(v) for v in res.fnorms], seconds=time.time() - t0,
+                          deflection_m=float(-x[0].values[lattice.top_node, 0])))
+    wall = time.time() - t_all
+    its = sum(s["iterations"] for s in steps)
+    u = np.zeros((lattice.n_nodes, 3))
+    u[:, RING_TO_FELUPE] = x[0].values
+    return dict(law=law, p0_Pa=p0, nsteps=nsteps, deflection_m=steps[-1]["deflection_m"],
+                steps=steps, newton_iterations=its, wall_s=wall, setup_s=t_setup,
+                s_per_newton_iteration=wall / its, s_per_step=wall / nsteps,
+                linear_solve_s=solver.seconds, felupe_version=fem.__version__, u_m=u)
 
 
 def ours_static(preset_or_spec, members: dict, kinematics="large", p0=P0, nsteps=5, extra=None):
@@ -649,7 +744,8 @@ def reference_metrics(row, ref):
 
 
 def refresh_reference_metrics(R):
-    rows = R.get("c", {}).get("reference", {}).get("rows", [])
+    rows = (R.get("c", {}).get("reference", {}).get("rows", [])
+            + R.get("f", {}).get("reference", {}).get("rows", []))
     for row in rows:
         ref = read_reference(f"{row['subject']}_dwell_{row['dwell_s']:g}s")
         if ref is not None and "t" in row:
@@ -801,6 +897,149 @@ def order_unequal(h, f):
     return 0.5 * (lo + hi)
 
 
+# --------------------------------------------------------- (f) the axisymmetric lattice
+
+AXI = {"rev.geometry": "axisymmetric"}
+F_FELUPE_TOL = 1e-7     # felupe's Newton on the ring: the f64 round-off floor of the relative
+#                         residual sits at 3e-9 - 2e-8 (5 um SC cells beside 0.1-2 mm cells)
+
+
+def part_f_slab(levels=(1, 2, 3, 4, 5), widths=(15.0, 45.0)):
+    """(a) on the ring lattice: the homogeneous slab of part (a), family(level, width) with
+    rev.geometry = "axisymmetric" (the same r-z nodes as the quarter's x-z nodes)."""
+    return part_a(list(levels), widths, AXI, "(f)")
+
+
+def _compare_static(spec, mem, nsteps):
+    out = {}
+    for geo in ("quarter", "axisymmetric"):
+        sim, vals, tim = ours_static({**spec, "rev.geometry": geo}, mem, "large", P0, nsteps)
+        out[geo] = dict(lattice=sim.lattice.describe(), dofs=sim.lattice.n_dofs,
+                        wall_s=tim["wall_s"], mean_dr_iterations=tim["mean_dr_iterations"],
+                        **{s: vals[s]["deflection_m"] for s in mem})
+        del sim
+    return out
+
+
+def _compare_invivo(spec):
+    out = {}
+    for geo in ("quarter", "axisymmetric"):
+        sim = simulation(scene({**spec, "rev.geometry": geo}))
+        res, wall = run_sim(sim)
+        r = res[0]
+        rel = sim.scene.schedule.ramp_s + sim.scene.schedule.dwell_s
+        out[geo] = dict(lattice=sim.lattice.describe(), dofs=sim.lattice.n_dofs, wall_s=wall,
+                        steps=int(len(r.time_s) - 1),
+                        max_m=float(r.deflection_m.max()),
+                        release_m=float(np.interp(rel, r.time_s, r.deflection_m)),
+                        end_m=float(r.deflection_m[-1]),
+                        hysteresis_top_Pa_m=float(hysteresis_area(r.deflection_m, -r.probe_szz_Pa[:, 0])))
+        del sim
+    return out
+
+
+def part_f_compare(levels=(1, 2), widths=(15.0, 45.0), invivo_levels=(1,), nsteps=5):
+    """The quarter box against the ring lattice on the same r-z nodes (family(level, width)
+    with rev.geometry quarter / axisymmetric): relaxed static young and elderly (large
+    strain, 7277 Pa in nsteps increments) and the young in vivo protocol. In the 45 mm
+    domain the lateral boundary hardly matters, so (difference at 15 mm) - (difference at
+    45 mm) is the share of box against cylinder, the 45 mm difference the share of the
+    discretisation (the quarter's cells away from the x axis against exact rings)."""
+    mem = {s: subject_moduli(s, relaxed=True) for s in SUBJECTS}
+    rows = []
+    for w in widths:
+        for lev in levels:
+            c = _compare_static(family(lev, w), mem, nsteps)
+            rows.append(dict(level=lev, width_mm=w, protocol="relaxed static", **c))
+            log(f"  (f) quarter/ring level {lev} {w:g} mm static: " + ", ".join(
+                f"{s} {1e3 * c['quarter'][s]:.5f} / {1e3 * c['axisymmetric'][s]:.5f} mm "
+                f"({100 * (c['axisymmetric'][s] / c['quarter'][s] - 1):+.3f} %)" for s in mem)
+                + f"; {c['quarter']['wall_s']:.0f} s / {c['axisymmetric']['wall_s']:.0f} s")
+        for lev in invivo_levels:
+            c = _compare_invivo(family(lev, w))
+            rows.append(dict(level=lev, width_mm=w, protocol="in vivo", **c))
+            log(f"  (f) quarter/ring level {lev} {w:g} mm in vivo: max "
+                f"{1e3 * c['quarter']['max_m']:.5f} / {1e3 * c['axisymmetric']['max_m']:.5f} mm "
+                f"({100 * (c['axisymmetric']['max_m'] / c['quarter']['max_m'] - 1):+.3f} %); "
+                f"{c['quarter']['wall_s']:.0f} s / {c['axisymmetric']['wall_s']:.0f} s")
+    return dict(rows=rows, levels=list(levels), widths=list(widths), nsteps=nsteps,
+                invivo_levels=list(invivo_levels))
+
+
+def compare_quantities(row):
+    """(name, quarter value, ring value) of one comparison row."""
+    if row["protocol"] == "in vivo":
+        return [(f"young {k}", row["quarter"][f"{k}_m"], row["axisymmetric"][f"{k}_m"])
+                for k in ("max", "release", "end")] + [
+            ("young hysteresis", row["quarter"]["hysteresis_top_Pa_m"],
+             row["axisymmetric"]["hysteresis_top_Pa_m"])]
+    return [(s, row["quarter"][s], row["axisymmetric"][s]) for s in SUBJECTS]
+
+
+def part_f_felupe(presets=("axi_coarse", "axi_converged")):
+    """part_c_felupe on ring lattices: felupe's FieldAxisymmetric on the same quads, the
+    same fixed dofs and dead load, our law (Hencky user material + our mean dilatation)
+    and felupe's stock NeoHooke; the small-load limit; timings of both codes."""
+    out = dict(lattices=[], felupe_tol=F_FELUPE_TOL)
+    mem = {s: subject_moduli(s, relaxed=True) for s in SUBJECTS}
+    for p in presets:
+        sim, ours_L, tim_L = ours_static(p, mem, "large", P0, 5)
+        lat = sim.lattice
+        del sim
+        ent = dict(name=p, lattice=lat.describe(), dofs=2 * lat.n_nodes, ours_large=ours_L,
+                   ours_large_timing=tim_L)
+        _, ent["ours_small"], _ = ours_static(p, mem, "small", P0, 1)
+        _, ent["ours_large_smallload"], _ = ours_static(p, mem, "large", P0 / SMALL_LOAD, 1,
+                                                        SMALL_LOAD_SOLVER)
+        ent["felupe"] = {}
+        for s in SUBJECTS:
+            E = SUBJECTS[s]["E"]
+            for law in ("hencky", "neo-hooke"):
+                r = felupe_solve(lat, E, P0, law, nsteps=5, tol=F_FELUPE_TOL)
+                rs = felupe_solve(lat, E, P0 / SMALL_LOAD, law, nsteps=1, tol=F_FELUPE_TOL)
+                r.pop("u_m", None)
+                rs.pop("u_m", None)
+                ent["felupe"][f"{s}/{law}"] = dict(full=r, small_load=rs)
+                log(f"  (f) felupe {p} {s} {law}: {1e3 * r['deflection_m']:.6f} mm (ours "
+                    f"{1e3 * ours_L[s]['deflection_m']:.6f} mm, "
+                    f"{100 * (ours_L[s]['deflection_m'] / r['deflection_m'] - 1):+.2e} %), "
+                    f"{r['newton_iterations']} Newton iterations, {r['s_per_step']:.2f} s/step")
+        out["lattices"].append(ent)
+    return out
+
+
+def part_f(quick=False):
+    t0 = time.time()
+    log("(f) the axisymmetric lattice: slab closed form")
+    out = dict(slab=part_f_slab((1, 2, 3) if quick else (1, 2, 3, 4, 5)))
+    log("(f) quarter against ring")
+    out["compare"] = part_f_compare((1,) if quick else (1, 2), nsteps=3)
+    log("(f) felupe axisymmetric on the same ring lattice")
+    out["felupe"] = part_f_felupe(("axi_coarse",) if quick else ("axi_coarse", "axi_converged"))
+    log("(f) against the felupe axisymmetric reference curves")
+    out["reference"] = part_c_reference(["axi_coarse"] if quick else ["axi_coarse", "axi_converged"])
+    import taichi
+    out["meta"] = dict(date=time.strftime("%Y-%m-%d %H:%M"), mode="quick" if quick else "full",
+                       wall_s=time.time() - t0, commit=_git_commit(),
+                       machine=f"{platform.node()} {os.cpu_count()} cpus, python "
+                               f"{platform.python_version()}, taichi {taichi.__version__}")
+    return out
+
+
+def _git_commit():
+    import subprocess
+    try:
+        if os.environ.get("TAICHI_SKIN_SOLVER_COMMIT"):      # a run on a copy of the tree
+            return os.environ["TAICHI_SKIN_SOLVER_COMMIT"]
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "taichi_skin"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return head + (" (taichi_skin modified)" if dirty else "") if head else "?"
+    except (OSError, subprocess.SubprocessError):
+        return "?"
+
+
 # ------------------------------------------------------------------- output helpers
 
 _LOG = []
@@ -830,18 +1069,67 @@ def md_table(header, rows):
     return "\n".join(lines)
 
 
+def slab_table(a, width_name):
+    rows = []
+    for r in a["rows"]:
+        rows.append([r["level"], f"{r['width_mm']:g}", r["lattice"], round(r["w0_m"] * 1e6, 5),
+                     round(r["w0_analytic_m"] * 1e6, 5), round(100 * r["rel_error"], 4),
+                     r["dr_iterations"], round(r["wall_s"], 1)])
+    return (["level", width_name, "lattice", "w(0) lattice (um)", "w(0) closed form (um)",
+             "error (%)", "DR iterations", "run (s)"], rows)
+
+
+def felupe_tables(F):
+    """The felupe comparison and timing tables of (c) / (f) from part_c_felupe's dict."""
+    rows = []
+    for ent in F["lattices"]:
+        for s in SUBJECTS:
+            ours = ent["ours_large"][s]["deflection_m"]
+            ours_sl = ent["ours_large_smallload"][s]["deflection_m"] * SMALL_LOAD
+            small = ent["ours_small"][s]["deflection_m"]
+            for law in ("hencky", "neo-hooke"):
+                f = ent["felupe"][f"{s}/{law}"]
+                rows.append([ent["name"], s, law, round(1e3 * f["full"]["deflection_m"], 5),
+                             round(1e3 * ours, 5),
+                             round(100 * (ours / f["full"]["deflection_m"] - 1), 4),
+                             round(1e3 * f["small_load"]["deflection_m"] * SMALL_LOAD, 5),
+                             round(1e3 * ours_sl, 5), round(1e3 * small, 5),
+                             round(100 * (ours_sl / (f["small_load"]["deflection_m"] * SMALL_LOAD) - 1), 4)])
+    felupe_t = (["lattice", "set", "felupe law", "felupe (mm)", "ours (mm)", "ours/felupe - 1 (%)",
+                 "felupe p0/100 x100 (mm)", "ours large p0/100 x100 (mm)",
+                 "ours small strain (mm)", "small-load diff (%)"], rows)
+    rows = []
+    for ent in F["lattices"]:
+        f = ent["felupe"]["young/hencky"]["full"]
+        fn = ent["felupe"]["young/neo-hooke"]["full"]
+        t = ent["ours_large_timing"]
+        rows.append([ent["name"], ent["dofs"], round(f["s_per_newton_iteration"], 2),
+                     round(f["s_per_step"], 2), round(fn["s_per_newton_iteration"], 2),
+                     round(f["linear_solve_s"] / f["newton_iterations"], 2),
+                     round(t["s_per_step"], 2), round(t["s_per_step"] / t["members"], 2),
+                     round(t["mean_dr_iterations"], 1), round(1e3 * t["s_per_dr_iteration"], 1)])
+    timing_t = (["lattice", "dofs", "felupe Hencky s/Newton it", "felupe Hencky s/load step",
+                 "felupe NH s/Newton it", "of which LU s/it", "ours s/step (2 members)",
+                 "ours s/step per member", "ours DR it/step", "ours ms/DR it"], rows)
+    return felupe_t, timing_t
+
+
+def reference_table(ref_rows):
+    rows = [[r["preset"], r["subject"], f"{r['dwell_s']:g}", r["variant"], round(r["max_mm"], 4),
+             round(r.get("ref_max_mm", float("nan")), 4), round(100 * r.get("max_rel", float("nan")), 2),
+             round(r.get("rms_mm", float("nan")), 4), round(r.get("rms_to_60s_after_release_mm", float("nan")), 4),
+             round(r.get("max_abs_diff_mm", float("nan")), 4), r["steps"], round(r["wall_s"], 0)]
+            for r in ref_rows]
+    return (["lattice", "set", "dwell (s)", "Maxwell volumetric", "max ours (mm)",
+             "max reference (mm)", "max diff (%)", "RMS diff (mm)", "RMS to release+60 s (mm)",
+             "max abs diff (mm)", "steps", "run (s, 2 members)"], rows)
+
+
 def tables(R):
     """All tables as (name, header, rows) from the results dict (also used for the doc)."""
     T = {}
     if "a" in R:
-        a = R["a"]
-        rows = []
-        for r in a["rows"]:
-            rows.append([r["level"], f"{r['width_mm']:g}", r["lattice"], round(r["w0_m"] * 1e6, 5),
-                         round(r["w0_analytic_m"] * 1e6, 5), round(100 * r["rel_error"], 4),
-                         r["dr_iterations"], round(r["wall_s"], 1)])
-        T["a"] = (["level", "box half-width (mm)", "lattice", "w(0) lattice (um)", "w(0) closed form (um)",
-                   "error (%)", "DR iterations", "run (s)"], rows)
+        T["a"] = slab_table(R["a"], "box half-width (mm)")
     if "b" in R:
         b = R["b"]
         rows = [[c["name"], c["ratio"], c["tau_s"], round(c["tau_ret_s"], 4),
@@ -850,45 +1138,9 @@ def tables(R):
         T["b"] = (["case", "E1/E_inf", "tau_d (s)", "creep time (s)", "max error ramp (%)",
                    "max error dwell (%)", "max error return (%)"], rows)
     if "c" in R and "felupe" in R["c"]:
-        rows = []
-        for ent in R["c"]["felupe"]["lattices"]:
-            for s in SUBJECTS:
-                ours = ent["ours_large"][s]["deflection_m"]
-                ours_sl = ent["ours_large_smallload"][s]["deflection_m"] * SMALL_LOAD
-                small = ent["ours_small"][s]["deflection_m"]
-                for law in ("hencky", "neo-hooke"):
-                    f = ent["felupe"][f"{s}/{law}"]
-                    rows.append([ent["name"], s, law, round(1e3 * f["full"]["deflection_m"], 5),
-                                 round(1e3 * ours, 5),
-                                 round(100 * (ours / f["full"]["deflection_m"] - 1), 4),
-                                 round(1e3 * f["small_load"]["deflection_m"] * SMALL_LOAD, 5),
-                                 round(1e3 * ours_sl, 5), round(1e3 * small, 5),
-                                 round(100 * (ours_sl / (f["small_load"]["deflection_m"] * SMALL_LOAD) - 1), 4)])
-        T["c_felupe"] = (["lattice", "set", "felupe law", "felupe (mm)", "ours (mm)", "ours/felupe - 1 (%)",
-                          "felupe p0/100 x100 (mm)", "ours large p0/100 x100 (mm)",
-                          "ours small strain (mm)", "small-load diff (%)"], rows)
-        rows = []
-        for ent in R["c"]["felupe"]["lattices"]:
-            f = ent["felupe"]["young/hencky"]["full"]
-            fn = ent["felupe"]["young/neo-hooke"]["full"]
-            t = ent["ours_large_timing"]
-            rows.append([ent["name"], ent["dofs"], round(f["s_per_newton_iteration"], 2),
-                         round(f["s_per_step"], 2), round(fn["s_per_newton_iteration"], 2),
-                         round(f["linear_solve_s"] / f["newton_iterations"], 2),
-                         round(t["s_per_step"], 2), round(t["s_per_step"] / t["members"], 2),
-                         round(t["mean_dr_iterations"], 1), round(1e3 * t["s_per_dr_iteration"], 1)])
-        T["c_timing"] = (["lattice", "dofs", "felupe Hencky s/Newton it", "felupe Hencky s/load step",
-                          "felupe NH s/Newton it", "of which LU s/it", "ours s/step (2 members)",
-                          "ours s/step per member", "ours DR it/step", "ours ms/DR it"], rows)
+        T["c_felupe"], T["c_timing"] = felupe_tables(R["c"]["felupe"])
     if "c" in R and "reference" in R["c"] and "rows" in R["c"]["reference"]:
-        rows = [[r["preset"], r["subject"], f"{r['dwell_s']:g}", r["variant"], round(r["max_mm"], 4),
-                 round(r.get("ref_max_mm", float("nan")), 4), round(100 * r.get("max_rel", float("nan")), 2),
-                 round(r.get("rms_mm", float("nan")), 4), round(r.get("rms_to_60s_after_release_mm", float("nan")), 4),
-                 round(r.get("max_abs_diff_mm", float("nan")), 4), r["steps"], round(r["wall_s"], 0)]
-                for r in R["c"]["reference"]["rows"]]
-        T["c_reference"] = (["lattice", "set", "dwell (s)", "Maxwell volumetric", "max ours (mm)",
-                             "max reference (mm)", "max diff (%)", "RMS diff (mm)",
-                             "RMS to release+60 s (mm)", "max abs diff (mm)", "steps", "run (s, 2 members)"], rows)
+        T["c_reference"] = reference_table(R["c"]["reference"]["rows"])
     if "d" in R:
         d = R["d"]
         v = d["values"]
@@ -916,6 +1168,46 @@ def tables(R):
                          round(e["extrapolated_p2_hysteresis_top_Pa_m"], 5), "", "", ""])
         T[key] = (["lattice", "size", "max deflection (mm)", "hysteresis top probe (Pa m)", "steps",
                    "DR iterations", "run (s)"], rows)
+    if "f" in R:
+        T.update(tables_f(R["f"]))
+    return T
+
+
+def tables_f(f):
+    T = {}
+    if "slab" in f:
+        T["f_slab"] = slab_table(f["slab"], "cylinder radius (mm)")
+    if "compare" in f:
+        rows, share = [], []
+        for row in f["compare"]["rows"]:
+            for name, q, a in compare_quantities(row):
+                unit = 1.0 if "hysteresis" in name else 1e3
+                rows.append([row["level"], f"{row['width_mm']:g}", row["protocol"], name,
+                             round(unit * q, 5), round(unit * a, 5), round(100 * (a / q - 1), 3),
+                             f"{row['quarter']['wall_s']:.0f} / {row['axisymmetric']['wall_s']:.0f}"])
+        T["f_compare"] = (["level", "domain (mm)", "protocol", "quantity", "quarter (mm; Pa m)",
+                           "ring (mm; Pa m)", "ring/quarter - 1 (%)", "run quarter / ring (s)"], rows)
+        w0, w1 = f["compare"]["widths"][0], f["compare"]["widths"][-1]
+        for row in f["compare"]["rows"]:
+            if row["width_mm"] != w0:
+                continue
+            wide = next((r for r in f["compare"]["rows"] if r["width_mm"] == w1
+                         and r["level"] == row["level"] and r["protocol"] == row["protocol"]), None)
+            if wide is None:
+                continue
+            for (name, q, a), (_, qw, aw) in zip(compare_quantities(row), compare_quantities(wide)):
+                d0, d1 = a / q - 1, aw / qw - 1
+                share.append([row["level"], row["protocol"], name, round(100 * d0, 3),
+                              round(100 * d1, 3), round(100 * (d0 - d1), 3),
+                              round(100 * (q / qw - 1), 3), round(100 * (a / aw - 1), 3)])
+        T["f_share"] = (["level", "protocol", "quantity", f"ring/quarter - 1 at {w0:g} mm (%)",
+                         f"at {w1:g} mm: discretisation (%)",
+                         "difference: box against cylinder (%)",
+                         f"quarter {w0:g}/{w1:g} mm - 1 (%)", f"ring {w0:g}/{w1:g} mm - 1 (%)"], share)
+    if "felupe" in f:
+        T["f_felupe"], T["f_timing"] = felupe_tables(f["felupe"])
+    if "reference" in f and "rows" in f["reference"]:
+        T["f_reference"] = reference_table(f["reference"]["rows"])
     return T
 
 
@@ -928,40 +1220,69 @@ def write_tables(R):
     return T
 
 
+def plot_slab(plt, a, fname, title, word):
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for w in a["widths"]:
+        rr = [r for r in a["rows"] if r["width_mm"] == w]
+        h = [2.0 ** (-r["level"]) for r in rr]
+        ax[0].loglog(h, [abs(r["rel_error"]) for r in rr], "o-", label=f"{word} {w:g} mm vs closed form")
+    rr = [r for r in a["rows"] if r["width_mm"] == a["widths"][-1]]
+    if len(rr) >= 2:
+        h = np.array([2.0 ** (-r["level"]) for r in rr])
+        ax[0].loglog(h, abs(rr[0]["rel_error"]) * (h / h[0]) ** 2, "k:", label="slope 2")
+    ax[0].set_xlabel("relative cell size (level 1 = coarse)")
+    ax[0].set_ylabel("|w(0) / w_closed - 1|")
+    ax[0].legend(fontsize=8)
+    ax[0].set_title(title)
+    for w in a["widths"]:
+        fin = [r for r in a["rows"] if r["width_mm"] == w][-1]
+        x = np.array(fin["x_m"]) * 1e3
+        ax[1].plot(x, np.array(fin["w_m"]) * 1e6, "o", ms=3, label=f"lattice, {word} {w:g} mm")
+    xs = np.linspace(0, 15, 200)
+    ax[1].plot(xs, slab_analytic(xs * 1e-3) * 1e6, "k-", label="closed form (infinite)")
+    ax[1].set_xlim(0, 15)
+    ax[1].set_xlabel("r (mm)")
+    ax[1].set_ylabel("w (um)")
+    ax[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(OUT / fname, dpi=120)
+    plt.close(fig)
+    return fname
+
+
+def plot_reference(plt, ref_rows, fname):
+    rows = [r for r in ref_rows if r["variant"] == "isochoric"]
+    if rows:
+        names = sorted({(r["subject"], r["dwell_s"]) for r in rows})
+        fig, axs = plt.subplots(1, len(names), figsize=(4 * len(names), 3.6), squeeze=False)
+        for ax, (s, dw) in zip(axs[0], names):
+            ref = read_reference(f"{s}_dwell_{dw:g}s")
+            tmax = 9.1 + dw + 30
+            if ref is not None:
+                ax.plot(ref["t"], ref["d_mm"], "k-", lw=2, label="felupe axisym. (ref.)")
+            for r in rows:
+                if (r["subject"], r["dwell_s"]) == (s, dw):
+                    ax.plot(r["t"], r["d_mm"], "--", label=f"ours {r['preset']}")
+            ax.set_xlim(0, tmax)
+            ax.set_title(f"{s}, dwell {dw:g} s", fontsize=9)
+            ax.set_xlabel("t (s)")
+            ax.set_ylabel("deflection (mm)")
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(OUT / fname, dpi=120)
+        plt.close(fig)
+        return True
+    return False
+
+
 def plots(R):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     figs = {}
     if "a" in R:
-        a = R["a"]
-        fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-        for w in a["widths"]:
-            rr = [r for r in a["rows"] if r["width_mm"] == w]
-            h = [2.0 ** (-r["level"]) for r in rr]
-            ax[0].loglog(h, [abs(r["rel_error"]) for r in rr], "o-", label=f"box {w:g} mm vs closed form")
-        rr = [r for r in a["rows"] if r["width_mm"] == a["widths"][-1]]
-        if len(rr) >= 2:
-            h = np.array([2.0 ** (-r["level"]) for r in rr])
-            ax[0].loglog(h, abs(rr[0]["rel_error"]) * (h / h[0]) ** 2, "k:", label="slope 2")
-        ax[0].set_xlabel("relative cell size (level 1 = coarse)")
-        ax[0].set_ylabel("|w(0) / w_closed - 1|")
-        ax[0].legend(fontsize=8)
-        ax[0].set_title("(a) homogeneous slab, small strain")
-        for w in a["widths"]:
-            fin = [r for r in a["rows"] if r["width_mm"] == w][-1]
-            x = np.array(fin["x_m"]) * 1e3
-            ax[1].plot(x, np.array(fin["w_m"]) * 1e6, "o", ms=3, label=f"lattice, box {w:g} mm")
-        xs = np.linspace(0, 15, 200)
-        ax[1].plot(xs, slab_analytic(xs * 1e-3) * 1e6, "k-", label="closed form (infinite)")
-        ax[1].set_xlim(0, 15)
-        ax[1].set_xlabel("r (mm)")
-        ax[1].set_ylabel("w (um)")
-        ax[1].legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(OUT / "a_convergence.png", dpi=120)
-        plt.close(fig)
-        figs["a"] = "a_convergence.png"
+        figs["a"] = plot_slab(plt, R["a"], "a_convergence.png", "(a) homogeneous slab, small strain",
+                              "box")
     if "b" in R:
         b = R["b"]
         fig, ax = plt.subplots(1, 2, figsize=(10, 4))
@@ -983,26 +1304,7 @@ def plots(R):
         plt.close(fig)
         figs["b"] = "b_correspondence.png"
     if "c" in R and "reference" in R["c"] and "rows" in R["c"]["reference"]:
-        rows = [r for r in R["c"]["reference"]["rows"] if r["variant"] == "isochoric"]
-        if rows:
-            names = sorted({(r["subject"], r["dwell_s"]) for r in rows})
-            fig, axs = plt.subplots(1, len(names), figsize=(4 * len(names), 3.6), squeeze=False)
-            for ax, (s, dw) in zip(axs[0], names):
-                ref = read_reference(f"{s}_dwell_{dw:g}s")
-                tmax = 9.1 + dw + 30
-                if ref is not None:
-                    ax.plot(ref["t"], ref["d_mm"], "k-", lw=2, label="felupe axisym. (ref.)")
-                for r in rows:
-                    if (r["subject"], r["dwell_s"]) == (s, dw):
-                        ax.plot(r["t"], r["d_mm"], "--", label=f"ours {r['preset']}")
-                ax.set_xlim(0, tmax)
-                ax.set_title(f"{s}, dwell {dw:g} s", fontsize=9)
-                ax.set_xlabel("t (s)")
-                ax.set_ylabel("deflection (mm)")
-                ax.legend(fontsize=7)
-            fig.tight_layout()
-            fig.savefig(OUT / "c_reference.png", dpi=120)
-            plt.close(fig)
+        if plot_reference(plt, R["c"]["reference"]["rows"], "c_reference.png"):
             figs["c_reference"] = "c_reference.png"
     for key in ("e", "e_static"):
         if key not in R or len(R[key]["rows"]) < 2:
@@ -1025,6 +1327,13 @@ def plots(R):
         fig.savefig(OUT / f"{key}_convergence.png", dpi=120)
         plt.close(fig)
         figs[key] = f"{key}_convergence.png"
+    f = R.get("f", {})
+    if "slab" in f:
+        figs["f_slab"] = plot_slab(plt, f["slab"], "f_slab.png",
+                                   "(f) homogeneous slab on the ring lattice", "cylinder")
+    if "rows" in f.get("reference", {}):
+        if plot_reference(plt, f["reference"]["rows"], "f_reference.png"):
+            figs["f_reference"] = "f_reference.png"
     return figs
 
 
@@ -1032,6 +1341,27 @@ def plots(R):
 
 def _pct(x, nd=3):
     return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:+.{nd}f} %"
+
+
+def slab_bullets(a, word):
+    L = []
+    for w in a["widths"]:
+        o = a.get(f"order_{w:g}", [])
+        ov = a.get(f"order_vs_analytic_{w:g}", [])
+        L.append(f"- {word} {w:g} mm: observed order from successive differences "
+                 f"{', '.join(f'{x:.2f}' for x in o) or 'n/a (needs 3 levels)'}; from the errors "
+                 f"against the closed form {', '.join(f'{x:.2f}' for x in ov)}"
+                 + (f"; Richardson extrapolation w(0) = {1e6 * a[f'extrapolated_{w:g}_m']:.5f} um, "
+                    f"{_pct(a[f'extrapolated_{w:g}_m'] / a['rows'][0]['w0_analytic_m'] - 1)} from the closed form"
+                    if f"extrapolated_{w:g}_m" in a else "") + ".")
+    L.append(f"- {word} effect w(15 mm {word}) / w(45 mm {word}) - 1 at each level: "
+             + ", ".join(f"level {b['level']}: {_pct(b['rel'])}" for b in a["box_effect"]) + ".")
+    for w in a["widths"]:
+        p = a[f"profile_{w:g}"]
+        along = "along y = 0" if word == "box" else "of the r-z section"
+        L.append(f"- surface profile {along}, r <= 10 mm, level {p['level']}, {word} {w:g} mm: "
+                 f"max |w - w_closed| = {100 * p['max_abs_rel']:.3f} % of w(0), RMS {100 * p['rms_rel']:.3f} %.")
+    return L
 
 
 def write_doc(R, figs):
@@ -1071,21 +1401,7 @@ def write_doc(R, figs):
     if "a" in T:
         a = R["a"]
         L.append(md_table(*T["a"]) + "\n")
-        for w in a["widths"]:
-            o = a.get(f"order_{w:g}", [])
-            ov = a.get(f"order_vs_analytic_{w:g}", [])
-            L.append(f"- box {w:g} mm: observed order from successive differences "
-                     f"{', '.join(f'{x:.2f}' for x in o) or 'n/a (needs 3 levels)'}; from the errors "
-                     f"against the closed form {', '.join(f'{x:.2f}' for x in ov)}"
-                     + (f"; Richardson extrapolation w(0) = {1e6 * a[f'extrapolated_{w:g}_m']:.5f} um, "
-                        f"{_pct(a[f'extrapolated_{w:g}_m'] / a['rows'][0]['w0_analytic_m'] - 1)} from the closed form"
-                        if f"extrapolated_{w:g}_m" in a else "") + ".")
-        L.append("- box effect w(15 mm box) / w(45 mm box) - 1 at each level: "
-                 + ", ".join(f"level {b['level']}: {_pct(b['rel'])}" for b in a["box_effect"]) + ".")
-        for w in a["widths"]:
-            p = a[f"profile_{w:g}"]
-            L.append(f"- surface profile along y = 0, r <= 10 mm, level {p['level']}, box {w:g} mm: "
-                     f"max |w - w_closed| = {100 * p['max_abs_rel']:.3f} % of w(0), RMS {100 * p['rms_rel']:.3f} %.")
+        L += slab_bullets(a, "box")
         L.append("")
         if "a" in figs:
             L.append(f"![(a) convergence and profile](../outputs/verification/{figs['a']})\n")
@@ -1230,11 +1546,141 @@ def write_doc(R, figs):
                      f"{'within' if abs(s) <= 0.01 else 'NOT within'} 1 %.\n")
         if key in figs:
             L.append(f"![(e) convergence](../outputs/verification/{figs[key]})\n")
+    if "f" in R:
+        L += doc_f(R["f"], T, figs)
     if R.get("notes"):
         L.append("## Findings\n")
         L += [f"- {n}" for n in R["notes"]]
         L.append("")
     DOC.write_text("\n".join(L) + "\n")
+
+
+F_HEADER = "## (f) The axisymmetric lattice"
+
+
+def doc_f(f, T, figs):
+    """The lines of section (f) of docs/verification.md."""
+    m = f.get("meta", {})
+    L = [F_HEADER + "\n"]
+    L.append(
+        f"Run: {m.get('date', '?')}, mode `{m.get('mode', '?')}`, solver at commit "
+        f"{m.get('commit', '?')}, on {m.get('machine', '?')}; wall time "
+        f"{m.get('wall_s', float('nan')) / 60:.1f} min (`python studies/verification.py --only f`, "
+        "which rewrites this section only).\n")
+    L.append(
+        "`rev.geometry = \"axisymmetric\"` (or a preset `axi_*`) replaces the quarter box by "
+        "`RingLattice`: quadrilateral ring cells in (r, z) on the quarter's x and z nodes, 2x2 "
+        "Gauss points, the hoop rows (0, N/r, 0) giving F_theta_theta = 1 + u_r/r, the same "
+        "Hencky-Zener law and mean dilatation, every integral per radian (weight r det J). "
+        "Boundary conditions: bottom fixed, u_r = 0 on the axis and on the rim r = size_mm[0] "
+        "(the quarter's lateral supports become a cylinder with a radially fixed rim), u_theta "
+        "= 0 everywhere. The load is the consistent dead nodal load `jet.nodal_load` per radian.\n")
+    if "f_slab" in T:
+        a = f["slab"]
+        L.append("### Closed form: homogeneous slab, small strain\n")
+        L.append(
+            "Part (a) on the ring lattice: the same material (E = 0.01 MPa, nu = 0.45), load "
+            "(p0 = 1000 Pa, a = 1 mm) and closed form (`analytic.layer_deflection`, laterally "
+            "infinite), `family(level, width)` with `rev.geometry = \"axisymmetric\"`, so level L "
+            "has the r-z nodes of the quarter's level L, nested and refined by 2 in r and z. "
+            f"Levels {', '.join(str(x) for x in a['levels'])}, cylinders of radius "
+            f"{' and '.join(f'{w:g}' for w in a['widths'])} mm.\n")
+        L.append(md_table(*T["f_slab"]) + "\n")
+        L += slab_bullets(a, "cylinder")
+        L.append("")
+        if "f_slab" in figs:
+            L.append(f"![(f) slab on the ring lattice](../outputs/verification/{figs['f_slab']})\n")
+    if "f_compare" in T:
+        c = f["compare"]
+        w0, w1 = c["widths"][0], c["widths"][-1]
+        L.append("### The quarter against the ring lattice\n")
+        L.append(
+            "Same scene, same r-z nodes: `family(level, width)` run once with `rev.geometry = "
+            "\"quarter\"` (the box, u_x = u_y = 0 on its outer faces) and once with "
+            "`\"axisymmetric\"` (the cylinder of radius `width`). Large strain; relaxed young and "
+            f"elderly sets (E1 = 0) at 7277 Pa in {c['nsteps']} load increments, and the young in "
+            "vivo protocol of `scenes/young_in_vivo.toml` (max deflection, deflection at the "
+            "release, at the end of the return, hysteresis area of the top probe). The two "
+            "differ by (1) the lateral boundary, a square box against a cylinder of the same "
+            "half-width, and (2) the discretisation away from the x axis: the quarter's "
+            "hexahedra on the x-y tensor grid against exact rings. The split below takes the "
+            f"{w1:g} mm domain (`family(level, {w1:g})`, the cells near the axis unchanged) as "
+            f"one where the lateral boundary hardly matters: the {w1:g} mm difference is then "
+            f"the discretisation share and (difference at {w0:g} mm) - (difference at {w1:g} mm) "
+            "the box-against-cylinder share. The last two columns of the second table say how "
+            f"far the premise holds: the change of each lattice from {w0:g} to {w1:g} mm.\n")
+        L.append(md_table(*T["f_compare"]) + "\n")
+        L.append(md_table(*T["f_share"]) + "\n")
+    if "f_felupe" in T:
+        F = f["felupe"]
+        L.append("### Independent code: felupe on the ring lattice\n")
+        L.append(
+            "felupe's axisymmetric model of the same `RingLattice`: `FieldAxisymmetric` on "
+            "`RegionQuad` (2x2 Gauss points), felupe's convention coordinate 1 = axial, 2 = "
+            "radial, so the points are our (z, r) and the quads are reversed to stay "
+            "counter-clockwise (swapping the axes is a reflection); F is then in felupe's "
+            "(axial, radial, hoop) frame with F_33 = 1 + u_r/R, and since both laws are isotropic "
+            "the frame order does not matter. felupe integrates its axisymmetric forms over "
+            "dV = 2 pi R dA (`IntegralFormAxisymmetric`, as in `SolidBodyNearlyIncompressible`), "
+            "so every felupe quantity is per 2 pi: the volumetric item `LogMeanDilatation` takes "
+            "V = int 2 pi R dA and v = int J 2 pi R dA for J_bar = v/V, and the load is "
+            "2 pi `jet.nodal_load(lattice, a)` (`PointLoad` on the top nodes, components "
+            "(f_z, f_r)). Boundary conditions: the u_z and u_r columns of `lattice.fixed_mask()`. "
+            "Laws: `hencky` (our law: `HenckyIsochoric` + `LogMeanDilatation`, the same element "
+            "and law as ours) and `neo-hooke` (felupe's stock `NeoHooke` in "
+            "`SolidBodyNearlyIncompressible`). Large strain, relaxed sets, 7277 Pa in 5 equal "
+            f"increments, Newton to ||r|| / ||f_ext|| < {F['felupe_tol']:g} (on the ring lattice "
+            "the f64 round-off floor of that ratio is 3e-9 to 2e-8: the 5 um SC cells beside "
+            "0.1-2 mm cells; 1e-9 is not reached). Ours: `ours_static` on the same preset, DR to "
+            "the default tolerance.\n")
+        L.append(md_table(*T["f_felupe"]) + "\n")
+        worst = max(abs(ent["ours_large"][s]["deflection_m"]
+                        / ent["felupe"][f"{s}/hencky"]["full"]["deflection_m"] - 1)
+                    for ent in F["lattices"] for s in SUBJECTS)
+        L.append(f"Same law, same element, same load: the largest |ours/felupe - 1| of the "
+                 f"centre deflection is {worst:.1e} ({'within' if worst <= 1e-3 else 'NOT within'} "
+                 "the 0.1 % target).\n")
+        L.append("Timings (same process, same machine, 2 cores shared with other jobs, so +-30 %): "
+                 "felupe's Newton iteration = assembly + one sparse LU in nested-dissection order; "
+                 "ours = one quasi-static step of the DR with the banded direct preconditioner "
+                 "(both sets as ensemble members of one run). `benchmarks/bench_peer.py "
+                 "--lattice axi_converged` measures the same side by side per member.\n")
+        L.append(md_table(*T["f_timing"]) + "\n")
+    if "f_reference" in T:
+        L.append("### Against the felupe axisymmetric reference curves\n")
+        L.append(
+            "The runs of (c) (the reference's protocol and law: pressure ramp linear in time to "
+            "7277 Pa over 9.1 s, dwell, free return to 3600 s, no volumetric Maxwell stress; ours "
+            "with a dead load, Hencky law, adaptive steps) on the ring lattice presets, which have "
+            "the reference's geometry (a cylinder of radius 15 mm with a radially fixed rim): what "
+            "remains is the law (neo-Hooke against Hencky, see the felupe table above), the "
+            "follower pressure of the reference, and the discretisations.\n")
+        L.append(md_table(*T["f_reference"]) + "\n")
+        if "f_reference" in figs:
+            L.append(f"![(f) reference curves](../outputs/verification/{figs['f_reference']})\n")
+    elif "reference" in f:
+        L.append(f"Reference curves: skipped ({f['reference'].get('skipped')}).\n")
+    return L
+
+
+def splice_section(text, header, lines):
+    """text with the section starting at `header` (up to the next '## ' header) replaced by
+    `lines`; appended before '## Findings' (or at the end) when absent."""
+    block = "\n".join(lines).rstrip("\n") + "\n\n"
+    if header in text:
+        i = text.index(header)
+        j = text.find("\n## ", i + len(header))
+        return text[:i] + block + (text[j + 1:] if j >= 0 else "")
+    k = text.find("\n## Findings")
+    if k >= 0:
+        return text[:k + 1] + block + text[k + 1:]
+    return text.rstrip("\n") + "\n\n" + block
+
+
+def write_doc_f(R, figs):
+    """Rewrite section (f) of docs/verification.md only (the other sections untouched)."""
+    text = DOC.read_text() if DOC.is_file() else "# Verification of taichi-skin\n\n"
+    DOC.write_text(splice_section(text, F_HEADER, doc_f(R["f"], tables(R), figs)).rstrip("\n") + "\n")
 
 
 # ----------------------------------------------------------------------------- main
@@ -1254,7 +1700,10 @@ def strip_for_json(obj):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="coarse lattices only")
-    ap.add_argument("--parts", default="a,b,c,d,e", help="comma-separated subset of a,b,c,d,e")
+    ap.add_argument("--parts", default="a,b,c,d,e,f", help="comma-separated subset of a,b,c,d,e,f")
+    ap.add_argument("--only", default=None, metavar="PARTS",
+                    help="run only these parts (e.g. f); merged into results.json; the doc "
+                         "sections of the parts not in results.json are kept as they are")
     ap.add_argument("--doc-only", action="store_true", help="rewrite the doc from results.json")
     ap.add_argument("--e-protocol", default="in vivo", choices=("in vivo", "relaxed static"))
     ap.add_argument("--reference-presets", default=None,
@@ -1286,7 +1735,7 @@ def main(argv=None):
         R = merge_e(R, other)
         rpath.write_text(json.dumps(strip_for_json(R), indent=1))
         args.doc_only = True
-    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    parts = [p.strip() for p in (args.only or args.parts).split(",") if p.strip()]
     t0 = time.time()
     if not args.doc_only:
         quick = args.quick
@@ -1315,11 +1764,13 @@ def main(argv=None):
             ep = (tuple(args.e_presets.split(",")) if args.e_presets else
                   ("tiny", "coarse", "standard") if quick else ("coarse", "standard", "fine"))
             R["e" if args.e_protocol == "in vivo" else "e_static"] = part_e(ep, args.e_protocol)
+        if "f" in parts:
+            R["f"] = part_f(quick)
         import taichi
         R["meta"] = dict(date=time.strftime("%Y-%m-%d %H:%M"), mode="quick" if quick else "full",
                          parts=sorted(set(parts) | set(R.get("meta", {}).get("parts", []))),
                          wall_s=time.time() - t0 + (R.get("meta", {}).get("wall_s", 0.0)
-                                                    if set(parts) != {"a", "b", "c", "d", "e"} else 0.0),
+                                                    if set(parts) != set("abcdef") else 0.0),
                          machine=f"{platform.node()} {os.cpu_count()} cpus, python "
                                  f"{platform.python_version()}, taichi {taichi.__version__}",
                          log=_LOG)
@@ -1327,7 +1778,12 @@ def main(argv=None):
     refresh_reference_metrics(R)
     write_tables(R)
     figs = plots(R)
-    write_doc(R, figs)
+    if all(k in R for k in "abcde"):
+        write_doc(R, figs)
+    elif "f" in R:             # the other parts' results are not here: keep their sections
+        write_doc_f(R, figs)
+    else:
+        log(f"results.json holds none of the parts: {DOC} left as it is")
     log(f"wrote {OUT} and {DOC} ({time.time() - t0:.0f} s)")
 
 
