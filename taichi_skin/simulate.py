@@ -47,6 +47,7 @@ class RunResult:
     info: dict = field(default_factory=dict)
 
     observed_m: np.ndarray | None = None   # after measurement-side effects
+    interrupted: bool = False              # a KeyboardInterrupt ended the run early
 
     @property
     def deflection_m(self) -> np.ndarray:
@@ -224,10 +225,16 @@ class Simulation:
         sig = None
         if u is not None and self.base.solver.kinematics == "large":
             sig = self._last_sig                 # stress of the last accepted state
+        # a member that diverged (no longer solved) may hold NaN: eigh fails on its state, so
+        # it gets the reference tangent and a zero state; its preconditioner is never used
+        finite = (np.ones(self.B, bool) if u is None else
+                  np.isfinite(u).reshape(self.B, -1).all(axis=1))
+        if u is not None and not finite.all():
+            u[~finite] = 0.0
         cache = self._stiff_cache = self._stiff_cache or {}
 
         def tangent(b):
-            if u is None or sig is None:
+            if u is None or sig is None or not finite[b]:
                 K, _ = stiffness.assemble(self.lattice, Ge[b][lay], Ke[b][lay], cache)
             else:
                 S = stiffness.second_piola(self.lattice, u[b], sig[b], cache)
@@ -420,7 +427,7 @@ class Simulation:
         seg_start = 0.0          # where the curve's smooth piece began (ramp end, release)
         self._fext_prev = None
         load_scale = np.zeros(B)               # the largest load so far: the force scale
-        n = 0
+        n, interrupted = 0, False
         try:
             while not stepper.done(t) and n < max_steps:
                 dt = stepper.next_dt(t)
@@ -490,6 +497,7 @@ class Simulation:
                 prog.update(t, n, phase, int(st.iterations[alive].max() if alive.any() else 0),
                             float(st.residual[alive].max() if alive.any() else 0))
         except KeyboardInterrupt:
+            interrupted = True
             status = ["interrupted at t = %.4g s" % t if s == "ok" else s for s in status]
         finally:
             prog.done()
@@ -502,7 +510,8 @@ class Simulation:
                         max_dr_iterations=int(its_arr[:, b].max()))
             r = RunResult(self.scenes[b], np.array(times), list(phases),
                           np.array(pres)[:, b], np.array(uzs)[:, b], np.array(szzs)[:, b],
-                          its_arr[:, b], np.array(ress)[:, b], status[b], wall, info)
+                          its_arr[:, b], np.array(ress)[:, b], status[b], wall, info,
+                          interrupted=interrupted)
             obs = -r.probe_uz_m[:, 0]
             for e in self.effects:
                 if e.hook == "measurement":
