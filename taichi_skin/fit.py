@@ -34,6 +34,7 @@ import numpy as np
 from . import compare as cmp
 from .measurements import Measurement, read_measurements, screen_spikes, spikes_words
 from .scene import LATTICE_PRESETS, MATERIAL_KEYS, Scene, scene_to_toml
+from .solver.relax import ConvergenceError
 
 # The fit's own solves use at least this tolerance (relative residual of the DR solve): the
 # default 1e-6 leaves solver noise of ~1e-6 of the deflection in each member; 1e-8 makes it
@@ -452,14 +453,22 @@ class _Problem:
         failed), in the order of self.ms; and the failures (member, status)."""
         out, failed = [[] for _ in members], []
         for g in groups:
-            results = run_members(g.scene, members, anchor=True)   # quiet; Jacobian members
+            try:
+                results = run_members(g.scene, members, anchor=True)   # quiet; Jacobian members
+                status = [r.status for r in results]
+            except ConvergenceError as exc:
+                # a single run (the residual of a cheap-Jacobian fit) raises where an ensemble
+                # member would only fail: the same failure, so that the optimiser steps back
+                results, status = None, [str(exc)] * len(members)
+            if results is not None and any(r.interrupted for r in results):
+                raise KeyboardInterrupt            # Ctrl-C in a solve ends the fit, not a step
             self.n_solves += 1
             self.n_member_runs += len(members)
-            failed += [(b, r.status) for b, r in enumerate(results) if r.status != "ok"]
+            failed += [(b, st) for b, st in enumerate(status) if st != "ok"]
             for m in g.measurements:
                 s = self.sig[id(m)][0]
-                for b, r in enumerate(results):
-                    out[b].append(sample_model(r, m) / s if r.status == "ok" else None)
+                for b, st in enumerate(status):
+                    out[b].append(sample_model(results[b], m) / s if st == "ok" else None)
         order = {id(m): i for i, m in enumerate(m for g in groups for m in g.measurements)}
         return [[per[order[id(m)]] for m in self.ms] for per in out], failed
 
