@@ -613,10 +613,11 @@ def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
     seen.clear()
     pt = dg._profile(fp, [], c, row, ["sigma_x_kPa"], None, True, None)
     assert len(seen) == 2 and pt["scale"] == 0.5             # rose: stopped
-    seen.clear()                        # an estimate below off: profiled on that side
-    dg._profile(fp, [], c, dict(row, estimate={"sigma_x_kPa": -9.0, "sigma_y_kPa": -9.0},
-                                level_of_estimate=1.8), ["sigma_y_kPa"], None, True, None)
-    assert [y for _, y, _, _ in seen] == pytest.approx([-2.5, -5.0])
+    seen.clear()     # an estimate below off: profiled on that side, within the bounds
+    lo = c.cls.params["sigma_y_kPa"].lower        # where a compression wrinkles the skin
+    pt = dg._profile(fp, [], c, dict(row, estimate={"sigma_x_kPa": -9.0, "sigma_y_kPa": -9.0},
+                                     level_of_estimate=1.8), ["sigma_y_kPa"], None, True, None)
+    assert lo > -2.5 and seen == [] and pt is None    # 0.5 x typical is -2.5 kPa: beyond
     calls = []
     monkeypatch.setattr(dg, "_refit", lambda *a, **k: calls.append(k) or {"status": "ok"})
     ana = {"n_points": 1000, "noise_m": 3e-7}

@@ -109,11 +109,16 @@ class Pretension(Effect):
     """In vivo in-plane pre-tension of the skin layers (Langer lines: anisotropic): a constant
     rotated-Kirchhoff stress diag(sigma_x, sigma_y, 0) in the SC, VE and DE (not the HY),
     carried by the lateral supports, in equilibrium in the reference state (Flynn et al. 2011
-    use such a prestress on the forearm). Off: sigma_x = sigma_y = 0."""
+    use such a prestress on the forearm). Off: sigma_x = sigma_y = 0. A compression is admitted
+    down to -2 kPa only: the SC-VE-DE plate on the soft HY wrinkles at about
+    3 D k^2 / h, k = (E_HY' / 4 D)^(1/3) (a plate on an elastic half-space; D its bending
+    stiffness, E' = E / (1 - nu^2), h its thickness): 3.7 kPa for the elderly preset, 5.2 kPa
+    for the young one (on the tiny lattice, a 6 s protocol: runs at -3 kPa, diverges at -5)."""
     name = "pretension"
     hook = "stress"
-    params = {"sigma_x_kPa": Param("kPa", 0.0, -50.0, 200.0, 5.0, log=False),
-              "sigma_y_kPa": Param("kPa", 0.0, -50.0, 200.0, 5.0, log=False)}
+    # lower -2 kPa: about half the compression that wrinkles (buckles) the skin (docstring)
+    params = {"sigma_x_kPa": Param("kPa", 0.0, -2.0, 200.0, 5.0, log=False),
+              "sigma_y_kPa": Param("kPa", 0.0, -2.0, 200.0, 5.0, log=False)}
     layers = ("SC", "VE", "DE")
 
     def term(self):
