@@ -51,6 +51,7 @@ import numpy as np
 from . import compare as cmp
 from .effects.base import Param, effect_class, registry
 from .scene import LATTICE_PRESETS, Scene, load_scene, scene_to_toml
+from .solver.relax import ConvergenceError
 
 # The fit module's building blocks (taichi_skin/fit.py).
 from .measurements import spikes_words
@@ -92,6 +93,20 @@ PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"
 
 class DiagnoseError(ValueError):
     """A diagnosis that cannot be set up (no candidates, model failing, ...)."""
+
+
+@dataclass
+class FailedSolve:
+    """A solve of the diagnosis that failed: its stage, what it evaluated, where and why."""
+    stage: str                 # "fingerprint", "linear confirmation", "refit" or "floor"
+    kind: str                  # the candidate effect (a Jacobian member, a floor check)
+    values: dict[str, float]   # the parameter values of the failed solve ({} for the floor)
+    message: str               # the solver's one-line message (or fit's)
+
+    def words(self) -> str:
+        """One line: what failed, at which values, and why."""
+        at = ", ".join(f"{k} = {v:.4g}" for k, v in self.values.items())
+        return f"{self.kind} ({self.stage}{' at ' + at if at else ''}: {self.message})"
 
 
 # ============================================================================ candidates
@@ -262,6 +277,8 @@ def _solve(scene: Scene, members: list[dict], quiet=True):
     if key in _MEMO:
         return _MEMO[key]
     res = _run(scene, members, quiet)
+    if any(r.interrupted for r in res):
+        raise KeyboardInterrupt      # Simulation.run ends a Ctrl-C'd solve with a status
     bad = [b for b, r in enumerate(res) if r.status != "ok"]
     if bad and len(bad) < len(members) and res[0].status == "ok":
         # a member that fails can corrupt the others (Simulation._continuation hands every
@@ -269,6 +286,8 @@ def _solve(scene: Scene, members: list[dict], quiet=True):
         # solve again with the failed members replaced by copies of the first
         again = _run(scene, [members[0] if b in bad else m for b, m in enumerate(members)],
                      quiet)
+        if any(r.interrupted for r in again):
+            raise KeyboardInterrupt
         res = [res[b] if b in bad else again[b] for b in range(len(members))]
     _MEMO[key] = res
     while len(_MEMO) > 16:
@@ -513,6 +532,7 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
     for i, row in enumerate(rows):
         row["rank"] = i + 1
     return {"n_points": N, "noise_m": float(np.sqrt(np.mean(s ** 2))),
+            "failed": _fingerprint_failures(fp),
             "chi2_actual": chi2_actual, "chi2_lin": chi2_lin, "chi2_excess": excess,
             "rmse_actual_m": float(np.sqrt(np.mean(r ** 2))),
             "rmse_lin_m": float(np.sqrt(np.mean(r_lin ** 2))),
@@ -522,6 +542,19 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
             "correlated_noise": correlated_noise(resid_lin, [m.time_s for m in ms]),
             "free": list(fp.free), "sigma": np.split(s, splits),
             "data_m": [m.deflection_m for m in ms], "time_s": [m.time_s for m in ms]}
+
+
+def _fingerprint_failures(fp: Fingerprints) -> list[FailedSolve]:
+    """The fingerprint members whose solve failed: effect columns (the candidate is ranked
+    on the others) and free-parameter Jacobian members (their column is set to 0)."""
+    out = [FailedSolve("fingerprint", c.kind, dict(col.values), col.status)
+           for c in fp.candidates for col in c.columns if col.status != "ok"]
+    jac = dict((b, st) for b, st in fp.failed if 1 <= b <= len(fp.params))
+    for b, st in sorted(jac.items()):
+        p = fp.params[b - 1]
+        out.append(FailedSolve("fingerprint", f"the Jacobian member of {p.name}",
+                               {p.name: p.value * math.exp(JAC_STEP)}, st))
+    return out
 
 
 def correlated_noise(residuals, times) -> dict:
@@ -851,7 +884,9 @@ def _nonlinearity(c: Candidate, Fp) -> list:
 def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=True) -> dict:
     """Re-run the fitted base with halved steps, a 10x tighter tolerance, the next finer
     lattice; per variant the max and RMS change of the model at the measured times and the
-    RMS change after projecting out the free parameters (what a re-fit cannot absorb)."""
+    RMS change after projecting out the free parameters (what a re-fit cannot absorb).
+    A variant whose run fails is recorded ("failed": a FailedSolve) and left out of the
+    floor, which the others give."""
     ms = fp.measurements
     sig = _stack([_sigma(m)[0] for m in ms])
     J = np.vstack(fp.jac) if fp.jac else np.zeros((sig.size, 0))
@@ -893,13 +928,17 @@ def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=Tr
         from .simulate import apply_overrides
         t0 = time.time()
         variant = apply_overrides(sc, ov)
-        curves = []
+        curves, failed = [], None
         for g in _groups(variant, ms):
             res = _solve(g.scene, [{}, {}], quiet)[0]
             if res.status != "ok":
-                raise DiagnoseError(f"error floor ({label}): the run failed: {res.status}")
+                failed = FailedSolve("floor", label, {}, res.status)
+                break
             for m in g.measurements:
                 curves.append((m, sample_model(res, m)))
+        if failed is not None:
+            out["variants"][v] = {"label": label, "failed": failed}
+            continue
         order = {id(m): i for i, m in enumerate(ms)}
         curves.sort(key=lambda x: order[id(x[0])])
         dm = _stack([c for _, c in curves]) - base
@@ -984,7 +1023,7 @@ def _start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
 
 
 def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
-            quiet=True, kinds=None, jacobian_lattice=None) -> list:
+            quiet=True, kinds=None, jacobian_lattice=None, on_entry=None) -> list:
     """The model with each of the top candidates added, against the base (AIC, BIC).
 
     mode "fit": fit.fit refits the free parameters plus the effect's (start: the best point
@@ -1000,20 +1039,33 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     the noise (a linearisation error of that size can reverse the order). A decisive
     linear answer costs one solve.
     kinds: confirm these candidates instead of the top ones. jacobian_lattice: the refits
-    take their Jacobian from this cheaper preset (fit.fit's option, secant-corrected)."""
+    take their Jacobian from this cheaper preset (fit.fit's option, secant-corrected).
+    on_entry: called with the entries so far each time one ends (diagnose writes its
+    partial report there). A candidate whose solves all fail is an entry with a status
+    other than "ok" and `failed` (a FailedSolve: stage, values, message)."""
     if mode == "auto":
-        lin = confirm(fp, ana, top, "linear", lattice, max_iter, quiet, kinds)
+        lin = confirm(fp, ana, top, "linear", lattice, max_iter, quiet, kinds,
+                      on_entry=on_entry)
         if _linear_decisive(lin, ana["noise_m"]):
             return lin
-        fits = {e["kind"]: e for e in confirm(fp, ana, top, "fit", lattice, max_iter, quiet,
-                                               _refit_kinds(lin, ana["noise_m"]),
-                                               jacobian_lattice)}
-        # a refit that fails keeps its linear figures (marked mode "linear")
-        return [fits[e["kind"]] if fits.get(e["kind"], {}).get("status") == "ok" else e
-                for e in lin]
+
+        def merged(fits):
+            # a refit that fails keeps its linear figures (marked mode "linear"), its
+            # failure noted beside them
+            fits = {e["kind"]: e for e in fits}
+            return [fits[e["kind"]] if fits.get(e["kind"], {}).get("status") == "ok" else
+                    dict(e, refit_failed=fits[e["kind"]]["failed"])
+                    if "failed" in fits.get(e["kind"], {}) else e for e in lin]
+        fits = confirm(fp, ana, top, "fit", lattice, max_iter, quiet,
+                       _refit_kinds(lin, ana["noise_m"]), jacobian_lattice,
+                       on_entry=(lambda so_far: on_entry(merged(so_far))) if on_entry
+                       else None)
+        return merged(fits)
     if mode == "linear":
         many = isinstance(ana, (list, tuple))
         out = _confirm_linear(fp, list(ana) if many else [ana], top, quiet, kinds)
+        if on_entry is not None and not many:
+            on_entry(list(out[0]))
         return out if many else out[0]
     if mode != "fit":
         raise DiagnoseError(f"confirm mode {mode!r}; allowed: auto, fit, linear, none")
@@ -1024,10 +1076,15 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
     rows = _chosen(ana, top, kinds)
     noise = ana["noise_m"]
     out = []
+
+    def ended():
+        if on_entry is not None:
+            on_entry(list(out))
     for row in rows:     # in ranked order: a refit that reached the noise is the next's rival
         out.append(_refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
                           lin.get(row["kind"]), jacobian_lattice, which=(0,),
                           rival=_rival(out, noise)))
+        ended()
     # the second start (the effect switched on a little) where the first ended above the
     # base (a bad region) or failed, and, while no candidate has reached the noise, where
     # one fell short of it (a local minimum may hide the effect that explains the data)
@@ -1038,6 +1095,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
                             lin.get(row["kind"]), jacobian_lattice, which=(1,),
                             prior=e if e.get("status") == "ok" else None,
                             rival=_rival(out[:i] + out[i + 1:], noise))
+            ended()
     # a nonlinear effect whose linear estimate lies far beyond its fingerprints and whose
     # refit did not win: its starts were guesses (a 20 kPa pre-tension that the moduli had
     # absorbed sits in another basin than any of them); profile its size (_profile) and
@@ -1056,6 +1114,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
             if alt is not None and alt.get("status") == "ok" and (
                     e.get("status") != "ok" or e.get("no_gain") or alt["chi2"] < e["chi2"]):
                 out[i] = alt
+                ended()
     # a tied refit (sigma_x = sigma_y: its column moved them together) that is not the
     # winner: the data may want them unequal, which the tied fit cannot reach and an untied
     # one started equal cannot leave (a response symmetric in them has no first-order
@@ -1069,6 +1128,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
                     (e.get("status") != "ok" or alt["chi2"] < e["chi2"]):
                 alt["tied_refit_rmse_m"] = e.get("rmse_m", math.nan)
                 out[i] = alt
+                ended()
     # the optimiser's budget must not decide: a refit stopped by its evaluation limit that
     # its own Gauss-Newton forecast puts within BIC_DECISIVE of the best goes on once from
     # where it stopped; if it is still unsettled after that, the verdict names it beside
@@ -1078,6 +1138,7 @@ def confirm(fp: Fingerprints, ana, top=3, mode="fit", lattice=None, max_iter=12,
             out[i] = _refit(fp, ana, ms, cands[row["kind"]], row, lattice, max_iter, quiet,
                             None, jacobian_lattice, which=(2,), prior=e)
             out[i].update(resumed=True, unsettled=_unsettled(out[i], out))
+            ended()
     return out
 
 
@@ -1170,7 +1231,7 @@ def _profile(fp: Fingerprints, ms, c: Candidate, row, lead, lattice, quiet,
             fr = fitmod.fit(sc, ms, list(fp.free), lattice=lattice, max_iter=PROFILE_ITER,
                             quiet=True, tolerance=fp.scene.solver.tolerance,
                             jacobian_lattice=jacobian_lattice)
-        except (FitError, ValueError):
+        except (FitError, ValueError, ConvergenceError):
             break
         theta = [math.log(fr.values[n] / p.value) for n, p in zip(fp.free, fp.params)]
         _say(quiet, f"diagnose: profile of {c.kind} at {s:g} x typical ("
@@ -1308,6 +1369,7 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
                 sc = copy.deepcopy(prior["fit"].scene)
                 sv = {q: prior["fit"].values[gname(g)] for g in groups for q in g}
                 solved, how = None, "on from its evaluation limit at"
+                start_vals = {**vals, **sv}
             else:
                 dtheta, start_vals, sv = starts[j]
                 spec = {"kind": _kind_for_scene(c.kind, base_dir), **start_vals}
@@ -1329,9 +1391,9 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
                                 ftol=float(np.clip(1.0 / N, *REFIT_FTOL)), rival_chi2=rival,
                                 start_models=solved if jacobian_lattice else None)
                 break
-            except (FitError, ValueError) as exc:
+            except (FitError, ValueError, ConvergenceError) as exc:
                 fr = None
-                errors.append(str(exc))
+                errors.append(FailedSolve("refit", row["kind"], dict(start_vals), str(exc)))
                 # a start beyond where the model runs (an extrapolated linear estimate of a
                 # nonlinear effect: a 30 kPa uniaxial pre-tension diverges at once) is moved
                 # halfway toward the effect switched on a little, at most twice
@@ -1347,7 +1409,8 @@ def _refit(fp: Fingerprints, ana, ms, c: Candidate, row, lattice, max_iter, quie
         if best.chi2 <= ana["chi2_actual"] and best.rmse <= NOISE_REACHED * ana["noise_m"]:
             break                       # the other start only where this one fell short
     if best is None:
-        entry.update(status=f"refit failed: {errors[0]}", rmse_m=math.nan)
+        entry.update(status=f"refit failed: {errors[0].message}", rmse_m=math.nan,
+                     failed=errors[0])
         return entry
     fitted = {q: best.values[gname(g)] for g in groups for q in g}
     ses = {q: best.std_error[gname(g)] for g in groups for q in g}
@@ -1505,7 +1568,8 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=F
                  "point": {"estimate": dict(est), "dtheta_ln": dth},
                  "rmse_pred_m": row.get("rmse_pred_m", math.nan)}
         if chi is None:
-            entry.update(status=f"the model with this effect failed: {status}", rmse_m=math.nan)
+            entry.update(status=f"the model with this effect failed: {status}", rmse_m=math.nan,
+                         failed=FailedSolve("linear confirmation", kind, dict(est), status))
         else:
             k = k0 + len(names)
             aic0, bic0 = _aic_bic(b[0], k0, N)
@@ -1589,9 +1653,57 @@ def _fmt_param(k, v, se, unit):
     return f"{k} = {v:.4g} +- {se:.2g}{u}"
 
 
+def failures(ana: dict, confirmations: list | None = None, floor: dict | None = None
+             ) -> list[FailedSolve]:
+    """Every solve of the diagnosis that failed: fingerprint members, confirmations (a
+    refit that failed where auto mode kept the linear figures too) and floor checks."""
+    out = list(ana.get("failed", []))
+    for cf in confirmations or []:
+        out += [f for f in (cf.get("failed"), cf.get("refit_failed")) if f is not None]
+    out += [v["failed"] for v in (floor or {}).get("variants", {}).values() if "failed" in v]
+    return out
+
+
+def not_evaluated(ana: dict, confirmations: list | None = None, floor: dict | None = None
+                  ) -> list[FailedSolve]:
+    """The failures that left a candidate or a floor check without figures: every
+    fingerprint of a candidate, its confirmation, a floor check (the first failure each)."""
+    out = {}
+    for r in ana.get("ranking", []):
+        if str(r.get("status", "ok")).startswith("every fingerprint run failed"):
+            f = next((f for f in ana.get("failed", []) if f.kind == r["kind"]), None)
+            if f is not None:
+                out.setdefault(r["kind"], f)
+    for cf in confirmations or []:
+        if cf.get("status") != "ok" and cf.get("failed") is not None:
+            out.setdefault(cf["kind"], cf["failed"])
+    for v in (floor or {}).get("variants", {}).values():
+        if "failed" in v:
+            out.setdefault(v["label"], v["failed"])
+    return list(out.values())
+
+
+def _failure_text(ana, confirmations, floor) -> str:
+    """The verdict's sentences on what could not be evaluated ("" if all was)."""
+    lost = not_evaluated(ana, confirmations, floor)
+    kept = [cf["refit_failed"] for cf in confirmations or [] if cf.get("status") == "ok"
+            and cf.get("refit_failed") is not None]
+    text = ""
+    if lost:
+        text += (" Could not be evaluated, so the verdict is on the others: "
+                 + "; ".join(f.words() for f in lost) + ".")
+    if kept:
+        text += (" Refit failed, its linearised figures kept: "
+                 + "; ".join(f.words() for f in kept) + ".")
+    return text
+
+
 def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = None) -> dict:
     """The diagnosis in words and a code: "no_effect_needed", "missing_physics",
     "unexplained", "below_floor" (a pure function of the analysis, confirmations and floor).
+    A candidate or floor check whose solves failed is named at the end with the stage,
+    parameter values and message of its failure (`failed`: their names); the rules below
+    act on what was evaluated.
 
     - the residual passes the structure test: no effect needed;
     - its RMS is below FLOOR_FACTOR x the numerical floor and the floor's curves take it down
@@ -1604,6 +1716,14 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
     - else the confirmed candidate with the lowest BIC is named, with its refit; when that
       refit does not reach the noise, rivals whose refits come as close are named with it
       ("alternatives": the protocol cannot separate them)."""
+    v = _verdict(ana, confirmations, floor)
+    v["text"] += _failure_text(ana, confirmations, floor)
+    v["failed"] = [f.kind for f in not_evaluated(ana, confirmations, floor)]
+    return v
+
+
+def _verdict(ana: dict, confirmations, floor) -> dict:
+    """verdict's code and text, without the failures."""
     N = ana["n_points"]
     noise = ana["noise_m"]
     um = lambda x: f"{x * 1e6:.2f} um"  # noqa: E731
@@ -1616,6 +1736,8 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
     band = 1.0 + 3.0 * math.sqrt(2.0 / max(N, 1))
     ranking = [r for r in ana["ranking"] if r.get("status") == "ok"]
     best = ranking[0] if ranking else None
+    lost = {cf["kind"] for cf in confirmations or [] if cf.get("status") != "ok"
+            and cf.get("failed") is not None}
     where = (f"The misfit is systematic in the {PHASE_WORDS.get(phase, phase)} "
              f"(lag-1 autocorrelation {st['lag1_autocorr']:.2f}; residual RMS "
              f"{um(ana['rmse_lin_m'])} against a noise of {um(noise)}).")
@@ -1682,7 +1804,9 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         else:
             why = (f"the best, {best['kind']}, explains {best['explained']:.0%} of the "
                    f"residual, {best['explained_excess']:.0%} of its part above the noise")
-            if explains:
+            if explains and best["kind"] in lost:
+                why += ", but its confirmation could not be evaluated (below)"
+            elif explains:
                 why += ", but no refit lowers the BIC"
         per = _periodic(ana, _rest(ana, best))
         return {"code": "unexplained",
@@ -1713,7 +1837,10 @@ def verdict(ana: dict, confirmations: list | None = None, floor: dict | None = N
         if swap:
             text += (" " + "; ".join(" and ".join(g) for g in swap) + " act alike on these "
                      "data: which one is the larger is not determined, only the pair.")
-        if row["kind"] != best["kind"]:
+        if row["kind"] != best["kind"] and best["kind"] in lost:
+            text += (f" (First by explained fraction: {best['kind']}, "
+                     f"{best['explained']:.0%}, whose confirmation could not be evaluated.)")
+        elif row["kind"] != best["kind"]:
             text += (f" (First by explained fraction: {best['kind']}, "
                      f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
         noise, rest_note = _effective_noise(win, ana, noise)
@@ -1834,6 +1961,7 @@ class DiagnoseResult:
     free_with_winner: list | None = None
     complete: bool | None = None          # missing_physics: does the winner's refit reach the noise
     replaces: str | None = None           # a stepwise revision: the round-1 effect it replaces
+    failed: list = field(default_factory=list)   # FailedSolve of every solve that failed
 
     @property
     def ranking(self) -> list:
@@ -1855,13 +1983,18 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     lattice: preset for the solves (default the scene's); fp: fingerprints to reuse (same
     scene, free parameters and measurement times); ladder: the error ladder so far;
     jacobian_lattice: the fingerprints (the free-parameter Jacobian and the effect columns)
-    and the confirmation refits' Jacobian from this cheaper preset."""
+    and the confirmation refits' Jacobian from this cheaper preset.
+    What it has computed is on disk as it goes (report.md and diagnose.json in `out`, from
+    the ranking on, again after the floor and each confirmation): a diagnosis that is
+    interrupted (KeyboardInterrupt) or fails leaves a partial report that says so, then
+    the exception goes on."""
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
     if lattice:
         from .simulate import apply_overrides
         scene = apply_overrides(scene, {"lattice.preset": lattice})
     ms = _as_measurements(measurements)
+    outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name / "diagnose"
     if fp is None:
         _say(quiet, f"diagnose: fingerprints of {scene.name} (one ensemble solve per protocol)")
         fp = fingerprints(scene, ms, free, candidates, None, quiet,
@@ -1870,28 +2003,92 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     ana = analyse(fp, ms, top)
     _say(quiet, "diagnose: ranking " + ", ".join(f"{r['kind']} {r['explained']:.0%}"
                                                   for r in ana["ranking"][:4]))
+    here = "base" + "".join(f" + {e.kind}" for e in fp.scene.effects)
+    lad = list(ladder) if ladder else [(here, ana["rmse_actual_m"])]
+    part = _Partial(fp, ana, lad, outdir, t0, "the error floor" if floor else
+                    "the confirmation")
+    part.write()
+    try:
+        res = _diagnose_steps(part, ms, top, confirm_mode, floor, max_iter, quiet,
+                              jacobian_lattice)
+    except BaseException as exc:
+        try:
+            part.stop(exc)
+        except Exception as err:       # the original exception matters more than this one
+            _say(False, f"diagnose: the partial report could not be written: {err}")
+        raise
+    res.wall_s = time.time() - t0
+    res.report = write_report(res, outdir)
+    return res
+
+
+class _Partial:
+    """What a running diagnosis has computed, written as a partial report at each stage."""
+
+    def __init__(self, fp, ana, ladder, outdir, t0, stage):
+        self.fp, self.ana, self.ladder, self.outdir, self.t0 = fp, ana, ladder, outdir, t0
+        self.stage, self.floor, self.confirmations = stage, None, []
+
+    def result(self, code, text) -> DiagnoseResult:
+        """A DiagnoseResult of what is there, with code and text in place of a verdict."""
+        return DiagnoseResult(text, code, None, self.ana, list(self.confirmations), self.floor,
+                              self.fp, None, self.ladder, time.time() - self.t0,
+                              failed=failures(self.ana, self.confirmations, self.floor))
+
+    def write(self):
+        """report.md and diagnose.json of a diagnosis still running (no pictures)."""
+        done = len(self.confirmations)
+        text = (f"Partial report, the diagnosis is running: {self.stage} next"
+                + (f" ({done} confirmation(s) done)" if done else "") + ".")
+        write_report(self.result("in_progress", text), self.outdir, pictures=False)
+
+    def stop(self, exc: BaseException):
+        """The partial report of a diagnosis that an exception ended, saying which."""
+        why = ("interrupted (KeyboardInterrupt)" if isinstance(exc, KeyboardInterrupt) else
+               f"failed ({type(exc).__name__}: {' '.join(str(exc).split())})")
+        code = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+        done = len(self.confirmations)
+        text = (f"Partial report: the diagnosis was {why} during {self.stage}; no verdict. "
+                "What the diagnosis had computed is below: the ranking"
+                + (", the error floor" if self.floor is not None else "")
+                + (f", {done} confirmation(s)" if done else "") + ".")
+        write_report(self.result(code, text), self.outdir, pictures=False)
+
+
+def _diagnose_steps(part: _Partial, ms, top, confirm_mode, floor, max_iter, quiet,
+                    jacobian_lattice) -> DiagnoseResult:
+    """diagnose's steps after the ranking (iii-v), each written to `part` as it ends."""
+    fp, ana = part.fp, part.ana
     fl = None
     if floor:
         which = ("steps", "solver", "lattice") if floor is True else tuple(floor)
         _say(quiet, f"diagnose: numerical error floor ({', '.join(which)})")
-        fl = error_floor(fp, which, quiet)
+        fl = part.floor = error_floor(fp, which, quiet)
+        part.stage = "the confirmation"
+        part.write()
     confs = None
     pre = verdict(ana, None, fl)           # would the linear analysis name an effect?
     if confirm_mode not in (None, "none") and (
             pre["code"] == "missing_physics" or _screened_out(pre, ana)):
         _say(quiet, f"diagnose: confirming the top candidates ({confirm_mode})")
+
+        def ended(entries):
+            part.confirmations = list(entries)
+            part.write()
         confs = confirm(fp, ana, max(top, min(3, len(fp.candidates))), confirm_mode, None,
-                        max_iter, quiet, jacobian_lattice=jacobian_lattice)
+                        max_iter, quiet, jacobian_lattice=jacobian_lattice, on_entry=ended)
+        part.confirmations = list(confs)
         _say(quiet, "diagnose: " + "; ".join(
             f"{c['kind']} ({c.get('mode')}) " + (f"RMSE {c['rmse_m'] * 1e6:.3g} um"
                                                  if c.get("status") == "ok" else c["status"])
             for c in confs))
+    part.stage = "the verdict"
     v = verdict(ana, confs, fl)
     spikes = [w for w in map(spikes_words, ms) if w]
     if spikes:                     # what the data lost (or kept) before the analysis
         v["text"] += " Data screening: " + "; ".join(spikes) + "."
     here = "base" + "".join(f" + {e.kind}" for e in fp.scene.effects)
-    lad = list(ladder) if ladder else [(here, ana["rmse_actual_m"])]
+    lad = list(part.ladder)
     winner_conf = None
     if v["code"] == "missing_physics" and confs:
         winner_conf = next((c for c in confs if c["kind"] == v["winner"]
@@ -1899,12 +2096,10 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
         if winner_conf is not None:
             lad.append((f"{here} + {v['winner']}", winner_conf["rmse_m"]))
     res = DiagnoseResult(v["text"], v["code"], v.get("winner"), ana, confs or [], fl, fp,
-                         None, lad, 0.0, complete=v.get("complete"))
+                         None, lad, 0.0, complete=v.get("complete"),
+                         failed=failures(ana, confs, fl))
     if winner_conf is not None:
         res.scene_with_winner, res.free_with_winner = _scene_with(fp, winner_conf)
-    res.wall_s = time.time() - t0
-    outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name / "diagnose"
-    res.report = write_report(res, outdir)
     return res
 
 
@@ -2053,7 +2248,7 @@ def _revise_first(results, ms, candidates, out, confirm_mode, max_iter, quiet,
     try:
         fr = fitmod.fit(sc, ms, free, max_iter=max_iter, quiet=quiet,
                         jacobian_lattice=jacobian_lattice)
-    except (FitError, ValueError) as exc:
+    except (FitError, ValueError, ConvergenceError) as exc:
         _say(quiet, f"diagnose: revision not possible: {exc}")
         return None
     sc = apply_overrides(sc, fr.overrides)
@@ -2192,18 +2387,24 @@ def _um(x):
     return "-" if x is None or not math.isfinite(x) else f"{x * 1e6:.3g}"
 
 
-def write_report(res: DiagnoseResult, outdir) -> Path:
+PARTIAL_CODES = ("in_progress", "interrupted", "failed")   # DiagnoseResult.code, no verdict
+
+
+def write_report(res: DiagnoseResult, outdir, pictures=True) -> Path:
     """report.md, residual.png, explained.png, ladder.png (unexplained.png) and
-    diagnose.json in outdir."""
+    diagnose.json in outdir; pictures=False: the two text files only (a partial report,
+    res.code one of PARTIAL_CODES: its words stand where the verdict would)."""
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     ana, fp = res.analysis, res.fingerprints
-    _write_residual(outdir / "residual.png", res)
-    _write_bars(outdir / "explained.png", res)
-    _write_ladder(outdir / "ladder.png", res.ladder, ana["noise_m"], res.floor)
-    if res.code == "unexplained" or res.complete is False:
-        _write_unexplained(outdir / "unexplained.png", res)
-    L = [f"# Diagnosis of {fp.scene.name}", "", f"**{res.verdict}**", "",
+    if pictures:
+        _write_residual(outdir / "residual.png", res)
+        _write_bars(outdir / "explained.png", res)
+        _write_ladder(outdir / "ladder.png", res.ladder, ana["noise_m"], res.floor)
+        if res.code == "unexplained" or res.complete is False:
+            _write_unexplained(outdir / "unexplained.png", res)
+    title = ("Partial diagnosis" if res.code in PARTIAL_CODES else "Diagnosis")
+    L = [f"# {title} of {fp.scene.name}", "", f"**{res.verdict}**", "",
          f"Free parameters: {', '.join(fp.free) or '-'}; {len(fp.measurements)} measurement(s), "
          f"{ana['n_points']} points; the fingerprints: {fp.n_members} members per protocol"
          + (f", the Jacobian and the effect columns on the {fp.column_lattice} lattice "
@@ -2246,9 +2447,10 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
           f"points: {ana['chi2_excess']:.5g} above what white noise leaves (N - n_free). "
           "Nonlinearity: |F(s) - (s/s') F(s')| / |F(s)| between the levels 1, 1/4, 1/16 of the "
           "typical size."]
-    L += ["", "![explained fractions](explained.png)", "",
-          "![residual and fingerprints](residual.png)", ""]
-    L += ["## (iii) Confirmation by refitting", ""]
+    if pictures:
+        L += ["", "![explained fractions](explained.png)", "",
+              "![residual and fingerprints](residual.png)"]
+    L += ["", "## (iii) Confirmation by refitting", ""]
     if res.confirmations:
         L += ["| effect | mode | RMSE (µm) base -> with it | ΔAIC | ΔBIC | parameters | status |",
               "|---|---|---|---|---|---|---|"]
@@ -2262,6 +2464,8 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
         L += ["", "AIC = chi2 + 2k, BIC = chi2 + k ln N with the noise fixed at its estimate "
               "(Gaussian likelihood; k = number of free parameters); negative Δ favours the "
               "effect."]
+    elif res.code in PARTIAL_CODES:
+        L.append("None finished yet.")
     else:
         L.append("Not run (no systematic misfit, below the floor, no candidate above "
                  f"{EF_MIN:.0%}, or confirm_mode none).")
@@ -2271,7 +2475,8 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
               "|---|---|---|---|"]
         for v in res.floor["variants"].values():
             if "rms_m" not in v:
-                L.append(f"| {v['label']} | | | |")
+                why = f"failed: {v['failed'].message}" if "failed" in v else ""
+                L.append(f"| {v['label']} | {why} | | |")
                 continue
             L.append(f"| {v['label']} | {_um(v['max_abs_m'])} | {_um(v['rms_m'])} | "
                      f"{_um(v['rms_after_refit_m'])} |")
@@ -2280,13 +2485,24 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
               f"{_um(ana['rmse_lin_m'])} µm; a missing-physics verdict needs the residual above "
               f"{FLOOR_FACTOR:g}x the floor, or a residual that the floor's curves (each within "
               f"+-{FLOOR_FACTOR:g}x) do not take down to the noise."]
+    elif res.code in PARTIAL_CODES:
+        L.append("Not finished yet (or skipped: floor=False / --no-floor).")
     else:
         L.append("Skipped (floor=False / --no-floor).")
     L += ["", "## Error ladder", "", "| model | RMSE (µm) |", "|---|---|"]
     L += [f"| {lab} | {_um(v)} |" for lab, v in res.ladder]
-    L += ["", "![error ladder](ladder.png)", ""]
-    if res.code == "unexplained":
+    if pictures:
+        L += ["", "![error ladder](ladder.png)", ""]
+    if pictures and res.code == "unexplained":
         L += ["![unexplained signature](unexplained.png)", ""]
+    if res.failed:
+        L += ["", "## Solves that failed", "",
+              "Recorded and left out; the diagnosis went on with the rest.", "",
+              "| stage | what | parameter values | message |", "|---|---|---|---|"]
+        L += [f"| {f.stage} | {f.kind} | "
+              + ", ".join(f"{k} = {v:.4g}" for k, v in f.values.items())
+              + f" | {f.message} |" for f in res.failed]
+        L.append("")
     p = outdir / "report.md"
     p.write_text("\n".join(L) + "\n", encoding="utf-8")
     summary = {"verdict": res.verdict, "code": res.code, "winner": res.winner,
@@ -2303,13 +2519,16 @@ def write_report(res: DiagnoseResult, outdir) -> Path:
                                  if kk not in ("change_m", "change_perp_m")}
                              for k, v in res.floor["variants"].items()}},
                "ladder": res.ladder, "structure": [e["structure"] for e in
-                                                   ana["per_measurement"]]}
+                                                   ana["per_measurement"]],
+               "failed": res.failed}
     (outdir / "diagnose.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n",
                                           encoding="utf-8")
     return p
 
 
 def _jsonable(x):
+    if isinstance(x, FailedSolve):
+        return _jsonable(vars(x))
     if isinstance(x, np.ndarray):
         return _jsonable(x.tolist())
     if isinstance(x, dict):

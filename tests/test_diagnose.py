@@ -407,7 +407,7 @@ def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise(monk
     lin_rmse = {}
 
     def fake(fp, ana, top=3, mode="fit", lattice=None, max_iter=12, quiet=True, kinds=None,
-             jacobian_lattice=None):
+             jacobian_lattice=None, on_entry=None):
         if mode == "auto":
             return real(fp, ana, top, mode, lattice, max_iter, quiet, kinds, jacobian_lattice)
         calls.append((mode, kinds))
