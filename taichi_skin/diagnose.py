@@ -1688,10 +1688,15 @@ def _failure_text(ana, confirmations, floor) -> str:
     lost = not_evaluated(ana, confirmations, floor)
     kept = [cf["refit_failed"] for cf in confirmations or [] if cf.get("status") == "ok"
             and cf.get("refit_failed") is not None]
+    checks = [f for f in lost if f.stage == "floor"]
+    lost = [f for f in lost if f.stage != "floor"]
     text = ""
     if lost:
         text += (" Could not be evaluated, so the verdict is on the others: "
                  + "; ".join(f.words() for f in lost) + ".")
+    if checks:
+        text += (" The numerical floor leaves out a check that failed: "
+                 + "; ".join(f.words() for f in checks) + ".")
     if kept:
         text += (" Refit failed, its linearised figures kept: "
                  + "; ".join(f.words() for f in kept) + ".")

@@ -74,15 +74,24 @@ def setup(tmp_path_factory):
     return folder, kind, fp, fp.extra[0][0].deflection_at(T)
 
 
-def test_a_candidate_that_diverges_is_named_and_the_others_judged(setup, tmp_path):
+@pytest.fixture(scope="module")
+def diverged(setup, tmp_path_factory):
+    """The diagnosis of the hidden branch, the user effect among the candidates."""
+    from taichi_skin import diagnose as dg
+    folder, kind, fp, truth = setup
+    out = tmp_path_factory.mktemp("diverged")
+    res = dg.diagnose(fp.scene, [_meas(truth, 3, "hidden_branch")], FREE, fp=fp,
+                      confirm_mode="linear", floor=False, out=out / "diag")
+    return res, out / "diag"
+
+
+def test_a_candidate_that_diverges_is_named_and_the_others_judged(setup, diverged):
     """The user effect ranks with the built-in branch (the same fingerprints), but its
     confirmation diverges: recorded with its message and values, the diagnosis goes on and
     names the built-in branch, and the verdict and report say which one could not be
     evaluated and why."""
-    from taichi_skin import diagnose as dg
     folder, kind, fp, truth = setup
-    res = dg.diagnose(fp.scene, [_meas(truth, 3, "hidden_branch")], FREE, fp=fp,
-                      confirm_mode="linear", floor=False, out=tmp_path / "diag")
+    res, out = diverged
     assert {r["kind"] for r in res.ranking[:2]} == {kind, "second_maxwell"}
     assert res.code == "missing_physics" and res.winner == "second_maxwell", res.verdict
     conf = {c["kind"]: c for c in res.confirmations}
@@ -93,9 +102,28 @@ def test_a_candidate_that_diverges_is_named_and_the_others_judged(setup, tmp_pat
     assert "diverged" in lost.message and lost.values["E2_MPa"] > 1.5e-4, lost
     assert f"Could not be evaluated, so the verdict is on the others: {kind}" in res.verdict
     assert lost.message in res.verdict
-    report = (tmp_path / "diag" / "report.md").read_text()
+    report = (out / "report.md").read_text()
     assert report.startswith("# Diagnosis of") and "## Solves that failed" in report
     assert lost.message in report and f"E2_MPa = {lost.values['E2_MPa']:.4g}" in report
+
+
+def test_a_floor_check_that_failed_is_named_beside_the_verdict(diverged):
+    """A floor check whose run failed (as error_floor records it) is named after the
+    verdict, which the checks that ran decide; the candidates' failure stays named."""
+    from taichi_skin import diagnose as dg
+    res, _ = diverged
+    check = dg.FailedSolve("floor", "lattice tiny -> coarse", {},
+                           "member 0 (young_in_vivo): diverged at step 3")
+    floor = {"floor_m": 1e-9, "variants": {
+        "steps": {"label": "fixed steps halved", "rms_m": 1e-9, "max_abs_m": 2e-9,
+                  "rms_after_refit_m": 1e-9},
+        "lattice": {"label": check.kind, "failed": check}}}
+    v = dg.verdict(res.analysis, res.confirmations, floor)
+    assert v["code"] == "missing_physics" and v["winner"] == "second_maxwell", v["text"]
+    assert v["text"].endswith(" The numerical floor leaves out a check that failed: "
+                              f"{check.words()}."), v["text"]
+    assert v["failed"] == [res.failed[0].kind, check.kind]
+    assert dg.failures(res.analysis, res.confirmations, floor) == res.failed + [check]
 
 
 def test_an_interrupted_diagnosis_leaves_its_ranking_on_disk(setup, tmp_path):
