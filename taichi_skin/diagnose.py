@@ -2127,6 +2127,9 @@ def _say(quiet, msg):
 
 
 def _status(conf: dict) -> str:
+    if conf.get("refit_failed") is not None:
+        return (f"{conf['status']} (linearised figures: its refit failed, "
+                f"{conf['refit_failed'].message})")
     if conf.get("no_gain"):
         return (f"no gain: both refits ended at {_um(conf['refit_rmse_m'])} µm, above the "
                 "base; shown at the effect off")

@@ -168,3 +168,36 @@ def test_a_single_run_that_diverges_is_a_failed_model_not_a_solver_exception(set
     with pytest.raises(FitError, match="the model fails at the start values.*diverged"):
         fit(sc, [_meas(truth, 5, "hidden_branch")], ["effects.0.E2_MPa"], max_iter=2,
             jacobian_lattice="coarse")
+
+
+def test_auto_keeps_the_linear_figures_of_a_refit_that_failed_and_says_so(monkeypatch):
+    """confirm(mode="auto") with its linear and fit steps faked (the public confirm): a
+    candidate whose refit failed keeps its linear figures, the failure beside them
+    (refit_failed), and every entry is handed to on_entry as it ends."""
+    from taichi_skin import diagnose as dg
+    real = dg.confirm
+    failure = dg.FailedSolve("refit", "b", {"E2_MPa": 2e-4}, "the model fails at the start "
+                             "values: [(0, 'member 0: diverged at step 1')]")
+
+    def fake(fp, ana, top=3, mode="fit", lattice=None, max_iter=12, quiet=True, kinds=None,
+             jacobian_lattice=None, on_entry=None):
+        if mode == "auto":
+            return real(fp, ana, top, mode, lattice, max_iter, quiet, kinds,
+                        jacobian_lattice, on_entry)
+        if mode == "linear":
+            out = [dict(kind=k, status="ok", mode="linear", rmse_m=r, delta_bic=-100.0)
+                   for k, r in (("a", 0.9e-6), ("b", 1.0e-6))]
+        else:                             # neither reaches the noise linearly: refits
+            out = [dict(kind="a", status="ok", mode="fit", rmse_m=0.5e-6, delta_bic=-900.0),
+                   dict(kind="b", status=f"refit failed: {failure.message}", mode="fit",
+                        rmse_m=float("nan"), failed=failure)]
+        for i in range(len(out)):
+            on_entry(out[:i + 1])
+        return out
+    monkeypatch.setattr(dg, "confirm", fake)
+    seen = []
+    out = dg.confirm(None, {"noise_m": 0.5e-6}, mode="auto", on_entry=seen.append)
+    assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear")]
+    assert out[1]["status"] == "ok" and out[1]["refit_failed"] is failure
+    assert [len(s) for s in seen] == [1, 2, 2, 2] and seen[-1] == out
+    assert dg.failures({"failed": []}, out) == [failure]
