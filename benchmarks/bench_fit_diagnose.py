@@ -1,6 +1,6 @@
 """Fit and diagnosis benchmark: prints the figures of the fit and missing-physics issues.
 
-    python benchmarks/bench_fit_diagnose.py [--lattice coarse] [--hidden second_maxwell]
+    python benchmarks/bench_fit_diagnose.py [--lattice axi_converged] [--hidden second_maxwell]
                                             [--skip-diagnose] [--jacobian-lattice tiny]
                                             [--base-fit FILE]
 
@@ -40,7 +40,7 @@ START = {"layers.HY.E_inf_MPa": 0.0023, "layers.SC.E1_MPa": 0.0033, "layers.VE.E
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--lattice", default="coarse")
+    ap.add_argument("--lattice", default="axi_converged")
     ap.add_argument("--hidden", default="second_maxwell", choices=sorted(HIDDEN))
     ap.add_argument("--noise-um", type=float, default=0.5)
     ap.add_argument("--max-iter", type=int, default=12)

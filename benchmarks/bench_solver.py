@@ -1,15 +1,19 @@
 """Solver benchmark: prints the figures of the core and fast-solver issues (not a test).
 
-    python benchmarks/bench_solver.py [--lattices coarse standard] [--ensemble 8] [--compare-line]
+    python benchmarks/bench_solver.py [--lattices axi_converged standard] [--ensemble 8]
+        [--compare-line] [--follower]
 
 For each lattice: cells, dofs, kernel compile time (cold: offline cache off, in a fresh process;
 cached), seconds per DR iteration, cell-updates per second of the force kernel (at a peak-like
 deformed state; also at rest) and its share of this machine's memory bandwidth, the time of one
 preconditioner application (measured with a copy in the same run), DR iterations per step
 for ramp, dwell and return, and the wall time of the young in vivo protocol (9.1/1/14 s).
-On the coarse lattice also an ensemble of identical members (every member relaxed in full)
-and a fit's Jacobian ensemble of as many members (anchored: the perturbed members start each
-step from the first member's correction, as fit.py runs them).
+On the coarse and axi_converged lattices also an ensemble of identical members (every member
+relaxed in full) and a fit's Jacobian ensemble of as many members (anchored: the perturbed
+members start each step from the first member's correction, as fit.py runs them). With
+--follower, each lattice also runs the protocol with a follower pressure and a pressure ramp
+beside the dead load with the same ramp (the follower's share). When a ring lattice and the
+standard quarter both ran, their protocol times are printed as a ratio (same process).
 """
 from __future__ import annotations
 
@@ -94,10 +98,15 @@ def jacobian_members(scene, n):
     return fit._member_sets(params, [q.value for q in params], fit.FD_STEP)
 
 
-def protocol(lattice, preconditioner="multigrid", members=1, max_steps=200000, jacobian=False):
+ENSEMBLE_LATTICES = ("coarse", "axi_converged")
+
+
+def protocol(lattice, preconditioner="auto", members=1, max_steps=200000, jacobian=False,
+             extra=None):
     import taichi_skin as ts
     from taichi_skin.simulate import Simulation
-    s = ts.load_scene(SCENE, {"lattice.preset": lattice, "solver.preconditioner": preconditioner})
+    s = ts.load_scene(SCENE, {"lattice.preset": lattice, "solver.preconditioner": preconditioner,
+                              **(extra or {})})
     # identical members relaxed in full, or a fit's Jacobian anchored on the first member
     mem = (jacobian_members(s, members) if jacobian else
            None if members == 1 else [{} for _ in range(members)])
@@ -114,7 +123,9 @@ def protocol(lattice, preconditioner="multigrid", members=1, max_steps=200000, j
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--lattices", nargs="+", default=["coarse", "standard"])
+    ap.add_argument("--lattices", nargs="+", default=["axi_converged", "coarse", "standard"])
+    ap.add_argument("--follower", action="store_true",
+                    help="also a follower pressure beside a dead one (pressure ramp both)")
     ap.add_argument("--ensemble", type=int, default=8)
     ap.add_argument("--compare-line", action="store_true",
                     help="also the line (z-column) preconditioner, first 5 steps")
@@ -155,7 +166,15 @@ def main():
         print(f"\n== {lat}: {sim.lattice.describe()}")
         for k, v in r.items():
             print(f"  {k}: {v}")
-        if args.ensemble > 1 and lat == "coarse":
+        if args.follower:
+            ramp = {"schedule.ramp_shape": "linear_pressure"}
+            _, _, wd, _ = protocol(lat, extra=ramp)
+            _, rf, wf, _ = protocol(lat, extra={**ramp, "jet.follower": True})
+            r["follower"] = {"dead_s": wd, "follower_s": wf, "ratio": wf / wd,
+                             "max_deflection_mm": float(rf.deflection_m.max() * 1e3)}
+            print(f"  pressure ramp, dead load {wd:.1f} s, follower {wf:.1f} s = "
+                  f"{wf / wd:.2f} x")
+        if args.ensemble > 1 and lat in ENSEMBLE_LATTICES:
             _, _, wall_b, _ = protocol(lat, members=args.ensemble)
             r["ensemble"] = {"members": args.ensemble, "wall_s": wall_b, "ratio_to_one": wall_b / wall}
             print(f"  ensemble of {args.ensemble}: {wall_b:.1f} s = {wall_b / wall:.2f} x one member")
@@ -172,6 +191,15 @@ def main():
                 r[f"first5_{pc}"] = {"wall_s": wl, "iterations": resl.iterations[1:].tolist()}
                 print(f"  first 5 steps, {pc}: {wl:.1f} s, DR iterations {resl.iterations[1:].tolist()}")
         report["lattices"][lat] = r
+    L = report["lattices"]
+    for ring in [k for k in L if k.startswith("axi_")]:
+        if "standard" in L:
+            q, a = L["standard"], L[ring]
+            ratio = q["protocol_wall_s"] / a["protocol_wall_s"]
+            report.setdefault("ratios", {})[f"standard/{ring}"] = ratio
+            print(f"\nyoung in vivo protocol: standard quarter {q['protocol_wall_s']:.1f} s, "
+                  f"{ring} {a['protocol_wall_s']:.1f} s: {ratio:.1f} x faster; max deflection "
+                  f"{q['max_deflection_mm']:.4f} against {a['max_deflection_mm']:.4f} mm")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2))
     print(f"\nwrote {args.json}")
