@@ -15,9 +15,9 @@ from .scene import LATTICE_PRESETS, LOOP_LATTICE
 
 
 LATTICES = tuple(LATTICE_PRESETS)
-LATTICE_HELP = ("lattice preset; the quarter: tiny, coarse, standard, fine; axisymmetric: "
-                "axi_tiny, axi_coarse, axi_converged, axi_fine (synth, compare, fit and "
-                "diagnose default to axi_converged; run uses the scene's)")
+LATTICE_HELP = ("lattice preset (default: the scene's; the shipped scenes use "
+                "axi_converged); the quarter: tiny, coarse, standard, fine; axisymmetric: "
+                "axi_tiny, axi_coarse, axi_converged, axi_fine")
 
 
 def _overrides(args) -> dict:
@@ -39,25 +39,24 @@ def _overrides(args) -> dict:
 
 
 def _loop_scene(args):
-    """The scene of a measurement-loop command: --lattice if given, else the converged
-    axisymmetric lattice, or the scene's own quarter lattice when an effect needs it."""
+    """The scene of a command as its file and options say (the presets' default lattice is
+    the converged ring lattice); when an effect breaks the symmetry and no --lattice was
+    given, the standard quarter instead, with a note."""
     from .effects import axisymmetric_problems
-    from .scene import LOOP_LATTICE, load_scene
+    from .scene import load_scene
     scene = load_scene(args.scene, _overrides(args))
-    if getattr(args, "lattice", None):
+    if getattr(args, "lattice", None) or scene.geometry != "axisymmetric":
         return scene
     why = axisymmetric_problems([scene])
-    if why:
-        print(f"note: {why[0]}: running on the quarter lattice {scene.lattice.preset}",
-              file=sys.stderr)
+    if not why:
         return scene
-    return load_scene(args.scene, {**_overrides(args), "lattice.preset": LOOP_LATTICE})
+    print(f"note: {why[0]}: running on the 3-D quarter (lattice standard)", file=sys.stderr)
+    return load_scene(args.scene, {**_overrides(args), "lattice.preset": "standard"})
 
 
 def cmd_run(args):
     from .api import run
-    from .scene import load_scene
-    scene = load_scene(args.scene, _overrides(args))
+    scene = _loop_scene(args)
     res = run(scene, out=args.out, quiet=args.quiet)
     d = res.deflection_m
     print(f"{scene.name}: max deflection {d.max() * 1e3:.4f} mm at t = "

@@ -468,8 +468,9 @@ def _geometry(raw, preset: str, src) -> str:
     _choice(geometry, GEOMETRIES, "rev.geometry", src)
     if made_for is not None and made_for != geometry:
         fits = [p for p in LATTICE_PRESETS if preset_geometry(p) == geometry]
-        _fail(src, "lattice.preset", f"{_show(preset)} is a {made_for} lattice but rev.geometry "
-              f"is {_show(geometry)}", f"for {geometry}: {', '.join(fits)}, custom")
+        article = "an" if made_for[0] in "aeiou" else "a"
+        _fail(src, "lattice.preset", f"{_show(preset)} is {article} {made_for} lattice but "
+              f"rev.geometry is {_show(geometry)}", f"for {geometry}: {', '.join(fits)}, custom")
     return geometry
 
 

@@ -208,13 +208,18 @@ def test_geometry_key_and_presets():
     s = taichi_skin.load_scene(YOUNG, {"lattice.preset": "axi_tiny"})
     assert s.geometry == "axisymmetric"
     assert taichi_skin.load_scene(YOUNG, {"lattice.preset": "tiny"}).geometry == "quarter"
+    assert taichi_skin.load_scene(YOUNG).lattice.preset == "axi_converged"   # base.toml
     with pytest.raises(SceneError, match=r"rev.geometry: unknown value 'cylinder'; allowed: "
                                          r"quarter, axisymmetric"):
         taichi_skin.load_scene(YOUNG, {"rev.geometry": "cylinder"})
     with pytest.raises(SceneError, match=r"lattice.preset: 'standard' is a quarter lattice but "
                                          r"rev.geometry is 'axisymmetric'; allowed: for "
                                          r"axisymmetric: axi_tiny, axi_coarse"):
-        taichi_skin.load_scene(YOUNG, {"rev.geometry": "axisymmetric"})
+        taichi_skin.load_scene(YOUNG, {"rev.geometry": "axisymmetric",
+                                       "lattice.preset": "standard"})
+    with pytest.raises(SceneError, match=r"lattice.preset: 'axi_converged' is an axisymmetric "
+                                         r"lattice but rev.geometry is 'quarter'"):
+        taichi_skin.load_scene(YOUNG, {"rev.geometry": "quarter"})
     # a written scene loads back equal, and a preset override switches the geometry
     from taichi_skin.simulate import apply_overrides
     assert apply_overrides(s, {"lattice.preset": "coarse"}).geometry == "quarter"
