@@ -334,6 +334,8 @@ class Fingerprints:
     column_lattice: str | None = None           # the preset of jac and the columns if not
     #                                             the scene's (fingerprints' jacobian_lattice)
     column_scale: list = field(default_factory=list)   # per measurement: their scale factor
+    left_out: list = field(default_factory=list)       # FailedSolve: candidates that cannot
+    #                                                    run on the scene's geometry
 
 
 def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None,
@@ -359,6 +361,10 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
     existing = {effect_class(e.kind, base_dir).name for e in scene.effects}
     cands = candidates if (candidates and isinstance(candidates[0], Candidate)) else \
         build_candidates(candidates, base_dir, durations, existing)
+    cands, left_out = candidates_for_geometry(cands, base)
+    if not cands:
+        raise DiagnoseError("no candidate effect runs on the axisymmetric lattice: "
+                            + "; ".join(f.message for f in left_out))
     have = _effect_dicts(base)
     members = [{}] + _freeparam_members(base, params)
     for c in cands:
@@ -419,7 +425,7 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
             col.curve = [got[id(m)] for m in ms]
     return Fingerprints(base, list(free), params, cands, ms, [per_m[id(m)][0] for m in ms],
                         [per_m[id(m)][1] for m in ms], n_own, time.time() - t0, failed, extra,
-                        cheap, [scale[id(m)] for m in ms])
+                        cheap, [scale[id(m)] for m in ms], left_out)
 
 
 def _kind_for_scene(kind: str, base_dir) -> str:
@@ -544,11 +550,31 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
             "data_m": [m.deflection_m for m in ms], "time_s": [m.time_s for m in ms]}
 
 
+def candidates_for_geometry(cands, scene) -> tuple[list, list]:
+    """The candidates whose every column (and so every refit) keeps the scene's symmetry,
+    and a FailedSolve for each one left out (on the ring lattice: unequal pre-tension
+    columns, a user effect that does not declare itself axisymmetric)."""
+    if scene.geometry != "axisymmetric":
+        return list(cands), []
+    keep, out = [], []
+    for c in cands:
+        why = next((w for col in c.columns
+                    if (w := c.cls([dict(col.values)], None).axisymmetric_problem())), None)
+        if why is None:
+            keep.append(c)
+        else:
+            out.append(FailedSolve("fingerprint", c.kind, {}, f"left out on the axisymmetric "
+                                   f"lattice ({why}); a quarter lattice (--lattice standard) "
+                                   "tests it"))
+    return keep, out
+
+
 def _fingerprint_failures(fp: Fingerprints) -> list[FailedSolve]:
     """The fingerprint members whose solve failed: effect columns (the candidate is ranked
     on the others) and free-parameter Jacobian members (their column is set to 0)."""
-    out = [FailedSolve("fingerprint", c.kind, dict(col.values), col.status)
-           for c in fp.candidates for col in c.columns if col.status != "ok"]
+    out = list(fp.left_out) + [FailedSolve("fingerprint", c.kind, dict(col.values), col.status)
+                               for c in fp.candidates for col in c.columns
+                               if col.status != "ok"]
     jac = dict((b, st) for b, st in fp.failed if 1 <= b <= len(fp.params))
     for b, st in sorted(jac.items()):
         p = fp.params[b - 1]

@@ -371,3 +371,19 @@ def test_ring_hencky_matches_eigh(taichi_runtime):
         w, V = np.linalg.eigh(np.eye(3) + 2 * e)
         assert np.abs(h - V @ np.diag(0.5 * np.log(w)) @ V.T).max() < 1e-12
         assert np.abs(ui - V @ np.diag(w ** -0.5) @ V.T).max() < 1e-12
+
+
+def test_diagnosis_leaves_out_symmetry_breaking_candidates():
+    """On the ring lattice the pre-tension candidate (its sigma_x, sigma_y columns apart
+    break the symmetry) is left out with a line that says how to test it; the others stay."""
+    import taichi_skin
+    from taichi_skin import diagnose as dg
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": "axi_tiny"})
+    cands = dg.build_candidates(["pretension", "second_maxwell"])
+    keep, out = dg.candidates_for_geometry(cands, scene)
+    assert [c.kind for c in keep] == ["second_maxwell"]
+    assert len(out) == 1 and out[0].kind == "pretension"
+    assert "left out on the axisymmetric lattice" in out[0].message
+    assert "--lattice standard" in out[0].message
+    quarter = taichi_skin.load_scene(YOUNG, {"lattice.preset": "tiny"})
+    assert len(dg.candidates_for_geometry(cands, quarter)[0]) == 2
