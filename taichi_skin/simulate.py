@@ -160,7 +160,8 @@ class Simulation:
         self.k = kmod.build_kernels(self.lattice, self.B, len(scene.layers), self.arch,
                                     self.precision, small_strain=sv.kinematics == "small",
                                     terms=terms, owner=self)
-        self.info = {"lattice": self.lattice.describe(), "cells": self.lattice.n_cells,
+        self.info = {"lattice": self.lattice.describe(), "geometry": self.lattice.geometry,
+                     "lattice_preset": scene.lattice.preset, "cells": self.lattice.n_cells,
                      "dofs": self.lattice.n_dofs, "members": self.B, "arch": self.arch,
                      "precision": self.precision, "preconditioner": sv.preconditioner}
         self._setup_material()
