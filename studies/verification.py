@@ -924,10 +924,11 @@ def _compare_static(spec, mem, nsteps):
 def _compare_invivo(spec):
     out = {}
     for geo in ("quarter", "axisymmetric"):
-        sim = simulation(scene({**spec, "rev.geometry": geo}))
+        sc = scene({**spec, "rev.geometry": geo})
+        sim = simulation(sc)
         res, wall = run_sim(sim)
         r = res[0]
-        rel = sim.scene.schedule.ramp_s + sim.scene.schedule.dwell_s
+        rel = sc.schedule.ramp_s + sc.schedule.dwell_s
         out[geo] = dict(lattice=sim.lattice.describe(), dofs=sim.lattice.n_dofs, wall_s=wall,
                         steps=int(len(r.time_s) - 1),
                         max_m=float(r.deflection_m.max()),
@@ -1008,21 +1009,38 @@ def part_f_felupe(presets=("axi_coarse", "axi_converged")):
     return out
 
 
-def part_f(quick=False):
+def part_f(quick=False, previous=None, save=None):
+    """Part (f) in stages (felupe, slab, the quarter against the ring, reference curves);
+    `save(f)` is called after each stage (results.json and section (f) written), and a stage
+    already in `previous` (an interrupted run of the same mode) is kept, not rerun."""
     t0 = time.time()
-    log("(f) the axisymmetric lattice: slab closed form")
-    out = dict(slab=part_f_slab((1, 2, 3) if quick else (1, 2, 3, 4, 5)))
-    log("(f) quarter against ring")
-    out["compare"] = part_f_compare((1,) if quick else (1, 2), nsteps=3)
-    log("(f) felupe axisymmetric on the same ring lattice")
-    out["felupe"] = part_f_felupe(("axi_coarse",) if quick else ("axi_coarse", "axi_converged"))
-    log("(f) against the felupe axisymmetric reference curves")
-    out["reference"] = part_c_reference(["axi_coarse"] if quick else ["axi_coarse", "axi_converged"])
+    prev = previous if previous and previous.get("meta", {}).get("mode") == (
+        "quick" if quick else "full") else {}
+    out = {k: v for k, v in prev.items() if k != "meta"}
+    stages = [
+        ("felupe", "felupe axisymmetric on the same ring lattice", lambda: part_f_felupe(
+            ("axi_coarse",) if quick else ("axi_coarse", "axi_converged"))),
+        ("slab", "slab closed form on the ring lattice", lambda: part_f_slab(
+            (1, 2, 3) if quick else (1, 2, 3, 4, 5))),
+        ("compare", "quarter against ring", lambda: part_f_compare(
+            (1,) if quick else (1, 2), nsteps=3)),
+        ("reference", "against the felupe axisymmetric reference curves", lambda: part_c_reference(
+            ["axi_coarse"] if quick else ["axi_coarse", "axi_converged"]))]
     import taichi
-    out["meta"] = dict(date=time.strftime("%Y-%m-%d %H:%M"), mode="quick" if quick else "full",
-                       wall_s=time.time() - t0, commit=_git_commit(),
-                       machine=f"{platform.node()} {os.cpu_count()} cpus, python "
-                               f"{platform.python_version()}, taichi {taichi.__version__}")
+    for key, what, fn in stages:
+        if key in out:
+            log(f"(f) {what}: kept from the previous run")
+            continue
+        log(f"(f) {what}")
+        ts = time.time()
+        out[key] = fn()
+        out.setdefault("stage_s", {})[key] = time.time() - ts
+        out["meta"] = dict(date=time.strftime("%Y-%m-%d %H:%M"), mode="quick" if quick else "full",
+                           wall_s=sum(out["stage_s"].values()), commit=_git_commit(),
+                           machine=f"{platform.node()} {os.cpu_count()} cpus, python "
+                                   f"{platform.python_version()}, taichi {taichi.__version__}")
+        if save is not None:
+            save(out)
     return out
 
 
@@ -1705,6 +1723,8 @@ def main(argv=None):
                     help="run only these parts (e.g. f); merged into results.json; the doc "
                          "sections of the parts not in results.json are kept as they are")
     ap.add_argument("--doc-only", action="store_true", help="rewrite the doc from results.json")
+    ap.add_argument("--f-resume", action="store_true",
+                    help="(f): keep the stages already in results.json (an interrupted run)")
     ap.add_argument("--e-protocol", default="in vivo", choices=("in vivo", "relaxed static"))
     ap.add_argument("--reference-presets", default=None,
                     help="lattices of the felupe reference-curve runs of (c), comma-separated "
@@ -1765,7 +1785,13 @@ def main(argv=None):
                   ("tiny", "coarse", "standard") if quick else ("coarse", "standard", "fine"))
             R["e" if args.e_protocol == "in vivo" else "e_static"] = part_e(ep, args.e_protocol)
         if "f" in parts:
-            R["f"] = part_f(quick)
+            def save_f(f):
+                R["f"] = f
+                rpath.write_text(json.dumps(strip_for_json(R), indent=1))
+                if not all(k in R for k in "abcde"):
+                    write_tables(R)
+                    write_doc_f(R, plots(R))
+            R["f"] = part_f(quick, R.get("f") if args.f_resume else None, save_f)
         import taichi
         R["meta"] = dict(date=time.strftime("%Y-%m-%d %H:%M"), mode="quick" if quick else "full",
                          parts=sorted(set(parts) | set(R.get("meta", {}).get("parts", []))),
