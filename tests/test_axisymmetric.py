@@ -387,3 +387,40 @@ def test_diagnosis_leaves_out_symmetry_breaking_candidates():
     assert "--lattice standard" in out[0].message
     quarter = taichi_skin.load_scene(YOUNG, {"lattice.preset": "tiny"})
     assert len(dg.candidates_for_geometry(cands, quarter)[0]) == 2
+
+
+def test_layered_closed_form_with_the_stratum_corneum(taichi_runtime):
+    """Small strain, young relaxed (SC 14 MPa over VE, DE, HY), 7277 Pa, a 45 mm cylinder with
+    axi_converged's cells near the axis: against the laterally infinite four-layer closed form
+    (analytic.central_deflection, 1.2167 mm) within 0.2 % (measured +0.03 %; the 15 mm
+    cylinder itself is -1.24 % stiffer; the standard quarter was -1.6 % off)."""
+    import verification as V
+    P0 = 7277.0
+    an = V.analytic.central_deflection(P0, V.A_MM * 1e-3, V.analytic.skin_layers(
+        [V.YOUNG["E"][n] for n in V.LAYERS]))
+    sc = V.scene({"lattice.preset": "custom", "rev.geometry": "axisymmetric", "lattice.nx": 80,
+                  "lattice.dx0_mm": 0.06, "lattice.cells_z": dict(SC=2, VE=4, DE=16, HY=32),
+                  "lattice.hy_growth": 1.4 ** 0.25, "rev.size_mm": [45.0, 45.0],
+                  **V.static_schedule(1), "solver.kinematics": "small",
+                  "jet.peak_pressure_Pa": P0, "solver.tolerance": 1e-8,
+                  "solver.residual_floor_N": 1e-14, **V.subject_moduli("young", relaxed=True)})
+    res, _ = V.run_sim(V.simulation(sc))
+    assert abs(res[0].deflection_m[-1] / an - 1.0) < 2e-3
+
+
+def test_multigrid_on_the_ring_lattice_agrees_with_direct(taichi_runtime):
+    """The V-cycle (z-line smoothing, r semi-coarsening on node shape (nr+1, 1, nz+1)) and the
+    exact banded inverse give the same protocol on axi_coarse to the DR tolerance."""
+    import taichi_skin
+    from taichi_skin.simulate import Simulation
+    short = {"lattice.preset": "axi_coarse", "schedule.ramp_s": 1.0, "schedule.dwell_s": 0.5,
+             "schedule.return_s": 1.0, "schedule.adaptive": False, "schedule.dt_ramp_s": 0.25,
+             "schedule.dt_dwell_s": 0.25, "schedule.dt_return_s": 0.5, "solver.tolerance": 1e-8}
+    d = {}
+    for pc in ("direct", "multigrid"):
+        sc = taichi_skin.load_scene(YOUNG, {**short, "solver.preconditioner": pc})
+        sim = Simulation(sc, quiet=True)
+        d[pc] = sim.run()[0].deflection_m
+        levels = sim.info["preconditioner_builds"][0]["levels"]
+        assert ("Cholesky" in levels) == (pc == "direct"), levels
+    assert np.abs(d["direct"] - d["multigrid"]).max() <= 1e-6 * d["direct"].max()

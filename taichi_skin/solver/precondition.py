@@ -483,8 +483,10 @@ def build(name, A, lattice, fixed, backend="taichi", sweeps=1):
         return Diagonal(A)
     if name == "line":
         return ZLine(A, lattice.node_shape)
-    if name == "auto":             # exact on the ring lattice, the V-cycle on the quarter
-        name = "direct" if lattice.geometry == "axisymmetric" else "multigrid"
+    if name == "auto":             # exact on the ring lattice on the CPU, else the V-cycle
+        # (on a GPU the Taichi V-cycle keeps the device loop; the banded solve is host LAPACK)
+        ring = lattice.geometry == "axisymmetric"
+        name = "direct" if ring and on_cpu() else "multigrid"
     if name == "direct":
         return Direct(A, fixed)
     if name == "multigrid":
