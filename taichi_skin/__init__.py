@@ -8,4 +8,4 @@ Python API (the command line uses the same functions):
 from .scene import Scene, SceneError, load_scene, scene_to_toml  # noqa: F401
 from .api import run, run_ensemble  # noqa: F401
 
-__version__ = "0.1.0"
+from .version import __version__  # noqa: F401

@@ -7,12 +7,13 @@ from pathlib import Path
 import numpy as np
 
 from .scene import Scene, load_scene
+from .version import __version__
 
 
 def _versions():
     import meshio
     import taichi
-    return {"taichi_skin": "0.1.0", "taichi": ".".join(map(str, taichi.__version__)),
+    return {"taichi_skin": __version__, "taichi": ".".join(map(str, taichi.__version__)),
             "numpy": np.__version__, "meshio": meshio.__version__,
             "python": platform.python_version()}
 
@@ -26,28 +27,72 @@ def _scene(scene, overrides=None):
 
 def run(scene, overrides: dict | None = None, out: str | Path | None = None, arch=None,
         precision=None, quiet=False, render=True, write=True):
-    """Run one scene; write outputs/<name>/ (time series, summary, fields, pictures)."""
-    from .records import Recorder
-    from .simulate import Simulation
+    """Run one scene; write outputs/<name>/ (time series, summary, fields, pictures).
+
+    The output folder is claimed (created, locked) before Taichi starts: records.OutputError
+    or OutputLocked then, RecordWriteError when a write fails during the run."""
+    from .records import claim_outdir, release_outdir
     scene = _scene(scene, overrides)
-    sim = Simulation(scene, arch=arch, precision=precision, quiet=quiet)
     if not write:
-        return sim.run()[0]
+        from .simulate import Simulation
+        return Simulation(scene, arch=arch, precision=precision, quiet=quiet).run()[0]
     outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name
+    lock = claim_outdir(outdir)
+    try:
+        res = _run_recorded(scene, outdir, arch, precision, quiet)
+        if render and "png" in scene.outputs.formats:
+            from .render import render_outputs
+            render_outputs(outdir)
+    except BaseException as exc:
+        exc.outdir = str(outdir)          # the CLI says where the record is
+        raise
+    finally:
+        release_outdir(lock)
+    res.info["outdir"] = str(outdir)
+    return res
+
+
+def _ended(exc: BaseException) -> str:
+    """The summary status of a run that raised."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted before the first step"
+    return f"failed: {exc}" if str(exc) else f"failed: {type(exc).__name__}"
+
+
+def _run_recorded(scene, outdir, arch, precision, quiet):
+    """Simulation and Recorder into a claimed folder; the record is closed however it ends."""
+    from .records import Recorder, RecordWriteError, reserve_summary
+    from .simulate import Simulation
     formats = tuple(scene.outputs.formats)
-    rec = Recorder(outdir, scene, sim.lattice, formats=formats)
+    sim = Simulation(scene, arch=arch, precision=precision, quiet=quiet)
+    try:
+        if "json" in formats:
+            reserve_summary(outdir)
+        rec = Recorder(outdir, scene, sim.lattice, formats=formats)
+    except OSError as exc:
+        raise RecordWriteError(f"{exc.filename or outdir}: writing the record failed "
+                               f"({exc.strerror or exc}) before the first step") from exc
     try:
         res = sim.run(recorders=[rec])[0]
-    except BaseException as exc:      # keep everything written so far, say why it stopped
+    except OSError as exc:            # a full disk, an I/O error: say what and keep the rest
         rec.close({"versions": _versions(), **sim.info}, status=f"failed: {exc}")
+        raise RecordWriteError(_write_failure(exc, rec)) from exc
+    except BaseException as exc:      # keep everything written so far, say why it stopped
+        rec.close({"versions": _versions(), **sim.info}, status=_ended(exc))
         raise
     extra = {"wall_time_s": res.wall_s, "versions": _versions(), **res.info}
     rec.close(extra, status=res.status)
-    if render and "png" in formats:
-        from .render import render_outputs
-        render_outputs(outdir)
-    res.info["outdir"] = str(outdir)
+    if rec.write_error:
+        raise RecordWriteError(f"{rec.write_error}; the run ended {res.status}")
     return res
+
+
+def _write_failure(exc: OSError, rec) -> str:
+    """One line: which write failed and why, and whether summary.json says so."""
+    what = f"{exc.filename}: " if exc.filename else f"{rec.outdir}: "
+    summ = rec.write_error or f"{rec.outdir / 'summary.json'} says so"
+    return (f"{what}writing the record failed ({exc.strerror or exc}); rows up to the last "
+            f"step are kept; {summ}")
 
 
 def run_ensemble(scene, members: list[dict], arch=None, precision=None, quiet=True):

@@ -7,9 +7,26 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+# exit statuses (docs/troubleshooting.md)
+EXIT_OK = 0
+EXIT_NOT_OK = 1          # it ran, but the result is not good: a failed member, a compare
+                         # verdict other than consistent, pictures left out
+EXIT_INPUT = 2           # a scene, data or record file (or an option) that cannot be used
+EXIT_SOLVER = 3          # the solver stopped (the record so far is kept)
+EXIT_OUTPUT = 4          # the output folder cannot be written (a file, under a file, read-only)
+EXIT_LOCKED = 5          # another run holds the output folder
+EXIT_WRITE = 6           # a write failed during the run (a full disk)
+EXIT_INTERRUPTED = 130   # Ctrl-C (SIGINT)
 
 
 def _overrides(args) -> dict:
@@ -22,7 +39,6 @@ def _overrides(args) -> dict:
         ov["solver.precision"] = args.precision
     for item in getattr(args, "set", None) or []:
         key, _, val = item.partition("=")
-        import tomllib
         try:
             ov[key.strip()] = tomllib.loads(f"v = {val}")["v"]
         except tomllib.TOMLDecodeError:
@@ -35,19 +51,36 @@ def cmd_run(args):
     from .scene import load_scene
     scene = load_scene(args.scene, _overrides(args))
     res = run(scene, out=args.out, quiet=args.quiet)
+    if res.status != "ok":     # not the success line: say how it ended and where the record is
+        print(f"{scene.name}: {res.status}; {res.info['steps']} steps recorded in "
+              f"{res.info['outdir']} (summary.json says so)", file=sys.stderr)
+        return EXIT_INTERRUPTED if res.status.startswith("interrupted") else EXIT_NOT_OK
     d = res.deflection_m
     print(f"{scene.name}: max deflection {d.max() * 1e3:.4f} mm at t = "
           f"{res.time_s[np.argmax(d)]:.3f} s; {res.info['steps']} steps, "
           f"{res.info['mean_dr_iterations']:.0f} DR iterations per step; "
           f"{res.wall_s:.1f} s; outputs in {res.info['outdir']}")
-    return 0 if res.status == "ok" else 1
+    return EXIT_OK
 
 
 def cmd_render(args):
     from .render import render_outputs
-    paths = render_outputs(Path(args.outdir))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        paths = render_outputs(Path(args.outdir))
+    left = False
+    for w in caught:
+        text = str(w.message)
+        if text.startswith("render: "):
+            left = left or "left out" in text or "failed" in text
+            text = text[len("render: "):]
+        print(f"warning: {text}", file=sys.stderr)
+    if left:
+        print(f"{args.outdir}: {len(paths)} pictures written, others left out (the warnings "
+              "above say which and why)", file=sys.stderr)
+        return EXIT_NOT_OK
     print(f"wrote {len(paths)} pictures in {args.outdir}")
-    return 0
+    return EXIT_OK
 
 
 def _model_run(scene, quiet=True):
@@ -99,12 +132,8 @@ def cmd_compare(args):
     out_root = Path(args.out) if args.out else None
     worst = 0
     for m in _read_data(args):
-        ov = dict(base_ov)
-        if m.protocol is not None:       # the measurement's own protocol drives the model
-            ov.update({"schedule.ramp_s": m.protocol.ramp_s, "schedule.dwell_s": m.protocol.dwell_s,
-                       "schedule.return_s": m.protocol.return_s,
-                       "jet.flux_nl_min": m.protocol.flux_nl_min})
-        scene = load_scene(args.scene, ov)
+        scene = load_scene(args.scene, _record_overrides(m, base_ov))
+        _check_covered(scene, m)
         u = _model_run(scene, args.quiet).deflection_at(m.time_s)
         proto = m.protocol or scene.schedule
         met = cmp.metrics(m.time_s, m.deflection_m, u, proto, m.sigma_m)
@@ -119,8 +148,32 @@ def cmd_compare(args):
         print(f"{m.name}: RMSE {met['rmse'] * 1e6:.2f} um, max |error| "
               f"{met['max_abs_error'] * 1e6:.2f} um, e_rel {met['e_rel']:+.4f}; "
               f"{st['verdict']} -> {outdir}")
-        worst = max(worst, 0 if st["verdict"].startswith("consistent") else 2)
-    return 0
+        worst = max(worst, EXIT_OK if st["verdict"].startswith("consistent") else EXIT_NOT_OK)
+    return worst
+
+
+def _record_overrides(m, base_ov: dict) -> dict:
+    """The measurement's own protocol drives the model, over the whole record: a record that
+    goes on after its protocol (a warning when it is read) extends the model's return."""
+    ov = dict(base_ov)
+    p = m.protocol
+    if p is not None:
+        ov.update({"schedule.ramp_s": p.ramp_s, "schedule.dwell_s": p.dwell_s,
+                   "schedule.return_s": max(p.return_s, float(m.time_s[-1]) - p.ramp_s - p.dwell_s),
+                   "jet.flux_nl_min": p.flux_nl_min})
+    return ov
+
+
+def _check_covered(scene, m):
+    """A record without a protocol must end within the scene's schedule (said before the run)."""
+    from .measurements import MeasurementError
+    total, end = scene.schedule.total_s, float(m.time_s[-1])
+    if end > total * (1 + 1e-9):
+        raise MeasurementError(
+            f"{m.path}: column 'time_s': the record ends at {end:g} s, after the scene's "
+            f"schedule ({total:g} s, ramp + dwell + return of {scene.source or scene.name}); "
+            "allowed: a record within the schedule, ramp_s, dwell_s and return_s in the "
+            "file's metadata, or --set schedule.return_s=...")
 
 
 def cmd_fit(args):
@@ -377,23 +430,42 @@ def build_parser():
 
 def main(argv=None):
     from .measurements import MeasurementError
+    from .records import OutputError, OutputLocked, RecordError, RecordWriteError
     from .scene import SceneError
     from .solver.relax import ConvergenceError
     args = build_parser().parse_args(argv)
+    shown = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
     try:
         return args.func(args)
-    except (SceneError, MeasurementError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except (SceneError, MeasurementError, RecordError, FileNotFoundError) as exc:
+        return _say(f"error: {exc}", EXIT_INPUT)
+    except OutputLocked as exc:
+        return _say(f"error: {exc}", EXIT_LOCKED)
+    except OutputError as exc:
+        return _say(f"error: {exc}", EXIT_OUTPUT)
+    except RecordWriteError as exc:
+        return _say(f"error: {exc}", EXIT_WRITE)
     except ConvergenceError as exc:
-        print(f"solver stopped: {exc} (results so far are on disk)", file=sys.stderr)
-        return 3
-    except FileNotFoundError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: results so far are on disk", file=sys.stderr)
-        return 130
+        where = getattr(exc, "outdir", None)
+        kept = f"; the record so far is in {where}" if where else ""
+        return _say(f"solver stopped: {exc}{kept}", EXIT_SOLVER)
+    except KeyboardInterrupt as exc:
+        where = getattr(exc, "outdir", None)
+        kept = f"; the record so far is in {where}" if where else "; nothing was written"
+        return _say(f"interrupted{kept}", EXIT_INTERRUPTED)
+    finally:
+        warnings.formatwarning = shown
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """Warnings as `warning: <message>`, one line, without the source line under it."""
+    return "warning: " + " ".join(str(message).split()) + "\n"
+
+
+def _say(line: str, status: int) -> int:
+    print(line, file=sys.stderr)
+    return status
 
 
 if __name__ == "__main__":

@@ -131,8 +131,23 @@ def sidecar_path(path: Path) -> Path | None:
     return found[0] if found else None
 
 
+def _read_text(path: Path) -> str:
+    """The file as text (a BOM is dropped); a binary file or a byte that is not UTF-8 is named
+    with its line instead of a UnicodeDecodeError traceback."""
+    data = path.read_bytes()
+    if b"\x00" in data:
+        line = data[:data.index(b"\x00")].count(b"\n") + 1
+        _fail(path, line, "file", "a binary file, not text", "a UTF-8 text file (CSV or TOML)")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        _fail(path, line, "file", f"byte 0x{data[e.start]:02x} is not UTF-8",
+              "a UTF-8 text file (save it as UTF-8)")
+
+
 def _read_sidecar(side: Path) -> dict[str, tuple[int | None, object]]:
-    text = side.read_text(encoding="utf-8")
+    text = _read_text(side)
     try:
         parsed = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -301,7 +316,7 @@ def read_measurement(path, drop_spikes=True) -> Measurement:
     path = Path(path)
     if not path.is_file():
         _fail(path, None, "file", "not found", "an existing CSV file")
-    text = path.read_text(encoding="utf-8-sig")
+    text = _read_text(path)
     header_meta, header, rows = _split_lines(path, text)
     if header is None:
         _fail(path, None, "file", "empty: no header and no data rows",

@@ -33,6 +33,8 @@ import json
 import math
 import os
 import re
+import socket
+import time
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -51,6 +53,13 @@ __all__ = [
     "cell_layer_ids",
     "summarize_rows",
     "DEFAULT_PROBE_NAMES",
+    "RecordError",
+    "OutputError",
+    "OutputLocked",
+    "RecordWriteError",
+    "claim_outdir",
+    "release_outdir",
+    "reserve_summary",
 ]
 
 DEFAULT_PROBE_NAMES = ["top_SC", "mid_SC", "SC_VE", "VE_DE", "mid_DE", "DE_HY", "mid_HY"]
@@ -276,6 +285,8 @@ class Recorder:
     lattice.npz and snapshots/*.npz are always written: render reads them.
     """
 
+    write_error: str | None = None     # why summary.json could not be written, if it could not
+
     def __init__(self, outdir, scene, lattice, formats: Iterable[str] = ("csv", "json", "xdmf", "png"),
                  xdmf_data_format: str | None = None):
         self.outdir = Path(outdir)
@@ -449,7 +460,8 @@ class Recorder:
             summ[str(k)] = v
         summ = _json_clean(summ)
         if "json" in self.formats:
-            _atomic_write_text(self.outdir / SUMMARY, json.dumps(summ, indent=2, allow_nan=False) + "\n")
+            self.write_error = _write_summary(
+                self.outdir / SUMMARY, json.dumps(summ, indent=2, allow_nan=False) + "\n")
         return summ
 
 
@@ -516,25 +528,191 @@ def summarize_rows(rows, meta: dict, snapshots: list | None = None) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- output folder
+
+class RecordError(ValueError):
+    """A record file that cannot be read (one line: file, line, problem, what is allowed)."""
+
+
+class OutputError(OSError):
+    """An output folder that cannot be written (one line naming the folder and why)."""
+
+
+class OutputLocked(OutputError):
+    """An output folder that another run holds (its lock names the pid and host)."""
+
+
+class RecordWriteError(OSError):
+    """A write of the record that failed during the run (a full disk, an I/O error)."""
+
+
+LOCK = ".taichi-skin.lock"
+SUMMARY_RESERVE = 64 * 1024   # bytes kept for summary.json so that a full disk cannot stop it
+
+
+def _file_above(outdir: Path) -> Path | None:
+    """outdir itself or the first of its parents that exists as something else than a folder."""
+    for p in (outdir, *outdir.parents):
+        if p.exists() or p.is_symlink():
+            return None if p.is_dir() else p
+    return None
+
+
+def claim_outdir(outdir) -> Path:
+    """Create ``outdir`` and take its lock before anything runs; returns the lock's path.
+
+    A folder that is a file, under a file, read-only or locked by a live run raises
+    OutputError / OutputLocked with a one-line message; a stale lock (its pid gone on this
+    host) is taken over."""
+    outdir = Path(outdir)
+    blocker = _file_above(outdir)
+    if blocker is not None:
+        where = "is a file" if blocker == outdir else f"is under the file {blocker}"
+        raise OutputError(f"{outdir}: output folder: {where}; allowed: a folder path "
+                          "(created if missing)")
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+        return _take_lock(outdir / LOCK)
+    except OutputError:
+        raise
+    except OSError as e:
+        raise OutputError(f"{outdir}: output folder: cannot write there ({e.strerror}); "
+                          "allowed: a writable folder") from None
+
+
+def _lock_text() -> str:
+    return json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                       "since": time.strftime("%Y-%m-%d %H:%M:%S")}) + "\n"
+
+
+def _holder(lock: Path) -> dict:
+    try:
+        return json.loads(lock.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def _alive(pid) -> bool:
+    """Whether pid runs on this host (a pid we may not signal runs too)."""
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, ValueError, TypeError, OverflowError):
+        return True
+    return True
+
+
+def _take_lock(lock: Path, retry: bool = True) -> Path:
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        h = _holder(lock)
+        here = h.get("host") == socket.gethostname()
+        if retry and here and "pid" in h and not _alive(h["pid"]):
+            lock.unlink(missing_ok=True)           # stale: its run is gone
+            return _take_lock(lock, retry=False)
+        who = (f"pid {h.get('pid', '?')} on {h.get('host', '?')} since {h.get('since', '?')}"
+               if h else "an unreadable lock")
+        raise OutputLocked(f"{lock.parent}: output folder: in use by {who}; allowed: another "
+                           f"--out, or wait for that run (remove {lock} if it is gone)") from None
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(_lock_text())
+    return lock
+
+
+def release_outdir(lock: Path | None) -> None:
+    """Remove the lock that claim_outdir took (only if it is still this process's)."""
+    if lock is not None and _holder(Path(lock)).get("pid") == os.getpid():
+        Path(lock).unlink(missing_ok=True)
+
+
+def reserve_summary(outdir) -> None:
+    """A summary.json saying "running", padded so that the final one fits in its place even
+    on a full disk (Recorder.close rewrites it in place when the atomic write fails)."""
+    head = json.dumps({"status": "running (or killed before it could say how it ended)"})
+    _atomic_write_text(Path(outdir) / SUMMARY, head + " " * (SUMMARY_RESERVE - len(head) - 1)
+                       + "\n")
+
+
+def _write_summary(path: Path, text: str) -> str | None:
+    """Write summary.json atomically, else in place over its reserve; the reason if neither."""
+    try:
+        _atomic_write_text(path, text)
+        return None
+    except OSError as e:
+        first = e
+    data = text.encode("utf-8")
+    try:
+        if not path.is_file() or path.stat().st_size < len(data):
+            raise first
+        with open(path, "r+b") as f:
+            f.write(data)
+            f.truncate(len(data))
+            f.flush()
+            os.fsync(f.fileno())
+        return None
+    except OSError as e:
+        return f"{path}: not written ({e.strerror or e})"
+
+
+def _timeseries_rows(path: Path):
+    """(header, [(line, fields)], torn line number or None) of timeseries.csv."""
+    if not path.is_file():
+        raise RecordError(f"{path}: missing; allowed: the {TIMESERIES} that a run writes")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise RecordError(f"{path}: byte 0x{e.object[e.start]:02x} is not UTF-8 text; "
+                          f"allowed: the {TIMESERIES} that a run writes") from None
+    lines = text.split("\n")
+    if not text.strip():
+        raise RecordError(f"{path}: empty (0 bytes or blank); allowed: a header line and "
+                          "rows, as a run writes them")
+    torn = len(lines) if lines[-1] != "" else None   # no newline at the end: cut mid-write
+    body = lines[:-1]                                # the torn part is left out
+    header = next(csv.reader([body[0]])) if body else None
+    if header is None or "time_s" not in header:
+        raise RecordError(f"{path}:1: header: {'cut before its end' if not body else 'no time_s'}"
+                          "; allowed: the header line that a run writes")
+    rows = []
+    for n, line in enumerate(body[1:], start=2):
+        fields = next(csv.reader([line])) if line else []
+        if len(fields) != len(header):
+            raise RecordError(f"{path}:{n}: row: {len(fields)} fields, header has "
+                              f"{len(header)}; allowed: rows as a run writes them")
+        rows.append((n, fields))
+    return header, rows, torn
+
+
+def _column(path: Path, col: str, rows, j: int) -> np.ndarray:
+    """Column j as numbers (dr_iterations as integers), a bad value named with its line."""
+    kind = int if col == "dr_iterations" else float
+    out = np.empty(len(rows), dtype=np.int64 if kind is int else float)
+    for i, (n, fields) in enumerate(rows):
+        try:
+            out[i] = kind(fields[j])
+        except ValueError:
+            raise RecordError(f"{path}:{n}: column '{col}': {fields[j]!r} is not a number; "
+                              "allowed: numbers as a run writes them") from None
+    return out
+
+
 # --------------------------------------------------------------------------- readers
 
 def read_timeseries(outdir) -> dict:
     """``timeseries.csv`` as ``{column: float array}`` plus ``"phase"``: list of str and
-    ``"probe_names"``: list of str (in column order)."""
+    ``"probe_names"``: list of str (in column order). A torn last line (a run killed or a disk
+    full mid-write) is left out and named in ``"torn_line"``; any other fault is a RecordError."""
     path = Path(outdir) / TIMESERIES
-    with open(path, newline="", encoding="utf-8") as f:
-        rdr = csv.reader(f)
-        header = next(rdr)
-        rows = [r for r in rdr if len(r) == len(header)]   # a torn last line is dropped
-    out: dict[str, Any] = {}
+    header, rows, torn = _timeseries_rows(path)
+    out: dict[str, Any] = {"torn_line": torn}
     for j, col in enumerate(header):
-        vals = [r[j] for r in rows]
+        vals = [r[j] for _, r in rows]
         if col == "phase":
             out[col] = vals
-        elif col == "dr_iterations":
-            out[col] = np.array([int(v) for v in vals], dtype=np.int64)
         else:
-            out[col] = np.array([float(v) for v in vals], dtype=float)
+            out[col] = _column(path, col, rows, j)
     out["probe_names"] = [c[len("uz_"):-len("_mm")] for c in header
                           if c.startswith("uz_") and c.endswith("_mm")]
     return out

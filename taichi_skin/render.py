@@ -68,17 +68,14 @@ PROBE_COLOURS = ["#000000", "#d62728", "#ff7f0e", "#2ca02c", "#1f77b4", "#9467bd
 
 def _load(outdir: Path) -> dict:
     data: dict[str, Any] = {"ts": None, "lat": None, "summary": None, "snaps": []}
-    if (outdir / records.TIMESERIES).exists():
-        ts = records.read_timeseries(outdir)
-        if len(ts.get("time_s", [])):
-            data["ts"] = ts
+    data["ts"], data["ts_note"] = _timeseries_or_note(outdir)
     if (outdir / records.LATTICE_NPZ).exists():
         data["lat"] = records.read_lattice(outdir)
     if (outdir / records.SUMMARY).exists():
         data["summary"] = records.read_summary(outdir)
     data["snaps"] = records.read_snapshots(outdir)
     summ, lat = data["summary"] or {}, data["lat"] or {}
-    data["scene"] = summ.get("scene") or lat.get("scene_name") or outdir.name
+    data["scene"] = (summ.get("scene") or lat.get("scene_name") or outdir.name) + _ending(summ)
     probes = summ.get("probes") or {}
     names = probes.get("names") or lat.get("probe_names") or (data["ts"] or {}).get("probe_names") or []
     depth = probes.get("depth_mm")
@@ -92,6 +89,29 @@ def _load(outdir: Path) -> dict:
         lat.get("layer_names", []), lat.get("layer_thickness_mm", []))]
     data["layer_names"] = [l["name"] for l in layers]
     return data
+
+
+def _timeseries_or_note(outdir: Path):
+    """(time series or None, why the time-series pictures are left out or what was dropped)."""
+    try:
+        ts = records.read_timeseries(outdir)
+    except records.RecordError as e:
+        return None, str(e)
+    path = outdir / records.TIMESERIES
+    if not len(ts.get("time_s", [])):
+        return None, f"{path}: header only, no rows; allowed: rows as a run writes them"
+    if not ts["probe_names"]:
+        return None, f"{path}:1: header: no uz_<probe>_mm column; allowed: the header of a run"
+    torn = ts.get("torn_line")
+    return ts, (f"{path}:{torn}: torn last line dropped (cut mid-write)" if torn else None)
+
+
+def _ending(summ: dict) -> str:
+    """A title tag for a run that did not end well (interrupted, failed), else ""."""
+    status = str(summ.get("status", "ok"))
+    if status == "ok":
+        return ""
+    return " [" + (status if len(status) <= 60 else status[:57] + "...") + "]"
 
 
 def _phase_colour(phase: str, fill: bool = True) -> str:
@@ -628,8 +648,11 @@ def render_outputs(outdir, zoom_mm: tuple[float, float] = (4.0, 3.0), top_extent
             warnings.warn(f"render: {what} failed: {type(e).__name__}: {e}", RuntimeWarning,
                           stacklevel=2)
 
+    if data["ts_note"]:
+        left = "" if data["ts"] is not None else "load, deflection and cycles left out: "
+        warnings.warn(f"render: {left}{data['ts_note']}", RuntimeWarning, stacklevel=2)
     with plt.rc_context(STYLE):
-        if data["ts"] is not None and data["ts"]["probe_names"]:
+        if data["ts"] is not None:
             draw(_plot_load)
             draw(_plot_deflection)
             draw(_plot_cycles)

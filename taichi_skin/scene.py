@@ -634,9 +634,41 @@ def _effects(raw, src) -> list[EffectSpec]:
                'a built-in effect name or "file.py:ClassName"')
         kind = _str(e["kind"], f"{key}.kind", src)
         _check(kind.strip() != "", src, f"{key}.kind", "empty", "an effect name")
-        params = {k: _float(v, f"{key}.{k}", src) for k, v in e.items() if k != "kind"}
+        params = {k: _effect_param(v, f"{key}.{k}", src) for k, v in e.items() if k != "kind"}
         out.append(EffectSpec(kind, params))
     return out
+
+
+def _effect_param(v, key, src) -> float:
+    x = _float(v, key, src)
+    _range(math.isfinite(x), src, key, x, "a finite number within the effect's bounds")
+    return x
+
+
+def _check_effects(scene: Scene, src: str):
+    """Every effect of a scene file resolves (a user file is Python code: it runs here, at load
+    time), once per kind, its parameters within their Param bounds or at the off value."""
+    from .effects import effect_class     # effects import numpy only; taichi when a run builds them
+    base_dir = Path(src).parent
+    first: dict[str, int] = {}
+    for i, e in enumerate(scene.effects):
+        key = f"effects[{i}]"
+        try:
+            cls = effect_class(e.kind, base_dir)
+        except ValueError as exc:
+            raise SceneError(f"{src}: {key}.kind: {str(exc).removeprefix('effects.kind: ')}") \
+                from None
+        _check(cls.name not in first, src, f"{key}.kind",
+               f"a second {cls.name} (the first is effects[{first.get(cls.name)}])",
+               "one effect of each kind (put all its parameters in one table)")
+        first[cls.name] = i
+        for k, v in e.params.items():
+            _check(k in cls.params, src, f"{key}.{k}", f"unknown parameter of {cls.name}",
+                   ", ".join(cls.params))
+            p = cls.params[k]
+            lo, hi = min(p.lower, p.off), max(p.upper, p.off)
+            _range(lo <= v <= hi, src, f"{key}.{k}", v,
+                   f"{lo:g} to {hi:g} {p.unit} ({p.off:g} switches it off)")
 
 
 def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
@@ -693,10 +725,25 @@ def _read_chain(path: Path, chain: tuple[Path, ...], referrer: str | None) -> di
             _fail(str(path), "(file)", "no such scene file", "an existing TOML file")
         _fail(referrer, "extends", f"no such file {path}", "paths relative to the extending file")
     try:
-        raw = tomllib.loads(resolved.read_text(encoding="utf-8"))
+        raw = tomllib.loads(_read_text(resolved, str(path)))
     except tomllib.TOMLDecodeError as e:
         _fail(str(path), "(toml)", str(e), "valid TOML")
     return _resolve_extends(raw, resolved.parent, str(path), (*chain, resolved))
+
+
+def _read_text(path: Path, src: str) -> str:
+    """The file as text (a BOM is dropped); a binary file or a byte that is not UTF-8 is named
+    with its line instead of a UnicodeDecodeError traceback."""
+    data = path.read_bytes()
+    if b"\x00" in data:
+        line = data[:data.index(b"\x00")].count(b"\n") + 1
+        _fail(f"{src}:{line}", "(file)", "a binary file, not text", "a UTF-8 TOML text file")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        _fail(f"{src}:{line}", "(file)", f"byte 0x{data[e.start]:02x} is not UTF-8",
+              "a UTF-8 text file (save it as UTF-8)")
 
 
 def _resolve_extends(raw: dict, base_dir: Path, src: str, chain: tuple[Path, ...]) -> dict:
@@ -750,7 +797,10 @@ def load_scene(path_or_dict, overrides: dict | None = None) -> Scene:
         source = str(path_or_dict)
         raw = _read_chain(Path(path_or_dict), (), None)
     _apply_overrides(raw, overrides or {}, source or "<dict>")
-    return scene_from_dict(raw, source)
+    scene = scene_from_dict(raw, source)
+    if source is not None:     # a file's values are the user's: a fit's members may leave bounds
+        _check_effects(scene, source)
+    return scene
 
 
 # --- writing ---------------------------------------------------------------------------------

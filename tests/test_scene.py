@@ -84,6 +84,9 @@ tau2_s = 30
 [[effects]]
 kind = "my_effect.py:Thing"
 """
+    # effects are resolved at load time: the user file must be there
+    _write(tmp_path, "from taichi_skin.effects import Effect\n\n\nclass Thing(Effect):\n"
+           '    name = "thing"\n    hook = "measurement"\n', "my_effect.py")
     scene = load_scene(_write(tmp_path, text))
     assert scene.layer("SC").eta_v_MPa_s == math.inf and scene.layer("HY").eta_v_MPa_s is None
     assert scene.layer("SC").tau_v_s == math.inf
@@ -276,9 +279,10 @@ def test_scene_module_does_not_import_taichi():
                 for a in n.names}
     imported |= {n.module.split(".")[0] for n in ast.walk(tree)
                  if isinstance(n, ast.ImportFrom) and n.module}
+    # effects: to check effect parameters at load time (it imports taichi only to build them)
     assert "taichi" not in imported and imported <= {"copy", "json", "math", "re", "types",
                                                      "typing", "dataclasses", "pathlib",
-                                                     "numpy", "tomllib", "tomli"}
+                                                     "numpy", "tomllib", "tomli", "effects"}
 
 
 def test_preset_override_after_round_trip():

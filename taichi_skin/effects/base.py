@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,17 +84,37 @@ def effect_class(kind: str, base_dir: str | Path | None = None) -> type:
         if not path.exists():
             raise ValueError(f"effects.kind: file {path} not found; allowed: a built-in effect "
                              f"({', '.join(sorted(registry))}) or 'file.py:ClassName'")
-        spec = importlib.util.spec_from_file_location(f"taichi_skin_user_{path.stem}", path)
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
+        mod = _run_user_file(path)
         cls = getattr(mod, cls_name, None)
         if not (isinstance(cls, type) and issubclass(cls, Effect)):
-            raise ValueError(f"effects.kind: {kind}: no Effect subclass {cls_name!r} in {path}")
+            raise ValueError(f"effects.kind: {kind}: no Effect subclass {cls_name!r} in {path}; "
+                             "allowed: the name of a class deriving from taichi_skin.effects.Effect")
         return cls
     if kind not in registry:
         raise ValueError(f"effects.kind: unknown effect {kind!r}; allowed: "
                          f"{', '.join(sorted(registry))} or 'file.py:ClassName'")
     return registry[kind]
+
+
+def _run_user_file(path: Path):
+    """Import a user effect file (it is Python code and runs); its own faults become one line
+    naming the file and line, not a traceback."""
+    spec = importlib.util.spec_from_file_location(f"taichi_skin_user_{path.stem}", path)
+    mod = importlib.util.module_from_spec(spec)
+    allowed = "a Python file that runs and defines an Effect subclass"
+    try:
+        spec.loader.exec_module(mod)
+    except SyntaxError as e:
+        raise ValueError(f"effects.kind: {path}:{e.lineno}: syntax error: {e.msg}; "
+                         f"allowed: {allowed}") from None
+    except Exception as e:       # whatever the user's code raises while it is imported
+        line = next((f.lineno for f in reversed(traceback.extract_tb(e.__traceback__))
+                     if Path(f.filename).resolve() == path.resolve()), None)
+        where = f"{path}:{line}" if line else str(path)
+        what = " ".join(str(e).split())
+        raise ValueError(f"effects.kind: {where}: {type(e).__name__}: {what}; "
+                         f"allowed: {allowed}") from None
+    return mod
 
 
 def build_effects(scenes, sim) -> list[Effect]:
