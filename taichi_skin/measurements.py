@@ -205,6 +205,10 @@ def _check_header(path, lineno, names):
         if name in COLUMNS:
             continue
         low = name.lower()
+        cased = {c.lower(): c for c in COLUMNS}
+        if low in cased:
+            _fail(path, lineno, f"column '{name}'",
+                  f"wrong case: column names are case-sensitive, use {cased[low]}", allowed)
         if low in stems:
             _fail(path, lineno, f"column '{name}'",
                   f"no unit: units must be in the header, e.g. {stems[low]}", allowed)
@@ -269,6 +273,23 @@ def _check_values(path, data, rows):
                       f"{problem}: {data[col][idx[0]]}", allowed)
 
 
+PLAUSIBLE_MAX_MM = 20.0     # an air jet on skin deflects it by tenths of a mm, a few at most
+
+
+def _warn_implausible(path, d_mm):
+    """Warn (do not refuse) on values no air-jet test gives: a file in um labelled mm, or a
+    deflection of the wrong sign (positive is into the skin)."""
+    peak = float(np.max(np.abs(d_mm)))
+    if peak > PLAUSIBLE_MAX_MM:
+        warnings.warn(f"{path}: column 'deflection_mm': values up to {peak:g} mm, more than "
+                      f"{PLAUSIBLE_MAX_MM:g} mm (um labelled mm?); they are kept", stacklevel=3)
+    low, high = float(np.min(d_mm)), float(np.max(d_mm))
+    if low < 0 and -low > 3 * max(high, 0.0):
+        warnings.warn(f"{path}: column 'deflection_mm': mostly negative (down to {low:g} mm); "
+                      "deflection is positive into the skin (sign flipped?); they are kept",
+                      stacklevel=3)
+
+
 def _check_protocol(path, protocol, t, line):
     """Protocol longer than the record is an error; a longer record only warns."""
     dt = float(np.median(np.diff(t)))
@@ -328,6 +349,7 @@ def read_measurement(path, drop_spikes=True) -> Measurement:
               "only 1 data row after the header", "at least 2 data rows")
     data = _parse_rows(path, names, rows)
     _check_values(path, data, rows)
+    _warn_implausible(path, data["deflection_mm"])
 
     side = sidecar_path(path)
     side_meta = _read_sidecar(side) if side else {}
@@ -353,7 +375,11 @@ def read_measurements(paths, drop_spikes=True) -> list[Measurement]:
         paths = [paths]
     files = []
     for p in map(Path, paths):
-        files.extend(sorted(p.glob("*.csv")) if p.is_dir() else [p])
+        found = sorted(p.glob("*.csv")) if p.is_dir() else [p]
+        if not found:
+            _fail(p, None, "folder", "no *.csv files in it", "a folder holding measurement "
+                  "CSV files, or the files themselves")
+        files.extend(found)
     return [read_measurement(p, drop_spikes) for p in files]
 
 

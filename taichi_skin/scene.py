@@ -27,6 +27,7 @@ import math
 import re
 import types
 import typing
+import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -430,6 +431,20 @@ def _rev(raw, src) -> tuple[list[str], tuple[float, float], float | None]:
     return names, (size[0], size[1]), (size[2] if len(size) == 3 else None)
 
 
+def _check_layer_names(raw, names, src):
+    """A rev.layers entry without its table beside a table not in rev.layers: a misspelling,
+    said at rev.layers (else it would surface later as a missing cell count)."""
+    tables = raw.get("layers", {})
+    if not isinstance(tables, dict):
+        return                                   # _layers says what is wrong with it
+    orphans = [k for k in tables if k not in names]
+    for i, n in enumerate(names):
+        _check(n in tables or not orphans, src, f"rev.layers[{i}]",
+               f"{n!r} has no [layers.{n}] table and [layers.{orphans[0] if orphans else ''}] "
+               "is not in rev.layers (misspelt?)", "the names of the [layers.*] tables, "
+               "top to bottom: " + ", ".join(tables))
+
+
 def _lattice(raw, names, size_xy, src) -> LatticeSpec:
     tbl = _table(raw.get("lattice", {}), "lattice", src)
     _no_unknown(tbl, LATTICE_KEYS, "lattice", src)
@@ -667,8 +682,9 @@ def _check_effects(scene: Scene, src: str):
                    ", ".join(cls.params))
             p = cls.params[k]
             lo, hi = min(p.lower, p.off), max(p.upper, p.off)
+            unit = "" if p.unit == "-" else f" {p.unit}"
             _range(lo <= v <= hi, src, f"{key}.{k}", v,
-                   f"{lo:g} to {hi:g} {p.unit} ({p.off:g} switches it off)")
+                   f"{lo:g} to {hi:g}{unit} ({p.off:g} switches it off)")
 
 
 def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
@@ -682,6 +698,7 @@ def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
     _check(name is not None, src, "name", "missing", "a scene name")
     name = _str(name, "name", src)
     names, size_xy, size_z = _rev(raw, src)
+    _check_layer_names(raw, names, src)
     lattice = _lattice(raw, names, size_xy, src)
     layers = _layers(raw, names, lattice.cells_z, src)
     depth_mm = _bounds_mm([l.thickness_mm for l in layers])[-1]
@@ -800,7 +817,20 @@ def load_scene(path_or_dict, overrides: dict | None = None) -> Scene:
     scene = scene_from_dict(raw, source)
     if source is not None:     # a file's values are the user's: a fit's members may leave bounds
         _check_effects(scene, source)
+        _warn_long_steps(scene.schedule, source)
     return scene
+
+
+def _warn_long_steps(s: Schedule, src: str):
+    """A fixed step longer than its phase runs, but that phase is then one step: say so."""
+    if s.adaptive:
+        return
+    for phase, dt_key in (("ramp", "dt_ramp_s"), ("dwell", "dt_dwell_s"), ("return", "dt_return_s")):
+        length, dt = getattr(s, f"{phase}_s"), getattr(s, dt_key)
+        if length > 0 and dt > length * (1 + 1e-9):
+            warnings.warn(f"{src}: schedule.{dt_key}: {dt:g} s is longer than the {phase} "
+                          f"({length:g} s), which is then a single step; allowed: a step no "
+                          f"longer than its phase, or schedule.adaptive = true", stacklevel=3)
 
 
 # --- writing ---------------------------------------------------------------------------------

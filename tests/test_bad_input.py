@@ -69,16 +69,116 @@ SCENES = [
                                "eff.py": "import os\nimport no_such_module_28\n"}, EXIT_INPUT,
      "error: scene.toml: effects[0].kind: eff.py:2: ModuleNotFoundError: No module named "
      "'no_such_module_28'; allowed: a Python file that runs and defines an Effect subclass"),
+    ("effect_raises_on_import", {"scene.toml": HEAD + '[[effects]]\nkind = "eff.py:E"\n',
+                                 "eff.py": "x = 1\nraise RuntimeError('not\\nready')\n"},
+     EXIT_INPUT, "error: scene.toml: effects[0].kind: eff.py:2: RuntimeError: not ready; "
+     "allowed: a Python file that runs and defines an Effect subclass"),
+    ("effect_class_missing", {"scene.toml": HEAD + '[[effects]]\nkind = "eff.py:Nope"\n',
+                              "eff.py": "x = 1\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].kind: eff.py:Nope: no Effect subclass 'Nope' in eff.py; "
+     "allowed: the name of a class deriving from taichi_skin.effects.Effect"),
+    ("effect_file_missing", {"scene.toml": HEAD + '[[effects]]\nkind = "gone.py:E"\n'},
+     EXIT_INPUT, "error: scene.toml: effects[0].kind: file gone.py not found; allowed: a "
+     "built-in effect (incomplete_recovery, pretension, second_maxwell, sensor_drift, "
+     "standoff_jet, strain_stiffening, valve_lag, volumetric_creep) or 'file.py:ClassName'"),
+    ("effect_unknown_kind", {"scene.toml": HEAD + '[[effects]]\nkind = "second_maxwel"\n'},
+     EXIT_INPUT, "error: scene.toml: effects[0].kind: unknown effect 'second_maxwel'; allowed: "
+     "incomplete_recovery, pretension, second_maxwell, sensor_drift, standoff_jet, "
+     "strain_stiffening, valve_lag, volumetric_creep or 'file.py:ClassName'"),
+    ("effect_unknown_param", {"scene.toml": HEAD + '[[effects]]\nkind = "valve_lag"\n'
+                              "tau_s = 0.1\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].tau_s: unknown parameter of valve_lag; allowed: tau_valve_s"),
+    ("effect_E2_negative", {"scene.toml": HEAD + '[[effects]]\nkind = "second_maxwell"\n'
+                            "E2_MPa = -5\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].E2_MPa: -5.0 is out of range; allowed: 0 to 1 MPa "
+     "(0 switches it off)"),
+    ("effect_tau2_zero", {"scene.toml": HEAD + '[[effects]]\nkind = "second_maxwell"\n'
+                          "E2_MPa = 1e-3\ntau2_s = 0\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].tau2_s: 0.0 is out of range; allowed: 0.05 to 100000 s "
+     "(100 switches it off)"),
+    ("effect_beta_huge", {"scene.toml": HEAD + '[[effects]]\nkind = "strain_stiffening"\n'
+                          "beta = 1e6\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].beta: 1000000.0 is out of range; allowed: 0 to 200 "
+     "(0 switches it off)"),
+    ("effect_drift_inf", {"scene.toml": HEAD + '[[effects]]\nkind = "sensor_drift"\n'
+                          "drift_um_per_s = inf\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].drift_um_per_s: inf is out of range; allowed: a finite "
+     "number within the effect's bounds"),
+    ("effect_nan", {"scene.toml": HEAD + '[[effects]]\nkind = "sensor_drift"\n'
+                    "drift_um_per_s = nan\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].drift_um_per_s: nan is not a value; allowed: a number "
+     "(int or float; bool is not a number)"),
+    ("effect_twice", {"scene.toml": HEAD + '[[effects]]\nkind = "second_maxwell"\n'
+                      'E2_MPa = 1e-3\n[[effects]]\nkind = "second_maxwell"\nE2_MPa = 2e-3\n'},
+     EXIT_INPUT, "error: scene.toml: effects[1].kind: a second second_maxwell (the first is "
+     "effects[0]); allowed: one effect of each kind (put all its parameters in one table)"),
+    ("effect_set_out_of_bounds", {"scene.toml": HEAD + '[[effects]]\nkind = "valve_lag"\n'
+                                  "tau_valve_s = 0.3\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].tau_valve_s: 50.0 is out of range; allowed: 0 to 10 s "
+     "(0 switches it off)"),
+    ("misspelt_rev_layer", {"scene.toml": HEAD + '[rev]\nlayers = ["SC", "VE", "DX", "HY"]\n'},
+     EXIT_INPUT, "error: scene.toml: rev.layers[2]: 'DX' has no [layers.DX] table and "
+     "[layers.DE] is not in rev.layers (misspelt?); allowed: the names of the [layers.*] "
+     "tables, top to bottom: SC, VE, DE, HY"),
+    ("toml_syntax", {"scene.toml": HEAD + "[jet\n"}, EXIT_INPUT,
+     "error: scene.toml: (toml): Expected ']' at the end of a table declaration (at line 5, "
+     "column 5); allowed: valid TOML"),
+    ("no_such_scene", {}, EXIT_INPUT,
+     "error: scene.toml: (file): no such scene file; allowed: an existing TOML file"),
+    ("unknown_key", {"scene.toml": HEAD + "[jet]\nflux = 20.0\n"}, EXIT_INPUT,
+     "error: scene.toml: jet.flux: unknown key; allowed: flux_nl_min, nozzle_diameter_mm, "),
+    ("string_for_number", {"scene.toml": HEAD + '[jet]\nflux_nl_min = "20"\n'}, EXIT_INPUT,
+     "error: scene.toml: jet.flux_nl_min: expected a number, got '20'; allowed: a number"),
+    ("inf_flux", {"scene.toml": HEAD + "[jet]\nflux_nl_min = inf\n"}, EXIT_INPUT,
+     "error: scene.toml: jet.flux_nl_min: inf is out of range; allowed: a positive finite "
+     "number"),
+    ("negative_modulus", {"scene.toml": HEAD + "[layers.HY]\nE_inf_MPa = -1.0\n"}, EXIT_INPUT,
+     "error: scene.toml: layers.HY.E_inf_MPa: -1.0 is out of range; allowed: a positive "
+     "finite number"),
+    ("nu_half", {"scene.toml": HEAD + "[layers.VE]\nnu = 0.5\n"}, EXIT_INPUT,
+     "error: scene.toml: layers.VE.nu: 0.5 is out of range; allowed: 0 <= nu < 0.5"),
+    ("zero_ramp", {"scene.toml": HEAD + "[schedule]\nramp_s = 0.0\n"}, EXIT_INPUT,
+     "error: scene.toml: schedule.ramp_s: 0.0 is out of range; allowed: > 0"),
+    ("negative_dt", {"scene.toml": HEAD + "[schedule]\ndt_ramp_s = -0.1\n"}, EXIT_INPUT,
+     "error: scene.toml: schedule.dt_ramp_s: -0.1 is out of range; allowed: a time step > 0"),
+    ("unknown_arch", {"scene.toml": HEAD + '[solver]\narch = "tpu"\n'}, EXIT_INPUT,
+     "error: scene.toml: solver.arch: unknown value 'tpu'; allowed: cpu, cuda, vulkan, auto"),
+    ("probe_not_a_node", {"scene.toml": HEAD + '[probes]\nnames = ["a"]\ndepth_mm = [0.3]\n'},
+     EXIT_INPUT, "error: scene.toml: probes.depth_mm[0]: 0.3 mm is not a node depth of the "
+     "lattice; allowed: node depths, nearest"),
+    ("snapshot_after_end", {"scene.toml": HEAD + "[outputs]\nsnapshot_times_s = [300.0]\n"},
+     EXIT_INPUT, "error: scene.toml: outputs.snapshot_times_s[0]: 300.0 s; allowed: 0 to 24.1 s "
+     "(ramp + dwell + return)"),
+    ("extends_missing", {"scene.toml": 'extends = "parent.toml"\n'}, EXIT_INPUT,
+     "error: scene.toml: extends: no such file {tmp}/parent.toml; allowed: paths relative to the "
+     "extending file"),
+    ("extends_cycle", {"scene.toml": 'extends = "b.toml"\n', "b.toml": 'extends = "scene.toml"\n'},
+     EXIT_INPUT, "error: {tmp}/b.toml: extends: cycle scene.toml -> b.toml -> scene.toml; allowed: a "
+     "chain of files without cycles"),
+    ("extends_latin1", {"scene.toml": 'extends = "b.toml"\n', "b.toml": b"# \xe9\n"},
+     EXIT_INPUT, "error: {tmp}/b.toml:1: (file): byte 0xe9 is not UTF-8; " + ALLOWED_UTF8),
+    ("set_unknown_key", {"scene.toml": HEAD}, EXIT_INPUT,
+     "error: scene.toml: jet.fluxx: unknown key; allowed: flux_nl_min"),
+    ("set_effect_out_of_bounds", {"scene.toml": HEAD + '[[effects]]\nkind = "second_maxwell"\n'
+                                  "E2_MPa = 1e-3\n"}, EXIT_INPUT,
+     "error: scene.toml: effects[0].E2_MPa: 5.0 is out of range; allowed: 0 to 1 MPa "
+     "(0 switches it off)"),
+    ("bool_for_number", {"scene.toml": HEAD + "[jet]\nwidth_mm = true\n"}, EXIT_INPUT,
+     "error: scene.toml: jet.width_mm: expected a number, got True; allowed: a number"),
 ]
+# extra command-line arguments of some cases
+SET = {"set_unknown_key": ["--set", "jet.fluxx=20"],
+       "set_effect_out_of_bounds": ["--set", "effects.0.E2_MPa=5.0"],
+       "effect_set_out_of_bounds": ["--set", "effects.0.tau_valve_s=50"]}
 
 
-@pytest.mark.parametrize("files, status, line", [c[1:] for c in SCENES],
-                         ids=[c[0] for c in SCENES])
-def test_malformed_scene_one_line(tmp_path, monkeypatch, capsys, files, status, line):
+@pytest.mark.parametrize("case, files, status, line", SCENES, ids=[c[0] for c in SCENES])
+def test_malformed_scene_one_line(tmp_path, monkeypatch, capsys, case, files, status, line):
     rc, out, err, new = run_cli(tmp_path, monkeypatch, capsys, files,
-                                ["run", "scene.toml", "--out", "out", "--quiet"])
+                                ["run", "scene.toml", "--out", "out", "--quiet",
+                                 *SET.get(case, [])])
     assert rc == status, err
-    assert_one_line(err, line)
+    assert_one_line(err, line.replace("{tmp}", str(tmp_path)))   # parents: their full path
     assert out == ""
     assert not new, new                     # refused at load time: not even out/
 
@@ -119,7 +219,7 @@ def test_taichi_not_started_for_a_bad_out(tmp_path):
 
 # --- malformed data files: `taichi-skin compare scene.toml data.csv --out out` ------------------
 GOOD_ROWS = "".join(f"{0.1 * i:.1f},{0.001 * i:.4f}\n" for i in range(26))
-PROTO = "# ramp_s = 1.0\n# dwell_s = 0.5\n# return_s = 1.0\n"
+H = "time_s,deflection_mm\n"
 DATA = [
     ("data_latin1", {"data.csv": b"# notes = \"caf\xe9\"\ntime_s,deflection_mm\n0,0\n1,1\n"},
      EXIT_INPUT, f"error: data.csv:1: file: byte 0xe9 is not UTF-8; {ALLOWED_UTF8}"),
@@ -132,16 +232,126 @@ DATA = [
      "error: data.csv: column 'time_s': the record ends at 2.5 s, after the scene's schedule "
      "(2 s, ramp + dwell + return of scene.toml); allowed: a record within the schedule, ramp_s, "
      "dwell_s and return_s in the file's metadata, or --set schedule.return_s=..."),
+    ("wrong_case_time", {"data.csv": "Time_s,deflection_mm\n" + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: column 'Time_s': wrong case: column names are "
+     'case-sensitive, use time_s; allowed: time_s, deflection_mm, flux_nl_min, '
+     'pressure_Pa, sigma_mm'),
+    ("wrong_case_unit", {"data.csv": "time_s,Deflection_MM\n" + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: column 'Deflection_MM': wrong case: column names are "
+     'case-sensitive, use deflection_mm; allowed: time_s, deflection_mm, '
+     'flux_nl_min, pressure_Pa, sigma_mm'),
+    ("no_unit", {"data.csv": "time,deflection_mm\n" + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: column 'time': no unit: units must be in the header, e.g. "
+     'time_s; allowed: time_s, deflection_mm, flux_nl_min, pressure_Pa, sigma_mm'),
+    ("unit_not_accepted", {"data.csv": "time_ms,deflection_mm\n" + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: column 'time_ms': unit not accepted, use time_s; allowed: "
+     'time_s, deflection_mm, flux_nl_min, pressure_Pa, sigma_mm'),
+    ("unknown_column", {"data.csv": "time_s,deflection_mm,temp_C\n" + GOOD_ROWS.replace("\n", ",20\n")},
+     EXIT_INPUT, "error: data.csv:1: column 'temp_C': unknown column; allowed: time_s, "
+     'deflection_mm, flux_nl_min, pressure_Pa, sigma_mm'),
+    ("missing_deflection", {"data.csv": "time_s\n" + "".join(f"{0.1*i:.1f}\n" for i in range(5))},
+     EXIT_INPUT, "error: data.csv:1: column 'deflection_mm': missing required column; allowed: "
+     'required time_s, deflection_mm; optional flux_nl_min or pressure_Pa, sigma_mm'),
+    ("duplicate_column", {"data.csv": "time_s,deflection_mm,deflection_mm\n0,0,0\n1,1,1\n"},
+     EXIT_INPUT, "error: data.csv:1: column 'deflection_mm': duplicate column; allowed: time_s, "
+     'deflection_mm, flux_nl_min, pressure_Pa, sigma_mm'),
+    ("semicolons", {"data.csv": "time_s;deflection_mm\n0;0\n1;1\n"},
+     EXIT_INPUT, "error: data.csv:1: column 'time_s;deflection_mm': fields are not "
+     'comma-separated; allowed: comma-separated columns time_s, deflection_mm, '
+     'flux_nl_min, pressure_Pa, sigma_mm'),
+    ("empty_file", {"data.csv": ""},
+     EXIT_INPUT, 'error: data.csv: file: empty: no header and no data rows; allowed: a header '
+     'line time_s,deflection_mm[,...] and data rows'),
+    ("header_only", {"data.csv": H},
+     EXIT_INPUT, 'error: data.csv:1: file: no data rows after the header; allowed: at least 2 '
+     'data rows'),
+    ("one_row", {"data.csv": H + "0,0\n"},
+     EXIT_INPUT, 'error: data.csv:1: file: only 1 data row after the header; allowed: at least '
+     '2 data rows'),
+    ("non_numeric", {"data.csv": H + "0,0\n0.1,abc\n0.2,0\n"},
+     EXIT_INPUT, "error: data.csv:3: column 'deflection_mm': non-numeric value 'abc'; allowed: "
+     'a decimal number'),
+    ("empty_value", {"data.csv": H + "0,0\n0.1,\n0.2,0\n"},
+     EXIT_INPUT, "error: data.csv:3: column 'deflection_mm': empty value; allowed: a decimal "
+     'number'),
+    ("nan_value", {"data.csv": H + "0,0\n0.1,nan\n0.2,0\n"},
+     EXIT_INPUT, "error: data.csv:3: column 'deflection_mm': value 'nan' is not finite; "
+     'allowed: finite numbers (no NaN/inf); leave the row out when it was not '
+     'measured'),
+    ("inf_value", {"data.csv": H + "0,0\n0.1,inf\n0.2,0\n"},
+     EXIT_INPUT, "error: data.csv:3: column 'deflection_mm': value 'inf' is not finite; "
+     'allowed: finite numbers (no NaN/inf); leave the row out when it was not '
+     'measured'),
+    ("time_backwards", {"data.csv": H + "0,0\n0.2,0\n0.1,0\n"},
+     EXIT_INPUT, "error: data.csv:4: column 'time_s': time goes backwards: 0.1 after 0.2; "
+     'allowed: strictly increasing time'),
+    ("duplicate_time", {"data.csv": H + "0,0\n0.1,0\n0.1,0\n"},
+     EXIT_INPUT, "error: data.csv:4: column 'time_s': duplicate time: 0.1 after 0.1; allowed: "
+     'strictly increasing time'),
+    ("too_many_fields", {"data.csv": H + "0,0\n0.1,0,5\n"},
+     EXIT_INPUT, 'error: data.csv:3: row: 3 fields, header has 2; allowed: one value per '
+     'column: time_s, deflection_mm'),
+    ("meta_after_header", {"data.csv": H + "0,0\n# subject = \"a\"\n0.1,0\n"},
+     EXIT_INPUT, 'error: data.csv:3: comment: metadata after the header; allowed: # key = value '
+     'lines before the header only'),
+    ("unknown_meta_key", {"data.csv": "# age = 30\n" + H + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: key 'age': unknown metadata key; allowed: subject, site, "
+     'ramp_s, dwell_s, return_s, flux_nl_min, notes'),
+    ("meta_not_toml", {"data.csv": "# subject = S01\n" + H + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: key 'subject': not a TOML value (Invalid value (at line 1, "
+     'column 11)); allowed: key = value with TOML values, strings quoted, e.g. '
+     'subject = "S01"'),
+    ("meta_twice", {"data.csv": "# subject = \"a\"\n# subject = \"b\"\n" + H + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:2: key 'subject': metadata key given twice; allowed: each key "
+     'once'),
+    ("protocol_incomplete", {"data.csv": "# ramp_s = 1.0\n" + H + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: key 'dwell_s': protocol incomplete: ramp_s given without "
+     'dwell_s, return_s; allowed: ramp_s, dwell_s and return_s together, or none of '
+     'them'),
+    ("protocol_after_record", {"data.csv": "# ramp_s = 1.0\n# dwell_s = 0.5\n# return_s = 10.0\n" + H + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:3: key 'return_s': protocol ramp+dwell+return = 11.5 s ends "
+     'after the record (last time 2.5 s, tolerance 0.215 s); allowed: a protocol '
+     'that fits inside the record'),
+    ("sidecar_contradicts", {"data.csv": "# subject = \"a\"\n" + H + GOOD_ROWS, "data.toml": "subject = \"b\"\n"},
+     EXIT_INPUT, "error: data.toml:1: key 'subject': 'b' contradicts 'a' in the header of "
+     'data.csv (line 1); allowed: the same value in both, or the key in one place'),
+    ("sidecar_syntax", {"data.csv": H + GOOD_ROWS, "data.toml": "subject = \n"},
+     EXIT_INPUT, 'error: data.toml: toml: Invalid value (at line 1, column 11); allowed: key = '
+     'value lines with TOML values'),
+    ("two_sidecars", {"data.csv": H + GOOD_ROWS, "data.toml": "", "data.csv.toml": ""},
+     EXIT_INPUT, 'error: data.csv: sidecar: both data.toml and data.csv.toml exist; allowed: '
+     'one sidecar <name>.toml or <name>.csv.toml'),
+    ("negative_flux", {"data.csv": "time_s,deflection_mm,flux_nl_min\n0,0,0\n0.1,0,-1\n"},
+     EXIT_INPUT, "error: data.csv:3: column 'flux_nl_min': negative flux: -1.0; allowed: "
+     'flux_nl_min >= 0'),
+    ("zero_sigma", {"data.csv": "time_s,deflection_mm,sigma_mm\n0,0,0.001\n0.1,0,0\n"},
+     EXIT_INPUT, "error: data.csv:3: column 'sigma_mm': sigma must be > 0: 0.0; allowed: "
+     'sigma_mm > 0'),
+    ("flux_and_pressure", {"data.csv": "time_s,deflection_mm,flux_nl_min,pressure_Pa\n0,0,0,0\n1,0,0,0\n"},
+     EXIT_INPUT, "error: data.csv:1: column 'pressure_Pa': both flux_nl_min and pressure_Pa "
+     'given; allowed: at most one load column, flux_nl_min or pressure_Pa'),
+    ("negative_ramp_meta", {"data.csv": "# ramp_s = -1.0\n" + H + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: key 'ramp_s': ramp must be > 0 s, got -1.0; allowed: "
+     'ramp_s > 0'),
+    ("text_meta_number", {"data.csv": "# subject = 3\n" + H + GOOD_ROWS},
+     EXIT_INPUT, "error: data.csv:1: key 'subject': must be a string, got 3; allowed: a quoted "
+     'TOML string, e.g. subject = "forearm"'),
+    ("empty_folder", {"data/notes.txt": "no csv here"}, EXIT_INPUT,
+     "error: data: folder: no *.csv files in it; allowed: a folder holding measurement CSV "
+     "files, or the files themselves"),
+    ("no_such_file", {}, EXIT_INPUT,
+     "error: data.csv: file: not found; allowed: an existing CSV file"),
 ]
+DATA_ARGS = {"empty_folder": "data"}
 SHORT = HEAD + ("[schedule]\nramp_s = 1.0\ndwell_s = 0.5\nreturn_s = 0.5\nadaptive = false\n"
                 "dt_ramp_s = 0.25\ndt_dwell_s = 0.25\ndt_return_s = 0.25\n")
 
 
-@pytest.mark.parametrize("files, status, line", [c[1:] for c in DATA],
-                         ids=[c[0] for c in DATA])
-def test_malformed_data_one_line(tmp_path, monkeypatch, capsys, files, status, line):
+@pytest.mark.parametrize("case, files, status, line", DATA, ids=[c[0] for c in DATA])
+def test_malformed_data_one_line(tmp_path, monkeypatch, capsys, case, files, status, line):
     rc, out, err, new = run_cli(tmp_path, monkeypatch, capsys, {"scene.toml": SHORT, **files},
-                                ["compare", "scene.toml", "data.csv", "--out", "out", "--quiet"])
+                                ["compare", "scene.toml", DATA_ARGS.get(case, "data.csv"),
+                                 "--out", "out", "--quiet"])
     assert rc == status, err
     assert_one_line(err, line)
     assert not new, new
@@ -233,3 +443,58 @@ def test_torn_last_line_is_dropped_and_said(tmp_path, monkeypatch, capsys):
                            "mid-write)")
     assert stdout.strip() == "wrote 3 pictures in out"
     assert {"out/load.png", "out/deflection.png", "out/cycles.png"} == new
+
+
+# --- accepted, with a warning or as it should be -------------------------------------------------
+def test_fixed_step_longer_than_its_phase_warns(tmp_path):
+    from taichi_skin.scene import load_scene
+    path = tmp_path / "scene.toml"
+    path.write_text(HEAD + "[schedule]\nadaptive = false\ndt_return_s = 1000.0\n")
+    with pytest.warns(UserWarning) as caught:
+        load_scene(path)
+    assert [str(w.message) for w in caught] == [
+        f"{path}: schedule.dt_return_s: 1000 s is longer than the return (14 s), which is then "
+        "a single step; allowed: a step no longer than its phase, or schedule.adaptive = true"]
+
+
+def test_adaptive_schedule_does_not_warn(tmp_path):
+    import warnings
+    from taichi_skin.scene import load_scene
+    path = tmp_path / "scene.toml"
+    path.write_text(HEAD + "[schedule]\nadaptive = true\ndt_return_s = 1000.0\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_scene(path)
+
+
+def test_sidecar_with_a_bom_is_read(tmp_path):
+    from taichi_skin.measurements import read_measurement
+    (tmp_path / "data.csv").write_text(H + GOOD_ROWS)
+    (tmp_path / "data.toml").write_bytes('\ufeffsubject = "S01"\nsite = "forearm"\n'.encode())
+    m = read_measurement(tmp_path / "data.csv")
+    assert (m.meta["subject"], m.meta["site"]) == ("S01", "forearm")
+
+
+@pytest.mark.parametrize("scale, words", [
+    (1000.0, "values up to 2500 mm, more than 20 mm (um labelled mm?); they are kept"),
+    (-1.0, "mostly negative (down to -2.5 mm); deflection is positive into the skin (sign "
+           "flipped?); they are kept"),
+])
+def test_implausible_data_warns(tmp_path, scale, words):
+    from taichi_skin.measurements import read_measurement
+    path = tmp_path / "data.csv"
+    path.write_text(H + "".join(f"{0.1 * i:.1f},{scale * 0.1 * i:g}\n" for i in range(26)))
+    with pytest.warns(UserWarning) as caught:
+        m = read_measurement(path)
+    assert [str(w.message) for w in caught] == [f"{path}: column 'deflection_mm': {words}"]
+    assert m.deflection_m[-1] == pytest.approx(scale * 2.5e-3)      # kept as written
+
+
+def test_plausible_data_does_not_warn(tmp_path):
+    import warnings
+    from taichi_skin.measurements import read_measurement
+    path = tmp_path / "data.csv"
+    path.write_text(H + GOOD_ROWS.replace("0.0000", "-0.0003"))      # a little noise below 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_measurement(path)

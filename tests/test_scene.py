@@ -282,7 +282,8 @@ def test_scene_module_does_not_import_taichi():
     # effects: to check effect parameters at load time (it imports taichi only to build them)
     assert "taichi" not in imported and imported <= {"copy", "json", "math", "re", "types",
                                                      "typing", "dataclasses", "pathlib",
-                                                     "numpy", "tomllib", "tomli", "effects"}
+                                                     "numpy", "tomllib", "tomli", "effects",
+                                                     "warnings"}
 
 
 def test_preset_override_after_round_trip():
