@@ -44,7 +44,8 @@ def run(scene, overrides: dict | None = None, out: str | Path | None = None, arc
             from .render import render_outputs
             render_outputs(outdir)
     except BaseException as exc:
-        exc.outdir = str(outdir)          # the CLI says where the record is
+        if (outdir / "timeseries.csv").exists() or (outdir / "summary.json").exists():
+            exc.outdir = str(outdir)      # the CLI says where the record is
         raise
     finally:
         release_outdir(lock)
