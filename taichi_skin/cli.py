@@ -46,10 +46,16 @@ def _overrides(args) -> dict:
     return ov
 
 
+def _load(args, overrides):
+    """The scene of the command line (a file, or the name of a shipped scene)."""
+    from .scene import load_scene
+    return load_scene(args.scene, overrides,
+                      allow_any_path=getattr(args, "allow_any_path", False))
+
+
 def cmd_run(args):
     from .api import run
-    from .scene import load_scene
-    scene = load_scene(args.scene, _overrides(args))
+    scene = _load(args, _overrides(args))
     res = run(scene, out=args.out, quiet=args.quiet)
     if res.status != "ok":     # not the success line: say how it ended and where the record is
         print(f"{scene.name}: {res.status}; {res.info['steps']} steps recorded in "
@@ -90,13 +96,12 @@ def _model_run(scene, quiet=True):
 
 def cmd_synth(args):
     from .measurements import check_noise_corr, synth_noise, write_measurement
-    from .scene import load_scene
     try:                                  # before the model run, not after it
         check_noise_corr(args.noise_corr, "--noise-corr")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    scene = load_scene(args.scene, _overrides(args))
+    scene = _load(args, _overrides(args))
     res = _model_run(scene, args.quiet)
     s = scene.schedule
     t = np.arange(0.0, s.total_s + 1e-9, 1.0 / args.rate_hz)
@@ -127,12 +132,11 @@ def _read_data(args, paths=None, say=True):
 
 def cmd_compare(args):
     from . import compare as cmp
-    from .scene import load_scene
     base_ov = _overrides(args)
     out_root = Path(args.out) if args.out else None
     worst = 0
     for m in _read_data(args):
-        scene = load_scene(args.scene, _record_overrides(m, base_ov))
+        scene = _load(args, _record_overrides(m, base_ov))
         _check_covered(scene, m)
         u = _model_run(scene, args.quiet).deflection_at(m.time_s)
         proto = m.protocol or scene.schedule
@@ -179,9 +183,8 @@ def _check_covered(scene, m):
 def cmd_fit(args):
     """Weighted least squares of --free parameters on the measurements (taichi_skin.fit)."""
     from .fit import FitError, fit
-    from .scene import load_scene
     ov = _overrides(args)
-    scene = load_scene(args.scene, ov)
+    scene = _load(args, ov)
 
     def pair(item, what):
         key, sep, val = item.partition("=")
@@ -254,9 +257,8 @@ def cmd_diagnose(args):
     """Which effect is missing from a fitted scene (taichi_skin.diagnose)."""
     from .diagnose import DiagnoseError, diagnose, diagnose_loop
     from .fit import FitError
-    from .scene import load_scene
     from .simulate import apply_overrides
-    scene = load_scene(args.scene, _overrides(args))
+    scene = _load(args, _overrides(args))
     try:
         free = [n.strip() for item in args.free for n in item.split(",") if n.strip()]
         added = []
@@ -315,17 +317,25 @@ def cmd_study(args):
 
 
 def build_parser():
+    from .version import __version__
     p = argparse.ArgumentParser(prog="taichi-skin", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"taichi-skin {__version__}")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     def common(q):
-        q.add_argument("scene", help="scene TOML file")
+        q.add_argument("scene", help="scene TOML file, or the name of a shipped scene")
+        any_path(q)
         q.add_argument("--lattice", choices=("tiny", "coarse", "standard", "fine"))
         q.add_argument("--arch", choices=("cpu", "cuda", "vulkan", "auto"))
         q.add_argument("--precision", choices=("f64", "f32"))
         q.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="override a scene key, e.g. --set schedule.dwell_s=2.0")
         q.add_argument("--quiet", action="store_true", help="no progress line")
+
+    def any_path(q):
+        q.add_argument("--allow-any-path", action="store_true",
+                       help="let `extends` and user effect files (Python code that runs) lie "
+                            "outside the scene's folder and the shipped scenes")
 
     def keep_spikes(q):
         q.add_argument("--keep-spikes", action="store_true",
@@ -356,7 +366,8 @@ def build_parser():
     q.add_argument("--out")
     q.set_defaults(func=cmd_compare)
     q = sub.add_parser("fit", help="fit parameters to measurements (weighted least squares)")
-    q.add_argument("scene", help="scene TOML file")
+    q.add_argument("scene", help="scene TOML file, or the name of a shipped scene")
+    any_path(q)
     q.add_argument("data", nargs="+", help="measurement CSV files or folders, fitted jointly")
     q.add_argument("--free", required=True, metavar="NAMES",
                    help="comma-separated: HY.E_inf_MPa,all.E1_MPa,all.eta_d_MPa_s,jet.width_mm")

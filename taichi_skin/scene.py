@@ -6,7 +6,8 @@ kept as written (mm, MPa, NL/min); SI values come from the helper properties (`L
 
 Loading (`load_scene`):
 - `extends = "parent.toml"` or `extends = ["a.toml", "b.toml"]` (merged left to right), paths
-  relative to the file. Tables are deep-merged and this file wins; arrays (`effects` included)
+  relative to the file, under the top scene's folder or the shipped scenes (`allow_any_path`
+  for others). A bare name (`young_in_vivo`) that is no file names a shipped scene. Tables are deep-merged and this file wins; arrays (`effects` included)
   are replaced whole.
 - `overrides` (flat dotted keys, `{"layers.HY.E_inf_MPa": 0.003}`) are applied to the merged raw
   dict before validation; the value None deletes a key.
@@ -660,7 +661,7 @@ def _effect_param(v, key, src) -> float:
     return x
 
 
-def _check_effects(scene: Scene, src: str):
+def _check_effects(scene: Scene, src: str, roots=None):
     """Every effect of a scene file resolves (a user file is Python code: it runs here, at load
     time), once per kind, its parameters within their Param bounds or at the off value."""
     from .effects import effect_class     # effects import numpy only; taichi when a run builds them
@@ -668,6 +669,11 @@ def _check_effects(scene: Scene, src: str):
     first: dict[str, int] = {}
     for i, e in enumerate(scene.effects):
         key = f"effects[{i}]"
+        file = base_dir / e.kind.rsplit(":", 1)[0] if ":" in e.kind else None
+        _check(file is None or _inside(file.resolve(), roots), src, f"{key}.kind",
+               f"{file} is outside the scene's folder (a user effect is Python code that runs)",
+               f"files under {roots and roots[0]} or the shipped scenes (--allow-any-path to "
+               "run others)")
         try:
             cls = effect_class(e.kind, base_dir)
         except ValueError as exc:
@@ -697,6 +703,9 @@ def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
     name = raw.get("name", Path(source).stem if source else None)
     _check(name is not None, src, "name", "missing", "a scene name")
     name = _str(name, "name", src)
+    _check(name.strip(". ") != "" and not set("/\\\0") & set(name) and ".." not in name,
+           src, "name", f"{_show(name)} is a path, not a name (it names the output folder)",
+           "a name without /, \\ or .. (outputs.directory or --out choose the folder)")
     names, size_xy, size_z = _rev(raw, src)
     _check_layer_names(raw, names, src)
     lattice = _lattice(raw, names, size_xy, src)
@@ -732,8 +741,31 @@ def _deep_merge(a: dict, b: dict) -> dict:
     return out
 
 
-def _read_chain(path: Path, chain: tuple[Path, ...], referrer: str | None) -> dict:
+def shipped_scenes_dir() -> Path:
+    """The scenes that come with taichi-skin: package data when installed, scenes/ in a checkout."""
+    inside = Path(__file__).resolve().parent / "scenes"
+    return inside if inside.is_dir() else Path(__file__).resolve().parents[1] / "scenes"
+
+
+def _scene_file(arg) -> Path:
+    """A path as given, or a bare name (young_in_vivo) of a shipped scene when no such file."""
+    path = Path(arg)
+    shipped = shipped_scenes_dir() / f"{arg}.toml"
+    if not path.exists() and path.name == str(arg) and not path.suffix and shipped.is_file():
+        return shipped
+    return path
+
+
+def _inside(path: Path, roots) -> bool:
+    return roots is None or any(path == r or r in path.parents for r in roots)
+
+
+def _read_chain(path: Path, chain: tuple[Path, ...], referrer: str | None, roots=None) -> dict:
     resolved = path.resolve()
+    if referrer is not None and not _inside(resolved, roots):
+        _fail(referrer, "extends", f"{path} is outside the scene's folder",
+              f"files under {roots[0]} or the shipped scenes {roots[1]} (--allow-any-path to "
+              "read others)")
     if resolved in chain:
         loop = " -> ".join(p.name for p in (*chain[chain.index(resolved):], resolved))
         _fail(referrer, "extends", f"cycle {loop}", "a chain of files without cycles")
@@ -745,7 +777,7 @@ def _read_chain(path: Path, chain: tuple[Path, ...], referrer: str | None) -> di
         raw = tomllib.loads(_read_text(resolved, str(path)))
     except tomllib.TOMLDecodeError as e:
         _fail(str(path), "(toml)", str(e), "valid TOML")
-    return _resolve_extends(raw, resolved.parent, str(path), (*chain, resolved))
+    return _resolve_extends(raw, resolved.parent, str(path), (*chain, resolved), roots)
 
 
 def _read_text(path: Path, src: str) -> str:
@@ -763,7 +795,8 @@ def _read_text(path: Path, src: str) -> str:
               "a UTF-8 text file (save it as UTF-8)")
 
 
-def _resolve_extends(raw: dict, base_dir: Path, src: str, chain: tuple[Path, ...]) -> dict:
+def _resolve_extends(raw: dict, base_dir: Path, src: str, chain: tuple[Path, ...],
+                     roots=None) -> dict:
     parents = raw.pop("extends", [])
     if isinstance(parents, str):
         parents = [parents]
@@ -772,7 +805,7 @@ def _resolve_extends(raw: dict, base_dir: Path, src: str, chain: tuple[Path, ...
            "a path or an array of paths (merged left to right)")
     merged = {}
     for p in parents:
-        merged = _deep_merge(merged, _read_chain(base_dir / p, chain, src))
+        merged = _deep_merge(merged, _read_chain(base_dir / p, chain, src, roots))
     return _deep_merge(merged, raw)
 
 
@@ -805,18 +838,25 @@ def _apply_overrides(raw: dict, overrides: dict, src: str):
             del container[key]
 
 
-def load_scene(path_or_dict, overrides: dict | None = None) -> Scene:
-    """Load a scene file (or raw dict, `extends` relative to the cwd), apply overrides, validate."""
+def load_scene(path_or_dict, overrides: dict | None = None, allow_any_path: bool = False) -> Scene:
+    """Load a scene file (or raw dict, `extends` relative to the cwd), apply overrides, validate.
+
+    A bare name (`young_in_vivo`) that is no file names a shipped scene. `extends` and user
+    effect files must lie under the scene's folder (the cwd for a dict) or the shipped scenes,
+    unless allow_any_path."""
     if isinstance(path_or_dict, dict):
         source = None
-        raw = _resolve_extends(copy.deepcopy(path_or_dict), Path.cwd(), "<dict>", ())
+        roots = None if allow_any_path else (Path.cwd().resolve(), shipped_scenes_dir())
+        raw = _resolve_extends(copy.deepcopy(path_or_dict), Path.cwd(), "<dict>", (), roots)
     else:
-        source = str(path_or_dict)
-        raw = _read_chain(Path(path_or_dict), (), None)
+        path = _scene_file(path_or_dict)
+        source = str(path)
+        roots = None if allow_any_path else (path.resolve().parent, shipped_scenes_dir())
+        raw = _read_chain(path, (), None, roots)
     _apply_overrides(raw, overrides or {}, source or "<dict>")
     scene = scene_from_dict(raw, source)
     if source is not None:     # a file's values are the user's: a fit's members may leave bounds
-        _check_effects(scene, source)
+        _check_effects(scene, source, roots)
         _warn_long_steps(scene.schedule, source)
     return scene
 

@@ -163,20 +163,39 @@ SCENES = [
                                   "E2_MPa = 1e-3\n"}, EXIT_INPUT,
      "error: scene.toml: effects[0].E2_MPa: 5.0 is out of range; allowed: 0 to 1 MPa "
      "(0 switches it off)"),
+    ("name_with_slash", {"scene.toml": HEAD.replace('"case"', '"../../x"')}, EXIT_INPUT,
+     "error: scene.toml: name: '../../x' is a path, not a name (it names the output folder); "
+     "allowed: a name without /, \\ or .. (outputs.directory or --out choose the folder)"),
+    ("name_absolute", {"scene.toml": HEAD.replace('"case"', '"/tmp/x"')}, EXIT_INPUT,
+     "error: scene.toml: name: '/tmp/x' is a path, not a name"),
+    ("name_dots", {"scene.toml": HEAD.replace('"case"', '".."')}, EXIT_INPUT,
+     "error: scene.toml: name: '..' is a path, not a name"),
+    ("extends_outside", {"scene.toml": 'extends = "/etc/passwd"\n'}, EXIT_INPUT,
+     "error: scene.toml: extends: /etc/passwd is outside the scene's folder; allowed: files "
+     f"under {{tmp}} or the shipped scenes {ROOT / 'scenes'} (--allow-any-path to read others)"),
+    ("extends_dotdot", {"scene.toml": 'extends = "../p.toml"\n'}, EXIT_INPUT,
+     "error: scene.toml: extends: {tmp}/../p.toml is outside the scene's folder; allowed: "),
+    ("effect_outside", {"scene.toml": HEAD + '[[effects]]\nkind = "../x.py:E"\n'}, EXIT_INPUT,
+     "error: scene.toml: effects[0].kind: ../x.py is outside the scene's folder (a user effect "
+     "is Python code that runs); allowed: files under {tmp} or the shipped scenes "
+     "(--allow-any-path to run others)"),
+    ("shipped_scene_by_name", {}, EXIT_INPUT,
+     f"error: {ROOT / 'scenes' / 'young_in_vivo.toml'}: jet.fluxx: unknown key; allowed: "),
     ("bool_for_number", {"scene.toml": HEAD + "[jet]\nwidth_mm = true\n"}, EXIT_INPUT,
      "error: scene.toml: jet.width_mm: expected a number, got True; allowed: a number"),
 ]
 # extra command-line arguments of some cases
 SET = {"set_unknown_key": ["--set", "jet.fluxx=20"],
+       "shipped_scene_by_name": ["--set", "jet.fluxx=20"],
        "set_effect_out_of_bounds": ["--set", "effects.0.E2_MPa=5.0"],
        "effect_set_out_of_bounds": ["--set", "effects.0.tau_valve_s=50"]}
 
 
 @pytest.mark.parametrize("case, files, status, line", SCENES, ids=[c[0] for c in SCENES])
 def test_malformed_scene_one_line(tmp_path, monkeypatch, capsys, case, files, status, line):
+    scene = "young_in_vivo" if case == "shipped_scene_by_name" else "scene.toml"
     rc, out, err, new = run_cli(tmp_path, monkeypatch, capsys, files,
-                                ["run", "scene.toml", "--out", "out", "--quiet",
-                                 *SET.get(case, [])])
+                                ["run", scene, "--out", "out", "--quiet", *SET.get(case, [])])
     assert rc == status, err
     assert_one_line(err, line.replace("{tmp}", str(tmp_path)))   # parents: their full path
     assert out == ""
@@ -498,3 +517,32 @@ def test_plausible_data_does_not_warn(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         read_measurement(path)
+
+
+# --- paths ------------------------------------------------------------------------------------------
+def test_allow_any_path_reads_a_parent_outside(tmp_path):
+    from taichi_skin.scene import SceneError, load_scene
+    (tmp_path / "p.toml").write_text(HEAD)
+    (tmp_path / "a").mkdir()
+    scene = tmp_path / "a" / "scene.toml"
+    scene.write_text('extends = "../p.toml"\n')
+    with pytest.raises(SceneError, match="extends: .* is outside the scene's folder"):
+        load_scene(scene)
+    assert load_scene(scene, allow_any_path=True).name == "case"
+
+
+def test_a_shipped_scene_by_name(tmp_path, monkeypatch):
+    from taichi_skin.scene import load_scene
+    monkeypatch.chdir(tmp_path)                          # no young_in_vivo here
+    s = load_scene("young_in_vivo")
+    assert s.source == str(ROOT / "scenes" / "young_in_vivo.toml") and s.name == "young_in_vivo"
+
+
+def test_version(capsys):
+    from taichi_skin import __version__
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    text = (ROOT / "pyproject.toml").read_text()
+    assert f'version = "{__version__}"' in text
+    assert capsys.readouterr().out.strip() == f"taichi-skin {__version__}"

@@ -9,6 +9,8 @@ one), and one hook into the simulation:
 - "material": a change to the per-layer Zener parameters before the run;
 - "measurement": a transform of the predicted deflection before it meets the data.
 A user effect is one Python file with a class deriving from `Effect`, named in a scene as
-`[[effects]] kind = "my_effects.py:Crosslinks"` (path relative to the scene file).
+`[[effects]] kind = "my_effects.py:Crosslinks"` (path relative to the scene file, under its
+folder unless --allow-any-path). The file is Python code and runs with your rights when the
+scene loads: use only files you trust.
 """
 from .base import Effect, Param, build_effects, effect_class, registry  # noqa: F401
