@@ -9,12 +9,16 @@ from __future__ import annotations
 import math
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 
 import os
 
 import numpy as np
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
 
 from . import jet as jetmod
 from .lattice import build_lattice

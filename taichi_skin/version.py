@@ -9,10 +9,10 @@ from pathlib import Path
 def _version() -> str:
     """pyproject.toml beside the package wins: an editable install's metadata can be stale."""
     path = Path(__file__).resolve().parents[1] / "pyproject.toml"
-    if path.is_file():
-        m = re.search(r'^version\s*=\s*"([^"]+)"', path.read_text(encoding="utf-8"), re.M)
-        if m:
-            return m.group(1)
+    text = path.read_text(encoding="utf-8") if path.is_file() else ""
+    m = re.search(r'^version\s*=\s*"([^"]+)"', text, re.M)
+    if m and re.search(r'^name\s*=\s*"taichi-skin"', text, re.M):     # our own pyproject
+        return m.group(1)
     try:
         return metadata.version("taichi-skin")
     except metadata.PackageNotFoundError:

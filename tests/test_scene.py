@@ -290,7 +290,10 @@ def test_preset_override_after_round_trip():
     """A scene written out and overridden with another preset gets that preset's cells (the
     fit's finer-lattice check and the diagnosis's error floor rely on it); keys set apart
     from the preset stay."""
-    import tomllib
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
     from taichi_skin.simulate import apply_overrides
     young = Path(__file__).resolve().parents[1] / "scenes" / "young_in_vivo.toml"
     tiny = load_scene(young, {"lattice.preset": "tiny"})
