@@ -89,6 +89,20 @@ def cmd_render(args):
     return EXIT_OK
 
 
+def _writable(folder: Path):
+    """An output folder that can be written (it is created), said before any model runs."""
+    from .records import claim_outdir, release_outdir
+    release_outdir(claim_outdir(folder))
+
+
+def _writable_file(path: Path):
+    """A file to write in an existing folder, said before any model runs."""
+    from .records import OutputError
+    if path.is_dir() or not path.parent.is_dir():
+        problem = "is a folder" if path.is_dir() else f"its folder {path.parent} does not exist"
+        raise OutputError(f"{path}: -o: {problem}; allowed: a file path in an existing folder")
+
+
 def _model_run(scene, quiet=True):
     from .api import run
     return run(scene, quiet=quiet, write=False)
@@ -102,6 +116,7 @@ def cmd_synth(args):
         print(f"error: {exc}", file=sys.stderr)
         return 2
     scene = _load(args, _overrides(args))
+    _writable_file(Path(args.o))
     res = _model_run(scene, args.quiet)
     s = scene.schedule
     t = np.arange(0.0, s.total_s + 1e-9, 1.0 / args.rate_hz)
@@ -134,6 +149,8 @@ def cmd_compare(args):
     from . import compare as cmp
     base_ov = _overrides(args)
     out_root = Path(args.out) if args.out else None
+    if out_root:
+        _writable(out_root)
     worst = 0
     for m in _read_data(args):
         scene = _load(args, _record_overrides(m, base_ov))
@@ -212,6 +229,7 @@ def cmd_fit(args):
             except ValueError:
                 raise FitError(f"--bound {item!r}: not numbers") from None
         out = Path(args.out) if args.out else Path(scene.outputs.directory) / f"{scene.name}_fit"
+        _writable(out)
         holdout = _read_data(args, args.holdout, say=False) if args.holdout else None
         res = fit(scene, _read_data(args), free, start=start or None, bounds=bounds or None,
                   lattice=None, max_iter=args.max_iter, holdout=holdout, out=out,
@@ -281,6 +299,8 @@ def cmd_diagnose(args):
         cands = [c.strip() for c in args.candidates.split(",")] if args.candidates else None
         floor = False if args.no_floor else True
         out = Path(args.out) if args.out else None
+        if out:
+            _writable(out)
         data = _read_data(args)
         if args.rounds > 1:
             results = diagnose_loop(scene, data, free, rounds=args.rounds, candidates=cands,

@@ -35,6 +35,7 @@ import os
 import re
 import socket
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -611,6 +612,8 @@ def _take_lock(lock: Path, retry: bool = True) -> Path:
         here = h.get("host") == socket.gethostname()
         if retry and here and "pid" in h and not _alive(h["pid"]):
             lock.unlink(missing_ok=True)           # stale: its run is gone
+            warnings.warn(f"{lock.parent}: output folder: took over the lock of pid {h['pid']} "
+                          f"on {h['host']} (that process is gone)", stacklevel=3)
             return _take_lock(lock, retry=False)
         who = (f"pid {h.get('pid', '?')} on {h.get('host', '?')} since {h.get('since', '?')}"
                if h else "an unreadable lock")

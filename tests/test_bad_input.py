@@ -546,3 +546,25 @@ def test_version(capsys):
     text = (ROOT / "pyproject.toml").read_text()
     assert f'version = "{__version__}"' in text
     assert capsys.readouterr().out.strip() == f"taichi-skin {__version__}"
+
+
+@pytest.mark.parametrize("argv, line", [
+    (["compare", "scene.toml", "data.csv", "--out", "f/out"],
+     "error: f/out: output folder: is under the file f; allowed: a folder path (created if "
+     "missing)"),
+    (["fit", "scene.toml", "data.csv", "--free", "HY.E_inf_MPa", "--out", "f"],
+     "error: f: output folder: is a file; allowed: a folder path (created if missing)"),
+    (["diagnose", "scene.toml", "data.csv", "--free", "HY.E_inf_MPa", "--out", "f/x"],
+     "error: f/x: output folder: is under the file f; allowed: a folder path (created if "
+     "missing)"),
+    (["synth", "scene.toml", "-o", "no/data.csv"],
+     "error: no/data.csv: -o: its folder no does not exist; allowed: a file path in an "
+     "existing folder"),
+], ids=["compare", "fit", "diagnose", "synth"])
+def test_other_commands_check_their_output_first(tmp_path, monkeypatch, capsys, argv, line):
+    """Said before the model runs: the exit status is the folder's, not the solver's."""
+    files = {"scene.toml": SHORT, "f": "x", "data.csv": H + GOOD_ROWS}
+    rc, _, err, new = run_cli(tmp_path, monkeypatch, capsys, files, [*argv, "--quiet"])
+    assert rc == EXIT_OUTPUT
+    assert_one_line(err, line)
+    assert not new

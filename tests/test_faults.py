@@ -197,7 +197,9 @@ def test_second_run_into_a_locked_folder(here, capsys):
                           "since ")
     assert err.endswith("; allowed: another --out, or wait for that run (remove "
                         "out/.taichi-skin.lock if it is gone)")
-    lock = records.claim_outdir(here / "out")               # stale now: taken over
+    with pytest.warns(UserWarning, match=f"took over the lock of pid {holder.pid} on {host} "
+                      r"\(that process is gone\)"):
+        lock = records.claim_outdir(here / "out")           # stale now: taken over
     assert json.loads(lock.read_text())["pid"] == os.getpid()
     records.release_outdir(lock)
     assert not lock.exists()
