@@ -149,12 +149,14 @@ def cmd_compare(args):
     from . import compare as cmp
     base_ov = _overrides(args)
     out_root = Path(args.out) if args.out else None
+    data = _read_data(args)             # data and scenes first: a bad one leaves no folder
+    scenes = [_load(args, _record_overrides(m, base_ov)) for m in data]
+    for scene, m in zip(scenes, data):
+        _check_covered(scene, m)
     if out_root:
         _writable(out_root)
     worst = 0
-    for m in _read_data(args):
-        scene = _load(args, _record_overrides(m, base_ov))
-        _check_covered(scene, m)
+    for m, scene in zip(data, scenes):
         u = _model_run(scene, args.quiet).deflection_at(m.time_s)
         proto = m.protocol or scene.schedule
         met = cmp.metrics(m.time_s, m.deflection_m, u, proto, m.sigma_m)
@@ -229,9 +231,10 @@ def cmd_fit(args):
             except ValueError:
                 raise FitError(f"--bound {item!r}: not numbers") from None
         out = Path(args.out) if args.out else Path(scene.outputs.directory) / f"{scene.name}_fit"
-        _writable(out)
         holdout = _read_data(args, args.holdout, say=False) if args.holdout else None
-        res = fit(scene, _read_data(args), free, start=start or None, bounds=bounds or None,
+        data = _read_data(args)
+        _writable(out)
+        res = fit(scene, data, free, start=start or None, bounds=bounds or None,
                   lattice=None, max_iter=args.max_iter, holdout=holdout, out=out,
                   quiet=args.quiet,
                   check_lattice=_check_lattice(args.check_lattice, scene),
@@ -299,9 +302,9 @@ def cmd_diagnose(args):
         cands = [c.strip() for c in args.candidates.split(",")] if args.candidates else None
         floor = False if args.no_floor else True
         out = Path(args.out) if args.out else None
+        data = _read_data(args)
         if out:
             _writable(out)
-        data = _read_data(args)
         if args.rounds > 1:
             results = diagnose_loop(scene, data, free, rounds=args.rounds, candidates=cands,
                                     out=out, fit_base=False, confirm_mode=args.confirm,

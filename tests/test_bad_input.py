@@ -563,7 +563,8 @@ def test_version(capsys):
 ], ids=["compare", "fit", "diagnose", "synth"])
 def test_other_commands_check_their_output_first(tmp_path, monkeypatch, capsys, argv, line):
     """Said before the model runs: the exit status is the folder's, not the solver's."""
-    files = {"scene.toml": SHORT, "f": "x", "data.csv": H + GOOD_ROWS}
+    within = "".join(f"{0.1 * i:.1f},{0.001 * i:.4f}\n" for i in range(21))   # 0 to 2 s
+    files = {"scene.toml": SHORT, "f": "x", "data.csv": H + within}
     rc, _, err, new = run_cli(tmp_path, monkeypatch, capsys, files, [*argv, "--quiet"])
     assert rc == EXIT_OUTPUT
     assert_one_line(err, line)
