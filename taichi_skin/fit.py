@@ -621,6 +621,27 @@ def _gauss_newton_optimum(J, r) -> float:
     return float(np.sum((r + J @ d) ** 2))
 
 
+def effect_default_bounds(scene, params, start) -> dict:
+    """Default bounds of effect parameters kept inside their Param bounds: a scene file is
+    checked against those when it loads, so the fitted scene must lie within them."""
+    from .effects import effect_class
+    base_dir = Path(scene.source).parent if scene.source else None
+    out = {}
+    for p in params:
+        parts = p.keys[0].split(".")
+        if len(p.keys) != 1 or parts[0] != "effects" or len(parts) != 3:
+            continue
+        par = effect_class(scene.effects[int(parts[1])].kind, base_dir).params.get(parts[2])
+        s = start[p.name]
+        if par is None or s == 0:
+            continue
+        a, c = sorted((s / DEFAULT_BOUND_FACTOR, s * DEFAULT_BOUND_FACTOR))
+        a, c = max(a, min(par.lower, par.off)), min(c, max(par.upper, par.off))
+        if a < s < c:                   # else _bounds says what is wrong with the start
+            out[p.name] = (a, c)
+    return out
+
+
 def _bounds(params, start, bounds):
     lo, hi = [], []
     for p in params:
@@ -782,6 +803,7 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     if unknown:
         raise FitError(f"bounds for parameters that are not free: {sorted(unknown)}")
     p_start = {p.name: float((start or {}).get(p.name, p.value)) for p in params}
+    bounds = {**effect_default_bounds(base, params, p_start), **(bounds or {})}
     lo, hi = _bounds(params, p_start, bounds)
     p0 = np.array([p_start[p.name] for p in params])
     groups = _groups(base, ms)

@@ -228,6 +228,19 @@ def test_a_negative_parameter_keeps_its_sign(scene, data):
         F.fit(start, [noisy], [name], bounds={name: (-1.0, 0.5)}, max_iter=1)
 
 
+def test_default_bounds_of_an_effect_stay_inside_its_param_bounds(scene):
+    """A fitted scene file must load again (scene files are checked against the effects'
+    Param bounds): a drift from 1 um/s may go up to 50 um/s, its Param's upper bound, not to
+    1 x 100."""
+    from taichi_skin.simulate import apply_overrides
+    sc = apply_overrides(scene, {"effects": [{"kind": "sensor_drift", "drift_um_per_s": 1.0}]})
+    name = "effects.0.drift_um_per_s"
+    bounds = F.effect_default_bounds(sc, [F.resolve_free(sc, name)], {name: 1.0})
+    assert bounds == {name: pytest.approx((0.01, 50.0))}
+    assert F.effect_default_bounds(sc, [F.resolve_free(sc, name)], {name: -0.2}) == \
+        {name: pytest.approx((-20.0, -0.002))}                 # inside: the usual defaults
+
+
 def test_a_fit_settles_where_its_forecast_gains_nothing(fit_off, scene, data):
     """settle_gain: the 30 %-off fit stops at the first accepted iterate whose Gauss-Newton
     forecast gains less than 0.1 x the reduced chi2, evaluations earlier than the optimiser's
