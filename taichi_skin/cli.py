@@ -480,13 +480,17 @@ def main(argv=None):
         return _say(f"error: {exc}", EXIT_OUTPUT)
     except RecordWriteError as exc:
         return _say(f"error: {exc}", EXIT_WRITE)
+    except OSError as exc:            # a write of compare, fit or diagnose (a full disk)
+        where = f"{exc.filename}: " if exc.filename else ""
+        return _say(f"error: {where}{exc.strerror or exc}", EXIT_WRITE)
     except ConvergenceError as exc:
         where = getattr(exc, "outdir", None)
         kept = f"; the record so far is in {where}" if where else ""
         return _say(f"solver stopped: {exc}{kept}", EXIT_SOLVER)
     except KeyboardInterrupt as exc:
         where = getattr(exc, "outdir", None)
-        kept = f"; the record so far is in {where}" if where else "; nothing was written"
+        kept = f"; the record so far is in {where}" if where else \
+            "; nothing was written" if args.cmd == "run" else ""
         return _say(f"interrupted{kept}", EXIT_INTERRUPTED)
     finally:
         warnings.formatwarning = shown

@@ -70,10 +70,10 @@ def _load(outdir: Path) -> dict:
     data: dict[str, Any] = {"ts": None, "lat": None, "summary": None, "snaps": []}
     data["ts"], data["ts_note"] = _timeseries_or_note(outdir)
     if (outdir / records.LATTICE_NPZ).exists():
-        data["lat"] = records.read_lattice(outdir)
+        data["lat"] = _readable(records.read_lattice, outdir, records.LATTICE_NPZ)
     if (outdir / records.SUMMARY).exists():
-        data["summary"] = records.read_summary(outdir)
-    data["snaps"] = records.read_snapshots(outdir)
+        data["summary"] = _readable(records.read_summary, outdir, records.SUMMARY)
+    data["snaps"] = _readable(records.read_snapshots, outdir, records.SNAPSHOT_DIR) or []
     summ, lat = data["summary"] or {}, data["lat"] or {}
     data["scene"] = (summ.get("scene") or lat.get("scene_name") or outdir.name) + _ending(summ)
     probes = summ.get("probes") or {}
@@ -89,6 +89,17 @@ def _load(outdir: Path) -> dict:
         lat.get("layer_names", []), lat.get("layer_thickness_mm", []))]
     data["layer_names"] = [l["name"] for l in layers]
     return data
+
+
+def _readable(read, outdir: Path, name: str):
+    """read(outdir), or None and a warning naming the file when it cannot be read."""
+    try:
+        return read(outdir)
+    except Exception as e:          # a damaged file spares the pictures that do not need it
+        what = " ".join(str(e).split())
+        warnings.warn(f"render: {outdir / name}: unreadable ({type(e).__name__}: {what}); the "
+                      "pictures that need it are left out", RuntimeWarning, stacklevel=3)
+        return None
 
 
 def _timeseries_or_note(outdir: Path):

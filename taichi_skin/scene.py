@@ -771,7 +771,8 @@ def _read_chain(path: Path, chain: tuple[Path, ...], referrer: str | None, roots
         _fail(referrer, "extends", f"cycle {loop}", "a chain of files without cycles")
     if not resolved.is_file():
         if referrer is None:
-            _fail(str(path), "(file)", "no such scene file", "an existing TOML file")
+            _fail(str(path), "(file)", "a folder, not a scene file" if path.is_dir() else
+                  "no such scene file", "an existing TOML file")
         _fail(referrer, "extends", f"no such file {path}", "paths relative to the extending file")
     try:
         raw = tomllib.loads(_read_text(resolved, str(path)))

@@ -123,6 +123,8 @@ SCENES = [
     ("toml_syntax", {"scene.toml": HEAD + "[jet\n"}, EXIT_INPUT,
      "error: scene.toml: (toml): Expected ']' at the end of a table declaration (at line 5, "
      "column 5); allowed: valid TOML"),
+    ("scene_is_a_folder", {"scene.toml/x": "x"}, EXIT_INPUT,
+     "error: scene.toml: (file): a folder, not a scene file; allowed: an existing TOML file"),
     ("no_such_scene", {}, EXIT_INPUT,
      "error: scene.toml: (file): no such scene file; allowed: an existing TOML file"),
     ("unknown_key", {"scene.toml": HEAD + "[jet]\nflux = 20.0\n"}, EXIT_INPUT,
@@ -569,3 +571,14 @@ def test_other_commands_check_their_output_first(tmp_path, monkeypatch, capsys, 
     assert rc == EXIT_OUTPUT
     assert_one_line(err, line)
     assert not new
+
+
+def test_damaged_summary_render(tmp_path, monkeypatch, capsys):
+    """An unreadable summary.json spares the pictures that do not need it, and says so."""
+    out = record(tmp_path / "out")
+    (out / "summary.json").write_text('{"status": "ok", ')
+    rc, stdout, err, new = run_cli(tmp_path, monkeypatch, capsys, {}, ["render", "out"])
+    assert rc == EXIT_NOT_OK
+    assert err.splitlines()[0].startswith("warning: out/summary.json: unreadable (JSONDecodeError: ")
+    assert err.splitlines()[0].endswith("; the pictures that need it are left out")
+    assert new == {"out/load.png", "out/deflection.png", "out/cycles.png"}
