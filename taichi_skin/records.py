@@ -28,12 +28,15 @@ Sign conventions (PHYSICS.md section 7, paper Table 2):
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
 import re
+import signal
 import socket
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -371,14 +374,17 @@ class Recorder:
                              f"u_z {uz.size}, sigma_zz {szz.size}")
         row = (float(t_s), str(phase), float(p0_Pa), uz.copy(), szz.copy(),
                int(iterations), float(residual))
-        self._rows.append(row)
+        out = None
         if self._csv is not None:
             out = [_fmt(t_s), str(phase), _fmt(p0_Pa)]
             for a, b in zip(uz, szz):
                 out += [_fmt(a * 1e3), _fmt(-a * 1e3), _fmt(b)]
             out += [str(int(iterations)), _fmt(residual)]
-            self._csv.writerow(out)
-            self._csv_file.flush()
+        with _whole_row():          # summary.json and timeseries.csv then hold the same rows
+            self._rows.append(row)
+            if out is not None:
+                self._csv.writerow(out)
+                self._csv_file.flush()
 
     # -- fields
     def snapshot(self, t_s, label, u_m, cauchy_Pa) -> Path:
@@ -530,6 +536,22 @@ def summarize_rows(rows, meta: dict, snapshots: list | None = None) -> dict:
 
 
 # --------------------------------------------------------------------------- output folder
+
+@contextlib.contextmanager
+def _whole_row():
+    """A Ctrl-C that lands while one row is written waits until the row is whole."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    old = signal.signal(signal.SIGINT, lambda *a: caught.append(a))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+        if caught and callable(old):
+            old(*caught[0])             # Python's own handler raises KeyboardInterrupt
+
 
 class RecordError(ValueError):
     """A record file that cannot be read (one line: file, line, problem, what is allowed)."""

@@ -229,3 +229,28 @@ def test_compare_record_not_from_zero_and_longer_than_its_protocol(here, monkeyp
                            "protocol (2.5 s); the extra samples are kept")
     assert out.startswith("data: RMSE ") and out.strip().endswith("-> out/compare/data")
     assert (here / "out" / "compare" / "data" / "metrics.json").is_file()
+
+
+def test_real_ctrl_c_from_outside(tmp_path):
+    """SIGINT sent to a running `taichi-skin run` (it may land inside a kernel): exit 130, the
+    terminal says how it ended, summary.json agrees with the rows on disk."""
+    import time
+    long = SCENE.replace("dt_ramp_s = 0.25", "dt_ramp_s = 0.002") + DATA_ONLY
+    (tmp_path / "scene.toml").write_text(long)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "taichi_skin.cli", *RUN], cwd=tmp_path, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    csv = tmp_path / "out" / "timeseries.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and p.poll() is None and \
+            (not csv.is_file() or csv.read_text().count("\n") < 5):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == EXIT_INTERRUPTED, err
+    summ = json.loads((tmp_path / "out" / "summary.json").read_text())
+    t = _rows(tmp_path / "out")
+    assert summ["status"].startswith("interrupted at t = ") and summ["n_steps"] == len(t) >= 5
+    assert "max deflection" not in out
+    assert err.strip().splitlines()[-1] == (f"fault: {summ['status']}; {len(t) - 1} steps "
+                                            "recorded in out (summary.json says so)")
