@@ -53,10 +53,12 @@ def run(scene, overrides: dict | None = None, out: str | Path | None = None, arc
     return res
 
 
-def _ended(exc: BaseException) -> str:
-    """The summary status of a run that raised."""
+def _ended(exc: BaseException, rec) -> str:
+    """The summary status of a run that raised (a Ctrl-C names the last recorded step)."""
     if isinstance(exc, KeyboardInterrupt):
-        return "interrupted before the first step"
+        s = rec.summary()
+        return ("interrupted before the first step" if s["n_steps"] <= 1 else
+                f"interrupted at t = {s['end_of_return']['time_s']:.4g} s")
     return f"failed: {exc}" if str(exc) else f"failed: {type(exc).__name__}"
 
 
@@ -79,7 +81,7 @@ def _run_recorded(scene, outdir, arch, precision, quiet):
         rec.close({"versions": _versions(), **sim.info}, status=f"failed: {exc}")
         raise RecordWriteError(_write_failure(exc, rec)) from exc
     except BaseException as exc:      # keep everything written so far, say why it stopped
-        rec.close({"versions": _versions(), **sim.info}, status=_ended(exc))
+        rec.close({"versions": _versions(), **sim.info}, status=_ended(exc, rec))
         raise
     extra = {"wall_time_s": res.wall_s, "versions": _versions(), **res.info}
     rec.close(extra, status=res.status)

@@ -58,8 +58,9 @@ def cmd_run(args):
     scene = _load(args, _overrides(args))
     res = run(scene, out=args.out, quiet=args.quiet)
     if res.status != "ok":     # not the success line: say how it ended and where the record is
+        said = " (summary.json says so)" if "json" in scene.outputs.formats else ""
         print(f"{scene.name}: {res.status}; {res.info['steps']} steps recorded in "
-              f"{res.info['outdir']} (summary.json says so)", file=sys.stderr)
+              f"{res.info['outdir']}{said}", file=sys.stderr)
         return EXIT_INTERRUPTED if res.status.startswith("interrupted") else EXIT_NOT_OK
     d = res.deflection_m
     print(f"{scene.name}: max deflection {d.max() * 1e3:.4f} mm at t = "

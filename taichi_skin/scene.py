@@ -7,8 +7,11 @@ kept as written (mm, MPa, NL/min); SI values come from the helper properties (`L
 Loading (`load_scene`):
 - `extends = "parent.toml"` or `extends = ["a.toml", "b.toml"]` (merged left to right), paths
   relative to the file, under the top scene's folder or the shipped scenes (`allow_any_path`
-  for others). A bare name (`young_in_vivo`) that is no file names a shipped scene. Tables are deep-merged and this file wins; arrays (`effects` included)
-  are replaced whole.
+  for others). Tables are deep-merged and this file wins; arrays (`effects` included) are
+  replaced whole. A bare name (`young_in_vivo`) that is no file names a shipped scene.
+- A scene file's effects are resolved when it loads (a user effect file is Python code and
+  runs then; it must lie under the scene's folder too) and their parameters checked against
+  the effects' `Param` bounds; a dict scene (a fit's member) is checked for finite values only.
 - `overrides` (flat dotted keys, `{"layers.HY.E_inf_MPa": 0.003}`) are applied to the merged raw
   dict before validation; the value None deletes a key.
 - TOML has no null: `eta_v_MPa_s = "tau_d"` spells the default None (tau_v = tau_d), so a file can
@@ -842,9 +845,9 @@ def _apply_overrides(raw: dict, overrides: dict, src: str):
 def load_scene(path_or_dict, overrides: dict | None = None, allow_any_path: bool = False) -> Scene:
     """Load a scene file (or raw dict, `extends` relative to the cwd), apply overrides, validate.
 
-    A bare name (`young_in_vivo`) that is no file names a shipped scene. `extends` and user
-    effect files must lie under the scene's folder (the cwd for a dict) or the shipped scenes,
-    unless allow_any_path."""
+    A bare name (`young_in_vivo`) that is no file names a shipped scene. `extends` (and a
+    scene file's user effect files) must lie under the scene's folder (the cwd for a dict) or
+    the shipped scenes, unless allow_any_path."""
     if isinstance(path_or_dict, dict):
         source = None
         roots = None if allow_any_path else (Path.cwd().resolve(), shipped_scenes_dir())

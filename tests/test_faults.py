@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import warnings
@@ -176,30 +177,68 @@ _HOLD = ("import sys; from taichi_skin.records import claim_outdir; claim_outdir
          "print('held', flush=True); sys.stdin.readline()")
 
 
-def test_second_run_into_a_locked_folder(here, capsys):
-    """A run holds out/ (another process); a second run is refused before it writes anything and
-    names the holder; when the holder is gone without cleaning up, its lock is taken over."""
+def _start_long_run(folder: Path):
+    """`taichi-skin run` of a long schedule into folder/out, once it has written 5 rows."""
+    import time
+    (folder / "long.toml").write_text(SCENE.replace("dt_ramp_s = 0.25", "dt_ramp_s = 0.002")
+                                      + DATA_ONLY)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, "-m", "taichi_skin.cli", "run", "long.toml", "--out",
+                          "out", "--quiet"], cwd=folder, env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    csv = folder / "out" / "timeseries.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and p.poll() is None and \
+            (not csv.is_file() or csv.read_text().count("\n") < 6):
+        time.sleep(0.05)
+    assert p.poll() is None, p.communicate()
+    return p
+
+
+def test_real_ctrl_c_and_a_second_run_into_its_folder(here, capsys):
+    """While `taichi-skin run` writes into out/, a second run there is refused before it writes
+    anything and names the holder. Then SIGINT to the first (it may land inside a kernel):
+    exit 130, the terminal says how it ended, summary.json agrees with the rows on disk, all
+    of them the first run's."""
     (here / "scene.toml").write_text(SCENE)
+    p = _start_long_run(here)
+    try:
+        rc = main(RUN)
+        err = capsys.readouterr().err.strip()
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, p_err = p.communicate(timeout=120)
+    assert rc == EXIT_LOCKED
+    assert err.startswith(f"error: out: output folder: in use by pid {p.pid} on "
+                          f"{socket.gethostname()} since ")
+    assert err.endswith("; allowed: another --out, or wait for that run (remove "
+                        "out/.taichi-skin.lock if it is gone)")
+    assert p.returncode == EXIT_INTERRUPTED, p_err
+    summ = json.loads((here / "out" / "summary.json").read_text())
+    t = _rows(here / "out")
+    assert summ["status"].startswith("interrupted at t = ") and summ["n_steps"] == len(t) >= 6
+    assert np.all(np.diff(t) > 0) and summ["scene"] == "fault"     # one run's rows, in order
+    assert t[1] == pytest.approx(0.002)                          # the long run's, not ours
+    assert "max deflection" not in out
+    assert p_err.strip().splitlines()[-1] == (f"fault: {summ['status']}; {len(t) - 1} steps "
+                                              "recorded in out (summary.json says so)")
+    assert not (here / "out" / records.LOCK).exists()
+
+
+def test_a_stale_lock_is_taken_over(here):
+    """A process that held out/ and died without cleaning up: its lock is taken over, with a
+    warning naming it."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     holder = subprocess.Popen([sys.executable, "-c", _HOLD, "out"], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True, env=env)
-    try:
-        assert holder.stdout.readline().strip() == "held"
-        before = sorted(p.name for p in (here / "out").iterdir())
-        rc = main(RUN)
-        err = capsys.readouterr().err.strip()
-        assert sorted(p.name for p in (here / "out").iterdir()) == before   # nothing mixed in
-    finally:
-        holder.communicate("\n", timeout=30)               # it exits without releasing
-    assert rc == EXIT_LOCKED
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(records.OutputLocked, match=f"in use by pid {holder.pid} on "):
+        records.claim_outdir(here / "out")                  # alive: refused
+    holder.communicate("\n", timeout=30)                    # it exits without releasing
     host = json.loads((here / "out" / records.LOCK).read_text())["host"]
-    assert err.startswith(f"error: out: output folder: in use by pid {holder.pid} on {host} "
-                          "since ")
-    assert err.endswith("; allowed: another --out, or wait for that run (remove "
-                        "out/.taichi-skin.lock if it is gone)")
     with pytest.warns(UserWarning, match=f"took over the lock of pid {holder.pid} on {host} "
                       r"\(that process is gone\)"):
-        lock = records.claim_outdir(here / "out")           # stale now: taken over
+        lock = records.claim_outdir(here / "out")
     assert json.loads(lock.read_text())["pid"] == os.getpid()
     records.release_outdir(lock)
     assert not lock.exists()
@@ -230,27 +269,3 @@ def test_compare_record_not_from_zero_and_longer_than_its_protocol(here, monkeyp
     assert out.startswith("data: RMSE ") and out.strip().endswith("-> out/compare/data")
     assert (here / "out" / "compare" / "data" / "metrics.json").is_file()
 
-
-def test_real_ctrl_c_from_outside(tmp_path):
-    """SIGINT sent to a running `taichi-skin run` (it may land inside a kernel): exit 130, the
-    terminal says how it ended, summary.json agrees with the rows on disk."""
-    import time
-    long = SCENE.replace("dt_ramp_s = 0.25", "dt_ramp_s = 0.002") + DATA_ONLY
-    (tmp_path / "scene.toml").write_text(long)
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, "-m", "taichi_skin.cli", *RUN], cwd=tmp_path, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    csv = tmp_path / "out" / "timeseries.csv"
-    deadline = time.time() + 120
-    while time.time() < deadline and p.poll() is None and \
-            (not csv.is_file() or csv.read_text().count("\n") < 5):
-        time.sleep(0.05)
-    p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
-    assert p.returncode == EXIT_INTERRUPTED, err
-    summ = json.loads((tmp_path / "out" / "summary.json").read_text())
-    t = _rows(tmp_path / "out")
-    assert summ["status"].startswith("interrupted at t = ") and summ["n_steps"] == len(t) >= 5
-    assert "max deflection" not in out
-    assert err.strip().splitlines()[-1] == (f"fault: {summ['status']}; {len(t) - 1} steps "
-                                            "recorded in out (summary.json says so)")
