@@ -869,7 +869,8 @@ def _warn_long_steps(s: Schedule, src: str):
     """A fixed step longer than its phase runs, but that phase is then one step: say so."""
     if s.adaptive:
         return
-    for phase, dt_key in (("ramp", "dt_ramp_s"), ("dwell", "dt_dwell_s"), ("return", "dt_return_s")):
+    for phase in ("ramp", "dwell", "return"):
+        dt_key = f"dt_{phase}_s"
         length, dt = getattr(s, f"{phase}_s"), getattr(s, dt_key)
         if length > 0 and dt > length * (1 + 1e-9):
             warnings.warn(f"{src}: schedule.{dt_key}: {dt:g} s is longer than the {phase} "

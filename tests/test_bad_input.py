@@ -7,7 +7,6 @@ output folder is `out/`. None of these cases reaches the solver.
 """
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from types import SimpleNamespace as NS
@@ -155,7 +154,8 @@ SCENES = [
      "error: scene.toml: extends: no such file {tmp}/parent.toml; allowed: paths relative to the "
      "extending file"),
     ("extends_cycle", {"scene.toml": 'extends = "b.toml"\n', "b.toml": 'extends = "scene.toml"\n'},
-     EXIT_INPUT, "error: {tmp}/b.toml: extends: cycle scene.toml -> b.toml -> scene.toml; allowed: a "
+     EXIT_INPUT, "error: {tmp}/b.toml: extends: cycle scene.toml -> b.toml -> scene.toml; "
+     "allowed: a "
      "chain of files without cycles"),
     ("extends_latin1", {"scene.toml": 'extends = "b.toml"\n', "b.toml": b"# \xe9\n"},
      EXIT_INPUT, "error: {tmp}/b.toml:1: (file): byte 0xe9 is not UTF-8; " + ALLOWED_UTF8),
@@ -267,7 +267,8 @@ DATA = [
     ("unit_not_accepted", {"data.csv": "time_ms,deflection_mm\n" + GOOD_ROWS},
      EXIT_INPUT, "error: data.csv:1: column 'time_ms': unit not accepted, use time_s; allowed: "
      'time_s, deflection_mm, flux_nl_min, pressure_Pa, sigma_mm'),
-    ("unknown_column", {"data.csv": "time_s,deflection_mm,temp_C\n" + GOOD_ROWS.replace("\n", ",20\n")},
+    ("unknown_column",
+     {"data.csv": "time_s,deflection_mm,temp_C\n" + GOOD_ROWS.replace("\n", ",20\n")},
      EXIT_INPUT, "error: data.csv:1: column 'temp_C': unknown column; allowed: time_s, "
      'deflection_mm, flux_nl_min, pressure_Pa, sigma_mm'),
     ("missing_deflection", {"data.csv": "time_s\n" + "".join(f"{0.1*i:.1f}\n" for i in range(5))},
@@ -329,11 +330,13 @@ DATA = [
      EXIT_INPUT, "error: data.csv:1: key 'dwell_s': protocol incomplete: ramp_s given without "
      'dwell_s, return_s; allowed: ramp_s, dwell_s and return_s together, or none of '
      'them'),
-    ("protocol_after_record", {"data.csv": "# ramp_s = 1.0\n# dwell_s = 0.5\n# return_s = 10.0\n" + H + GOOD_ROWS},
+    ("protocol_after_record",
+     {"data.csv": "# ramp_s = 1.0\n# dwell_s = 0.5\n# return_s = 10.0\n" + H + GOOD_ROWS},
      EXIT_INPUT, "error: data.csv:3: key 'return_s': protocol ramp+dwell+return = 11.5 s ends "
      'after the record (last time 2.5 s, tolerance 0.215 s); allowed: a protocol '
      'that fits inside the record'),
-    ("sidecar_contradicts", {"data.csv": "# subject = \"a\"\n" + H + GOOD_ROWS, "data.toml": "subject = \"b\"\n"},
+    ("sidecar_contradicts", {"data.csv": "# subject = \"a\"\n" + H + GOOD_ROWS,
+                             "data.toml": "subject = \"b\"\n"},
      EXIT_INPUT, "error: data.toml:1: key 'subject': 'b' contradicts 'a' in the header of "
      'data.csv (line 1); allowed: the same value in both, or the key in one place'),
     ("sidecar_syntax", {"data.csv": H + GOOD_ROWS, "data.toml": "subject = \n"},
@@ -348,7 +351,8 @@ DATA = [
     ("zero_sigma", {"data.csv": "time_s,deflection_mm,sigma_mm\n0,0,0.001\n0.1,0,0\n"},
      EXIT_INPUT, "error: data.csv:3: column 'sigma_mm': sigma must be > 0: 0.0; allowed: "
      'sigma_mm > 0'),
-    ("flux_and_pressure", {"data.csv": "time_s,deflection_mm,flux_nl_min,pressure_Pa\n0,0,0,0\n1,0,0,0\n"},
+    ("flux_and_pressure",
+     {"data.csv": "time_s,deflection_mm,flux_nl_min,pressure_Pa\n0,0,0,0\n1,0,0,0\n"},
      EXIT_INPUT, "error: data.csv:1: column 'pressure_Pa': both flux_nl_min and pressure_Pa "
      'given; allowed: at most one load column, flux_nl_min or pressure_Pa'),
     ("negative_ramp_meta", {"data.csv": "# ramp_s = -1.0\n" + H + GOOD_ROWS},
@@ -521,7 +525,7 @@ def test_plausible_data_does_not_warn(tmp_path):
         read_measurement(path)
 
 
-# --- paths ------------------------------------------------------------------------------------------
+# --- paths ---------------------------------------------------------------------------------------
 def test_allow_any_path_reads_a_parent_outside(tmp_path):
     from taichi_skin.scene import SceneError, load_scene
     (tmp_path / "p.toml").write_text(HEAD)
@@ -579,6 +583,7 @@ def test_damaged_summary_render(tmp_path, monkeypatch, capsys):
     (out / "summary.json").write_text('{"status": "ok", ')
     rc, stdout, err, new = run_cli(tmp_path, monkeypatch, capsys, {}, ["render", "out"])
     assert rc == EXIT_NOT_OK
-    assert err.splitlines()[0].startswith("warning: out/summary.json: unreadable (JSONDecodeError: ")
+    assert err.splitlines()[0].startswith("warning: out/summary.json: unreadable "
+                                          "(JSONDecodeError: ")
     assert err.splitlines()[0].endswith("; the pictures that need it are left out")
     assert new == {"out/load.png", "out/deflection.png", "out/cycles.png"}

@@ -87,6 +87,7 @@ def test_sigint(here, monkeypatch, capsys, when, status, rows):
         assert err.strip() == f"fault: {status}; {rows - 1} steps recorded in out (summary.json " \
                               "says so)"
     assert not (here / "out" / records.LOCK).exists()      # the lock is given back
+    assert {p.name for p in here.iterdir()} == {"scene.toml", "out"}   # nothing outside out/
 
 
 @SOLVES

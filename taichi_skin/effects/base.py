@@ -87,8 +87,9 @@ def effect_class(kind: str, base_dir: str | Path | None = None) -> type:
         mod = _run_user_file(path)
         cls = getattr(mod, cls_name, None)
         if not (isinstance(cls, type) and issubclass(cls, Effect)):
-            raise ValueError(f"effects.kind: {kind}: no Effect subclass {cls_name!r} in {path}; "
-                             "allowed: the name of a class deriving from taichi_skin.effects.Effect")
+            raise ValueError(f"effects.kind: {kind}: no Effect subclass {cls_name!r} in "
+                             f"{path}; allowed: the name of a class deriving from "
+                             "taichi_skin.effects.Effect")
         return cls
     if kind not in registry:
         raise ValueError(f"effects.kind: unknown effect {kind!r}; allowed: "
