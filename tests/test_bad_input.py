@@ -376,7 +376,7 @@ SHORT = HEAD + ("[schedule]\nramp_s = 1.0\ndwell_s = 0.5\nreturn_s = 0.5\nadapti
 def test_malformed_data_one_line(tmp_path, monkeypatch, capsys, case, files, status, line):
     rc, out, err, new = run_cli(tmp_path, monkeypatch, capsys, {"scene.toml": SHORT, **files},
                                 ["compare", "scene.toml", DATA_ARGS.get(case, "data.csv"),
-                                 "--out", "out", "--quiet"])
+                                 "--out", "out", "--quiet", "--lattice", "tiny"])
     assert rc == status, err
     assert_one_line(err, line)
     assert not new, new
@@ -571,7 +571,8 @@ def test_other_commands_check_their_output_first(tmp_path, monkeypatch, capsys, 
     """Said before the model runs: the exit status is the folder's, not the solver's."""
     within = "".join(f"{0.1 * i:.1f},{0.001 * i:.4f}\n" for i in range(21))   # 0 to 2 s
     files = {"scene.toml": SHORT, "f": "x", "data.csv": H + within}
-    rc, _, err, new = run_cli(tmp_path, monkeypatch, capsys, files, [*argv, "--quiet"])
+    rc, _, err, new = run_cli(tmp_path, monkeypatch, capsys, files,
+                              [*argv, "--quiet", "--lattice", "tiny"])
     assert rc == EXIT_OUTPUT
     assert_one_line(err, line)
     assert not new

@@ -262,7 +262,8 @@ def test_compare_record_not_from_zero_and_longer_than_its_protocol(here, monkeyp
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         monkeypatch.setattr(warnings, "showwarning", _show)   # as without pytest: on stderr
-        rc = main(["compare", "scene.toml", "data.csv", "--out", "out", "--quiet"])
+        rc = main(["compare", "scene.toml", "data.csv", "--out", "out", "--quiet", "--lattice",
+                   "tiny"])
     out, err = capsys.readouterr()
     assert rc in (EXIT_OK, EXIT_NOT_OK)
     assert err.strip() == ("warning: data.csv: record goes on to 3.4 s, after the end of the "
