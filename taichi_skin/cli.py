@@ -7,12 +7,28 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from .scene import LATTICE_PRESETS, LOOP_LATTICE
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+# exit statuses (docs/troubleshooting.md)
+EXIT_OK = 0
+EXIT_NOT_OK = 1          # it ran, but the result is not good: a failed member, a compare
+                         # verdict other than consistent, pictures left out
+EXIT_INPUT = 2           # a scene, data or record file (or an option) that cannot be used
+EXIT_SOLVER = 3          # the solver stopped (the record so far is kept)
+EXIT_OUTPUT = 4          # the output folder cannot be written (a file, under a file, read-only)
+EXIT_LOCKED = 5          # another run holds the output folder
+EXIT_WRITE = 6           # a write failed during the run (a full disk)
+EXIT_INTERRUPTED = 130   # Ctrl-C (SIGINT)
 
 LATTICES = tuple(LATTICE_PRESETS)
 LATTICE_HELP = ("lattice preset (default: the scene's; the shipped scenes use "
@@ -30,7 +46,6 @@ def _overrides(args) -> dict:
         ov["solver.precision"] = args.precision
     for item in getattr(args, "set", None) or []:
         key, _, val = item.partition("=")
-        import tomllib
         try:
             ov[key.strip()] = tomllib.loads(f"v = {val}")["v"]
         except tomllib.TOMLDecodeError:
@@ -38,39 +53,78 @@ def _overrides(args) -> dict:
     return ov
 
 
-def _loop_scene(args):
-    """The scene of a command as its file and options say (the presets' default lattice is
+def _load(args, overrides):
+    """The scene of the command line (a file, or the name of a shipped scene)."""
+    from .scene import load_scene
+    return load_scene(args.scene, overrides,
+                      allow_any_path=getattr(args, "allow_any_path", False))
+
+
+def _loop_scene(args, overrides=None):
+    """The scene of a command as its file and options say (the shipped scenes' lattice is
     the converged ring lattice); when an effect breaks the symmetry and no --lattice was
     given, the standard quarter instead, with a note."""
     from .effects import axisymmetric_problems
-    from .scene import load_scene
-    scene = load_scene(args.scene, _overrides(args))
+    ov = _overrides(args) if overrides is None else overrides
+    scene = _load(args, ov)
     if getattr(args, "lattice", None) or scene.geometry != "axisymmetric":
         return scene
     why = axisymmetric_problems([scene])
     if not why:
         return scene
     print(f"note: {why[0]}: running on the 3-D quarter (lattice standard)", file=sys.stderr)
-    return load_scene(args.scene, {**_overrides(args), "lattice.preset": "standard"})
+    return _load(args, {**ov, "lattice.preset": "standard"})
 
 
 def cmd_run(args):
     from .api import run
     scene = _loop_scene(args)
     res = run(scene, out=args.out, quiet=args.quiet)
+    if res.status != "ok":     # not the success line: say how it ended and where the record is
+        said = " (summary.json says so)" if "json" in scene.outputs.formats else ""
+        print(f"{scene.name}: {res.status}; {res.info['steps']} steps recorded in "
+              f"{res.info['outdir']}{said}", file=sys.stderr)
+        return EXIT_INTERRUPTED if res.status.startswith("interrupted") else EXIT_NOT_OK
     d = res.deflection_m
     print(f"{scene.name}: max deflection {d.max() * 1e3:.4f} mm at t = "
           f"{res.time_s[np.argmax(d)]:.3f} s; {res.info['steps']} steps, "
           f"{res.info['mean_dr_iterations']:.0f} DR iterations per step; "
           f"{res.wall_s:.1f} s; outputs in {res.info['outdir']}")
-    return 0 if res.status == "ok" else 1
+    return EXIT_OK
 
 
 def cmd_render(args):
     from .render import render_outputs
-    paths = render_outputs(Path(args.outdir))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        paths = render_outputs(Path(args.outdir))
+    left = False
+    for w in caught:
+        text = str(w.message)
+        if text.startswith("render: "):
+            left = left or "left out" in text or "failed" in text
+            text = text[len("render: "):]
+        print(f"warning: {text}", file=sys.stderr)
+    if left:
+        print(f"{args.outdir}: {len(paths)} pictures written, others left out (the warnings "
+              "above say which and why)", file=sys.stderr)
+        return EXIT_NOT_OK
     print(f"wrote {len(paths)} pictures in {args.outdir}")
-    return 0
+    return EXIT_OK
+
+
+def _writable(folder: Path):
+    """An output folder that can be written (it is created), said before any model runs."""
+    from .records import claim_outdir, release_outdir
+    release_outdir(claim_outdir(folder))
+
+
+def _writable_file(path: Path):
+    """A file to write in an existing folder, said before any model runs."""
+    from .records import OutputError
+    if path.is_dir() or not path.parent.is_dir():
+        problem = "is a folder" if path.is_dir() else f"its folder {path.parent} does not exist"
+        raise OutputError(f"{path}: -o: {problem}; allowed: a file path in an existing folder")
 
 
 def _model_run(scene, quiet=True):
@@ -80,13 +134,13 @@ def _model_run(scene, quiet=True):
 
 def cmd_synth(args):
     from .measurements import check_noise_corr, synth_noise, write_measurement
-    from .scene import load_scene
     try:                                  # before the model run, not after it
         check_noise_corr(args.noise_corr, "--noise-corr")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     scene = _loop_scene(args)
+    _writable_file(Path(args.o))
     res = _model_run(scene, args.quiet)
     s = scene.schedule
     t = np.arange(0.0, s.total_s + 1e-9, 1.0 / args.rate_hz)
@@ -117,17 +171,16 @@ def _read_data(args, paths=None, say=True):
 
 def cmd_compare(args):
     from . import compare as cmp
-    from .scene import load_scene
-    base_ov = {**_overrides(args), "lattice.preset": _loop_scene(args).lattice.preset}
+    base_ov = _overrides(args)
     out_root = Path(args.out) if args.out else None
+    data = _read_data(args)             # data and scenes first: a bad one leaves no folder
+    scenes = [_loop_scene(args, _record_overrides(m, base_ov)) for m in data]
+    for scene, m in zip(scenes, data):
+        _check_covered(scene, m)
+    if out_root:
+        _writable(out_root)
     worst = 0
-    for m in _read_data(args):
-        ov = dict(base_ov)
-        if m.protocol is not None:       # the measurement's own protocol drives the model
-            ov.update({"schedule.ramp_s": m.protocol.ramp_s, "schedule.dwell_s": m.protocol.dwell_s,
-                       "schedule.return_s": m.protocol.return_s,
-                       "jet.flux_nl_min": m.protocol.flux_nl_min})
-        scene = load_scene(args.scene, ov)
+    for m, scene in zip(data, scenes):
         u = _model_run(scene, args.quiet).deflection_at(m.time_s)
         proto = m.protocol or scene.schedule
         met = cmp.metrics(m.time_s, m.deflection_m, u, proto, m.sigma_m)
@@ -142,15 +195,39 @@ def cmd_compare(args):
         print(f"{m.name}: RMSE {met['rmse'] * 1e6:.2f} um, max |error| "
               f"{met['max_abs_error'] * 1e6:.2f} um, e_rel {met['e_rel']:+.4f}; "
               f"{st['verdict']} -> {outdir}")
-        worst = max(worst, 0 if st["verdict"].startswith("consistent") else 2)
-    return 0
+        worst = max(worst, EXIT_OK if st["verdict"].startswith("consistent") else EXIT_NOT_OK)
+    return worst
+
+
+def _record_overrides(m, base_ov: dict) -> dict:
+    """The measurement's own protocol drives the model, over the whole record: a record that
+    goes on after its protocol (a warning when it is read) extends the model's return."""
+    ov = dict(base_ov)
+    p = m.protocol
+    if p is not None:
+        ov.update({"schedule.ramp_s": p.ramp_s, "schedule.dwell_s": p.dwell_s,
+                   "schedule.return_s": max(p.return_s, float(m.time_s[-1]) - p.ramp_s - p.dwell_s),
+                   "jet.flux_nl_min": p.flux_nl_min})
+    return ov
+
+
+def _check_covered(scene, m):
+    """A record without a protocol must end within the scene's schedule (said before the run)."""
+    from .measurements import MeasurementError
+    total, end = scene.schedule.total_s, float(m.time_s[-1])
+    if end > total * (1 + 1e-9):
+        raise MeasurementError(
+            f"{m.path}: column 'time_s': the record ends at {end:g} s, after the scene's "
+            f"schedule ({total:g} s, ramp + dwell + return of {scene.source or scene.name}); "
+            "allowed: a record within the schedule, ramp_s, dwell_s and return_s in the "
+            "file's metadata, or --set schedule.return_s=...")
 
 
 def cmd_fit(args):
     """Weighted least squares of --free parameters on the measurements (taichi_skin.fit)."""
     from .fit import FitError, fit
-    from .scene import load_scene
-    scene = _loop_scene(args)
+    ov = _overrides(args)
+    scene = _loop_scene(args, ov)
 
     def pair(item, what):
         key, sep, val = item.partition("=")
@@ -179,7 +256,9 @@ def cmd_fit(args):
                 raise FitError(f"--bound {item!r}: not numbers") from None
         out = Path(args.out) if args.out else Path(scene.outputs.directory) / f"{scene.name}_fit"
         holdout = _read_data(args, args.holdout, say=False) if args.holdout else None
-        res = fit(scene, _read_data(args), free, start=start or None, bounds=bounds or None,
+        data = _read_data(args)
+        _writable(out)
+        res = fit(scene, data, free, start=start or None, bounds=bounds or None,
                   lattice=None, max_iter=args.max_iter, holdout=holdout, out=out,
                   quiet=args.quiet,
                   check_lattice=_check_lattice(args.check_lattice, scene),
@@ -223,7 +302,6 @@ def cmd_diagnose(args):
     """Which effect is missing from a fitted scene (taichi_skin.diagnose)."""
     from .diagnose import DiagnoseError, diagnose, diagnose_loop
     from .fit import FitError
-    from .scene import load_scene
     from .simulate import apply_overrides
     scene = _loop_scene(args)
     try:
@@ -249,6 +327,8 @@ def cmd_diagnose(args):
         floor = False if args.no_floor else True
         out = Path(args.out) if args.out else None
         data = _read_data(args)
+        if out:
+            _writable(out)
         if args.rounds > 1:
             results = diagnose_loop(scene, data, free, rounds=args.rounds, candidates=cands,
                                     out=out, fit_base=False, confirm_mode=args.confirm,
@@ -284,17 +364,25 @@ def cmd_study(args):
 
 
 def build_parser():
+    from .version import __version__
     p = argparse.ArgumentParser(prog="taichi-skin", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"taichi-skin {__version__}")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     def common(q):
-        q.add_argument("scene", help="scene TOML file")
+        q.add_argument("scene", help="scene TOML file, or the name of a shipped scene")
+        any_path(q)
         q.add_argument("--lattice", choices=LATTICES, help=LATTICE_HELP)
         q.add_argument("--arch", choices=("cpu", "cuda", "vulkan", "auto"))
         q.add_argument("--precision", choices=("f64", "f32"))
         q.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="override a scene key, e.g. --set schedule.dwell_s=2.0")
         q.add_argument("--quiet", action="store_true", help="no progress line")
+
+    def any_path(q):
+        q.add_argument("--allow-any-path", action="store_true",
+                       help="let `extends` and user effect files (Python code that runs) lie "
+                            "outside the scene's folder and the shipped scenes")
 
     def keep_spikes(q):
         q.add_argument("--keep-spikes", action="store_true",
@@ -325,7 +413,8 @@ def build_parser():
     q.add_argument("--out")
     q.set_defaults(func=cmd_compare)
     q = sub.add_parser("fit", help="fit parameters to measurements (weighted least squares)")
-    q.add_argument("scene", help="scene TOML file")
+    q.add_argument("scene", help="scene TOML file, or the name of a shipped scene")
+    any_path(q)
     q.add_argument("data", nargs="+", help="measurement CSV files or folders, fitted jointly")
     q.add_argument("--free", required=True, metavar="NAMES",
                    help="comma-separated: HY.E_inf_MPa,all.E1_MPa,all.eta_d_MPa_s,jet.width_mm")
@@ -399,23 +488,46 @@ def build_parser():
 
 def main(argv=None):
     from .measurements import MeasurementError
+    from .records import OutputError, OutputLocked, RecordError, RecordWriteError
     from .scene import SceneError
     from .solver.relax import ConvergenceError
     args = build_parser().parse_args(argv)
+    shown = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
     try:
         return args.func(args)
-    except (SceneError, MeasurementError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except (SceneError, MeasurementError, RecordError, FileNotFoundError) as exc:
+        return _say(f"error: {exc}", EXIT_INPUT)
+    except OutputLocked as exc:
+        return _say(f"error: {exc}", EXIT_LOCKED)
+    except OutputError as exc:
+        return _say(f"error: {exc}", EXIT_OUTPUT)
+    except RecordWriteError as exc:
+        return _say(f"error: {exc}", EXIT_WRITE)
+    except OSError as exc:            # a write of compare, fit or diagnose (a full disk)
+        where = f"{exc.filename}: " if exc.filename else ""
+        return _say(f"error: {where}{exc.strerror or exc}", EXIT_WRITE)
     except ConvergenceError as exc:
-        print(f"solver stopped: {exc} (results so far are on disk)", file=sys.stderr)
-        return 3
-    except FileNotFoundError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: results so far are on disk", file=sys.stderr)
-        return 130
+        where = getattr(exc, "outdir", None)
+        kept = f"; the record so far is in {where}" if where else ""
+        return _say(f"solver stopped: {exc}{kept}", EXIT_SOLVER)
+    except KeyboardInterrupt as exc:
+        where = getattr(exc, "outdir", None)
+        kept = f"; the record so far is in {where}" if where else \
+            "; nothing was written" if args.cmd == "run" else ""
+        return _say(f"interrupted{kept}", EXIT_INTERRUPTED)
+    finally:
+        warnings.formatwarning = shown
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """Warnings as `warning: <message>`, one line, without the source line under it."""
+    return "warning: " + " ".join(str(message).split()) + "\n"
+
+
+def _say(line: str, status: int) -> int:
+    print(line, file=sys.stderr)
+    return status
 
 
 if __name__ == "__main__":

@@ -6,8 +6,12 @@ kept as written (mm, MPa, NL/min); SI values come from the helper properties (`L
 
 Loading (`load_scene`):
 - `extends = "parent.toml"` or `extends = ["a.toml", "b.toml"]` (merged left to right), paths
-  relative to the file. Tables are deep-merged and this file wins; arrays (`effects` included)
-  are replaced whole.
+  relative to the file, under the top scene's folder or the shipped scenes (`allow_any_path`
+  for others). Tables are deep-merged and this file wins; arrays (`effects` included) are
+  replaced whole. A bare name (`young_in_vivo`) that is no file names a shipped scene.
+- A scene file's effects are resolved when it loads (a user effect file is Python code and
+  runs then; it must lie under the scene's folder too) and their parameters checked against
+  the effects' `Param` bounds; a dict scene (a fit's member) is checked for finite values only.
 - `overrides` (flat dotted keys, `{"layers.HY.E_inf_MPa": 0.003}`) are applied to the merged raw
   dict before validation; the value None deletes a key.
 - TOML has no null: `eta_v_MPa_s = "tau_d"` spells the default None (tau_v = tau_d), so a file can
@@ -27,6 +31,7 @@ import math
 import re
 import types
 import typing
+import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -474,6 +479,20 @@ def _geometry(raw, preset: str, src) -> str:
     return geometry
 
 
+def _check_layer_names(raw, names, src):
+    """A rev.layers entry without its table beside a table not in rev.layers: a misspelling,
+    said at rev.layers (else it would surface later as a missing cell count)."""
+    tables = raw.get("layers", {})
+    if not isinstance(tables, dict):
+        return                                   # _layers says what is wrong with it
+    orphans = [k for k in tables if k not in names]
+    for i, n in enumerate(names):
+        _check(n in tables or not orphans, src, f"rev.layers[{i}]",
+               f"{n!r} has no [layers.{n}] table and [layers.{orphans[0] if orphans else ''}] "
+               "is not in rev.layers (misspelt?)", "the names of the [layers.*] tables, "
+               "top to bottom: " + ", ".join(tables))
+
+
 def _lattice(raw, names, size_xy, src) -> LatticeSpec:
     tbl = _table(raw.get("lattice", {}), "lattice", src)
     _no_unknown(tbl, LATTICE_KEYS, "lattice", src)
@@ -678,9 +697,47 @@ def _effects(raw, src) -> list[EffectSpec]:
                'a built-in effect name or "file.py:ClassName"')
         kind = _str(e["kind"], f"{key}.kind", src)
         _check(kind.strip() != "", src, f"{key}.kind", "empty", "an effect name")
-        params = {k: _float(v, f"{key}.{k}", src) for k, v in e.items() if k != "kind"}
+        params = {k: _effect_param(v, f"{key}.{k}", src) for k, v in e.items() if k != "kind"}
         out.append(EffectSpec(kind, params))
     return out
+
+
+def _effect_param(v, key, src) -> float:
+    x = _float(v, key, src)
+    _range(math.isfinite(x), src, key, x, "a finite number within the effect's bounds")
+    return x
+
+
+def _check_effects(scene: Scene, src: str, roots=None):
+    """Every effect of a scene file resolves (a user file is Python code: it runs here, at load
+    time), once per kind, its parameters within their Param bounds or at the off value."""
+    from .effects import effect_class     # effects import numpy only; taichi when a run builds them
+    base_dir = Path(src).parent
+    first: dict[str, int] = {}
+    for i, e in enumerate(scene.effects):
+        key = f"effects[{i}]"
+        file = base_dir / e.kind.rsplit(":", 1)[0] if ":" in e.kind else None
+        _check(file is None or _inside(file.resolve(), roots), src, f"{key}.kind",
+               f"{file} is outside the scene's folder (a user effect is Python code that runs)",
+               f"files under {roots and roots[0]} or the shipped scenes (--allow-any-path to "
+               "run others)")
+        try:
+            cls = effect_class(e.kind, base_dir)
+        except ValueError as exc:
+            raise SceneError(f"{src}: {key}.kind: {str(exc).removeprefix('effects.kind: ')}") \
+                from None
+        _check(cls.name not in first, src, f"{key}.kind",
+               f"a second {cls.name} (the first is effects[{first.get(cls.name)}])",
+               "one effect of each kind (put all its parameters in one table)")
+        first[cls.name] = i
+        for k, v in e.params.items():
+            _check(k in cls.params, src, f"{key}.{k}", f"unknown parameter of {cls.name}",
+                   ", ".join(cls.params))
+            p = cls.params[k]
+            lo, hi = min(p.lower, p.off), max(p.upper, p.off)
+            unit = "" if p.unit == "-" else f" {p.unit}"
+            _range(lo <= v <= hi, src, f"{key}.{k}", v,
+                   f"{lo:g} to {hi:g}{unit} ({p.off:g} switches it off)")
 
 
 def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
@@ -693,7 +750,11 @@ def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
     name = raw.get("name", Path(source).stem if source else None)
     _check(name is not None, src, "name", "missing", "a scene name")
     name = _str(name, "name", src)
+    _check(name.strip(". ") != "" and not set("/\\\0") & set(name) and ".." not in name,
+           src, "name", f"{_show(name)} is a path, not a name (it names the output folder)",
+           "a name without /, \\ or .. (outputs.directory or --out choose the folder)")
     names, size_xy, size_z = _rev(raw, src)
+    _check_layer_names(raw, names, src)
     lattice = _lattice(raw, names, size_xy, src)
     geometry = _geometry(raw, lattice.preset, src)
     layers = _layers(raw, names, lattice.cells_z, src)
@@ -728,23 +789,63 @@ def _deep_merge(a: dict, b: dict) -> dict:
     return out
 
 
-def _read_chain(path: Path, chain: tuple[Path, ...], referrer: str | None) -> dict:
+def shipped_scenes_dir() -> Path:
+    """The scenes that come with taichi-skin: package data when installed, scenes/ in a checkout."""
+    inside = Path(__file__).resolve().parent / "scenes"
+    return inside if inside.is_dir() else Path(__file__).resolve().parents[1] / "scenes"
+
+
+def _scene_file(arg) -> Path:
+    """A path as given, or a bare name (young_in_vivo) of a shipped scene when no such file."""
+    path = Path(arg)
+    shipped = shipped_scenes_dir() / f"{arg}.toml"
+    if not path.exists() and path.name == str(arg) and not path.suffix and shipped.is_file():
+        return shipped
+    return path
+
+
+def _inside(path: Path, roots) -> bool:
+    return roots is None or any(path == r or r in path.parents for r in roots)
+
+
+def _read_chain(path: Path, chain: tuple[Path, ...], referrer: str | None, roots=None) -> dict:
     resolved = path.resolve()
+    if referrer is not None and not _inside(resolved, roots):
+        _fail(referrer, "extends", f"{path} is outside the scene's folder",
+              f"files under {roots[0]} or the shipped scenes {roots[1]} (--allow-any-path to "
+              "read others)")
     if resolved in chain:
         loop = " -> ".join(p.name for p in (*chain[chain.index(resolved):], resolved))
         _fail(referrer, "extends", f"cycle {loop}", "a chain of files without cycles")
     if not resolved.is_file():
         if referrer is None:
-            _fail(str(path), "(file)", "no such scene file", "an existing TOML file")
+            _fail(str(path), "(file)", "a folder, not a scene file" if path.is_dir() else
+                  "no such scene file", "an existing TOML file")
         _fail(referrer, "extends", f"no such file {path}", "paths relative to the extending file")
     try:
-        raw = tomllib.loads(resolved.read_text(encoding="utf-8"))
+        raw = tomllib.loads(_read_text(resolved, str(path)))
     except tomllib.TOMLDecodeError as e:
         _fail(str(path), "(toml)", str(e), "valid TOML")
-    return _resolve_extends(raw, resolved.parent, str(path), (*chain, resolved))
+    return _resolve_extends(raw, resolved.parent, str(path), (*chain, resolved), roots)
 
 
-def _resolve_extends(raw: dict, base_dir: Path, src: str, chain: tuple[Path, ...]) -> dict:
+def _read_text(path: Path, src: str) -> str:
+    """The file as text (a BOM is dropped); a binary file or a byte that is not UTF-8 is named
+    with its line instead of a UnicodeDecodeError traceback."""
+    data = path.read_bytes()
+    if b"\x00" in data:
+        line = data[:data.index(b"\x00")].count(b"\n") + 1
+        _fail(f"{src}:{line}", "(file)", "a binary file, not text", "a UTF-8 TOML text file")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        _fail(f"{src}:{line}", "(file)", f"byte 0x{data[e.start]:02x} is not UTF-8",
+              "a UTF-8 text file (save it as UTF-8)")
+
+
+def _resolve_extends(raw: dict, base_dir: Path, src: str, chain: tuple[Path, ...],
+                     roots=None) -> dict:
     parents = raw.pop("extends", [])
     if isinstance(parents, str):
         parents = [parents]
@@ -753,7 +854,7 @@ def _resolve_extends(raw: dict, base_dir: Path, src: str, chain: tuple[Path, ...
            "a path or an array of paths (merged left to right)")
     merged = {}
     for p in parents:
-        merged = _deep_merge(merged, _read_chain(base_dir / p, chain, src))
+        merged = _deep_merge(merged, _read_chain(base_dir / p, chain, src, roots))
     return _deep_merge(merged, raw)
 
 
@@ -786,16 +887,40 @@ def _apply_overrides(raw: dict, overrides: dict, src: str):
             del container[key]
 
 
-def load_scene(path_or_dict, overrides: dict | None = None) -> Scene:
-    """Load a scene file (or raw dict, `extends` relative to the cwd), apply overrides, validate."""
+def load_scene(path_or_dict, overrides: dict | None = None, allow_any_path: bool = False) -> Scene:
+    """Load a scene file (or raw dict, `extends` relative to the cwd), apply overrides, validate.
+
+    A bare name (`young_in_vivo`) that is no file names a shipped scene. `extends` (and a
+    scene file's user effect files) must lie under the scene's folder (the cwd for a dict) or
+    the shipped scenes, unless allow_any_path."""
     if isinstance(path_or_dict, dict):
         source = None
-        raw = _resolve_extends(copy.deepcopy(path_or_dict), Path.cwd(), "<dict>", ())
+        roots = None if allow_any_path else (Path.cwd().resolve(), shipped_scenes_dir())
+        raw = _resolve_extends(copy.deepcopy(path_or_dict), Path.cwd(), "<dict>", (), roots)
     else:
-        source = str(path_or_dict)
-        raw = _read_chain(Path(path_or_dict), (), None)
+        path = _scene_file(path_or_dict)
+        source = str(path)
+        roots = None if allow_any_path else (path.resolve().parent, shipped_scenes_dir())
+        raw = _read_chain(path, (), None, roots)
     _apply_overrides(raw, overrides or {}, source or "<dict>")
-    return scene_from_dict(raw, source)
+    scene = scene_from_dict(raw, source)
+    if source is not None:     # a file's values are the user's: a fit's members may leave bounds
+        _check_effects(scene, source, roots)
+        _warn_long_steps(scene.schedule, source)
+    return scene
+
+
+def _warn_long_steps(s: Schedule, src: str):
+    """A fixed step longer than its phase runs, but that phase is then one step: say so."""
+    if s.adaptive:
+        return
+    for phase in ("ramp", "dwell", "return"):
+        dt_key = f"dt_{phase}_s"
+        length, dt = getattr(s, f"{phase}_s"), getattr(s, dt_key)
+        if length > 0 and dt > length * (1 + 1e-9):
+            warnings.warn(f"{src}: schedule.{dt_key}: {dt:g} s is longer than the {phase} "
+                          f"({length:g} s), which is then a single step; allowed: a step no "
+                          f"longer than its phase, or schedule.adaptive = true", stacklevel=3)
 
 
 # --- writing ---------------------------------------------------------------------------------

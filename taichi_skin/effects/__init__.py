@@ -9,7 +9,9 @@ one), and one hook into the simulation:
 - "material": a change to the per-layer Zener parameters before the run;
 - "measurement": a transform of the predicted deflection before it meets the data.
 A user effect is one Python file with a class deriving from `Effect`, named in a scene as
-`[[effects]] kind = "my_effects.py:Crosslinks"` (path relative to the scene file).
+`[[effects]] kind = "my_effects.py:Crosslinks"` (path relative to the scene file, under its
+folder unless --allow-any-path). The file is Python code and runs with your rights when the
+scene loads: use only files you trust.
 On the axisymmetric lattice an effect runs only if its class sets `axisymmetric = True` (its
 stress keeps the (r, theta, z) frame's symmetry: components [0, 0] = rr, [1, 1] = theta theta,
 no rt or theta z shear); `axisymmetric_problem()` may refuse particular values.
