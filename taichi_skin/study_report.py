@@ -157,7 +157,9 @@ def variant_tables(res) -> list[str]:
                 cells.append(("failed" if st != "ok" else "-") if v is None else
                              (f"{v:.3f}" if key == "base" else f"{v:.3f} ({_pct(v / b - 1)})"))
             ratio = ""
-            if "0_1s" in tags and "100s" in tags and rows["0_1s"].get(key):
+            # a width is scanned on one side of a = 1 mm only, which may differ by dwell
+            if "0_1s" in tags and "100s" in tags and rows["0_1s"].get(key) \
+                    and rows["100s"].get(key):
                 ratio = f" {_pct(rows['100s'][key] / rows['0_1s'][key] - 1)} |"
             lines.append(f"| {lab} | " + " | ".join(cells) + " |" + ratio)
         paper = [tg[subject][paper_key(float(t[:-1].replace("_", ".")))] for t in tags]
