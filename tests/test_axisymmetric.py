@@ -424,3 +424,31 @@ def test_multigrid_on_the_ring_lattice_agrees_with_direct(taichi_runtime):
         levels = sim.info["preconditioner_builds"][0]["levels"]
         assert ("Cholesky" in levels) == (pc == "direct"), levels
     assert np.abs(d["direct"] - d["multigrid"]).max() <= 1e-6 * d["direct"].max()
+
+
+@pytest.mark.parametrize("preset", ["axi_tiny", "axi_coarse", "axi_converged", "axi_fine"])
+def test_ring_preset_lattice(preset):
+    """The ring presets: nodes exactly at the seven probe depths on the axis, layer-conforming
+    z, radius 15 mm graded from dx0 at the axis, the boundary conditions (bottom fixed, u_r = 0
+    on the axis and the rim, u_theta = 0)."""
+    import taichi_skin
+    from taichi_skin.lattice import build_lattice
+    from taichi_skin.scene import LATTICE_PRESETS
+    scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": preset})
+    lat = build_lattice(scene)
+    spec = LATTICE_PRESETS[preset]
+    assert lat.geometry == "axisymmetric" and lat.shape[0] == spec["nx"]
+    assert lat.shape[2] == sum(spec["cells_z"].values())
+    assert lat.r_m[-1] == pytest.approx(15e-3, rel=1e-12)
+    assert lat.r_m[1] == pytest.approx(min(spec["dx0_mm"], 15.0 / spec["nx"]) * 1e-3, rel=1e-9)
+    H, pts, pn = lat.height_m, lat.points, lat.probe_nodes
+    assert np.all(pts[pn, 0] == 0.0)
+    assert np.abs((H - pts[pn, 2]) - np.array(scene.probes.depth_mm) * 1e-3).max() <= 1e-12
+    bounds = np.cumsum([0.0] + [l.thickness_mm for l in scene.layers]) * 1e-3
+    assert all(np.abs((H - lat.z_m) - d).min() <= 1e-12 for d in bounds)
+    R, Z = pts[:, 0], pts[:, 2]
+    expected = np.zeros((lat.n_nodes, 3), dtype=bool)
+    expected[Z == 0.0, :] = True
+    expected[(R == 0.0) | (R == lat.r_m[-1]), 0] = True
+    expected[:, 1] = True
+    assert np.array_equal(lat.fixed_mask(), expected)

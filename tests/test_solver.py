@@ -38,7 +38,7 @@ def rel(a, b):
 
 # ------------------------------------------------------------------------------ lattices
 
-@pytest.mark.parametrize("preset", list(LATTICE_PRESETS))
+@pytest.mark.parametrize("preset", [p for p in LATTICE_PRESETS if not p.startswith("axi_")])
 def test_preset_lattice(preset):
     """Nodes exactly at the seven probe depths, layer-conforming z, the boundary conditions
     of PHYSICS.md 3, geometric grading in x and y from dx0 at the jet axis."""
