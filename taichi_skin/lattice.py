@@ -197,12 +197,7 @@ class Lattice:
         return m.reshape(-1, 3)
 
     def to_meshio(self, point_data=None, cell_data=None):
-        import meshio
-        cd = {"layer_id": [self.cell_layer_id]}
-        if cell_data:
-            cd.update({k: [v] for k, v in cell_data.items()})
-        return meshio.Mesh(self.points, [("hexahedron", self.hexes)],
-                           point_data=point_data or {}, cell_data=cd)
+        return to_meshio(self, point_data, cell_data)
 
     def describe(self) -> str:
         nx, ny, nz = self.shape
@@ -364,17 +359,22 @@ class RingLattice:
         return m.reshape(-1, 3)
 
     def to_meshio(self, point_data=None, cell_data=None):
-        import meshio
-        cd = {"layer_id": [self.cell_layer_id]}
-        if cell_data:
-            cd.update({k: [v] for k, v in cell_data.items()})
-        return meshio.Mesh(self.points, [("quad", self.cells)],
-                           point_data=point_data or {}, cell_data=cd)
+        return to_meshio(self, point_data, cell_data)
 
     def describe(self) -> str:
         nr, _, nz = self.shape
         return (f"axisymmetric {nr}x{nz} ring cells ({self.n_cells}), {self.n_nodes} nodes, "
                 f"{2 * self.n_nodes} dofs (u_r, u_z)")
+
+
+def to_meshio(lattice, point_data=None, cell_data=None):
+    """A lattice as a meshio.Mesh of its cells, with layer_id and any cell_data."""
+    import meshio
+    cd = {"layer_id": [lattice.cell_layer_id]}
+    if cell_data:
+        cd.update({k: [v] for k, v in cell_data.items()})
+    return meshio.Mesh(lattice.points, [(lattice.cell_type, lattice.cells)],
+                       point_data=point_data or {}, cell_data=cd)
 
 
 def z_nodes_from_layers(thickness_m, cells_z, hy_growth=1.0) -> tuple[np.ndarray, np.ndarray]:
