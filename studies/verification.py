@@ -968,10 +968,11 @@ def part_f_compare(levels=(1, 2), widths=(15.0, 45.0), invivo_levels=(1,), nstep
 
 
 def compare_quantities(row):
-    """(name, quarter value, ring value) of one comparison row."""
+    """(name, quarter value, ring value) of one comparison row (not the deflection at the
+    end of the return: about 0 on both, its ratio is noise)."""
     if row["protocol"] == "in vivo":
         return [(f"young {k}", row["quarter"][f"{k}_m"], row["axisymmetric"][f"{k}_m"])
-                for k in ("max", "release", "end")] + [
+                for k in ("max", "release")] + [
             ("young hysteresis", row["quarter"]["hysteresis_top_Pa_m"],
              row["axisymmetric"]["hysteresis_top_Pa_m"])]
     return [(s, row["quarter"][s], row["axisymmetric"][s]) for s in SUBJECTS]
