@@ -7,8 +7,9 @@
 Synthetic measurements of the young in vivo protocol (9.1 s ramp, 1 s dwell, 14 s return,
 24.1 s), 100 Hz, 0.5 um white noise. Timed:
   1. the fit issue's benchmark: 4 free parameters (HY.E_inf_MPa, DE.E_inf_MPa, all.E1_MPa,
-     all.eta_d_MPa_s) fitted to the base model's curve from a start 30 % off: wall time,
-     model evaluations, time per batched evaluation (5 members), RMSE against the noise;
+     all.eta_d_MPa_s; --n-free 3 leaves DE.E_inf_MPa out) fitted to the base model's curve
+     from a start 30 % off: wall time, model evaluations, time per batched evaluation
+     (n + 1 members), RMSE against the noise;
      with --jacobian-lattice the Jacobian comes from that cheaper lattice (one single run on
      --lattice per evaluation, a 5-member ensemble on the cheap one per accepted iterate);
   2. the diagnosis benchmark: a curve with an effect hidden in it (--hidden), the base
@@ -44,6 +45,8 @@ def main():
     ap.add_argument("--hidden", default="second_maxwell", choices=sorted(HIDDEN))
     ap.add_argument("--noise-um", type=float, default=0.5)
     ap.add_argument("--max-iter", type=int, default=12)
+    ap.add_argument("--n-free", type=int, default=4, choices=(3, 4),
+                    help="free parameters of the fit benchmark (3: DE.E_inf_MPa fixed)")
     ap.add_argument("--skip-diagnose", action="store_true")
     ap.add_argument("--skip-fit", action="store_true")
     ap.add_argument("--jacobian-lattice", help="fit with the Jacobian from this preset")
@@ -79,18 +82,21 @@ def main():
         truth = {"HY.E_inf_MPa": 0.002, "DE.E_inf_MPa": 0.038, "all.E1_MPa": 2.9e-3,
                  "all.eta_d_MPa_s": 3e-4}
         start = {k: v * f for (k, v), f in zip(truth.items(), (1.3, 0.7, 1.3, 0.7))}
+        free = FREE4 if args.n_free == 4 else FREE
+        truth = {k: v for k, v in truth.items() if k in free}
+        start = {k: v for k, v in start.items() if k in free}
         t0 = time.time()
-        fr = fit(scene, [m0], FREE4, start=start, max_iter=args.max_iter, quiet=False,
+        fr = fit(scene, [m0], free, start=start, max_iter=args.max_iter, quiet=False,
                  jacobian_lattice=args.jacobian_lattice)
         wall = time.time() - t0
-        out["fit"] = dict(free=FREE4, wall_s=wall, evaluations=fr.n_evaluations,
+        out["fit"] = dict(free=free, wall_s=wall, evaluations=fr.n_evaluations,
                           jacobian_lattice=args.jacobian_lattice, std_error=fr.std_error,
                           member_runs=fr.n_member_runs, s_per_evaluation=wall / fr.n_evaluations,
                           rmse_um=float(fr.rmse * 1e6), message=fr.message, values=fr.values,
                           truth=truth)
         how = (f"Jacobian from {args.jacobian_lattice}" if args.jacobian_lattice else
-               "5 members")
-        print(f"fit (4 free, start 30 % off): {wall:.0f} s, {fr.n_evaluations} evaluations "
+               f"{len(free) + 1} members")
+        print(f"fit ({len(free)} free, start 30 % off): {wall:.0f} s, {fr.n_evaluations} evaluations "
               f"({wall / fr.n_evaluations:.0f} s each, {how}), {fr.n_member_runs} member runs, "
               f"RMSE {fr.rmse * 1e6:.3f} um (noise {args.noise_um} um); {fr.message}\n  values "
               f"{fr.values}\n  standard errors {fr.std_error}", flush=True)
