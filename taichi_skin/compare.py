@@ -5,13 +5,13 @@ the measured times (`measurements.resample_model`). See docs/measurements.md.
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
+from . import jsonio
 from .measurements import noise_from_second_differences
 
 PHASES = ("ramp", "dwell", "return")
@@ -216,7 +216,8 @@ def _peak_time(t, r, width=11) -> float:
 _SHADE = {"ramp": "#dbe9f6", "dwell": "#fde2c4", "return": "#dcefd9"}
 
 
-def _shade_phases(ax, t, protocol):
+def shade_phases(ax, t, protocol):
+    """Shade the ramp and dwell of a protocol on a time axis (nothing when it is unknown)."""
     if protocol is None:  # no protocol known: nothing to shade
         return
     ramp, dwell = _durations(protocol)
@@ -245,7 +246,7 @@ def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None,
     paths = [outdir / "overlay.png", outdir / "residual.png"]
 
     fig, ax = plt.subplots(figsize=(8, 4.5), layout="constrained")
-    _shade_phases(ax, t, protocol)
+    shade_phases(ax, t, protocol)
     ax.plot(t, d * 1e3, ".", ms=2.5, color="0.25", label="measured", zorder=2)
     ax.plot(t, m * 1e3, "-", lw=1.6, color="tab:red", label="model", zorder=3)
     out_t = (np.asarray(spikes["time_s"], float) if spikes and spikes.get("dropped")
@@ -262,7 +263,7 @@ def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None,
 
     r_um = (d - m) * 1e6
     fig, ax = plt.subplots(figsize=(8, 3.5), layout="constrained")
-    _shade_phases(ax, t, protocol)
+    shade_phases(ax, t, protocol)
     ax.axhspan(-noise * 1e6, noise * 1e6, color="0.6", alpha=0.35, lw=0, zorder=1,
                label=f"±noise ({noise * 1e6:.2g} µm)")
     ax.axhline(0.0, color="0.3", lw=0.8, zorder=1)
@@ -280,17 +281,6 @@ def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None,
 
 
 # --------------------------------------------------------------------------- reports
-def _jsonable(x):
-    """numpy scalars -> Python, NaN/inf -> None (strict JSON)."""
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.generic,)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def write_metrics(outdir, metrics: dict, structure: dict) -> list[Path]:
@@ -298,8 +288,7 @@ def write_metrics(outdir, metrics: dict, structure: dict) -> list[Path]:
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     js = outdir / "metrics.json"
-    js.write_text(json.dumps(_jsonable({"metrics": metrics, "structure": structure}),
-                             indent=2) + "\n", encoding="utf-8")
+    jsonio.write(js, {"metrics": metrics, "structure": structure})
     um = lambda v: f"{v * 1e6:.3g}"  # noqa: E731
     rows = [("points", str(metrics["n_points"])),
             ("RMSE (µm)", um(metrics["rmse"])),

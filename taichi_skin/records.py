@@ -17,7 +17,7 @@ Files written by :class:`Recorder` (see ``outputs/README.md`` for every column):
 - ``snapshots/<label>.npz``  each snapshot again, compressed numpy (t_s, u_m, cauchy_Pa)
 - ``summary.json``     written atomically by :meth:`Recorder.close`
 
-Sign conventions (PHYSICS.md section 7, paper Table 2):
+Sign conventions (docs/physics.md section 7, paper Table 2):
 
 - ``u_z`` is the signed vertical displacement (z up); the *deflection* is ``d = -u_z``,
   positive into the skin.
@@ -46,6 +46,8 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
+
+from . import jsonio
 
 __all__ = [
     "hysteresis_area",
@@ -126,26 +128,6 @@ def voigt_to_tensor9(cauchy6: np.ndarray) -> np.ndarray:
     xx, yy, zz, yz, xz, xy = (c[:, i] for i in range(6))
     return np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=1)
 
-
-def _json_clean(obj: Any) -> Any:
-    """Numpy scalars/arrays to Python, NaN/inf to None, Paths to str: strict JSON."""
-    if isinstance(obj, dict):
-        return {str(k): _json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_clean(obj.tolist())
-    if isinstance(obj, (np.bool_, bool)):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        x = float(obj)
-        return x if math.isfinite(x) else None
-    if isinstance(obj, (int, str)) or obj is None:
-        return obj
-    if isinstance(obj, Path):
-        return str(obj)
     return str(obj)
 
 
@@ -530,7 +512,7 @@ class Recorder:
         summ["xdmf_data_format"] = self.xdmf_format if "xdmf" in self.formats else None
         for k, v in (extra or {}).items():
             summ[str(k)] = v
-        summ = _json_clean(summ)
+        summ = jsonio.clean(summ)
         if "json" in self.formats:
             self.write_error = _write_summary(
                 self.outdir / SUMMARY, json.dumps(summ, indent=2, allow_nan=False) + "\n")

@@ -30,54 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import records
+from . import jsonio, records
+from .paper import targets
 from .scene import LOOP_LATTICE, SceneError, load_scene
-
-DWELLS = (0.1, 0.5, 1.0, 2.0, 100.0)
-SUBJECTS = ("young", "elderly")
-IN_VIVO = {"young": "young_in_vivo", "elderly": "elderly_in_vivo"}
-PAPER_YOUNG_MM = 1.038
-VARIANT_RETURN_S = 1.0          # the variants need the peak only: a short return
-WIDTHS_MM = (0.9, 1.1)          # the width scan around a = 1 mm
-
-
-def dwell_tag(dwell: float) -> str:
-    """0.1 -> '0_1s', 100 -> '100s' (scene file names and paper_targets keys)."""
-    return f"{dwell:g}".replace(".", "_") + "s"
-
-
-def paper_key(dwell: float) -> str:
-    """0.1 -> 'dwell_0_1_s' (the keys of paper_targets.toml)."""
-    return "dwell_" + f"{dwell:g}".replace(".", "_") + "_s"
-
-
-def scenes_dir() -> Path:
-    d = Path(__file__).resolve().parents[1] / "scenes"
-    if not (d / "young_dwell_1s.toml").is_file():
-        raise FileNotFoundError(f"{d}: the dwell scenes (young_dwell_1s.toml, ...) are not "
-                                "there; run from a checkout of taichi-skin")
-    return d
-
-
-def targets() -> dict:
-    from .fit import _targets
-    return _targets()
-
-
-def scene_name(subject: str, dwell: float | None) -> str:
-    return IN_VIVO[subject] if dwell is None else f"{subject}_dwell_{dwell_tag(dwell)}"
-
-
-def variants(subject: str, tg: dict, widths=WIDTHS_MM) -> dict[str, dict]:
-    """The open choices, each changed alone from the documented reading: name -> overrides."""
-    e_inf = tg["material"][subject]["E_inf_MPa"]
-    out = {"one_E_inf": {"material.E_inf_MPa": e_inf},
-           "linear_pressure": {"schedule.ramp_shape": "linear_pressure"},
-           "sigma_width": {"jet.width_convention": "sigma"},
-           "eta_v_inf": {"material.eta_v_MPa_s": math.inf}}
-    for w in widths:
-        out[f"a_{w:g}mm"] = {"jet.width_mm": w}
-    return out
+from .study_plan import (DWELLS, IN_VIVO, PAPER_YOUNG_MM, SUBJECTS, VARIANT_RETURN_S,  # noqa: F401
+                         WIDTHS_MM, dwell_tag, paper_key, scene_name, scenes_dir, variants)
 
 
 # ============================================================================ running
@@ -142,8 +99,7 @@ def full_run(name: str, overrides: dict, lattice: str, outdir: Path, fresh: bool
     summary = records.read_summary(outdir)
     summary["study_scene"] = _scene_key(scene)
     summary["wall_time_s"] = res.wall_s
-    (outdir / records.SUMMARY).write_text(json.dumps(records._json_clean(summary), indent=1),
-                                          encoding="utf-8")
+    jsonio.write(outdir / records.SUMMARY, summary, indent=1)
     if res.status != "ok":
         raise RuntimeError(f"{name}: {res.status}")
     return summary
@@ -156,7 +112,7 @@ def variant_run(subject: str, dwell: float, name: str, overrides: dict, lattice:
     from .simulate import Simulation
     key = f"{subject}_{dwell_tag(dwell)}_{name}_{lattice}"
     path = cache / f"{key}.json"
-    want = json.loads(json.dumps(records._json_clean({"overrides": overrides, "lattice": lattice})))
+    want = json.loads(jsonio.dumps({"overrides": overrides, "lattice": lattice}))
     if not fresh and path.is_file():
         old = json.loads(path.read_text(encoding="utf-8"))
         if old.get("request") == want:
@@ -174,7 +130,7 @@ def variant_run(subject: str, dwell: float, name: str, overrides: dict, lattice:
     out = {"request": want, "wall_s": time.time() - t0, "status": status,
            "max_deflection_mm": w if status == "ok" else None}
     cache.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(records._json_clean(out), indent=1), encoding="utf-8")
+    jsonio.write(path, out, indent=1)
     return out
 
 

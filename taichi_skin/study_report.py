@@ -14,9 +14,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import records  # noqa: E402
+from . import jsonio, records  # noqa: E402
 from .render import PROBE_COLOURS, STYLE  # noqa: E402
-from .study import DWELLS, SUBJECTS, dwell_tag, paper_key, scene_name  # noqa: E402
+from .study_plan import DWELLS, SUBJECTS, dwell_tag, paper_key, scene_name  # noqa: E402
 
 DWELL_COLOURS = ["#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#444444"]
 REFERENCE = Path(__file__).resolve().parent / "data" / "reference"
@@ -449,8 +449,7 @@ def write_report(res: dict, out) -> Path:
     res["areas"] = aout
     text = "\n".join(L) + "\n"
     (out / "report.md").write_text(text, encoding="utf-8")
-    (out / "study.json").write_text(json.dumps(records._json_clean(
-        {k: v for k, v in res.items() if k != "targets"}), indent=1), encoding="utf-8")
+    jsonio.write(out / "study.json", {k: v for k, v in res.items() if k != "targets"}, indent=1)
     return out / "report.md"
 
 
