@@ -1,4 +1,4 @@
-"""Physical effects the base Zener model lacks (PHYSICS.md section 8), as plug-ins.
+"""Physical effects the base Zener model lacks (docs/physics.md section 8), as plug-ins.
 
 Each effect is one module: a name, a paragraph of physics with its source, parameters with
 units, bounds and the value that switches it off (so the base model is nested in the extended
@@ -16,5 +16,5 @@ On the axisymmetric lattice an effect runs only if its class sets `axisymmetric 
 stress keeps the (r, theta, z) frame's symmetry: components [0, 0] = rr, [1, 1] = theta theta,
 no rt or theta z shear); `axisymmetric_problem()` may refuse particular values.
 """
-from .base import (Effect, Param, axisymmetric_problems, build_effects,  # noqa: F401
-                   effect_class, registry)
+from .base import Effect, Param, registry  # noqa: F401
+from .catalogue import axisymmetric_problems, build_effects, effect_class  # noqa: F401

@@ -1,4 +1,4 @@
-"""The built-in effects (PHYSICS.md section 8). Each is nested: at its off value the base Zener
+"""The built-in effects (docs/physics.md section 8). Each is nested: at its off value the base Zener
 model is recovered exactly."""
 
 
@@ -20,7 +20,7 @@ class SecondMaxwell(Effect):
 
     Skin relaxes over several time scales (e.g. Pailler-Mattei et al. 2008; Flynn et al. 2011):
     one Maxwell branch (E1, tau_d) captures the fast one, a second branch E2 with its own
-    relaxation time tau2 (deviatoric, same exponential integrator as PHYSICS.md 5) the slow one:
+    relaxation time tau2 (deviatoric, same exponential integrator as docs/physics.md 5) the slow one:
     Q2(n+1) = a2 Q2(n) + b2 (dev H(n+1) - dev H(n)), a2 = exp(-dt/tau2),
     b2 = 2 G2 tau2/dt (1 - a2), G2 = E2 / (2 (1 + nu)). Off: E2 = 0."""
     name = "second_maxwell"
@@ -193,7 +193,7 @@ class StandoffJet(Effect):
 class ValveLag(Effect):
     """Flow-controller / valve lag: the delivered flux follows the set point through a
     first-order lag, dQ/dt = (Q_set - Q) / tau, on the ramp and on the release (the valve does
-    not cut the jet at once). p0 ~ Q^2 as in PHYSICS.md 2. Off: tau = 0."""
+    not cut the jet at once). p0 ~ Q^2 as in docs/physics.md 2. Off: tau = 0."""
     name = "valve_lag"
     hook = "load"
     axisymmetric = True
