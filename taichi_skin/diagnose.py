@@ -1,5 +1,5 @@
 """Which physics is missing? Rank candidate effects by how much of a fitted model's residual
-they explain, confirm the best by refitting, and say it in words (PHYSICS.md section 8;
+they explain, confirm the best by refitting, and say it in words (docs/physics.md section 8;
 docs/effects.md).
 
     diagnose(scene_fitted, measurements, free=["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"])
@@ -49,14 +49,16 @@ from pathlib import Path
 import numpy as np
 
 from . import compare as cmp
-from .effects.base import Param, effect_class, registry
-from .scene import FINER_PRESET, LATTICE_PRESETS, Scene, load_scene, scene_to_toml
+from . import jsonio
+from .effects import Param, effect_class, registry
+from .scene import FINER_PRESET, LATTICE_PRESETS, Scene, load_scene
 from .solver.relax import ConvergenceError
 
 # The fit module's building blocks (taichi_skin/fit.py).
 from .measurements import spikes_words
-from .fit import (FIT_TOLERANCE, FitError, _as_measurements, _fit_scene, _groups, _sigma,
-                  resolve_free, run_members, sample_model)
+from .fit import FIT_TOLERANCE, FitError, resolve_free
+from .forward import (as_measurements, loop_scene, measurement_sigma, protocol_groups,
+                      sample_model, scene_key, solve_members)
 from . import fit as fitmod
 
 JAC_STEP = 1e-2                  # ln p step of the free-parameter Jacobian (direction only)
@@ -271,9 +273,8 @@ _MEMO: dict = {}
 
 def _solve(scene: Scene, members: list[dict], quiet=True):
     """One ensemble solve. Members that carry effects the scene lacks are run on a Simulation
-    of their own (fit.run_members would reuse a cached Simulation without those effects);
-    identical solves are remembered for the process."""
-    key = (scene_to_toml(scene), json.dumps(members, sort_keys=True, default=str))
+    built for them (anchored to member 0); identical solves are remembered for the process."""
+    key = (scene_key(scene), json.dumps(members, sort_keys=True, default=str))
     if key in _MEMO:
         return _MEMO[key]
     res = _run(scene, members, quiet)
@@ -301,7 +302,7 @@ def _run(scene, members, quiet):
     if any("effects" in m for m in members):
         from .simulate import Simulation
         return Simulation(scene, members, quiet=quiet, anchor=True).run()
-    return run_members(scene, members, quiet, anchor=True)
+    return solve_members(scene, members, quiet, anchor=True)
 
 
 def _effect_dicts(scene: Scene) -> list[dict]:
@@ -350,10 +351,10 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
     curve (the residual) on the scene's lattice."""
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
-    ms = _as_measurements(measurements)
+    ms = as_measurements(measurements)
     if not ms:
         raise DiagnoseError("no measurements to diagnose")
-    base = _fit_scene(scene, lattice, tolerance)
+    base = loop_scene(scene, lattice, tolerance)
     params = [resolve_free(base, n) for n in free]
     durations = [((m.protocol or base.schedule).ramp_s, (m.protocol or base.schedule).dwell_s,
                   (m.protocol or base.schedule).return_s) for m in ms]
@@ -382,7 +383,7 @@ def fingerprints(scene_fitted, measurements, free, candidates=None, lattice=None
     cheap = jacobian_lattice if jacobian_lattice not in (None, base.lattice.preset) else None
     failed, extra, per_m, scale = [], [], {}, {}
     from .simulate import apply_overrides
-    for g in _groups(base, ms):
+    for g in protocol_groups(base, ms):
         if cheap:
             head = _solve(g.scene, [{}] + extra_m, quiet)
             res = _solve(apply_overrides(g.scene, {"lattice.preset": cheap}), members, quiet)
@@ -502,14 +503,14 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
     the chosen columns and coefficients, `estimate` (effect parameters, linear) with
     `estimate_se`, the predicted RMSE, the linearised Delta BIC and `nonlinearity`.
     """
-    ms = (_as_measurements(measurements, drop_spikes=False) if measurements is not None
+    ms = (as_measurements(measurements, drop_spikes=False) if measurements is not None
           else fp.measurements)
     if len(ms) != len(fp.measurements) or any(
             a.time_s.shape != b.time_s.shape or not np.allclose(a.time_s, b.time_s)
             for a, b in zip(ms, fp.measurements)):
         raise DiagnoseError("the data must be sampled at the fingerprints' times (same "
                             "measurements, other values); run fingerprints() for new times")
-    s = _stack([_sigma(m)[0] for m in ms])
+    s = _stack([measurement_sigma(m)[0] for m in ms])
     d = _stack([m.deflection_m for m in ms])
     m0 = _stack(fp.base)
     J = np.vstack(fp.jac) if fp.jac else np.zeros((d.size, 0))
@@ -914,7 +915,7 @@ def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=Tr
     A variant whose run fails is recorded ("failed": a FailedSolve) and left out of the
     floor, which the others give."""
     ms = fp.measurements
-    sig = _stack([_sigma(m)[0] for m in ms])
+    sig = _stack([measurement_sigma(m)[0] for m in ms])
     J = np.vstack(fp.jac) if fp.jac else np.zeros((sig.size, 0))
     Q = _projector(J / sig[:, None])
     base = _stack(fp.base)
@@ -955,7 +956,7 @@ def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=Tr
         t0 = time.time()
         variant = apply_overrides(sc, ov)
         curves, failed = [], None
-        for g in _groups(variant, ms):
+        for g in protocol_groups(variant, ms):
             res = _solve(g.scene, [{}, {}], quiet)[0]
             if res.status != "ok":
                 failed = FailedSolve("floor", label, {}, res.status)
@@ -1549,7 +1550,7 @@ def _confirm_linear(fp: Fingerprints, anas: list, top, quiet, kinds=None, path=F
                 members.append(_with_effect(fp, dth, spec))
                 meta.append((a, row, (est, list(dth))))
     curves = [[] for _ in members]
-    for g in _groups(fp.scene, ms):
+    for g in protocol_groups(fp.scene, ms):
         res = _solve(g.scene, members, quiet)
         for i, rr in enumerate(res):
             for m in g.measurements:
@@ -2024,7 +2025,7 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
     if lattice:
         from .simulate import apply_overrides
         scene = apply_overrides(scene, {"lattice.preset": lattice})
-    ms = _as_measurements(measurements)
+    ms = as_measurements(measurements)
     outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name / "diagnose"
     if fp is None:
         _say(quiet, f"diagnose: fingerprints of {scene.name} (one ensemble solve per protocol)")
@@ -2205,7 +2206,7 @@ def diagnose_loop(scene, measurements, free: list[str], rounds=2, candidates=Non
     sc = scene if isinstance(scene, Scene) else load_scene(scene)
     if lattice:
         sc = apply_overrides(sc, {"lattice.preset": lattice})
-    ms = _as_measurements(measurements)
+    ms = as_measurements(measurements)
     free = list(free)
     ladder = []
     if fit_base:
@@ -2322,7 +2323,7 @@ def _write_residual(path, res: DiagnoseResult, n_best=3):
     rows = [r for r in ana["ranking"] if r.get("status") == "ok"][:n_best]
     for i, (ax, m) in enumerate(zip(axes[:, 0], ms)):
         proto = m.protocol or res.fingerprints.scene.schedule
-        cmp._shade_phases(ax, m.time_s, proto)
+        cmp.shade_phases(ax, m.time_s, proto)
         r = ana["residual_lin"][i]
         ax.plot(m.time_s, r * 1e6, ".", ms=2, color="0.35", label="residual (base refitted)")
         for j, row in enumerate(rows):
@@ -2353,7 +2354,7 @@ def _write_unexplained(path, res: DiagnoseResult):
     fig, axes = plt.subplots(len(ms), 1, figsize=(8, 3.2 * len(ms)), layout="constrained",
                              squeeze=False)
     for i, (ax, m) in enumerate(zip(axes[:, 0], ms)):
-        cmp._shade_phases(ax, m.time_s, m.protocol or res.fingerprints.scene.schedule)
+        cmp.shade_phases(ax, m.time_s, m.protocol or res.fingerprints.scene.schedule)
         rest = rests[i]
         w = max(5, min(51, m.time_s.size // 50) | 1)
         sm = np.convolve(rest, np.ones(w) / w, mode="same")
@@ -2555,18 +2556,5 @@ def write_report(res: DiagnoseResult, outdir, pictures=True) -> Path:
                "ladder": res.ladder, "structure": [e["structure"] for e in
                                                    ana["per_measurement"]],
                "failed": res.failed}
-    (outdir / "diagnose.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n",
-                                          encoding="utf-8")
+    jsonio.write(outdir / "diagnose.json", summary)
     return p
-
-
-def _jsonable(x):
-    if isinstance(x, FailedSolve):
-        return _jsonable(vars(x))
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    return cmp._jsonable(x)

@@ -21,18 +21,20 @@ the RMSE ranking; `paper_sets` gives Table 1's sets as overrides. `write_fit` wr
 from __future__ import annotations
 
 import csv
-import json
 import math
 import re
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import compare as cmp
-from .measurements import Measurement, read_measurements, screen_spikes, spikes_words
+from . import jsonio
+from .forward import (ProtocolGroup, as_measurements, loop_scene, measurement_sigma,
+                      protocol_groups, sample_model, solve_members)
+from .measurements import Measurement, spikes_words
+from .paper import paper_relative_errors, paper_sets  # noqa: F401  (part of fit's API)
 from .scene import LATTICE_PRESETS, MATERIAL_KEYS, Scene, scene_to_toml
 from .solver.relax import ConvergenceError
 
@@ -46,7 +48,6 @@ FD_STEP = 1e-3
 CORR_WARN = 0.95
 COND_WARN = 1e10
 DEFAULT_BOUND_FACTOR = 100.0       # default bounds: start / 100 .. start * 100
-NOISE_FLOOR_REL = 1e-6             # noise-free (synthetic) data: sigma = 1e-6 x peak
 # fit(rival_chi2=): a fit stops once it cannot come within this factor of a rival's chi2
 # (an RMSE ratio of sqrt 2: beyond the diagnosis's 1.2 for rivals it cannot separate)
 RIVAL_FACTOR = 2.0
@@ -166,184 +167,6 @@ def _overrides_of(params: list[FreeParam], values) -> dict:
     return {k: float(v) for p, v in zip(params, values) for k in p.keys}
 
 
-# --------------------------------------------------------------------------- model runs
-_SIMS: "OrderedDict[tuple[str, int], object]" = OrderedDict()
-_SIM_CACHE_SIZE = 6
-
-
-def _fresh_members(sim, members: list[dict]) -> bool:
-    """Give a built Simulation new member parameter sets (same lattice, schedule and B).
-
-    A Taichi data-oriented kernel class is compiled per instance, so every new Simulation
-    costs the kernel compile again (15 s or more on 2 cores, whatever the lattice); a fit
-    therefore keeps one Simulation per protocol and swaps its members. Uses
-    Simulation.set_members when it exists, else repeats the set-up steps of
-    Simulation.__init__ (material arrays, effects, material, load, solver state). Stress
-    effects keep their compiled term: the new values are copied into its fields. Returns
-    False when the members cannot be swapped in (other effect kinds): build a new one."""
-    if hasattr(sim, "set_members"):
-        sim.set_members(members)
-        return True
-    from .simulate import _SHARED, apply_overrides
-    scenes = [apply_overrides(sim.base, o) for o in members]
-    for s in scenes:
-        for key in _SHARED:
-            if getattr(s, key) != getattr(sim.base, key):
-                raise FitError(f"ensemble member changes '{key}': members must share the lattice")
-        if s.schedule != sim.base.schedule:
-            raise FitError("ensemble member changes the schedule: members must share it")
-    old = list(getattr(sim, "effects", []))
-    if old:
-        from .effects import build_effects
-        new = build_effects(scenes, sim)
-        if [type(e) for e in new] != [type(e) for e in old]:
-            return False
-    sim.scenes = scenes
-    sim._material_arrays()
-    if old:
-        sim.effects = new
-        for e in new:
-            if e.hook == "material":
-                e.material(sim.__dict__)
-        compiled = iter(getattr(sim.k, "terms", []))     # in the order Simulation built them
-        for e in new:
-            if e.hook == "stress":
-                t_new = e.term()
-                if t_new is not None and not _move_term(e, t_new, next(compiled, None)):
-                    return False
-    sim._setup_material()
-    sim._setup_load()
-    sim._built_for, sim._stale, sim.dr, sim._its_after_build = None, False, None, None
-    sim._bounds_prev = None              # each evaluation estimates its own spectrum
-    sim.info.pop("preconditioner_builds", None)
-    return True
-
-
-def _move_term(effect, t_new, t_old) -> bool:
-    """Point a re-built stress effect at the term compiled into the kernels: the new term's
-    field values are copied into the compiled term's fields, and the effect refers to it."""
-    from taichi.lang.field import Field
-    if t_old is None or type(t_old).__name__ != type(t_new).__name__:
-        return False
-    for k, v in vars(t_new).items():
-        if isinstance(v, Field):
-            getattr(t_old, k).from_numpy(v.to_numpy())
-    for k, v in list(vars(effect).items()):
-        if v is t_new:
-            setattr(effect, k, t_old)
-    return True
-
-
-def run_members(base: Scene, members: list[dict], quiet: bool = True, anchor: bool = False):
-    """One ensemble solve of `members` (override dicts) on `base`; returns B RunResults.
-    anchor: the members are small perturbations of the first (Simulation's anchor: each
-    step starts them from its solution; fewer iterations, agreement to the tolerance).
-
-    Simulations are kept per base scene (and ensemble size) for the process: a later call on
-    the same scene reuses the compiled kernels, padding the members with copies of the first
-    when a kept Simulation has more of them (at most twice as many)."""
-    from .simulate import Simulation
-    members = [dict(m or {}) for m in members]
-    text = scene_to_toml(base)
-    # a kept Simulation with more members pads them: worth it up to twice the members (the
-    # force kernel's cost grows with them; a new Simulation of a compiled shape is cheap)
-    hits = [k for k in _SIMS if k[0] == text and len(members) <= k[1] <= 2 * len(members)]
-    if not hits:
-        sim = Simulation(base, members, quiet=quiet)
-        _SIMS[(text, len(members))] = sim
-        while len(_SIMS) > _SIM_CACHE_SIZE:
-            _SIMS.popitem(last=False)
-    else:
-        key = min(hits, key=lambda k: k[1])
-        sim = _SIMS[key]
-        _SIMS.move_to_end(key)
-        if not _fresh_members(sim, members + [members[0]] * (sim.B - len(members))):
-            del _SIMS[key]                     # half-swapped: replace it by a new one
-            sim = Simulation(base, members, quiet=quiet)
-            _SIMS[(text, len(members))] = sim
-    sim.quiet, sim.anchor = quiet, anchor
-    return sim.run()[: len(members)]
-
-
-def protocol_overrides(m: Measurement, scene: Scene) -> dict:
-    """Scene overrides that put the model on the measurement's protocol.
-
-    The return is lengthened when the record goes on after the protocol, so the model covers
-    every sample (nothing is extrapolated)."""
-    s = scene.schedule
-    ramp, dwell, ret = s.ramp_s, s.dwell_s, s.return_s
-    ov = {}
-    if m.protocol is not None:
-        ramp, dwell, ret = m.protocol.ramp_s, m.protocol.dwell_s, m.protocol.return_s
-        ov.update({"schedule.ramp_s": ramp, "schedule.dwell_s": dwell})
-        if m.protocol.flux_nl_min is not None:
-            ov["jet.flux_nl_min"] = m.protocol.flux_nl_min
-    ret = max(ret, float(m.time_s[-1]) - ramp - dwell)
-    if ret != s.return_s or m.protocol is not None:
-        ov["schedule.return_s"] = float(ret)
-    return ov
-
-
-def sample_model(res, m: Measurement) -> np.ndarray:
-    """Model deflection at the measured times, as the laser sees it (measurement effects
-    applied: RunResult.observed_m when set); a pre-ramp baseline (t < 0) is at rest."""
-    return res.deflection_at(m.time_s)
-
-
-def _sigma(m: Measurement) -> tuple[np.ndarray, str]:
-    """Per-point 1-sigma of a measurement and where it came from."""
-    if m.sigma_m is not None:
-        return np.asarray(m.sigma_m, float), "sigma_mm column"
-    s = cmp.estimate_noise(m.deflection_m)
-    floor = NOISE_FLOOR_REL * float(np.max(np.abs(m.deflection_m)))
-    if s <= floor:
-        return np.full(m.time_s.shape, max(floor, 1e-12)), "noise-free data: floor 1e-6 x peak"
-    return np.full(m.time_s.shape, s), "estimated: " + cmp.NOISE_ESTIMATOR
-
-
-def _as_measurements(items, drop_spikes=True) -> list[Measurement]:
-    """Measurement objects, CSV paths or folders -> screened Measurements (screen_spikes)."""
-    if items is None:
-        return []
-    if isinstance(items, (Measurement, str, Path)):
-        items = [items]
-    out = []
-    for x in items:                       # a folder stands for its *.csv files, sorted
-        # objects made in Python are screened for spikes as a file is when it is read
-        out += ([screen_spikes(x, drop_spikes)] if isinstance(x, Measurement) else
-                read_measurements([x], drop_spikes))
-    return out
-
-
-@dataclass
-class _Group:
-    """Measurements that share one protocol, hence one ensemble solve."""
-    scene: Scene
-    measurements: list[Measurement]
-
-
-def _groups(scene: Scene, ms: list[Measurement]) -> list[_Group]:
-    from .simulate import apply_overrides
-    out: dict[tuple, _Group] = {}
-    for m in ms:
-        ov = protocol_overrides(m, scene)
-        key = tuple(sorted(ov.items()))
-        if key not in out:
-            out[key] = _Group(apply_overrides(scene, ov), [])
-        out[key].measurements.append(m)
-    return list(out.values())
-
-
-def _fit_scene(scene: Scene, lattice, tolerance) -> Scene:
-    from .simulate import apply_overrides
-    ov = {}
-    if lattice:
-        ov["lattice.preset"] = lattice
-    if tolerance is not None and scene.solver.tolerance > tolerance:
-        ov["solver.tolerance"] = tolerance
-    return apply_overrides(scene, ov)
-
-
 # --------------------------------------------------------------------------- results
 @dataclass
 class FitResult:
@@ -435,7 +258,7 @@ class _Problem:
         # the bound a forward step ln|p| + h moves towards: the upper one, the lower where p < 0
         self.reach = np.full(len(params), np.inf) if upper is None else np.abs(upper)
         self.ms = [m for g in groups for m in g.measurements]
-        self.sig = {id(m): _sigma(m) for m in self.ms}
+        self.sig = {id(m): measurement_sigma(m) for m in self.ms}
         self.data = np.concatenate([m.deflection_m / self.sig[id(m)][0] for m in self.ms])
         self.cache: dict[bytes, dict] = {}
         self.evaluations: list[dict] = []
@@ -454,7 +277,7 @@ class _Problem:
         out, failed = [[] for _ in members], []
         for g in groups:
             try:
-                results = run_members(g.scene, members, anchor=True)   # quiet; Jacobian members
+                results = solve_members(g.scene, members, anchor=True)   # quiet; Jacobian members
                 status = [r.status for r in results]
             except ConvergenceError as exc:
                 # a single run (the residual of a cheap-Jacobian fit) raises where an ensemble
@@ -728,12 +551,12 @@ def _predict(groups, overrides, quiet):
     from .simulate import apply_overrides
     out = []
     for g in groups:
-        res = run_members(g.scene, [overrides])[0]
+        res = solve_members(g.scene, [overrides])[0]
         if res.status != "ok":
             raise FitError(f"the model fails on the protocol of {g.measurements[0].name}: "
                            f"{res.status}")
         for m in g.measurements:
-            sig, src = _sigma(m)
+            sig, src = measurement_sigma(m)
             out.append(_final_entry(m, apply_overrides(g.scene, overrides), sample_model(res, m),
                                     sig, src))
     return out
@@ -746,12 +569,12 @@ def predict(scene: Scene, measurements, overrides: dict | None = None, lattice: 
     same scene the fit runs (lattice, tolerance). `overrides` may use short names
     (HY.E_inf_MPa, all.E1_MPa). n_members > 1 builds the Simulation with that many members,
     so that a later fit with n_members = 1 + n_free reuses its compiled kernels."""
-    ms = _as_measurements(measurements)
-    base = _fit_scene(scene, lattice, tolerance)
+    ms = as_measurements(measurements)
+    base = loop_scene(scene, lattice, tolerance)
     ov = set_overrides(base, overrides or {})
     by_id = {}
-    for g in _groups(base, ms):
-        res = run_members(g.scene, [ov] * max(1, n_members), quiet)[0]
+    for g in protocol_groups(base, ms):
+        res = solve_members(g.scene, [ov] * max(1, n_members), quiet)[0]
         if res.status != "ok":
             raise FitError(f"the model fails on the protocol of {g.measurements[0].name}: "
                            f"{res.status}")
@@ -797,13 +620,13 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     if not isinstance(scene, Scene):
         from .scene import load_scene
         scene = load_scene(scene)
-    ms = _as_measurements(measurements)
+    ms = as_measurements(measurements)
     if not ms:
         raise FitError("no measurements to fit")
     free = list(dict.fromkeys(free))
     if not free:
         raise FitError("no free parameters; allowed: names such as HY.E_inf_MPa, all.E1_MPa")
-    base = _fit_scene(scene, lattice, tolerance)
+    base = loop_scene(scene, lattice, tolerance)
     params = [resolve_free(base, n) for n in free]
     unknown = set(start or {}) - set(free)
     if unknown:
@@ -815,13 +638,13 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
     bounds = {**effect_default_bounds(base, params, p_start), **(bounds or {})}
     lo, hi = _bounds(params, p_start, bounds)
     p0 = np.array([p_start[p.name] for p in params])
-    groups = _groups(base, ms)
+    groups = protocol_groups(base, ms)
     jgroups = None
     if jacobian_lattice and jacobian_lattice not in LATTICE_PRESETS:
         raise FitError(f"jacobian_lattice: unknown preset {jacobian_lattice!r}; allowed: "
                        f"{', '.join(LATTICE_PRESETS)}")
     if jacobian_lattice and jacobian_lattice != base.lattice.preset:
-        jgroups = _groups(_fit_scene(scene, jacobian_lattice, tolerance), ms)
+        jgroups = protocol_groups(loop_scene(scene, jacobian_lattice, tolerance), ms)
     if start_models is not None:
         if len(start_models) != len(ms) or any(np.shape(u) != m.time_s.shape
                                                 for u, m in zip(start_models, ms)):
@@ -877,9 +700,9 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
            if e["structure"]["verdict"] != "consistent with noise"]
     verdict = "consistent with noise" if not bad else "; ".join(bad)
     hold = []
-    hms = _as_measurements(holdout)
+    hms = as_measurements(holdout)
     if hms:
-        hold = _predict(_groups(base, hms), ov, quiet)
+        hold = _predict(protocol_groups(base, hms), ov, quiet)
     fitted = apply_overrides(groups[0].scene, ov)
     fitted.name = f"{scene.name}_fit"
     fit_ov = {k: v for k, v in (("lattice.preset", lattice),
@@ -912,7 +735,7 @@ def lattice_check(scene: Scene, ms, overrides: dict, lattice: str, finals, toler
     A fit lattice whose own error exceeds the misfit (or the noise) is flagged: the values
     then carry a lattice bias; refit on the finer lattice."""
     t0 = time.time()
-    entries = _predict(_groups(_fit_scene(scene, lattice, tolerance), ms), overrides, quiet)
+    entries = _predict(protocol_groups(loop_scene(scene, lattice, tolerance), ms), overrides, quiet)
     rows, warn = [], []
     for e, f in zip(entries, finals):
         shift = e["model"] - f["model"]
@@ -931,13 +754,6 @@ def lattice_check(scene: Scene, ms, overrides: dict, lattice: str, finals, toler
 
 
 # --------------------------------------------------------------------------- writing
-def _jsonable(x):
-    """Strict JSON: arrays as lists, numpy scalars as Python, NaN/inf as null."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in (x.tolist() if isinstance(x, np.ndarray) else x)]
-    return cmp._jsonable(x)
 
 
 def _entry_dirname(entries):
@@ -1110,7 +926,7 @@ def write_fit(res: FitResult, outdir) -> list[Path]:
         "units": "values in the unit column; rmse_m in m; covariance of ln p",
     }
     p = outdir / "fit.json"
-    p.write_text(json.dumps(_jsonable(summary), indent=2) + "\n", encoding="utf-8")
+    jsonio.write(p, summary)
     paths.append(p)
     p = outdir / "fit.md"
     p.write_text(_fit_md(res), encoding="utf-8")
@@ -1142,8 +958,8 @@ def evaluate_sets(scene: Scene, measurements, sets: dict[str, dict], lattice: st
 
     Returns one row per set, sorted by |e_rel|: name, e_rel (pooled over all points),
     abs_e_rel, rmse_m, rank_e_rel, rank_rmse, per_measurement {name: {e_rel, rmse_m}}, status."""
-    ms = _as_measurements(measurements)
-    base = _fit_scene(scene, lattice, tolerance)
+    ms = as_measurements(measurements)
+    base = loop_scene(scene, lattice, tolerance)
     names = list(sets)
     members = [set_overrides(base, sets[n]) for n in names]
     sums_d = {n: 0.0 for n in names}
@@ -1152,8 +968,8 @@ def evaluate_sets(scene: Scene, measurements, sets: dict[str, dict], lattice: st
     npts = 0
     per = {n: {} for n in names}
     status = {n: "ok" for n in names}
-    for g in _groups(base, ms):
-        results = run_members(g.scene, members, quiet)   # the fit's model (tolerance too)
+    for g in protocol_groups(base, ms):
+        results = solve_members(g.scene, members, quiet)   # the fit's model (tolerance too)
         for m in g.measurements:
             npts += m.time_s.size
             for n, r in zip(names, results):
@@ -1196,60 +1012,3 @@ def format_sets(rows: list[dict], reference: dict | None = None) -> str:
             line += f" {ref:11.4f}" if ref is not None else f" {'':>11}"
         lines.append(line + ("" if r["status"] == "ok" else f"  {r['status']}"))
     return "\n".join(lines)
-
-
-def _targets(path=None) -> dict:
-    import os
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # pragma: no cover
-        import tomli as tomllib
-    cands = [Path(path)] if path else []
-    if os.environ.get("TAICHI_SKIN_PAPER_TARGETS"):
-        cands.append(Path(os.environ["TAICHI_SKIN_PAPER_TARGETS"]))
-    here = Path(__file__).resolve()
-    cands += [here.parent / "data" / "paper_targets.toml",      # a copy shipped with the package
-              here.parents[2] / "shared" / "paper_targets.toml",
-              here.parents[1] / "shared" / "paper_targets.toml"]
-    for c in cands:
-        if c.is_file():
-            return tomllib.loads(c.read_text(encoding="utf-8"))
-    raise FileNotFoundError("paper_targets.toml not found (looked in "
-                            f"{', '.join(map(str, cands))}); set TAICHI_SKIN_PAPER_TARGETS")
-
-
-_PAPER_SETS = {"young": {"set2": "young_set2", "set3": "young_set3", "set5": None},
-               "elderly": {"set101": "elderly_set101", "set102": "elderly_set102",
-                           "set111": None}}
-
-
-def _paper_table(subject, path):
-    if subject not in _PAPER_SETS:
-        raise FitError(f"subject {subject!r}; allowed: {', '.join(_PAPER_SETS)}")
-    t = _targets(path)
-    mat = t["material"]
-    return {name: (mat["other_sets"][k] if k else mat[subject])
-            for name, k in _PAPER_SETS[subject].items()}, mat["common"]["nu"]
-
-
-def paper_sets(subject: str, path=None) -> dict[str, dict]:
-    """Table 1's trial sets of a subject ("young": set2, set3, set5; "elderly": set101,
-    set102, set111) as scene overrides: per-layer E_i as E_inf_MPa, one E1 and eta_d (and
-    nu = 0.45) in every layer (PHYSICS.md section 5)."""
-    table, nu = _paper_table(subject, path)
-    out = {}
-    for name, s in table.items():
-        ov = {}
-        for layer, E in s["E_MPa"].items():
-            ov[f"layers.{layer}.E_inf_MPa"] = float(E)
-            ov[f"layers.{layer}.E1_MPa"] = float(s["E1_MPa"])
-            ov[f"layers.{layer}.eta_d_MPa_s"] = float(s["eta_d_MPa_s"])
-            ov[f"layers.{layer}.nu"] = float(nu)
-        out[name] = ov
-    return out
-
-
-def paper_relative_errors(subject: str, path=None) -> dict[str, float]:
-    """The paper's relative error (Eq. 11) of each trial set of Table 1."""
-    table, _ = _paper_table(subject, path)
-    return {name: float(s["relative_error"]) for name, s in table.items()}

@@ -1,4 +1,4 @@
-"""Runs a scene's schedule (PHYSICS.md sections 1, 5, 6): builds, steps, records.
+"""Runs a scene's schedule (docs/physics.md sections 1, 5, 6): builds, steps, records.
 
 One `Simulation` holds one lattice and B ensemble members (parameter sets of the same lattice:
 material, effect parameters, load amplitude). All members share the time grid; each has its
@@ -22,12 +22,12 @@ except ModuleNotFoundError:  # Python 3.10
 
 from . import jet as jetmod
 from .lattice import build_lattice
-from .effects import build_effects
-from .effects.base import axisymmetric_problems
+from .effects import axisymmetric_problems, build_effects
 from .scene import Scene, SceneError, load_scene, scene_to_toml
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
 from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation, StepStats
+from .zener import step_factors
 
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
 
@@ -88,6 +88,18 @@ def apply_overrides(scene: Scene, overrides: dict | None) -> Scene:
     return out
 
 
+def _move_term(effect, t_new, t_old):
+    """Point a re-built stress effect at the term compiled into the kernels: the new term's
+    field values are copied into the compiled term's fields, and the effect refers to it."""
+    from taichi.lang.field import Field
+    for k, v in vars(t_new).items():
+        if isinstance(v, Field):
+            getattr(t_old, k).from_numpy(v.to_numpy())
+    for k, v in list(vars(effect).items()):
+        if v is t_new:
+            setattr(effect, k, t_old)
+
+
 class Progress:
     """One status line on stderr, rewritten in place (no dependency)."""
 
@@ -125,17 +137,7 @@ class Simulation:
         # members that are small perturbations of the first (a fit's Jacobian, a diagnosis's
         # fingerprints) start each step from its solution: _anchored_solve
         self.anchor = bool(anchor)
-        self.scenes = [apply_overrides(scene, o) for o in (members or [None])]
-        for s in self.scenes[1:]:
-            for key in _SHARED:
-                if getattr(s, key) != getattr(scene, key):
-                    raise ValueError(f"ensemble member changes '{key}': members must share "
-                                     "the lattice; run them separately")
-            for la, lb in zip(s.layers, scene.layers):     # the lattice's z coordinates
-                for key in ("thickness_mm", "cells"):
-                    if getattr(la, key) != getattr(lb, key):
-                        raise ValueError(f"ensemble member changes 'layers.{la.name}.{key}': "
-                                         "members must share the lattice; run them separately")
+        self.scenes = self._member_scenes(members or [None])
         self.B = len(self.scenes)
         self.quiet = quiet
         sv = scene.solver
@@ -180,6 +182,60 @@ class Simulation:
         self.dr = None
 
     # ---- set-up ------------------------------------------------------------------------
+    def _member_scenes(self, members) -> list[Scene]:
+        """The members' scenes (base + overrides), checked to share the lattice and schedule."""
+        scenes = [apply_overrides(self.base, o) for o in members]
+        for s in scenes:
+            for key in _SHARED:
+                if getattr(s, key) != getattr(self.base, key):
+                    raise ValueError(f"ensemble member changes '{key}': members must share "
+                                     "the lattice; run them separately")
+            for la, lb in zip(s.layers, self.base.layers):     # the lattice's z coordinates
+                for key in ("thickness_mm", "cells"):
+                    if getattr(la, key) != getattr(lb, key):
+                        raise ValueError(f"ensemble member changes 'layers.{la.name}.{key}': "
+                                         "members must share the lattice; run them separately")
+        return scenes
+
+    def set_members(self, members: list[dict]) -> bool:
+        """Give this Simulation new member parameter sets (override dicts, as many as it has
+        members) on the same lattice and schedule, keeping its compiled kernels: a new
+        Simulation compiles them again (seconds to tens of seconds on 2 cores).
+
+        Stress effects keep their compiled term (the new values go into its fields).
+        Returns False, changing nothing the next run depends on, when the members cannot be
+        swapped in (another set of effect kinds or terms): build a new Simulation then."""
+        if len(members) != self.B:
+            raise ValueError(f"set_members: {len(members)} members for a Simulation of {self.B}")
+        scenes = self._member_scenes(members)
+        new = build_effects(scenes, self)
+        if [type(e) for e in new] != [type(e) for e in self.effects]:
+            return False
+        compiled = iter(getattr(self.k, "terms", []))     # in the order __init__ built them
+        moves = []
+        for e in new:
+            if e.hook == "stress":
+                t_new = e.term()
+                t_old = next(compiled, None)
+                if t_new is not None:
+                    if t_old is None or type(t_old).__name__ != type(t_new).__name__:
+                        return False
+                    moves.append((e, t_new, t_old))
+        self.scenes = scenes
+        self._material_arrays()
+        self.effects = new
+        for e in new:
+            if e.hook == "material":
+                e.material(self.__dict__)
+        for e, t_new, t_old in moves:
+            _move_term(e, t_new, t_old)
+        self._setup_material()
+        self._setup_load()
+        self._built_for, self._stale, self.dr, self._its_after_build = None, False, None, None
+        self._bounds_prev = None              # each run estimates its own spectrum
+        self.info.pop("preconditioner_builds", None)
+        return True
+
     def _check_axisymmetric(self, scene):
         """Refuse, before any solve, an effect that breaks the symmetry about the jet axis."""
         for why in axisymmetric_problems(self.scenes):
@@ -188,7 +244,7 @@ class Simulation:
                              "(lattice.preset standard, coarse, ...)")
 
     def _material_arrays(self):
-        """Per-member, per-layer Zener parameters (B, L), SI (PHYSICS.md section 5)."""
+        """Per-member, per-layer Zener parameters (B, L), SI (docs/physics.md section 5)."""
         arr = lambda attr: np.array([[getattr(l, attr) for l in s.layers] for s in self.scenes])
         self.G_inf, self.K_inf = arr("G_inf_Pa"), arr("K_inf_Pa")
         self.G1, self.K1 = arr("G1_Pa"), arr("K1_Pa")
@@ -210,11 +266,9 @@ class Simulation:
             self.p_peak[b] = s.jet.peak_pressure_Pa_effective
 
     def set_step(self, dt):
-        """Exponential-integrator coefficients of every layer for a step dt (PHYSICS.md 5)."""
+        """Exponential-integrator coefficients of every layer for a step dt (docs/physics.md 5)."""
         def coeffs(M1, tau):
-            x = np.where(np.isfinite(tau), dt / np.where(np.isfinite(tau), tau, 1.0), 0.0)
-            a = np.exp(-x)
-            g = np.where(x > 1e-12, -np.expm1(-x) / np.maximum(x, 1e-300), 1.0)
+            a, g = step_factors(dt, tau)
             return a, M1 * g
         ad, bd = coeffs(2.0 * self.G1, self.tau_d)
         av, bv = coeffs(self.K1, self.tau_v)
@@ -383,7 +437,7 @@ class Simulation:
 
     def _surface_traction(self, szz, fext, u):
         """sigma_zz of a probe on the loaded top surface is its boundary value, minus the jet
-        pressure on the axis (PHYSICS.md 2-3): the cell mean of the 5 um top cell is a value
+        pressure on the axis (docs/physics.md 2-3): the cell mean of the 5 um top cell is a value
         inside the stratum corneum, polluted by its bending stresses on coarse cells."""
         on_top = np.isclose(np.asarray(self.base.probes.depth_mm, float), 0.0)
         if not on_top.any():
@@ -561,7 +615,7 @@ class Simulation:
         return ub, st
 
     def load_fraction(self, t):
-        """Per-member p0(t) / p0_peak: the schedule (PHYSICS.md 2), then the load effects."""
+        """Per-member p0(t) / p0_peak: the schedule (docs/physics.md 2), then the load effects."""
         frac = np.full(self.B, float(jetmod.pressure_fraction(t, self.base.schedule)))
         for e in self.effects:
             if e.hook == "load":
@@ -640,7 +694,7 @@ class Simulation:
         return out
 
     def _failure(self, b, step, t, phase, st, msg):
-        """One line naming step, time, phase, cell/layer and residual (PHYSICS.md 6)."""
+        """One line naming step, time, phase, cell/layer and residual (docs/physics.md 6)."""
         bad = int(self.k.bad_cell.to_numpy()[b])
         where = ""
         if bad > 0:

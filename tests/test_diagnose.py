@@ -972,7 +972,7 @@ def test_fingerprints_on_a_cheaper_lattice_keep_the_base_curve_on_the_scenes():
     the effect columns are the cheaper lattice's own, scaled by the least-squares ratio of
     the two base curves; a measurement-side column stays exact (the scene lattice's base)."""
     from taichi_skin import diagnose as dg
-    from taichi_skin.fit import run_members
+    from taichi_skin.forward import solve_members
     template = _meas(np.zeros_like(T), 0, "template")
     kinds = ["second_maxwell", "sensor_drift"]
     cheap = dg.fingerprints(_scene(), [template], FREE, candidates=kinds)
@@ -980,7 +980,7 @@ def test_fingerprints_on_a_cheaper_lattice_keep_the_base_curve_on_the_scenes():
                          jacobian_lattice="tiny")
     assert fp.column_lattice == "tiny" and cheap.column_lattice is None
     assert fp.scene.lattice.preset == "coarse"
-    run = run_members(fp.scene, [{}])[0]
+    run = solve_members(fp.scene, [{}])[0]
     assert np.max(np.abs(fp.base[0] - run.deflection_at(T))) < 1e-9
     uc, ut = fp.base[0], cheap.base[0]
     assert np.max(np.abs(uc - ut)) > 0.05 * uc.max()          # the lattices differ

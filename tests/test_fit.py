@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from taichi_skin import fit as F
+from taichi_skin import forward
 from taichi_skin.measurements import (Measurement, Protocol, read_measurement, synth_noise,
                                       write_measurement)
 from taichi_skin.scene import load_scene
@@ -185,10 +186,10 @@ def test_start_models_replace_the_first_solve(scene, data):
     """The start's curves handed in (the diagnosis's path solve) give the same first
     evaluation as solving it, one ensemble solve fewer; a wrong shape is refused."""
     m = data["A"]
-    base = F._fit_scene(scene, None, F.FIT_TOLERANCE)
+    base = forward.loop_scene(scene, None, F.FIT_TOLERANCE)
     params = [F.resolve_free(base, n) for n in FREE]
     p0 = np.array([TRUTH[n] for n in FREE])
-    g = F._groups(base, [m])
+    g = forward.protocol_groups(base, [m])
     solved = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g)
     ev = solved.evaluate(np.zeros(len(FREE)))
     reused = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g,
@@ -355,10 +356,10 @@ def test_jacobian_from_a_cheaper_lattice(scene, tmp_path):
     assert res.fit_overrides["jacobian_lattice"] == "tiny"
     assert any("Jacobian from the tiny lattice" in w for w in res.warnings)
     # the exact Jacobian (coarse, forward differences) at the fitted values
-    base = F._fit_scene(coarse, None, F.FIT_TOLERANCE)
+    base = forward.loop_scene(coarse, None, F.FIT_TOLERANCE)
     params = [F.resolve_free(base, n) for n in FREE]
     p = np.array([res.values[n] for n in FREE])
-    prob = F._Problem(F._groups(base, [m]), params, p, F.FD_STEP, True)
+    prob = F._Problem(forward.protocol_groups(base, [m]), params, p, F.FD_STEP, True)
     ev = prob.evaluate(np.zeros(len(FREE)))
     step = -np.linalg.lstsq(ev["J"], ev["r"], rcond=None)[0]       # in ln p
     se_ln = np.array([res.std_error[n] / res.values[n] for n in FREE])
@@ -375,11 +376,11 @@ def test_a_cheap_jacobian_is_scaled_by_the_ratio_of_the_two_lattices_curves(scen
     Jacobian handed to the optimiser is the fit lattice's (scaled by 2, the least-squares
     ratio of the two nominal curves), not half of it."""
     m = data["A"]
-    base = F._fit_scene(scene, None, F.FIT_TOLERANCE)
+    base = forward.loop_scene(scene, None, F.FIT_TOLERANCE)
     params = [F.resolve_free(base, n) for n in FREE]
     p0 = np.array([TRUTH[n] for n in FREE])
-    g = F._groups(base, [m])
-    s = F._sigma(m)[0]
+    g = forward.protocol_groups(base, [m])
+    s = forward.measurement_sigma(m)[0]
     t = m.time_s
     fine = 1e-3 * np.sin(np.pi * t / t[-1]) ** 2                  # any curve and changes
     d = [1e-6 * (j + 1) * (t / t[-1]) ** (j + 1) for j in range(len(FREE))]
