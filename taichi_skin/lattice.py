@@ -1,4 +1,4 @@
-"""The lattices of the REV (PHYSICS.md section 3): the 3-D quarter and the axisymmetric ring.
+"""The lattices of the REV (docs/physics.md section 3): the 3-D quarter and the axisymmetric ring.
 
 `Lattice` (geometry "quarter"): hexahedra on a tensor grid x_m (i) x y_m (j) x z_m (k); node id
 n = (i*(ny+1) + j)*(nz+1) + k, so every vertical column of nodes is contiguous (the line
@@ -183,7 +183,7 @@ class Lattice:
         return int(self.node_id(0, 0, len(self.z_m) - 1))
 
     def fixed_mask(self) -> np.ndarray:
-        """(n_nodes, 3) bool: PHYSICS.md section 3 boundary conditions.
+        """(n_nodes, 3) bool: docs/physics.md section 3 boundary conditions.
 
         Bottom fixed; symmetry planes x = 0 (u_x = 0) and y = 0 (u_y = 0); outer faces
         x = L and y = L carry zero horizontal displacement (u_x = u_y = 0)."""
@@ -375,36 +375,6 @@ def to_meshio(lattice, point_data=None, cell_data=None):
         cd.update({k: [v] for k, v in cell_data.items()})
     return meshio.Mesh(lattice.points, [(lattice.cell_type, lattice.cells)],
                        point_data=point_data or {}, cell_data=cd)
-
-
-def z_nodes_from_layers(thickness_m, cells_z, hy_growth=1.0) -> tuple[np.ndarray, np.ndarray]:
-    """z coordinates (bottom = 0) and cell-row layer ids for layers listed top to bottom.
-
-    Layers are uniform except the last (hypodermis) whose two halves are graded geometrically
-    with ratio hy_growth away from its top interface, so that its mid-depth is a node."""
-    depths = [0.0]
-    layer_of_cell = []
-    n_layers = len(thickness_m)
-    for li, (h, n) in enumerate(zip(thickness_m, cells_z)):
-        top = depths[-1]
-        if li == n_layers - 1 and hy_growth != 1.0 and n >= 2:
-            half = n // 2
-            upper = geometric_spacing(h / 2, half, _first_cell(h / 2, half, hy_growth))
-            lower = geometric_spacing(h / 2, n - half, _first_cell(h / 2, n - half, hy_growth) *
-                                      hy_growth ** half)
-            local = np.concatenate([upper, h / 2 + lower[1:]])
-        else:
-            local = np.linspace(0.0, h, n + 1)
-        depths.extend(top + local[1:])
-        layer_of_cell.extend([li] * n)
-    depths = np.array(depths)
-    z = depths[-1] - depths[::-1]               # bottom = 0, increasing upward
-    cell_layer = np.array(layer_of_cell[::-1], dtype=np.int64)   # cell row k from the bottom
-    return z, cell_layer
-
-
-def _first_cell(length, n, q):
-    return length * (q - 1) / (q ** n - 1) if q != 1.0 else length / n
 
 
 def build_lattice(scene) -> Lattice | RingLattice:

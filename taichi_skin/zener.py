@@ -1,4 +1,4 @@
-"""Closed forms of the small-strain isotropic Zener solid (PHYSICS.md section 5).
+"""Closed forms of the small-strain isotropic Zener solid (docs/physics.md section 5).
 
 One elastic branch (G_inf, K_inf) in parallel with one Maxwell branch (G1, K1) whose deviatoric
 and volumetric parts relax with their own times tau_d and tau_v (tau_v = inf: no volumetric
@@ -14,6 +14,16 @@ e_dev(t) = (1/2) int J_G(t - s) ds_dev(s) and tr eps(t) = int J_K(t - s) dp(s).
 from __future__ import annotations
 
 import numpy as np
+
+
+def step_factors(dt, tau):
+    """The exponential integrator's factors of one step dt for relaxation times tau (any
+    shape; inf = no relaxation): a = exp(-dt/tau), the decay of the overstress over the step,
+    and g = (1 - a) / (dt/tau), the share of the step's strain increment the Maxwell branch
+    carries at its end (1 for dt/tau -> 0) (docs/physics.md section 5)."""
+    tau = np.asarray(tau, dtype=float)
+    x = np.where(np.isfinite(tau), dt / np.where(np.isfinite(tau), tau, 1.0), 0.0)
+    return np.exp(-x), np.where(x > 1e-12, -np.expm1(-x) / np.maximum(x, 1e-300), 1.0)
 
 
 def _decay(t, tau):

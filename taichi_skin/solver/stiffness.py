@@ -1,4 +1,4 @@
-"""Assembled small-strain stiffness of the lattice (PHYSICS.md section 6: the preconditioner).
+"""Assembled small-strain stiffness of the lattice (docs/physics.md section 6: the preconditioner).
 
 Same element as the kernels, linearised at u = 0: deviatoric 2 G dev(eps) at the 8 Gauss
 points, mean-dilatation volumetric K (div u)_bar^2 V. The moduli are the step's effective ones
@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ..zener import step_factors
+
 
 def element_gradients(lattice):
     """grad_X N of the element rows at the Gauss points (n_cells, n_gp, 8, 3) and the
@@ -18,11 +20,9 @@ def element_gradients(lattice):
 
 
 def effective_moduli(G_inf, K_inf, G1, K1, tau_d, tau_v, dt):
-    """Per-layer moduli of one implicit step of the exponential integrator (PHYSICS.md 5)."""
+    """Per-layer moduli of one implicit step of the exponential integrator (docs/physics.md 5)."""
     def g(tau):
-        tau = np.asarray(tau, dtype=float)
-        x = np.where(np.isfinite(tau), dt / np.where(np.isfinite(tau), tau, 1.0), 0.0)
-        return np.where(x > 1e-12, -np.expm1(-x) / np.maximum(x, 1e-300), 1.0)
+        return step_factors(dt, tau)[1]
     return np.asarray(G_inf) + np.asarray(G1) * g(tau_d), \
         np.asarray(K_inf) + np.asarray(K1) * g(tau_v)
 
