@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import log
 from .scene import LATTICE_PRESETS, LOOP_LATTICE
 
 try:
@@ -377,7 +378,13 @@ def build_parser():
         q.add_argument("--precision", choices=("f64", "f32"))
         q.add_argument("--set", action="append", metavar="KEY=VALUE",
                        help="override a scene key, e.g. --set schedule.dwell_s=2.0")
-        q.add_argument("--quiet", action="store_true", help="no progress line")
+        q.add_argument("--quiet", action="store_true",
+                       help="no progress line, only warnings and errors (no Taichi banner)")
+        verbose(q)
+
+    def verbose(q):
+        q.add_argument("--verbose", action="store_true",
+                       help="also the debug messages (solver traces with TAICHI_SKIN_DEBUG=1)")
 
     def any_path(q):
         q.add_argument("--allow-any-path", action="store_true",
@@ -441,6 +448,7 @@ def build_parser():
     keep_spikes(q)
     q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
     q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
+    verbose(q)
     q.set_defaults(func=cmd_fit)
     q = sub.add_parser("diagnose", help="which physical effect is missing from a fitted scene")
     common(q)
@@ -481,7 +489,8 @@ def build_parser():
                    help="dwells at which the open modelling choices are tried (default: all)")
     q.add_argument("--no-variants", action="store_true", help="skip the open choices")
     q.add_argument("--fresh", action="store_true", help="redo runs already on disk")
-    q.add_argument("--quiet", action="store_true")
+    q.add_argument("--quiet", action="store_true", help="no progress lines")
+    verbose(q)
     q.set_defaults(func=cmd_study)
     return p
 
@@ -492,6 +501,7 @@ def main(argv=None):
     from .scene import SceneError
     from .solver.relax import ConvergenceError
     args = build_parser().parse_args(argv)
+    log.configure(verbose=getattr(args, "verbose", False), quiet=getattr(args, "quiet", False))
     shown = warnings.formatwarning
     warnings.formatwarning = _one_line_warning
     try:

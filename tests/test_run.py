@@ -135,3 +135,15 @@ def test_fixed_two_second_release_step_converges():
     res = taichi_skin.run(scene, quiet=True, write=False)
     assert res.status == "ok"
     assert abs(res.deflection_m[-1]) < 0.05 * res.deflection_m.max()
+
+
+def test_quiet_prints_the_summary_line_only(tmp_path):
+    """--quiet: no Taichi banner or start-up line, no progress: the one summary line."""
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-m", "taichi_skin", "run", "young_in_vivo", "--lattice",
+                        "axi_tiny", "--set", "schedule.return_s=1.0", "--quiet",
+                        "--out", str(tmp_path / "q")], capture_output=True, text=True, timeout=300)
+    lines = (p.stdout + p.stderr).strip().splitlines()
+    assert p.returncode == 0, p.stderr
+    assert len(lines) == 1 and lines[0].startswith("young_in_vivo: max deflection"), lines

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 
 _STATE: dict = {}
@@ -32,7 +33,9 @@ def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None):
     if arch == "cpu":
         kw["cpu_max_num_threads"] = threads or int(os.environ.get("TAICHI_SKIN_THREADS", 0)) \
             or os.cpu_count() or 1
-    ti.init(**kw)
+    from .. import log
+    with contextlib.redirect_stdout(io.StringIO()) if log.quiet() else contextlib.nullcontext():
+        ti.init(**kw)                # prints "[Taichi] Starting on arch=..." on stdout
     _STATE.update(arch=arch, precision=precision, real=real,
                   actual=str(ti.lang.impl.current_cfg().arch))
     return ti, real
