@@ -40,8 +40,8 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,17 +49,17 @@ from pathlib import Path
 import numpy as np
 
 from . import compare as cmp
+from . import fit as fitmod
 from . import jsonio
 from .effects import Param, effect_class, registry
-from .scene import FINER_PRESET, LATTICE_PRESETS, Scene, load_scene
-from .solver.relax import ConvergenceError
-
-# The fit module's building blocks (taichi_skin/fit.py).
-from .measurements import spikes_words
 from .fit import FIT_TOLERANCE, FitError, resolve_free
 from .forward import (as_measurements, loop_scene, measurement_sigma, protocol_groups,
                       sample_model, scene_key, solve_members)
-from . import fit as fitmod
+from .measurements import spikes_words
+from .scene import FINER_PRESET, LATTICE_PRESETS, Scene, load_scene
+from .solver.relax import ConvergenceError
+
+log = logging.getLogger(__name__)
 
 JAC_STEP = 1e-2                  # ln p step of the free-parameter Jacobian (direction only)
 LEVELS = (1.0, 0.25, 0.0625)     # "switched on a little": typical size, scaled down
@@ -2150,7 +2150,7 @@ def _screened_out(pre, ana) -> bool:
 def _say(quiet, msg):
     """A stage line on stderr for a long diagnosis (the solves print their own progress)."""
     if not quiet:
-        print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+        log.info("[%s] %s", time.strftime("%H:%M:%S"), msg)
 
 
 def _status(conf: dict) -> str:

@@ -21,6 +21,7 @@ the RMSE ranking; `paper_sets` gives Table 1's sets as overrides. `write_fit` wr
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import re
 import time
@@ -37,6 +38,8 @@ from .measurements import Measurement, spikes_words
 from .paper import paper_relative_errors, paper_sets  # noqa: F401  (part of fit's API)
 from .scene import LATTICE_PRESETS, MATERIAL_KEYS, Scene, scene_to_toml
 from .solver.relax import ConvergenceError
+
+log = logging.getLogger(__name__)
 
 # The fit's own solves use at least this tolerance (relative residual of the DR solve): the
 # default 1e-6 leaves solver noise of ~1e-6 of the deflection in each member; 1e-8 makes it
@@ -344,7 +347,7 @@ class _Problem:
                 txt = ", ".join(f"{q.name}={v:.5g}" for q, v in zip(self.params, p))
                 rm = f"RMSE {ev['rmse_m'] * 1e6:.3f} um" if ok else "model failed"
                 how = "reused" if reuse else f"{ev['wall_s']:.1f} s"
-                print(f"  evaluation {ev['index'] + 1}: {txt}: {rm} ({how})", flush=True)
+                log.info("  evaluation %d: %s: %s (%s)", ev["index"] + 1, txt, rm, how)
         if jac and ev["ok"] and "J" not in ev and "J_cheap" not in ev:   # the cheap lattice's
             t1 = time.time()
             runs, failed = self._solve(self.jgroups, members)

@@ -6,6 +6,7 @@ own state, convergence and failure.
 """
 from __future__ import annotations
 
+import logging
 import math
 import sys
 import time
@@ -29,7 +30,8 @@ from .solver import precondition, stiffness
 from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation, StepStats
 from .zener import step_factors
 
-_DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
+_DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))   # solver traces (log.debug: --verbose)
+log = logging.getLogger(__name__)
 
 # scene keys that change the lattice or the load pattern: equal in every ensemble member
 _SHARED = ("size_mm", "lattice", "probes", "schedule")   # one lattice, one time grid
@@ -535,8 +537,8 @@ class Simulation:
                     u_new, st = self._continuation(u, fext, t_new, members)
                 accept, dt_retry = stepper.check(self, t, dt, st, u_new, pred, order)
                 if _DEBUG:
-                    print(f"  step t={t_new:.5g} dt={dt:.3g} {phase} it={st.iterations.tolist()} "
-                          f"restarts={st.restarts.tolist()} res={st.residual.max():.2e}", flush=True)
+                    log.debug(f"  step t={t_new:.5g} dt={dt:.3g} {phase} it={st.iterations.tolist()} "
+                              f"restarts={st.restarts.tolist()} res={st.residual.max():.2e}")
                 if not accept:
                     stepper.retry(dt_retry)
                     continue
@@ -843,7 +845,7 @@ class AdaptiveSteps:
                     grow = min(grow, 0.9 / rho ** (1.0 / p))
         self.dt = dt * float(np.clip(grow, 0.5, 2.0))
         if _DEBUG:
-            print(f"    rho_u {rho_u:.3g} (order {order}) rho_q {rho_q:.3g}", flush=True)
+            log.debug(f"    rho_u {rho_u:.3g} (order {order}) rho_q {rho_q:.3g}")
         return True, None
 
     def retry(self, dt):

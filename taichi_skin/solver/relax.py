@@ -1,4 +1,4 @@
-"""Preconditioned dynamic relaxation of one quasi-static step (PHYSICS.md section 6).
+"""Preconditioned dynamic relaxation of one quasi-static step (docs/physics.md section 6).
 
 Pseudo-transient iteration M dv/dtau = f_ext - f_int(u) - C v, written in its discrete
 heavy-ball form with the preconditioner M (the fictitious mass):
@@ -14,10 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import logging
 import os
 
 import numpy as np
 
+log = logging.getLogger(__name__)
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))
 _DEBUG_DR = os.environ.get("TAICHI_SKIN_DEBUG") == "dr"
 
@@ -219,8 +221,8 @@ class DynamicRelaxation:
             if mb.residual_looks_wrong(rn):
                 bad = self.k.bad_cell.to_numpy()
             if _DEBUG and _DEBUG_DR and it[0] % 10 == 0:
-                print(f"    DR it {it[0]:5d} rel res {rn[0] / max(mb.fnorm[0], 1e-300):.3e} "
-                      f"restarts {mb.restarts[0]} hi {self.hi[0]:.3g}", flush=True)
+                log.debug(f"    DR it {it[0]:5d} rel res {rn[0] / max(mb.fnorm[0], 1e-300):.3e} "
+                          f"restarts {mb.restarts[0]} hi {self.hi[0]:.3g}")
             skip = mb.check(rn, bad, 1, restart)
             if not act.any():
                 break
