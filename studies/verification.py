@@ -324,7 +324,7 @@ class HenckyIsochoric:
     """felupe user material: the isochoric part of our elastic branch,
     psi(F) = G |dev ln U|^2, so that with the volumetric item below the strain energy is
     G |dev H|^2 + K/2 (ln J_bar)^2 and the rotated Kirchhoff stress T = 2 G dev H + K ln J_bar I,
-    the elastic branch of taichi_skin (PHYSICS.md section 5).
+    the elastic branch of taichi_skin (docs/physics.md section 5).
 
     Spectral form (C = F^T F = sum c_a N_a N_a, h_a = ln(c_a)/2, t_a = 2 G (h_a - mean h)):
     S = sum t_a / c_a N_a N_a, P = F S; material tangent (Holzapfel 2000, eq. 6.196 in c_a):

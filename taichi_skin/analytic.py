@@ -1,6 +1,6 @@
 """Small-strain elastic surface deflection under the air-jet's Gaussian pressure.
 
-Load: p(r) = p0 exp(-(r/a)^2) on the top surface (PHYSICS.md section 2), acting into the
+Load: p(r) = p0 exp(-(r/a)^2) on the top surface (docs/physics.md section 2), acting into the
 material. Deflection w(r) > 0 into the material. Three references, all laterally infinite:
 
 (a) an elastic half-space (Boussinesq),
@@ -241,5 +241,5 @@ def skin_layers(E_MPa, thickness_mm=(0.01, 0.1, 1.0, 10.0), nu=0.45):
     return [(h * 1e-3, E * 1e6, nu) for h, E in zip(thickness_mm, E_MPa)]
 
 
-YOUNG_E_MPA = (14.0, 0.06, 0.038, 0.002)     # set 5, PHYSICS.md section 5
+YOUNG_E_MPA = (14.0, 0.06, 0.038, 0.002)     # set 5, docs/physics.md section 5
 ELDERLY_E_MPA = (5.0, 0.03, 0.014, 0.002)    # set 111

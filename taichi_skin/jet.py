@@ -1,4 +1,4 @@
-"""The air-jet load (PHYSICS.md section 2): its schedule in time and its nodal forces in space.
+"""The air-jet load (docs/physics.md section 2): its schedule in time and its nodal forces in space.
 
 Time: the mass-flow controller sets the flux Q(t); the stagnation pressure is
 p0 = 0.5 rho_N (Q / A)^2, so a ramp linear in flux is quadratic in pressure. Ramp, dwell, then
@@ -28,7 +28,7 @@ def flux_fraction(t, schedule) -> np.ndarray:
 
 
 def pressure_fraction(t, schedule) -> np.ndarray:
-    """p0(t) / p0_peak = (Q / Q_set)^2 (stagnation pressure of the jet, PHYSICS.md 2)."""
+    """p0(t) / p0_peak = (Q / Q_set)^2 (stagnation pressure of the jet, docs/physics.md 2)."""
     return flux_fraction(t, schedule) ** 2
 
 
@@ -77,7 +77,7 @@ def nodal_load(lattice, a_m: float, order: int = 6) -> np.ndarray:
 
 
 def time_grid(schedule, dt_scale: float = 1.0) -> np.ndarray:
-    """Fixed-step times over ramp, dwell and return (PHYSICS.md section 1; paper's steps).
+    """Fixed-step times over ramp, dwell and return (docs/physics.md section 1; paper's steps).
 
     The return may grow geometrically (schedule.return_growth) from its first step."""
     s = schedule
@@ -113,7 +113,7 @@ def time_grid(schedule, dt_scale: float = 1.0) -> np.ndarray:
 def follower_load(lattice, u, a_m: float, order: int = 6) -> np.ndarray:
     """Nodal forces (n_nodes, 3) of the unit-peak Gaussian pressure acting normal to the
     DEFORMED top surface, the jet fixed in space (p evaluated at the current radius):
-    f_n = -int p(r(x)) N_n n da, with n da = dx/dxi x dx/deta dxi deta (PHYSICS.md 2)."""
+    f_n = -int p(r(x)) N_n n da, with n da = dx/dxi x dx/deta dxi deta (docs/physics.md 2)."""
     if lattice.geometry == "axisymmetric":
         return _ring_load(lattice, u, a_m, order, follower=True)
     pts, wts = np.polynomial.legendre.leggauss(order)

@@ -389,8 +389,8 @@ class Simulation:
     # ---- outputs -----------------------------------------------------------------------
     def _mg_backend(self):
         """solver.multigrid_backend; auto: the Taichi V-cycle with the device loop, the host
-        (scipy) cycle with the host loop (measured, 4 sweeps, 2 cores: coarse host 6.4 ms vs
-        Taichi 10.9 ms, standard host 121 ms vs Taichi 107 ms: docs/solver.md)."""
+        (scipy) cycle with the host loop, each the faster beside its loop (docs/history.md,
+        Solver: the V-cycle timings)."""
         b = self.base.solver.multigrid_backend
         if b == "auto":
             b = "host" if self.arch == "cpu" and self._dr_backend() == "host" else "taichi"

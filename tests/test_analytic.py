@@ -124,7 +124,7 @@ def test_k_quadrature_is_converged():
 
 def test_paper_sets_small_strain_regression():
     """Regression values (this module, small strain, laterally infinite, rigid base). The
-    large-strain felupe reference of PHYSICS.md (1.046 / 1.477 mm) is of the same order."""
+    large-strain felupe reference of docs/physics.md (1.046 / 1.477 mm) is of the same order."""
     young = an.central_deflection(P0, A, an.skin_layers(an.YOUNG_E_MPA))
     elderly = an.central_deflection(P0, A, an.skin_layers(an.ELDERLY_E_MPA))
     assert young == pytest.approx(1.21672e-3, rel=1e-5)

@@ -1,4 +1,4 @@
-"""The effect plug-ins (PHYSICS.md section 8, docs/effects.md).
+"""The effect plug-ins (docs/physics.md section 8, docs/effects.md).
 
 - nesting: every built-in effect at its off value gives the base model's deflection history
   to 1e-9 (relative), all in one ensemble solve (base + each effect at off + each effect on);
@@ -293,7 +293,7 @@ def test_builtin_params_nested_and_documented():
 
 def test_valve_lag_filter_exact_and_smooth_in_tau():
     """The lag filter against its closed form for a linear flux ramp, a dwell and a cut
-    (PHYSICS.md 2 with dQ/dt = (Q_set - Q) / tau), and its slope in ln tau against the
+    (docs/physics.md 2 with dQ/dt = (Q_set - Q) / tau), and its slope in ln tau against the
     analytic one: a release between grid nodes made that slope jitter (stalled refits)."""
     import math
     from types import SimpleNamespace

@@ -1,4 +1,4 @@
-"""The lattice kernels against closed forms (PHYSICS.md sections 4-5).
+"""The lattice kernels against closed forms (docs/physics.md sections 4-5).
 
 - patch test: a homogeneous deformation of a randomly distorted lattice gives the closed-form
   Hencky-Zener Cauchy stress in every cell and no force on the interior nodes;

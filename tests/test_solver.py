@@ -1,4 +1,4 @@
-"""Lattice, load and solver of the quarter REV (PHYSICS.md sections 2, 3 and 6).
+"""Lattice, load and solver of the quarter REV (docs/physics.md sections 2, 3 and 6).
 
 - every lattice preset: probe nodes, boundary masks, geometric grading;
 - the Gaussian jet's nodal load against its exact resultant;
@@ -26,7 +26,7 @@ from conftest import SHORT_SCHEDULE, YOUNG
 
 pytestmark = pytest.mark.usefixtures("taichi_runtime")
 
-PROBE_DEPTH_MM = [0.0, 0.005, 0.01, 0.11, 0.61, 1.11, 6.11]     # PHYSICS.md 3, young layers
+PROBE_DEPTH_MM = [0.0, 0.005, 0.01, 0.11, 0.61, 1.11, 6.11]     # docs/physics.md 3, young layers
 DT = 0.1                                                        # the step of the static solves
 
 
@@ -41,7 +41,7 @@ def rel(a, b):
 @pytest.mark.parametrize("preset", [p for p in LATTICE_PRESETS if not p.startswith("axi_")])
 def test_preset_lattice(preset):
     """Nodes exactly at the seven probe depths, layer-conforming z, the boundary conditions
-    of PHYSICS.md 3, geometric grading in x and y from dx0 at the jet axis."""
+    of docs/physics.md 3, geometric grading in x and y from dx0 at the jet axis."""
     scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": preset})
     lat = build_lattice(scene)
     spec = LATTICE_PRESETS[preset]
@@ -121,7 +121,7 @@ def test_pressure_resultant(preset):
 # ------------------------------------------------------------------------------ static solves
 
 # Small-strain scenes of the dynamic-relaxation tests. Diagonal (Jacobi) masses do not converge
-# on the skin lattice (PHYSICS.md 6: kappa(M^-1 K) ~ 1e8 on the tiny lattice, from the 5 um
+# on the skin lattice (docs/physics.md 6: kappa(M^-1 K) ~ 1e8 on the tiny lattice, from the 5 um
 # stratum-corneum cells), so the diagonal preconditioner is checked on the same tiny lattice
 # shape with thick (0.5 mm) top layers, one modulus and nu = 0.3: about 400 iterations a step.
 MILD = {"layers.SC.thickness_mm": 0.5, "layers.VE.thickness_mm": 0.5, "material.nu": 0.3,
@@ -153,7 +153,7 @@ def small_sims():
 
 def effective_moduli(scene, dt):
     """Per-layer G_inf + G1 g(dt/tau_d), K_inf + K1 g(dt/tau_v), g(x) = (1 - e^-x) / x:
-    the tangent of one step of the exponential integrator (PHYSICS.md 5)."""
+    the tangent of one step of the exponential integrator (docs/physics.md 5)."""
     g = lambda tau: 1.0 if np.isinf(tau) else -np.expm1(-dt / tau) / (dt / tau)
     G = np.array([l.G_inf_Pa + l.G1_Pa * g(l.tau_d_s) for l in scene.layers])
     K = np.array([l.K_inf_Pa + l.K1_Pa * g(l.tau_v_s) for l in scene.layers])

@@ -1,4 +1,4 @@
-"""Taichi kernels of the device-resident dynamic relaxation (PHYSICS.md section 6): the
+"""Taichi kernels of the device-resident dynamic relaxation (docs/physics.md section 6): the
 residual and the heavy-ball update on device arrays, so that a GPU iteration moves only the
 members' residual norms to the host, every `solver.check_every` iterations.
 

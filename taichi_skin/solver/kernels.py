@@ -1,4 +1,4 @@
-"""Taichi kernels of the large-strain Zener lattice (PHYSICS.md sections 4-5).
+"""Taichi kernels of the large-strain Zener lattice (docs/physics.md sections 4-5).
 
 Element: trilinear hexahedron with a mean-dilatation volumetric term: the deviatoric stress at
 the 8 Gauss points, one pressure per cell from J_bar = v / V (current over reference volume,
@@ -81,7 +81,7 @@ def _make_class(ti, real):
 
     @ti.func
     def log1p_over_x(x):
-        """ln(1 + x) / x, the first divided difference of ln (PHYSICS.md 5)."""
+        """ln(1 + x) / x, the first divided difference of ln (docs/physics.md 5)."""
         r = 1.0 - x * (0.5 - x * (1.0 / 3.0 - x * (0.25 - 0.2 * x)))
         if ti.abs(x) >= small_x:
             r = ti.log(1.0 + x) / x
@@ -89,7 +89,7 @@ def _make_class(ti, real):
 
     @ti.func
     def hencky(E):
-        """H = 1/2 ln(I + 2E) and U^-1 = (I + 2E)^(-1/2) from the Green strain E (PHYSICS.md 5):
+        """H = 1/2 ln(I + 2E) and U^-1 = (I + 2E)^(-1/2) from the Green strain E (docs/physics.md 5):
         eigenvalues w1 >= w2 >= w3 in closed form (trigonometric), the two spectral functions
         by Newton's divided-difference form f(E) = f[w1] I + f[w1,w2] (E - w1) +
         f[w1,w2,w3] (E - w1)(E - w2), each divided difference written without cancellation
@@ -237,7 +237,7 @@ def _make_class(ti, real):
         # ---- element routine -----------------------------------------------------------
         @ti.func
         def element(self, b, e, mode, u: ti.template(), f: ti.template()):
-            """PHYSICS.md 4-5: nodal forces of cell e (mode 0), plus history commit (1),
+            """docs/physics.md 4-5: nodal forces of cell e (mode 0), plus history commit (1),
             the cell-mean Cauchy stress of the trial step at u (2: read it before commit), or
             the overstress change of the trial step (3). The force kernel passes the constant
             0 (its other branches fold away); one state kernel serves modes 1-3 at run time,
@@ -308,7 +308,7 @@ def _make_class(ti, real):
                         sig += (1.0 / self.NG) * P
                     else:
                         sig += (1.0 / (self.NG * Jg)) * (P @ F.transpose())
-            # volumetric term, one pressure per cell (PHYSICS.md section 4)
+            # volumetric term, one pressure per cell (docs/physics.md section 4)
             Jbm1 = dvol / V0
             Jb = 1.0 + Jbm1
             if Jb <= 0:
@@ -354,7 +354,7 @@ def _make_class(ti, real):
         @ti.kernel
         def internal_force_nd(self, u: ti.types.ndarray(dtype=ti.math.vec3, ndim=2),
                               f: ti.types.ndarray(dtype=ti.math.vec3, ndim=2)):
-            """f = f_int(u): PHYSICS.md section 4 (sum of P grad N over quadrature points),
+            """f = f_int(u): docs/physics.md section 4 (sum of P grad N over quadrature points),
             on external arrays (numpy on the CPU: zero copy, the relaxation's hot path)."""
             self._force(u, f)
 
@@ -367,7 +367,7 @@ def _make_class(ti, real):
 
         @ti.kernel
         def state(self, mode: ti.i32):
-            """The cell state at the trial u (PHYSICS.md sections 4-5): commit of the Maxwell
+            """The cell state at the trial u (docs/physics.md sections 4-5): commit of the Maxwell
             overstress (mode 1), cell-mean Cauchy stress (2), overstress change (3)."""
             for b, n in ti.ndrange(self.B, self.N):      # (top-level loops: the tests inside)
                 if mode == 1:
@@ -380,7 +380,7 @@ def _make_class(ti, real):
                 self.element(b, e, mode, self.u, self.f)
 
         def commit(self):
-            """Accept the converged step: Maxwell overstress update, PHYSICS.md section 5."""
+            """Accept the converged step: Maxwell overstress update, docs/physics.md section 5."""
             self.state(1)
 
         def overstress_change(self):
@@ -388,7 +388,7 @@ def _make_class(ti, real):
             self.state(3)
 
         def cauchy(self):
-            """Cell-mean Cauchy stress sigma = tau / J (PHYSICS.md section 4)."""
+            """Cell-mean Cauchy stress sigma = tau / J (docs/physics.md section 4)."""
             self.state(2)
 
     LatticeKernels.hencky_nd = staticmethod(hencky_nd)

@@ -1,4 +1,4 @@
-"""Taichi kernels of the multigrid V-cycle (PHYSICS.md section 6): the fictitious mass of the
+"""Taichi kernels of the multigrid V-cycle (docs/physics.md section 6): the fictitious mass of the
 dynamic relaxation applied on the device, without a host round trip of the vectors.
 
 Vectors are (m, n) arrays: one row per ensemble member. Operators are CSR (row pointer, column
@@ -100,7 +100,7 @@ def dense_solve(Ainv: f2, b: f2, x: f2, act: i1):
             x[j, i] = s
 
 
-# --- the host cycle for several members (PHYSICS.md section 6; `_line` in the other layout):
+# --- the host cycle for several members (docs/physics.md section 6; `_line` in the other layout):
 # vectors (n, mc) of 4-member chunks, member-minor, so that one pass over a row of A serves
 # 4 members. The level is in its colour order (precondition._Level.perm): the lines of a
 # colour are the consecutive lines l0:l1, and the operator is stored negated (t = b + (-A) x).

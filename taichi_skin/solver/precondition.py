@@ -1,4 +1,4 @@
-"""Fictitious-mass preconditioners of the dynamic relaxation (PHYSICS.md section 6).
+"""Fictitious-mass preconditioners of the dynamic relaxation (docs/physics.md section 6).
 
 Each is one replaceable object with `apply(R) -> Z` (R, Z: (n_dofs, m), m ensemble members):
 - `Diagonal`: per-dof (Jacobi) masses, the classical DR choice; does not converge on skin.
@@ -176,7 +176,7 @@ def _interpolation_1d(coords):
 
 
 class Multigrid:
-    """Symmetric V-cycle, z-line smoothing, x-y semi-coarsening (PHYSICS.md section 6).
+    """Symmetric V-cycle, z-line smoothing, x-y semi-coarsening (docs/physics.md section 6).
 
     backend "taichi" runs the cycle as Taichi kernels (mg_kernels: parallel over lines and
     members, on the CPU threads or the GPU, no host round trip); "host" runs it with scipy
@@ -403,7 +403,7 @@ class _ChunkCycle:
 
 
 class Direct:
-    """The exact inverse of the assembled tangent, M^-1 = K^-1 (PHYSICS.md 6), for the
+    """The exact inverse of the assembled tangent, M^-1 = K^-1 (docs/physics.md 6), for the
     axisymmetric lattice: a banded Cholesky factor of its free dofs (node order i (nz+1) + k
     keeps the half-bandwidth near 2 (nz+1)), so one factorisation per tangent build (~15 ms
     at 7,000 free dofs) makes a DR iteration's preconditioner two banded triangular solves

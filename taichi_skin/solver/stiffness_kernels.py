@@ -1,4 +1,4 @@
-"""Taichi kernel of the element tangents of the assembled stiffness (PHYSICS.md section 6: the
+"""Taichi kernel of the element tangents of the assembled stiffness (docs/physics.md section 6: the
 preconditioner), parallel over cells; `stiffness._element_tangents` is the numpy reference.
 
 For a unit displacement of node a along i, delta E = sym(f_i n_a^T) with f_i the i-th row of
@@ -19,7 +19,7 @@ f4 = ti.types.ndarray(dtype=ti.f64, ndim=4)
 @ti.kernel
 def element_tangents(G: f4, detJ: f2, G_cell: f1, K_cell: f1, ue: f3, S: f3,
                      deformed: ti.template(), stressed: ti.template(), out: f3):
-    """PHYSICS.md 6: out[c] = G_c Kd + K_c bbar bbar^T / V + Kg, with the deviatoric part
+    """docs/physics.md 6: out[c] = G_c Kd + K_c bbar bbar^T / V + Kg, with the deviatoric part
     Kd = sum_g 2 w (dE_A : dE_B - tr dE_A tr dE_B / 3), the mean dilatation bbar = sum_g w
     tr dE, and (stressed) the initial-stress part Kg = sum_g w (n_a . S n_b) delta_ij.
     G (C, n_gp, 8 rows, 3), detJ (C, n_gp), ue (C, 8, 3) (deformed), S (C, 3, 3) (stressed)."""
