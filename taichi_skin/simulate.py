@@ -377,8 +377,17 @@ class Simulation:
             # this estimate, so it starts afresh (warm, it stayed on an old mode at the
             # release of a fine ring lattice: l_max 1.1 against 4.7, and the step diverged)
             exact = getattr(M, "name", "") == "direct"
-            self.dr.hi = np.maximum(hi, 1.15 * self.dr.estimate_lmax(
-                u, iters=24 if exact else 12, fresh=exact))
+            # a member with its group's moduli (within 5 %) and effects shares its l_max (an
+            # anchored ensemble's members: one estimate instead of B)
+            twin = np.arange(self.B)
+            for b in range(self.B):
+                r = reps[group_of[b]]
+                if (np.max(np.abs(Ge[b] / Ge[r] - 1)) <= 0.05 and np.max(np.abs(Ke[b] / Ke[r] - 1))
+                        <= 0.05 and self.scenes[b].effects == self.scenes[r].effects):
+                    twin[b] = r
+            lmax = self.dr.estimate_lmax(u, iters=24 if exact else 12, fresh=exact,
+                                         members=np.unique(twin))
+            self.dr.hi = np.maximum(hi, 1.15 * lmax[twin])
         self._built_for = Ge
         self._stale = False
         self._its_after_build = None

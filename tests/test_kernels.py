@@ -433,3 +433,30 @@ def test_spectral_hencky_matches_eigh_at_coincident_eigenvalues(taichi_runtime):
     size = lambda M: np.maximum(np.abs(M).max(axis=(1, 2)), 1e-300)
     assert np.all(np.abs(H - H_ref).max(axis=(1, 2)) <= 1e-12 * size(H_ref) + 1e-300)
     assert np.all(np.abs(Uinv - U_ref).max(axis=(1, 2)) <= 1e-12 * size(U_ref))
+
+
+def test_force_of_some_members_is_their_rows_of_the_full_force(taichi_runtime):
+    """set_active: the force kernel computes the active members only (their rows equal the
+    all-active force), and leaves the others' rows as they were."""
+    from pathlib import Path
+
+    import taichi_skin
+    from taichi_skin.simulate import Simulation
+    scene = taichi_skin.load_scene(Path(__file__).resolve().parents[1] / "scenes" /
+                                   "young_in_vivo.toml", {"lattice.preset": "axi_tiny"})
+    sim = Simulation(scene, [{}, {"layers.HY.E_inf_MPa": 0.004}, {}], quiet=True)
+    x = sim.lattice.points                              # a smooth dent under the jet axis
+    dent = -2e-5 * np.exp(-(x[:, 0] / 2e-3) ** 2) * x[:, 2] / x[:, 2].max()
+    u = np.zeros((3, sim.lattice.n_nodes, 3))
+    u[:, :, 2] = dent
+    u = np.ascontiguousarray(u * sim.free)
+    full = np.zeros_like(u)
+    sim.k.set_active(np.ones(3, bool))
+    sim.k.internal_force_nd(u, full)
+    some = np.full_like(u, 7.0)
+    sim.k.set_active(np.array([False, True, False]))
+    sim.k.internal_force_nd(u, some)
+    sim.k.set_active(np.ones(3, bool))
+    np.testing.assert_array_equal(some[1], full[1])
+    assert np.all(some[[0, 2]] == 7.0)
+    assert np.max(np.abs(full[1] - full[0])) > 0      # the members differ

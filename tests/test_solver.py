@@ -378,6 +378,9 @@ class _SofteningSpring:
         self.active, self.bad_cell = _Field(np.ones(1, np.int32)), _Field(np.zeros(1, np.int32))
         self.u, self.f = _Field(np.zeros((1, 1, 3))), _Field(np.zeros((1, 1, 3)))
 
+    def set_active(self, mask):
+        self.active.from_numpy(np.asarray(mask, np.int32))
+
     def internal_force_nd(self, u, f):
         f[...] = (1.0 + 9.0 / (1.0 + (u / 0.05) ** 2)) * u
 

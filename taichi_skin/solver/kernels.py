@@ -200,6 +200,10 @@ def _make_class(ti, real):
             self.u = ti.Vector.field(3, real, (B, N))
             self.f = ti.Vector.field(3, real, (B, N))
             self.active = ti.field(ti.i32, B)
+            # the active members' indices: the force loops run over them only, so that the
+            # threads share the cells of a lone active member instead of idling on the rest
+            self.act_idx = ti.field(ti.i32, B)
+            self.n_act = ti.field(ti.i32, ())
             self.bad_cell = ti.field(ti.i32, B)          # 1 + first cell with det F <= 0
             for name in ("G_inf", "K_inf", "a_d", "b_d", "a_v", "b_v"):
                 setattr(self, name, ti.field(real, (B, n_layers)))
@@ -221,7 +225,15 @@ def _make_class(ti, real):
             self.Gp.from_numpy(np.ascontiguousarray(G, dtype=np.float64))
             self.wp.from_numpy(np.ascontiguousarray(detJ, dtype=np.float64))
             self.layer.from_numpy(lattice.cell_layer_id.astype(np.int32))
-            self.active.fill(1)
+            self.set_active(np.ones(self.B, bool))
+
+        def set_active(self, mask):
+            """The members the force kernels compute (B booleans); the others keep their f."""
+            mask = np.asarray(mask, bool)
+            idx = np.flatnonzero(mask).astype(np.int32)
+            self.active.from_numpy(mask.astype(np.int32))
+            self.act_idx.from_numpy(np.concatenate([idx, np.zeros(self.B - idx.size, np.int32)]))
+            self.n_act[None] = int(idx.size)
 
         def claim(self, owner):
             self.owner = weakref.ref(owner)
@@ -344,12 +356,10 @@ def _make_class(ti, real):
         # CPU: zero copy, the dynamic relaxation's hot path).
         @ti.func
         def _force(self, u: ti.template(), f: ti.template()):
-            for b, n in ti.ndrange(self.B, self.N):
-                if self.active[b]:
-                    f[b, n] = ti.Vector.zero(real, 3)
-            for b, e in ti.ndrange(self.B, self.C):
-                if self.active[b]:
-                    self.element(b, e, 0, u, f)
+            for i, n in ti.ndrange(self.n_act[None], self.N):
+                f[self.act_idx[i], n] = ti.Vector.zero(real, 3)
+            for i, e in ti.ndrange(self.n_act[None], self.C):
+                self.element(self.act_idx[i], e, 0, u, f)
 
         @ti.kernel
         def internal_force_nd(self, u: ti.types.ndarray(dtype=ti.math.vec3, ndim=2),

@@ -125,33 +125,42 @@ class DynamicRelaxation:
         self.load_scale = None
         self.adaptive_bounds = True   # refine l_min, l_max from the iterates (refine_spectrum)
 
-    def estimate_lmax(self, u, iters=12, fresh=False):
-        """Largest eigenvalue of M^-1 J(u) for every member by power iteration, J the true
-        tangent of the kernels (finite-difference directional derivatives of f_int). A later
-        call starts from the last dominant vector (plus noise) and needs half the iterations,
-        unless `fresh` (the spectrum may have moved to another mode: a warm start then stays
-        on the old one)."""
+    def estimate_lmax(self, u, iters=12, fresh=False, members=None):
+        """Largest eigenvalue of M^-1 J(u) for the members listed (default all; the others get
+        0) by power iteration, J the true tangent of the kernels (finite-difference directional
+        derivatives of f_int). A later call starts from the last dominant vector (plus noise)
+        and needs half the iterations, unless `fresh` (the spectrum may have moved to another
+        mode: a warm start then stays on the old one)."""
         B = u.shape[0]
+        idx = np.arange(B) if members is None else np.asarray(members, dtype=int)
+        mask = np.zeros(B, bool)
+        mask[idx] = True
         rng = np.random.default_rng(0)
         z = rng.standard_normal(u.shape) * self.free
         zlast = getattr(self, "_zmax", None)
         if zlast is not None and zlast.shape == z.shape and not fresh:
             z = zlast + 0.1 * z / np.sqrt(z[0].size)
             iters = max(iters // 2, 4)
+        z[~mask] = 0.0
         real = self.k.np_real
         f0 = np.zeros(u.shape, dtype=real)
         f1 = np.zeros_like(f0)
+        self.k.set_active(mask)              # the force kernel computes these members only
         self.k.internal_force_nd(np.ascontiguousarray(u, dtype=real), f0)
         lam = np.zeros(B)
         for _ in range(iters):
-            z /= np.linalg.norm(z.reshape(B, -1), axis=1)[:, None, None]
+            z[idx] /= np.linalg.norm(z[idx].reshape(idx.size, -1), axis=1)[:, None, None]
             scale = 1e-6 * np.maximum(np.abs(u).reshape(B, -1).max(axis=1), 1e-9)
             self.k.internal_force_nd(np.ascontiguousarray(u + scale[:, None, None] * z,
                                                           dtype=real), f1)
-            Jz = (f1 - f0) / scale[:, None, None] * self.free
-            y = self.M.apply(Jz.reshape(B, -1).T).T.reshape(u.shape) * self.free
-            lam = np.einsum("bi,bi->b", y.reshape(B, -1), z.reshape(B, -1))   # Rayleigh
-            z = y
+            Jz = (f1[idx] - f0[idx]) / scale[idx, None, None] * self.free
+            R = Jz.reshape(idx.size, -1).T
+            Y = (self.M.apply_members(R, idx) if hasattr(self.M, "apply_members") else
+                 self.M.apply(R)).T.reshape(Jz.shape) * self.free
+            lam[idx] = np.einsum("bi,bi->b", Y.reshape(idx.size, -1),
+                                 z[idx].reshape(idx.size, -1))                 # Rayleigh
+            z[idx] = Y
+        self.k.set_active(np.ones(B, bool))
         self._zmax = z / np.maximum(np.linalg.norm(z.reshape(B, -1), axis=1), 1e-300)[:, None, None]
         return np.abs(lam)
 
@@ -213,7 +222,7 @@ class DynamicRelaxation:
         for _ in range(self.max_it + 1):
             if sent is None or not np.array_equal(sent, act):   # one launch only on change
                 sent = act.copy()
-                self.k.active.from_numpy(act.astype(np.int32))
+                self.k.set_active(act)
             if load_fn is not None:                  # a deflection-dependent load
                 fext = load_fn(u)
             r = self.residual(u, fext, act)
@@ -248,7 +257,7 @@ class DynamicRelaxation:
                 v[b] = beta * v[b] + alpha * z
                 u[b] += v[b]
                 it[b] += 1
-        self.k.active.fill(1)
+        self.k.set_active(np.ones(B, bool))
         self.k.u.from_numpy(u)                 # the fields hold the accepted trial state
         return u, mb.stats()
 
@@ -329,7 +338,7 @@ class DeviceRelaxation(DynamicRelaxation):
         for loop in range(self.max_it + 1):
             if sent is None or not np.array_equal(sent, act):
                 sent = act.copy()
-                self.k.active.from_numpy(act.astype(np.int32))
+                self.k.set_active(act)
                 D["act"].from_numpy(act.astype(np.int32))
             self.k.internal_force_nd(D["ur"], D["f"])
             dk.residual(D["fext"], D["f"], D["free"], D["act"], R, D["rn2"])
@@ -364,6 +373,6 @@ class DeviceRelaxation(DynamicRelaxation):
                           D["ur"], D["cast"])
             it[upd] += 1
         u = D["u"].to_numpy()
-        self.k.active.fill(1)
+        self.k.set_active(np.ones(B, bool))
         self.k.u.from_numpy(u.astype(self.k.np_real))
         return u, mb.stats()
