@@ -23,7 +23,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from . import jet as jetmod
 from .lattice import build_lattice
-from .effects import axisymmetric_problems, build_effects
+from .effects import EffectContext, MaterialArrays, axisymmetric_problems, build_effects
 from .scene import Scene, SceneError, load_scene, scene_to_toml
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
@@ -154,16 +154,12 @@ class Simulation:
         t0 = time.time()
         from .solver.runtime import init
         self.real = init(self.arch, self.precision)[1]
-        self._material_arrays()
         try:
-            self.effects = build_effects(self.scenes, self)
+            self.ctx, self.effects = self._effects_for(self.scenes)
         except ValueError as exc:
             raise SceneError(f"{scene.source or scene.name}: {exc}") from None
         if self.lattice.geometry == "axisymmetric":
             self._check_axisymmetric(scene)
-        for e in self.effects:
-            if e.hook == "material":
-                e.material(self.__dict__)
         terms = [t for t in (e.term() for e in self.effects if e.hook == "stress") if t is not None]
         self.k = kmod.build_kernels(self.lattice, self.B, len(scene.layers), self.arch,
                                     self.precision, small_strain=sv.kinematics == "small",
@@ -210,7 +206,7 @@ class Simulation:
         if len(members) != self.B:
             raise ValueError(f"set_members: {len(members)} members for a Simulation of {self.B}")
         scenes = self._member_scenes(members)
-        new = build_effects(scenes, self)
+        ctx, new = self._effects_for(scenes)
         if [type(e) for e in new] != [type(e) for e in self.effects]:
             return False
         compiled = iter(getattr(self.k, "terms", []))     # in the order __init__ built them
@@ -223,12 +219,7 @@ class Simulation:
                     if t_old is None or type(t_old).__name__ != type(t_new).__name__:
                         return False
                     moves.append((e, t_new, t_old))
-        self.scenes = scenes
-        self._material_arrays()
-        self.effects = new
-        for e in new:
-            if e.hook == "material":
-                e.material(self.__dict__)
+        self.scenes, self.ctx, self.effects = scenes, ctx, new
         for e, t_new, t_old in moves:
             _move_term(e, t_new, t_old)
         self._setup_material()
@@ -245,16 +236,37 @@ class Simulation:
                              "axisymmetric effects, or rev.geometry = \"quarter\" "
                              "(lattice.preset standard, coarse, ...)")
 
-    def _material_arrays(self):
-        """Per-member, per-layer Zener parameters (B, L), SI (docs/physics.md section 5)."""
-        arr = lambda attr: np.array([[getattr(l, attr) for l in s.layers] for s in self.scenes])
-        self.G_inf, self.K_inf = arr("G_inf_Pa"), arr("K_inf_Pa")
-        self.G1, self.K1 = arr("G1_Pa"), arr("K1_Pa")
-        self.tau_d, self.tau_v = arr("tau_d_s"), arr("tau_v_s")
+    def _effects_for(self, scenes) -> tuple[EffectContext, list]:
+        """The members' per-cell Zener parameters, SI, (B, C) each (docs/physics.md section 5),
+        the effects' context and the effects, the material effects applied."""
+        lay = self.lattice.cell_layer_id
+        def arr(attr):
+            return np.array([[getattr(l, attr) for l in s.layers] for s in scenes])[:, lay]
+        mat = MaterialArrays(arr("G_inf_Pa"), arr("K_inf_Pa"), arr("G1_Pa"), arr("K1_Pa"),
+                             arr("tau_d_s"), arr("tau_v_s"))
+        pts = self.lattice.points
+        top = float(pts[:, 2].max())
+        depth = top - pts[self.lattice.cells][:, :, 2].mean(axis=1)
+        ctx = EffectContext(len(scenes), self.lattice.n_cells,
+                            tuple(l.name for l in self.base.layers), tuple(scenes),
+                            np.asarray(lay).copy(), depth, mat, self.real)
+        effects = build_effects(scenes, ctx)
+        for e in effects:
+            if e.hook == "material":
+                e.material(mat)
+        return ctx, effects
+
+    # the members' per-cell Zener parameters (B, C), SI: the context's (after material effects)
+    G_inf = property(lambda self: self.ctx.material.G_inf)
+    K_inf = property(lambda self: self.ctx.material.K_inf)
+    G1 = property(lambda self: self.ctx.material.G1)
+    K1 = property(lambda self: self.ctx.material.K1)
+    tau_d = property(lambda self: self.ctx.material.tau_d)
+    tau_v = property(lambda self: self.ctx.material.tau_v)
 
     def _setup_material(self):
-        self.k.set_layer_params("G_inf", self.G_inf)
-        self.k.set_layer_params("K_inf", self.K_inf)
+        self.k.set_cell_params("G_inf", self.G_inf)
+        self.k.set_cell_params("K_inf", self.K_inf)
 
     def _setup_load(self):
         cache = {}
@@ -275,7 +287,7 @@ class Simulation:
         ad, bd = coeffs(2.0 * self.G1, self.tau_d)
         av, bv = coeffs(self.K1, self.tau_v)
         for name, val in (("a_d", ad), ("b_d", bd), ("a_v", av), ("b_v", bv)):
-            self.k.set_layer_params(name, val)
+            self.k.set_cell_params(name, val)
         for e in self.effects:
             e.set_step(dt)
         self._ensure_preconditioner(dt)
@@ -290,7 +302,6 @@ class Simulation:
             if np.max(np.abs(Ge / self._built_for - 1.0)) < REBUILD_MODULI:
                 return
         t0 = time.time()
-        lay = self.lattice.cell_layer_id
         fixed = self.lattice.fixed_mask()
         u = self.k.u.to_numpy() if self._built_for is not None else None
         sig = None
@@ -306,10 +317,10 @@ class Simulation:
 
         def tangent(b):
             if u is None or sig is None or not finite[b]:
-                K, _ = stiffness.assemble(self.lattice, Ge[b][lay], Ke[b][lay], cache)
+                K, _ = stiffness.assemble(self.lattice, Ge[b], Ke[b], cache)
             else:
                 S = stiffness.second_piola(self.lattice, u[b], sig[b], cache)
-                K, _ = stiffness.assemble(self.lattice, Ge[b][lay], Ke[b][lay], cache, u[b], S)
+                K, _ = stiffness.assemble(self.lattice, Ge[b], Ke[b], cache, u[b], S)
             return stiffness.apply_dirichlet(K, fixed)
 
         # members whose effective moduli are within a factor GROUP_RATIO of a group's first

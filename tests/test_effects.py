@@ -185,7 +185,7 @@ class Crosslinks(Effect):
 
     def term(self):
         import taichi as ti
-        B, real = self.sim.B, self.sim.real
+        B, real = self.ctx.n_members, self.ctx.real
         G = self.v["G_kPa"] * 1e3
 
         @ti.data_oriented
@@ -318,3 +318,63 @@ def test_valve_lag_filter_exact_and_smooth_in_tau():
         fd = (lagged(tau * math.exp(h), t) - lagged(tau, t)) / h
         an = (exact(tau * math.exp(h), t) - exact(tau, t)) / h
         assert fd == pytest.approx(an, rel=1e-2, abs=1e-9), (tau, fd, an)
+
+
+DEPTH_VISCOSITY = '''\
+"""The hypodermis' viscosity grows with depth: a per-cell material effect."""
+from taichi_skin.effects import Effect, Param
+
+
+class DeepViscosity(Effect):
+    """eta_d (and with it tau_d, tau_v) of every hypodermis cell times 1 + k s, s = 0 at the
+    DE-HY interface to 1 at the bottom cell (its centre depth, ctx.cell_depth_m); the other
+    layers unchanged. Off: k = 0."""
+    name = "deep_viscosity"
+    hook = "material"
+    axisymmetric = True
+    params = {"k": Param("-", 0.0, 1e-3, 100.0, 1.0, log=False)}
+
+    def material(self, m):
+        ctx = self.ctx
+        hy = ctx.cell_layer == ctx.layer_names.index("HY")
+        d = ctx.cell_depth_m[hy]
+        s = (d - d.min()) / (d.max() - d.min())
+        factor = 1.0 + self.v["k"][:, None] * s[None, :]
+        m.tau_d[:, hy] *= factor
+        m.tau_v[:, hy] *= factor
+'''
+
+
+def test_a_user_effect_with_a_depth_dependent_viscosity(tmp_path):
+    """A user file varies the hypodermis' viscosity with depth through the per-cell material
+    arrays (no package edit): off it is the base model; at k = 4 (5x at the bottom)
+    the dwell creep lies between the base one and that of a hypodermis 5x as viscous
+    throughout, and the deep cells' tau_d reach 5x while the DE's stay."""
+    import taichi_skin
+    from taichi_skin.simulate import Simulation
+    (tmp_path / "depth.py").write_text(DEPTH_VISCOSITY, encoding="utf-8")
+    path = _scene_file(tmp_path, '[[effects]]\nkind = "depth.py:DeepViscosity"\nk = 0.0')
+    short = {"lattice.preset": "axi_tiny"}
+    scene = taichi_skin.load_scene(path, short)
+    eta = scene.layers[-1].eta_d_MPa_s
+    on = [{"effects": [{"kind": "depth.py:DeepViscosity", "k": 4.0}]}]
+    sim = Simulation(scene, [{}] + on, quiet=True)
+    hy = sim.ctx.cell_layer == 3
+    ratio = sim.tau_d[1] / sim.tau_d[0]
+    assert ratio[hy].max() == pytest.approx(5.0) and ratio[hy].min() == pytest.approx(1.0)
+    assert np.all(ratio[~hy] == 1.0)
+    off, depth = sim.run()
+    base = Simulation(taichi_skin.load_scene(YOUNG, {**SHORT, **short}), [{}], quiet=True).run()[0]
+    # the off member of the ensemble: the base model to the solver's tolerance
+    assert np.max(np.abs(off.deflection_m - base.deflection_m)) < 1e-7 * base.deflection_m.max()
+    uniform = Simulation(taichi_skin.load_scene(YOUNG, {**SHORT, **short,
+                                                        "layers.HY.eta_d_MPa_s": 5 * eta}),
+                         [{}], quiet=True).run()[0]
+
+    # a more viscous hypodermis has relaxed less by the end of the ramp (tau_d ~ 0.3 s
+    # against a 2 s ramp) and creeps more in the dwell: the depth profile lies between
+    ramp = [float(r.deflection_at(RAMP)[0]) for r in (base, depth, uniform)]
+    creep = [float(r.deflection_at(RELEASE)[0]) - w for r, w in zip((base, depth, uniform), ramp)]
+    assert ramp[0] > ramp[1] > ramp[2], ramp
+    assert 0 < creep[0] < creep[1] < creep[2], creep
+    assert ramp[0] - ramp[1] > 0.05 * (ramp[0] - ramp[2])     # the deep cells' share is seen

@@ -178,8 +178,8 @@ def static_solutions(small_sims):
             G, K = effective_moduli(sim.base, DT)
             Gp, Kp = stiffness.effective_moduli(sim.G_inf, sim.K_inf, sim.G1, sim.K1,
                                                 sim.tau_d, sim.tau_v, DT)
-            assert np.allclose(Gp[0], G, rtol=1e-12) and np.allclose(Kp[0], K, rtol=1e-12)
-            lay = lat.cell_layer_id
+            lay = lat.cell_layer_id                                # Gp, Kp: per cell
+            assert np.allclose(Gp[0], G[lay], rtol=1e-12) and np.allclose(Kp[0], K[lay], rtol=1e-12)
             A, _ = stiffness.assemble(lat, G[lay], K[lay])
             A = stiffness.apply_dirichlet(A, lat.fixed_mask())
             rhs = (fext[0] * sim.free).ravel()

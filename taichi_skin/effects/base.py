@@ -17,6 +17,40 @@ class Param:
     log: bool = True    # fit in log space (positive parameters)
 
 
+@dataclass
+class MaterialArrays:
+    """The Zener parameters of every member and cell, SI, each (B, C): what a "material"
+    effect may change, in place or by assigning a new array (docs/physics.md section 5).
+    The cells are the lattice's (cell c lies in layer cell_layer[c], its centre at depth
+    cell_depth_m[c] below the top surface), so a property may vary with depth in a layer."""
+    G_inf: np.ndarray
+    K_inf: np.ndarray
+    G1: np.ndarray
+    K1: np.ndarray
+    tau_d: np.ndarray
+    tau_v: np.ndarray
+
+
+@dataclass
+class EffectContext:
+    """What an effect may read of the simulation it is part of.
+
+    n_members, n_cells: the ensemble size B and the lattice's cell count C;
+    layer_names: the layers top to bottom; scenes: the members' scenes (tuple of B);
+    cell_layer (C,): each cell's layer index; cell_depth_m (C,): its centre's depth below the
+    top surface (m), for depth-dependent properties; material: the members' per-cell Zener
+    parameters (after the material effects: what a stress term may scale with);
+    real: the kernels' float type (a Taichi dtype) for the fields of a stress term."""
+    n_members: int
+    n_cells: int
+    layer_names: tuple
+    scenes: tuple
+    cell_layer: np.ndarray
+    cell_depth_m: np.ndarray
+    material: MaterialArrays
+    real: object = None
+
+
 class Effect:
     """Base class. Subclasses set `name`, `hook`, `params` and override the hooks they use."""
     name = "effect"
@@ -27,16 +61,22 @@ class Effect:
     params: dict[str, Param] = {}
     __doc__ = "An effect."
 
-    def __init__(self, values: list[dict], sim):
-        """values: for each ensemble member, its parameter values (off values if absent)."""
+    def __init__(self, values: list[dict], ctx: EffectContext | None):
+        """values: for each ensemble member, its parameter values (off values if absent);
+        ctx: what the effect may read of its simulation (None when only its values are
+        checked, e.g. for the axisymmetric lattice)."""
         self.B = len(values)
         self.v = {k: np.array([m.get(k, p.off) for m in values], dtype=float)
                   for k, p in self.params.items()}
-        self.sim = sim
+        self.ctx = ctx
 
     # --- hooks (defaults: do nothing) --------------------------------------------------
     def term(self):
-        """Kernel term object (hook "stress"), created before the kernels compile."""
+        """Kernel term object (hook "stress"), created before the kernels compile: a Taichi
+        data-oriented object with a @ti.func stress(b, e, g, lay, H, devH, lnJ, mode)
+        returning the extra rotated-Kirchhoff stress of member b, cell e, Gauss point g
+        (layer lay; H the Hencky strain, devH its deviator, lnJ = ln J_bar; mode 1 commits
+        the term's state); fields sized from self.ctx (per cell: index e)."""
         return None
 
     def set_step(self, dt):
@@ -45,8 +85,9 @@ class Effect:
     def reset(self):
         """Zero the effect's state before a run."""
 
-    def material(self, arrays: dict):
-        """Modify per-member per-layer arrays G_inf, K_inf, G1, K1, tau_d, tau_v (B, L)."""
+    def material(self, m: MaterialArrays):
+        """Modify the per-member, per-cell Zener parameters m.G_inf ... m.tau_v (B, C)
+        (hook "material"; self.ctx.cell_layer and cell_depth_m say where each cell is)."""
 
     def load_fraction(self, t, frac, sched):
         """Per-member pressure fraction (B,) at time t from the base fraction frac (B,)."""

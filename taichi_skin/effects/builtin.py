@@ -34,11 +34,11 @@ class SecondMaxwell(Effect):
 
     def term(self):
         ti = _ti()
-        sim = self.sim
-        B, C, L = sim.B, sim.lattice.n_cells, len(sim.base.layers)
-        nu = np.array([[l.nu for l in s.layers] for s in sim.scenes])
+        ctx = self.ctx
+        B, C, L = ctx.n_members, ctx.n_cells, len(ctx.layer_names)
+        nu = np.array([[l.nu for l in s.layers] for s in ctx.scenes])
         self.G2 = self.v["E2_MPa"][:, None] * 1e6 / (2 * (1 + nu))
-        real = sim.real
+        real = ctx.real
 
         @ti.data_oriented
         class Term:
@@ -84,16 +84,16 @@ class StrainStiffening(Effect):
 
     def term(self):
         ti = _ti()
-        sim = self.sim
-        B, L = sim.B, len(sim.base.layers)
-        real = sim.real
-        G = sim.G_inf.copy()
+        ctx = self.ctx
+        B, C = ctx.n_members, ctx.n_cells
+        real = ctx.real
+        G = ctx.material.G_inf.copy()             # (B, C): the elastic branch's G per cell
         beta = self.v["beta"]
 
         @ti.data_oriented
         class Term:
             def __init__(self):
-                self.G = ti.field(real, (B, L))
+                self.G = ti.field(real, (B, C))
                 self.beta = ti.field(real, B)
                 self.G.from_numpy(G)
                 self.beta.from_numpy(beta)
@@ -101,7 +101,7 @@ class StrainStiffening(Effect):
             @ti.func
             def stress(self, b, e, g, lay, H, devH, lnJ, mode):
                 x = self.beta[b] * devH.norm_sqr()
-                return 2.0 * self.G[b, lay] * (ti.exp(x) - 1.0) * devH
+                return 2.0 * self.G[b, e] * (ti.exp(x) - 1.0) * devH
 
         return Term()
 
@@ -134,10 +134,10 @@ class Pretension(Effect):
 
     def term(self):
         ti = _ti()
-        sim = self.sim
-        B, L = sim.B, len(sim.base.layers)
-        real = sim.real
-        mask = np.array([[1.0 if l.name in self.layers else 0.0 for l in sim.base.layers]] * B)
+        ctx = self.ctx
+        B, L = ctx.n_members, len(ctx.layer_names)
+        real = ctx.real
+        mask = np.array([[1.0 if n in self.layers else 0.0 for n in ctx.layer_names]] * B)
         sx = self.v["sigma_x_kPa"][:, None] * 1e3 * mask
         sy = self.v["sigma_y_kPa"][:, None] * 1e3 * mask
 
@@ -169,8 +169,8 @@ class VolumetricCreep(Effect):
     axisymmetric = True
     params = {"tau_v_ratio": Param("-", 1.0, 0.01, 1e3, 10.0)}
 
-    def material(self, arrays):
-        arrays["tau_v"] = arrays["tau_d"] * self.v["tau_v_ratio"][:, None]
+    def material(self, m):
+        m.tau_v = m.tau_d * self.v["tau_v_ratio"][:, None]
 
 
 @register
@@ -185,7 +185,7 @@ class StandoffJet(Effect):
     params = {"n": Param("-", 0.0, 1e-3, 20.0, 2.0)}
 
     def load_factor(self, deflection_m):
-        h0 = np.array([s.jet.standoff_mm * 1e-3 for s in self.sim.scenes])
+        h0 = np.array([s.jet.standoff_mm * 1e-3 for s in self.ctx.scenes])
         return (h0 / (h0 + np.maximum(deflection_m, -0.9 * h0))) ** self.v["n"]
 
 

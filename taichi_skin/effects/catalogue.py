@@ -54,8 +54,9 @@ def _run_user_file(path: Path):
     return mod
 
 
-def build_effects(scenes, sim) -> list[Effect]:
-    """One Effect object per kind used by any member; absent members get the off values."""
+def build_effects(scenes, ctx=None) -> list[Effect]:
+    """One Effect object per kind used by any member; absent members get the off values.
+    ctx: the EffectContext of the simulation they join (None: values only)."""
     kinds: dict[str, type] = {}
     per_member: dict[str, list[dict]] = {}
     for b, s in enumerate(scenes):
@@ -68,7 +69,7 @@ def build_effects(scenes, sim) -> list[Effect]:
                                      f"allowed: {', '.join(cls.params)}")
             kinds[cls.name] = cls
             per_member.setdefault(cls.name, [{} for _ in scenes])[b] = dict(spec.params)
-    return [cls(per_member[name], sim) for name, cls in kinds.items()]
+    return [cls(per_member[name], ctx) for name, cls in kinds.items()]
 
 
 def axisymmetric_problems(scenes) -> list[str]:

@@ -31,6 +31,11 @@ import numpy as np
 from ..lattice import HEX_CORNERS, shape_gradients_ref  # noqa: F401  (the element's)
 from .runtime import init
 
+# the Zener parameters the element reads per member and cell: moduli (Pa) and the
+# exponential integrator's factors of the step (docs/physics.md section 5)
+CELL_PARAMS = ("G_inf", "K_inf", "a_d", "b_d", "a_v", "b_v")
+
+
 def build_kernels(lattice, batch: int = 1, n_layers: int | None = None, arch="cpu",
                   precision="f64", small_strain: bool = False, terms=(), owner=None):
     """The kernel object for one lattice shape: compiled once per (shape, members, layers,
@@ -205,8 +210,8 @@ def _make_class(ti, real):
             self.act_idx = ti.field(ti.i32, B)
             self.n_act = ti.field(ti.i32, ())
             self.bad_cell = ti.field(ti.i32, B)          # 1 + first cell with det F <= 0
-            for name in ("G_inf", "K_inf", "a_d", "b_d", "a_v", "b_v"):
-                setattr(self, name, ti.field(real, (B, n_layers)))
+            for name in CELL_PARAMS:         # per member and cell (depth-dependent allowed)
+                setattr(self, name, ti.field(real, (B, C)))
             self.Qd = ti.Matrix.field(3, 3, real, (B, C, NG))   # Maxwell deviatoric overstress
             self.Hd = ti.Matrix.field(3, 3, real, (B, C, NG))   # dev H at the last step
             self.qv = ti.field(real, (B, C))                     # Maxwell volumetric overstress
@@ -225,6 +230,7 @@ def _make_class(ti, real):
             self.Gp.from_numpy(np.ascontiguousarray(G, dtype=np.float64))
             self.wp.from_numpy(np.ascontiguousarray(detJ, dtype=np.float64))
             self.layer.from_numpy(lattice.cell_layer_id.astype(np.int32))
+            self._cell_layer = np.asarray(lattice.cell_layer_id, dtype=np.int64)
             self.set_active(np.ones(self.B, bool))
 
         def set_active(self, mask):
@@ -239,7 +245,11 @@ def _make_class(ti, real):
             self.owner = weakref.ref(owner)
 
         def set_layer_params(self, name, values):
-            """values: (B, n_layers) array."""
+            """One of CELL_PARAMS from per-layer values (B, n_layers): every cell its layer's."""
+            self.set_cell_params(name, np.asarray(values, dtype=np.float64)[:, self._cell_layer])
+
+        def set_cell_params(self, name, values):
+            """One of CELL_PARAMS per member and cell, values (B, n_cells)."""
             getattr(self, name).from_numpy(np.ascontiguousarray(values, dtype=np.float64))
 
         def reset_state(self):
@@ -255,9 +265,9 @@ def _make_class(ti, real):
             0 (its other branches fold away); one state kernel serves modes 1-3 at run time,
             so the element is compiled twice, not four times."""
             lay = self.layer[e]
-            Gm, Km = self.G_inf[b, lay], self.K_inf[b, lay]
-            ad, bd = self.a_d[b, lay], self.b_d[b, lay]
-            av, bv = self.a_v[b, lay], self.b_v[b, lay]
+            Gm, Km = self.G_inf[b, e], self.K_inf[b, e]
+            ad, bd = self.a_d[b, e], self.b_d[b, e]
+            av, bv = self.a_v[b, e], self.b_v[b, e]
             Ue = ti.Matrix.zero(real, 8, 3)
             for a in ti.static(range(8)):
                 if ti.static(self.ring and a >= 4):        # hoop row: (0, u_r, 0)
