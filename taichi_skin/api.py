@@ -29,6 +29,25 @@ def run(scene, overrides: dict | None = None, out: str | Path | None = None, arc
         precision=None, quiet=False, render=True, write=True):
     """Run one scene; write outputs/<name>/ (time series, summary, fields, pictures).
 
+    Parameters
+    ----------
+    scene : Scene, path, or the name of a shipped scene
+    overrides : dict, optional
+        Dotted scene keys and values, e.g. {"lattice.preset": "axi_tiny"}.
+    out : path, optional
+        Output folder (default outputs/<scene name>).
+    arch, precision : str, optional
+        "cpu" | "cuda" | "vulkan" | "auto"; "f64" | "f32" (default the scene's solver keys).
+    quiet : bool
+        No progress line.
+    render, write : bool
+        Draw the pictures; write the records at all (False: the result only).
+
+    Returns
+    -------
+    RunResult
+        Times, phases, the load, the probes' u_z and sigma_zz, DR statistics, status.
+
     The output folder is claimed (created, locked) before Taichi starts: records.OutputError
     or OutputLocked then, RecordWriteError when a write fails during the run."""
     from .records import claim_outdir, release_outdir
@@ -99,7 +118,21 @@ def _write_failure(exc: OSError, rec) -> str:
 
 
 def run_ensemble(scene, members: list[dict], arch=None, precision=None, quiet=True):
-    """Advance B parameter sets of one lattice together; returns B RunResults."""
+    """Advance B parameter sets of one lattice together (one ensemble, nothing written).
+
+    Parameters
+    ----------
+    scene : Scene or path
+    members : list of dict
+        One dict of dotted scene-key overrides per member; all must share the lattice and
+        the schedule.
+    arch, precision : str, optional
+    quiet : bool
+
+    Returns
+    -------
+    list of RunResult, one per member.
+    """
     from .simulate import Simulation
     scene = _scene(scene)
     return Simulation(scene, members, arch=arch, precision=precision, quiet=quiet).run()

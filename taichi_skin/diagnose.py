@@ -2006,20 +2006,47 @@ def diagnose(scene_fitted, measurements, free: list[str], candidates=None, out=N
              jacobian_lattice=None) -> DiagnoseResult:
     """Diagnose the misfit of a fitted base model (module docstring: steps i-v).
 
-    scene_fitted: Scene or path (its parameters are the fit's); measurements: Measurement
-    objects or CSV paths; free: the fitted parameter names (fit.resolve_free); candidates:
-    effect kinds (default every built-in one); out: folder of report.md (default
-    outputs/<scene>/diagnose); top: candidates confirmed (at least 3 where there are 3);
-    confirm_mode: "fit" (fit.fit refits), "linear" (one solve at the linear estimates) or
-    "none"; floor: True (steps, solver, lattice), False, or a tuple of those names;
-    lattice: preset for the solves (default the scene's); fp: fingerprints to reuse (same
-    scene, free parameters and measurement times); ladder: the error ladder so far;
-    jacobian_lattice: the fingerprints (the free-parameter Jacobian and the effect columns)
-    and the confirmation refits' Jacobian from this cheaper preset.
+    Parameters
+    ----------
+    scene_fitted : Scene or path
+        The fitted base model (its parameters are the fit's).
+    measurements : Measurement, CSV path or folder, or a list of them
+    free : list of str
+        The fitted parameter names (`fit.resolve_free`), refitted with every candidate.
+    candidates : list of str, optional
+        Effect kinds (default every built-in one; a user effect as "file.py:Class").
+    out : path, optional
+        Folder of report.md and diagnose.json (default outputs/<scene>/diagnose).
+    top : int
+        Candidates confirmed (at least 3 where there are 3).
+    confirm_mode : {"fit", "linear", "auto", "none"}
+        Refits with fit.fit, one solve at the linear estimates, linear then refits where no
+        linear estimate reaches the noise, or no confirmation.
+    floor : bool or tuple of str
+        The numerical error floor: True (steps, solver, lattice), False, or those names.
+    lattice : str, optional
+        Preset for the solves (default the scene's).
+    max_iter : int
+        Model evaluations per refit.
+    quiet : bool
+        No stage lines (log records of taichi_skin.diagnose).
+    fp : Fingerprints, optional
+        Fingerprints to reuse (same scene, free parameters and measurement times).
+    ladder : list, optional
+        The error ladder so far (diagnose_loop's rounds).
+    jacobian_lattice : str, optional
+        The fingerprints (free-parameter Jacobian, effect columns) and the refits' Jacobian
+        from this cheaper preset; the residual and every refitted curve stay on `lattice`.
+
+    Returns
+    -------
+    DiagnoseResult
+        The verdict code and words, the ranking, confirmations, the error floor, the ladder.
+
     What it has computed is on disk as it goes (report.md and diagnose.json in `out`, from
     the ranking on, again after the floor and each confirmation): a diagnosis that is
-    interrupted (KeyboardInterrupt) or fails leaves a partial report that says so, then
-    the exception goes on."""
+    interrupted (KeyboardInterrupt) or fails leaves a partial report that says so, then the
+    exception goes on."""
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
     if lattice:

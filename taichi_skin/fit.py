@@ -595,26 +595,54 @@ def fit(scene: Scene, measurements, free: list[str], start: dict | None = None,
         start_models=None, settle_gain: float | None = SETTLE_GAIN) -> FitResult:
     """Weighted least squares of `free` parameters on measurements (jointly), trf in ln p.
 
-    scene: the model (a Scene); measurements: Measurement objects or CSV paths; free: names
-    (resolve_free); start: {name: value} (default the scene's values); bounds: {name: (lo, hi)}
-    in the parameter's unit (None for open; default start/100 .. start*100); lattice: preset
-    for the fit's runs (default: the scene's); max_iter: the most model evaluations (one
-    ensemble solve per protocol each); holdout: measurements predicted, not fitted; out: a
-    folder for write_fit; tolerance: the DR tolerance of the fit's solves (at least this tight);
-    check_lattice: a finer preset on which the fitted set is rerun once (lattice_check);
-    jacobian_lattice: a cheaper preset for the Jacobian (the residual stays on the fit
-    lattice; one single run per evaluation there, an ensemble on the cheap lattice only at
-    the accepted iterates, its sensitivities secant-corrected by the fit lattice's own
-    residuals; docs/fitting.md: 1.5x faster on a 3-parameter coarse fit, the 4-parameter
-    benchmark in 231 s); rival_chi2: the chi2 (same data, same weights) of a rival model
-    that this fit competes with: it stops, status STATUS_OUT_OF_REACH, once it cannot come
-    within RIVAL_FACTOR of it (_Problem._check_reach; the diagnosis's confirmation refits);
-    start_models: the model curves (m, one per measurement, at its times) of the start
-    values on the fit lattice at the fit's tolerance, already solved by the caller: the
-    first evaluation takes them instead of a solve (with jacobian_lattice only; the exact
-    Jacobian's ensemble solves the start anyway); settle_gain: stop, status STATUS_SETTLED,
-    at an accepted iterate whose Gauss-Newton forecast gains less than this x the reduced
-    chi2 (None: only the optimiser's own ftol, xtol, gtol).
+    Parameters
+    ----------
+    scene : Scene
+        The model.
+    measurements : Measurement, CSV path or folder, or a list of them
+        Each runs on its own protocol; those sharing one share an ensemble solve.
+    free : list of str
+        Parameter names (`resolve_free`): `HY.E_inf_MPa`, `all.E1_MPa`, `effects.0.E2_MPa`.
+    start : dict, optional
+        {name: value}; default the scene's values.
+    bounds : dict, optional
+        {name: (lo, hi)} in the parameter's unit (None for open); default start/100 ..
+        start*100 (effect parameters: their physical bounds, `effect_default_bounds`).
+    lattice : str, optional
+        Preset of the fit's runs; default the scene's.
+    max_iter : int
+        The most model evaluations (one ensemble solve per protocol each).
+    holdout : optional
+        Measurements predicted with the fitted set, not fitted.
+    out : path, optional
+        A folder for `write_fit`.
+    quiet : bool
+        No log line per evaluation.
+    tolerance : float, optional
+        DR tolerance of the fit's solves (at least this tight; FIT_TOLERANCE).
+    step, ftol, xtol, gtol : float
+        Forward-difference step in ln p; the optimiser's tolerances.
+    check_lattice : str, optional
+        A finer preset on which the fitted set is rerun once (`lattice_check`).
+    jacobian_lattice : str, optional
+        A cheaper preset for the Jacobian: the residual stays on the fit lattice (one single
+        run per evaluation there), an ensemble on the cheap lattice at accepted iterates only,
+        its sensitivities secant-corrected by the fit lattice's own residuals.
+    rival_chi2 : float, optional
+        The chi2 (same data and weights) of a rival model: the fit stops, status
+        STATUS_OUT_OF_REACH, once it cannot come within RIVAL_FACTOR of it.
+    start_models : dict, optional
+        The start values' model curves on the fit lattice at the fit's tolerance, solved by
+        the caller: the first evaluation takes them instead of a solve (jacobian_lattice only).
+    settle_gain : float, optional
+        Stop, status STATUS_SETTLED, at an accepted iterate whose Gauss-Newton forecast gains
+        less than this x the reduced chi2 (None: the optimiser's own tolerances only).
+
+    Returns
+    -------
+    FitResult
+        Values, standard errors, correlations, RMSE against the noise, per-measurement
+        residuals, warnings and the fitted scene (docs/fitting.md).
     """
     from scipy.optimize import least_squares
 
