@@ -921,10 +921,11 @@ def _compare_static(spec, mem, nsteps):
     return out
 
 
-def _compare_invivo(spec):
+def _compare_invivo(spec, subject="young"):
     out = {}
     for geo in ("quarter", "axisymmetric"):
-        sc = scene({**spec, "rev.geometry": geo})
+        sc = taichi_skin.load_scene(str(ROOT / "scenes" / f"{subject}_in_vivo.toml"),
+                                    {**spec, "rev.geometry": geo})
         sim = simulation(sc)
         res, wall = run_sim(sim)
         r = res[0]
@@ -939,10 +940,11 @@ def _compare_invivo(spec):
     return out
 
 
-def part_f_compare(levels=(1, 2), widths=(15.0, 45.0), invivo_levels=(1,), nsteps=5):
+def part_f_compare(levels=(1, 2), widths=(15.0, 45.0), invivo_levels=(1,), nsteps=5,
+                   invivo_subjects=("young", "elderly")):
     """The quarter box against the ring lattice on the same r-z nodes (family(level, width)
     with rev.geometry quarter / axisymmetric): relaxed static young and elderly (large
-    strain, 7277 Pa in nsteps increments) and the young in vivo protocol. In the 45 mm
+    strain, 7277 Pa in nsteps increments) and the in vivo protocols. In the 45 mm
     domain the lateral boundary hardly matters, so (difference at 15 mm) - (difference at
     45 mm) is the share of box against cylinder, the 45 mm difference the share of the
     discretisation (the quarter's cells away from the x axis against exact rings)."""
@@ -956,24 +958,25 @@ def part_f_compare(levels=(1, 2), widths=(15.0, 45.0), invivo_levels=(1,), nstep
                 f"{s} {1e3 * c['quarter'][s]:.5f} / {1e3 * c['axisymmetric'][s]:.5f} mm "
                 f"({100 * (c['axisymmetric'][s] / c['quarter'][s] - 1):+.3f} %)" for s in mem)
                 + f"; {c['quarter']['wall_s']:.0f} s / {c['axisymmetric']['wall_s']:.0f} s")
-        for lev in invivo_levels:
-            c = _compare_invivo(family(lev, w))
-            rows.append(dict(level=lev, width_mm=w, protocol="in vivo", **c))
-            log(f"  (f) quarter/ring level {lev} {w:g} mm in vivo: max "
+        for lev, subject in ((lev, s) for lev in invivo_levels for s in invivo_subjects):
+            c = _compare_invivo(family(lev, w), subject)
+            rows.append(dict(level=lev, width_mm=w, protocol="in vivo", subject=subject, **c))
+            log(f"  (f) quarter/ring level {lev} {w:g} mm {subject} in vivo: max "
                 f"{1e3 * c['quarter']['max_m']:.5f} / {1e3 * c['axisymmetric']['max_m']:.5f} mm "
                 f"({100 * (c['axisymmetric']['max_m'] / c['quarter']['max_m'] - 1):+.3f} %); "
                 f"{c['quarter']['wall_s']:.0f} s / {c['axisymmetric']['wall_s']:.0f} s")
     return dict(rows=rows, levels=list(levels), widths=list(widths), nsteps=nsteps,
-                invivo_levels=list(invivo_levels))
+                invivo_levels=list(invivo_levels), invivo_subjects=list(invivo_subjects))
 
 
 def compare_quantities(row):
     """(name, quarter value, ring value) of one comparison row (not the deflection at the
     end of the return: about 0 on both, its ratio is noise)."""
     if row["protocol"] == "in vivo":
-        return [(f"young {k}", row["quarter"][f"{k}_m"], row["axisymmetric"][f"{k}_m"])
+        s = row.get("subject", "young")
+        return [(f"{s} {k}", row["quarter"][f"{k}_m"], row["axisymmetric"][f"{k}_m"])
                 for k in ("max", "release")] + [
-            ("young hysteresis", row["quarter"]["hysteresis_top_Pa_m"],
+            (f"{s} hysteresis", row["quarter"]["hysteresis_top_Pa_m"],
              row["axisymmetric"]["hysteresis_top_Pa_m"])]
     return [(s, row["quarter"][s], row["axisymmetric"][s]) for s in SUBJECTS]
 
@@ -1211,7 +1214,8 @@ def tables_f(f):
             if row["width_mm"] != w0:
                 continue
             wide = next((r for r in f["compare"]["rows"] if r["width_mm"] == w1
-                         and r["level"] == row["level"] and r["protocol"] == row["protocol"]), None)
+                         and r["level"] == row["level"] and r["protocol"] == row["protocol"]
+                         and r.get("subject", "young") == row.get("subject", "young")), None)
             if wide is None:
                 continue
             for (name, q, a), (_, qw, aw) in zip(compare_quantities(row), compare_quantities(wide)):
