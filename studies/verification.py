@@ -497,6 +497,32 @@ class OrderedLU:
         return x
 
 
+def _felupe_load_steps(fem, field, items, load, g_top, p0, nsteps, newton, top_node, comp):
+    """felupe's Newton-Raphson in nsteps equal load increments of p0 g (the point load on the
+    top nodes), converged on the residual of the free dofs relative to the load's norm:
+    the steps (iterations, residuals, seconds, top deflection along component comp), the
+    final field and the wall time."""
+    fnorm = [1.0]
+
+    def check(dx, x, f, xtol, ftol, dof1=None, dof0=None, items=None, **kw):
+        r = float(np.linalg.norm(f[dof1]) / fnorm[0])
+        return float(np.linalg.norm(dx)), r, r < ftol
+
+    steps, x = [], field
+    t_all = time.time()
+    for s in range(1, nsteps + 1):
+        lam = s / nsteps
+        load.update(lam * p0 * g_top)
+        fnorm[0] = lam * p0 * float(np.linalg.norm(g_top))
+        t0 = time.time()
+        res = fem.newtonraphson(x0=x, items=items, check=check, verbose=0, **newton)
+        x = res.x
+        steps.append(dict(load_fraction=lam, iterations=int(res.iterations),
+                          residuals=[float(v) for v in res.fnorms], seconds=time.time() - t0,
+                          deflection_m=float(-x[0].values[top_node, comp])))
+    return steps, x, time.time() - t_all
+
+
 def felupe_solve(lattice, E_layers_MPa, p0, law="hencky", nsteps=5, tol=1e-9, a_m=A_MM * 1e-3,
                  nu=NU, maxiter=30):
     """Static large-strain solve of our lattice in felupe: same nodes, hexahedra, boundary
@@ -531,27 +557,11 @@ def felupe_solve(lattice, E_layers_MPa, p0, law="hencky", nsteps=5, tol=1e-9, a_
     load = fem.PointLoad(field, points=top, values=np.zeros((top.size, 3)))
     items.append(load)
     solver = OrderedLU(lattice, dof1)
-    fnorm = [1.0]
-
-    def check(dx, x, f, xtol, ftol, dof1=None, dof0=None, items=None, **kw):
-        r = float(np.linalg.norm(f[dof1]) / fnorm[0])
-        return float(np.linalg.norm(dx)), r, r < ftol
-
     t_setup = time.time() - t_setup
-    steps, x = [], field
-    t_all = time.time()
-    for s in range(1, nsteps + 1):
-        lam = s / nsteps
-        load.update(lam * p0 * g[top])
-        fnorm[0] = lam * p0 * float(np.linalg.norm(g[top]))
-        t0 = time.time()
-        res = fem.newtonraphson(x0=x, items=items, dof1=dof1, dof0=dof0, ext0=ext0, check=check,
-                                tol=tol, solver=solver, verbose=0, maxiter=maxiter)
-        x = res.x
-        steps.append(dict(load_fraction=lam, iterations=int(res.iterations),
-                          residuals=[float(v) for v in res.fnorms], seconds=time.time() - t0,
-                          deflection_m=float(-x[0].values[lattice.top_node, 2])))
-    wall = time.time() - t_all
+    steps, x, wall = _felupe_load_steps(fem, field, items, load, g[top], p0, nsteps,
+                                        dict(dof1=dof1, dof0=dof0, ext0=ext0, tol=tol,
+                                             solver=solver, maxiter=maxiter),
+                                        lattice.top_node, 2)
     its = sum(s["iterations"] for s in steps)
     import felupe
     return dict(law=law, p0_Pa=p0, nsteps=nsteps, deflection_m=steps[-1]["deflection_m"],
@@ -603,27 +613,11 @@ def felupe_solve_ring(lattice, E_layers_MPa, p0, law="hencky", nsteps=5, tol=1e-
     load = fem.PointLoad(field, points=top, values=np.zeros((top.size, 2)))
     items.append(load)
     solver = OrderedLU(lattice, dof1, dim=2)
-    fnorm = [1.0]
-
-    def check(dx, x, f, xtol, ftol, dof1=None, dof0=None, items=None, **kw):
-        r = float(np.linalg.norm(f[dof1]) / fnorm[0])
-        return float(np.linalg.norm(dx)), r, r < ftol
-
     t_setup = time.time() - t_setup
-    steps, x = [], field
-    t_all = time.time()
-    for s in range(1, nsteps + 1):
-        lam = s / nsteps
-        load.update(lam * p0 * g[top])
-        fnorm[0] = lam * p0 * float(np.linalg.norm(g[top]))
-        t0 = time.time()
-        res = fem.newtonraphson(x0=x, items=items, dof1=dof1, dof0=dof0, ext0=ext0, check=check,
-                                tol=tol, solver=solver, verbose=0, maxiter=maxiter)
-        x = res.x
-        steps.append(dict(load_fraction=lam, iterations=int(res.iterations),
-                          residuals=[float(v) for v in res.fnorms], seconds=time.time() - t0,
-                          deflection_m=float(-x[0].values[lattice.top_node, 0])))
-    wall = time.time() - t_all
+    steps, x, wall = _felupe_load_steps(fem, field, items, load, g[top], p0, nsteps,
+                                        dict(dof1=dof1, dof0=dof0, ext0=ext0, tol=tol,
+                                             solver=solver, maxiter=maxiter),
+                                        lattice.top_node, 0)
     its = sum(s["iterations"] for s in steps)
     u = np.zeros((lattice.n_nodes, 3))
     u[:, RING_TO_FELUPE] = x[0].values

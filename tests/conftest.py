@@ -24,6 +24,17 @@ CUBE_M = 1e-3          # side of the distorted test lattice
 CUBE_CELLS = 3         # 3 x 3 x 3 cells: 8 interior nodes
 
 
+def hencky_cauchy(F, G, K):
+    """Closed form of the corotated Hencky law: H = 1/2 ln C, T = 2G dev H + K ln J I,
+    sigma = F U^-1 T U^-1 F^T / J (numpy eigh of C = F^T F)."""
+    w, V = np.linalg.eigh(F.T @ F)
+    H = V @ np.diag(0.5 * np.log(w)) @ V.T
+    U_inv = V @ np.diag(w ** -0.5) @ V.T
+    lnJ = np.trace(H)
+    T = 2.0 * G * (H - lnJ / 3.0 * np.eye(3)) + K * lnJ * np.eye(3)
+    return F @ U_inv @ T @ U_inv @ F.T / np.linalg.det(F)
+
+
 def distorted_cube(n=CUBE_CELLS, side=CUBE_M, amplitude=0.2, seed=1):
     """n^3 cells on [0, side]^3, two layers (cell row k = n-1, the top row, is layer 0), every
     node moved at random by up to `amplitude` of a cell, except along the normal of any

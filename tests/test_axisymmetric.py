@@ -26,6 +26,8 @@ import pytest
 from taichi_skin import zener
 from taichi_skin.lattice import RingLattice
 
+from conftest import hencky_cauchy
+
 ROOT = Path(__file__).resolve().parents[1]
 YOUNG = ROOT / "scenes" / "young_in_vivo.toml"
 sys.path.insert(0, str(ROOT / "studies"))
@@ -71,13 +73,6 @@ def set_params(k, G, K, a_d=1.0, b_d=0.0, a_v=1.0, b_v=0.0):
         k.set_layer_params(name, np.broadcast_to(np.asarray(v, float), (B, 2)).copy())
 
 
-def hencky_cauchy(F, G, K):
-    w, V = np.linalg.eigh(F.T @ F)
-    H = V @ np.diag(0.5 * np.log(w)) @ V.T
-    U_inv = V @ np.diag(w ** -0.5) @ V.T
-    lnJ = np.trace(H)
-    T = 2.0 * G * (H - lnJ / 3.0 * np.eye(3)) + K * lnJ * np.eye(3)
-    return F @ U_inv @ T @ U_inv @ F.T / np.linalg.det(F)
 
 
 def stretch(lattice, lam_r, lam_z):

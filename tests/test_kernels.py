@@ -18,7 +18,7 @@ import scipy.sparse.linalg as spla
 from taichi_skin import zener
 from taichi_skin.solver import stiffness
 
-from conftest import CUBE_CELLS, CUBE_M
+from conftest import CUBE_CELLS, CUBE_M, hencky_cauchy
 
 B, L = 2, 2
 NU = 0.45
@@ -70,15 +70,6 @@ def voigt(S):
     return np.array([S[0, 0], S[1, 1], S[2, 2], S[1, 2], S[0, 2], S[0, 1]])
 
 
-def hencky_cauchy(F, G, K):
-    """Closed form of the corotated Hencky law: H = 1/2 ln C, T = 2G dev H + K ln J I,
-    sigma = F U^-1 T U^-1 F^T / J (numpy eigh of C = F^T F)."""
-    w, V = np.linalg.eigh(F.T @ F)
-    H = V @ np.diag(0.5 * np.log(w)) @ V.T
-    U_inv = V @ np.diag(w ** -0.5) @ V.T
-    lnJ = np.trace(H)
-    T = 2.0 * G * (H - lnJ / 3.0 * np.eye(3)) + K * lnJ * np.eye(3)
-    return F @ U_inv @ T @ U_inv @ F.T / np.linalg.det(F)
 
 
 def rotation(axis, angle):
