@@ -525,7 +525,7 @@ def _section_figure(data, grid, X, D, V, levels, cmap, cbar_label, title, surf, 
                     zorder=5)
         ax.set_xlim(*xl)
         ax.set_ylim(dl[1], min(dl[0], float(np.nanmin(surf[1])) if surf is not None else dl[0]))
-        ax.set_xlabel("x, distance from the jet axis (mm)")
+        ax.set_xlabel(("r" if grid.axisymmetric else "x") + ", distance from the jet axis (mm)")
         ax.set_ylabel("Depth below the undeformed top (mm)")
         ax.set_title(sub, loc="left")
         ax.spines["right"].set_visible(True)
