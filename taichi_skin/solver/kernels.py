@@ -265,15 +265,9 @@ def _make_class(ti, real):
             0 (its other branches fold away); one state kernel serves modes 1-3 at run time,
             so the element is compiled twice, not four times."""
             lay = self.layer[e]
-            Gm, Km = self.G_inf[b, e], self.K_inf[b, e]
+            Gm = self.G_inf[b, e]
             ad, bd = self.a_d[b, e], self.b_d[b, e]
-            av, bv = self.a_v[b, e], self.b_v[b, e]
-            Ue = ti.Matrix.zero(real, 8, 3)
-            for a in ti.static(range(8)):
-                if ti.static(self.ring and a >= 4):        # hoop row: (0, u_r, 0)
-                    Ue[a, 1] = u[b, self.hexes[e][a]][0]
-                else:
-                    Ue[a, :] = u[b, self.hexes[e][a]]
+            Ue = self.element_displacements(b, e, u)
             I = ti.Matrix.identity(real, 3)
             fe = ti.Matrix.zero(real, 8, 3)
             sig = ti.Matrix.zero(real, 3, 3)
@@ -330,7 +324,30 @@ def _make_class(ti, real):
                         sig += (1.0 / self.NG) * P
                     else:
                         sig += (1.0 / (self.NG * Jg)) * (P @ F.transpose())
-            # volumetric term, one pressure per cell (docs/physics.md section 4)
+            p_J = self.volumetric(b, e, mode, dvol, V0)
+            fe += p_J * dv
+            if mode == 2:
+                sig += p_J * I
+                self.sig[b, e] = ti.Vector([sig[0, 0], sig[1, 1], sig[2, 2],
+                                            sig[1, 2], sig[0, 2], sig[0, 1]])
+            elif mode != 3:
+                self.scatter(b, e, fe, f)
+
+        @ti.func
+        def element_displacements(self, b, e, u: ti.template()):
+            """The cell's nodal displacements (8, 3); a ring cell's hoop rows (0, u_r, 0)."""
+            Ue = ti.Matrix.zero(real, 8, 3)
+            for a in ti.static(range(8)):
+                if ti.static(self.ring and a >= 4):
+                    Ue[a, 1] = u[b, self.hexes[e][a]][0]
+                else:
+                    Ue[a, :] = u[b, self.hexes[e][a]]
+            return Ue
+
+        @ti.func
+        def volumetric(self, b, e, mode, dvol, V0):
+            """docs/physics.md 4-5: one pressure per cell, p = K ln J_bar + q_v (Kirchhoff),
+            from J_bar - 1 = dvol / V0; returns p / J_bar; commits q_v, ln J_bar (mode 1)."""
             Jbm1 = dvol / V0
             Jb = 1.0 + Jbm1
             if Jb <= 0:
@@ -340,26 +357,25 @@ def _make_class(ti, real):
             if ti.static(self.small):
                 lnJb = Jbm1
                 Jdiv = 1.0
-            q = av * self.qv[b, e] + bv * (lnJb - self.lnJ[b, e])
-            p = Km * lnJb + q                                  # Kirchhoff pressure
-            fe += (p / Jdiv) * dv
+            q = self.a_v[b, e] * self.qv[b, e] + self.b_v[b, e] * (lnJb - self.lnJ[b, e])
+            p = self.K_inf[b, e] * lnJb + q
             if mode == 1 or mode == 3:
                 self.dq2[b] += 3.0 * (q - self.qv[b, e]) ** 2 * V0
                 self.q2[b] += 3.0 * q * q * V0
             if mode == 1:
                 self.qv[b, e] = q
                 self.lnJ[b, e] = lnJb
-            if mode == 2:
-                sig += (p / Jdiv) * I
-                self.sig[b, e] = ti.Vector([sig[0, 0], sig[1, 1], sig[2, 2],
-                                            sig[1, 2], sig[0, 2], sig[0, 1]])
-            elif mode != 3:
-                for a in ti.static(range(4 if self.ring else 8)):
-                    n = self.hexes[e][a]
-                    fa = fe[a, :]
-                    if ti.static(self.ring):               # the hoop row's force acts on u_r
-                        fa = ti.Vector([fa[0] + fe[a + 4, 1], 0.0, fa[2]])
-                    f[b, n] += fa
+            return p / Jdiv
+
+        @ti.func
+        def scatter(self, b, e, fe, f: ti.template()):
+            """Add the cell's nodal forces to f; a ring cell's hoop-row force acts on u_r."""
+            for a in ti.static(range(4 if self.ring else 8)):
+                n = self.hexes[e][a]
+                fa = fe[a, :]
+                if ti.static(self.ring):
+                    fa = ti.Vector([fa[0] + fe[a + 4, 1], 0.0, fa[2]])
+                f[b, n] += fa
 
         # ---- kernels ----------------------------------------------------------------------
         # Each kernel exists twice: on the fields (u, f) and on external arrays (numpy on the
