@@ -56,6 +56,8 @@ class Effect:
     name = "effect"
     hook = "stress"              # "stress" | "load" | "material" | "measurement"
     artefact = False             # True: an artefact of the measurement, not skin physics
+    base_choice = False          # True: the base model's own choice (its elastic law), not
+                                 # an added effect: a win reads "the elastic law differs"
     axisymmetric = False         # True: runs on the axisymmetric lattice (a user effect says
                                  # so only when its stress, load or output keeps the symmetry)
     params: dict[str, Param] = {}
@@ -85,6 +87,14 @@ class Effect:
     def reset(self):
         """Zero the effect's state before a run."""
 
+    def tangent_moduli(self, dt):
+        """The effect's share of a step's small-strain tangent, for the preconditioner
+        (hook "stress"): extra shear and bulk moduli (dG, dK), each (B, C) in Pa, added to
+        the Zener ones where the preconditioner is assembled (docs/physics.md section 6).
+        None (the default): the term is left to the dynamic relaxation, which stays correct
+        but needs more iterations when the term is stiff."""
+        return None
+
     def material(self, m: MaterialArrays):
         """Modify the per-member, per-cell Zener parameters m.G_inf ... m.tau_v (B, C)
         (hook "material"; self.ctx.cell_layer and cell_depth_m say where each cell is)."""
@@ -112,6 +122,12 @@ class Effect:
 
 
 registry: dict[str, type] = {}
+
+
+def taichi():
+    """The taichi module, initialised (the simulation's arch and precision): for a term()."""
+    from ..solver.runtime import init
+    return init()[0]
 
 
 def register(cls):

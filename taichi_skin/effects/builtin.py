@@ -6,12 +6,7 @@ import math
 
 import numpy as np
 
-from .base import Effect, Param, register
-
-
-def _ti():
-    from ..solver.runtime import init
-    return init()[0]
+from .base import Effect, Param, register, taichi as _ti
 
 
 @register
@@ -69,6 +64,13 @@ class SecondMaxwell(Effect):
     def reset(self):
         self._term.Q.fill(0)
         self._term.Hn.fill(0)
+
+    def tangent_moduli(self, dt):
+        """G2 g(dt/tau2), g(x) = (1 - e^-x)/x, per cell: the branch's step modulus b2/2."""
+        tau = self.v["tau2_s"][:, None]
+        G2_cell = self.G2[:, self.ctx.cell_layer]                     # (B, C)
+        x = dt / tau
+        return G2_cell * (-np.expm1(-x) / x), np.zeros_like(G2_cell)
 
 
 @register

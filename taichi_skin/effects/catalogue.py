@@ -6,7 +6,7 @@ import importlib.util
 import traceback
 from pathlib import Path
 
-from . import builtin  # noqa: F401  (fills the registry)
+from . import builtin, laws  # noqa: F401  (fill the registry)
 from .base import Effect, registry
 
 
