@@ -58,7 +58,7 @@ def main():
     args = ap.parse_args()
     import taichi_skin
     from taichi_skin import diagnose as dg
-    from taichi_skin.fit import fit
+    from taichi_skin.fit import FitOptions, fit
     from taichi_skin.measurements import Measurement, Protocol, synth_noise
     from taichi_skin.simulate import Simulation, apply_overrides
 
@@ -86,8 +86,9 @@ def main():
         truth = {k: v for k, v in truth.items() if k in free}
         start = {k: v for k, v in start.items() if k in free}
         t0 = time.time()
-        fr = fit(scene, [m0], free, start=start, max_iter=args.max_iter, quiet=False,
-                 jacobian_lattice=args.jacobian_lattice)
+        fr = fit(scene, [m0], free, start=start,
+                 options=FitOptions(max_iter=args.max_iter, quiet=False,
+                                    jacobian_lattice=args.jacobian_lattice))
         wall = time.time() - t0
         out["fit"] = dict(free=free, wall_s=wall, evaluations=fr.n_evaluations,
                           jacobian_lattice=args.jacobian_lattice, std_error=fr.std_error,
@@ -110,8 +111,9 @@ def main():
             base_ov = json.loads(cached.read_text())
             print(f"base fit read from {cached}", flush=True)
         else:
-            fb = fit(start, [m], FREE, max_iter=args.max_iter, quiet=False,
-                     jacobian_lattice=args.jacobian_lattice)
+            fb = fit(start, [m], FREE,
+                     options=FitOptions(max_iter=args.max_iter, quiet=False,
+                                        jacobian_lattice=args.jacobian_lattice))
             base_ov = fb.overrides
             out["base_fit"] = dict(wall_s=time.time() - t0, evaluations=fb.n_evaluations,
                                    rmse_um=float(fb.rmse * 1e6))

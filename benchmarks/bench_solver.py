@@ -95,7 +95,7 @@ def jacobian_members(scene, n):
     """The members of a fit's forward-difference Jacobian of n - 1 parameters (fit.py)."""
     from taichi_skin import fit
     params = [fit.resolve_free(scene, name) for name in JACOBIAN_FREE[: n - 1]]
-    return fit._member_sets(params, [q.value for q in params], fit.FD_STEP)
+    return fit.member_sets(params, [q.value for q in params], fit.FD_STEP)
 
 
 ENSEMBLE_LATTICES = ("coarse", "axi_converged")

@@ -288,11 +288,11 @@ def run_pair(scene, trial, u, tmp: Path) -> dict:
 def run_full(scene, trial, u, confirm_mode: str, tmp: Path, quiet=True) -> dict:
     """The user's pipeline: fit the base (fit.fit), then diagnose (one round, or two for a
     pair) with the confirmation mode of the CLI."""
-    from taichi_skin.fit import fit
+    from taichi_skin.fit import FitOptions, fit
     from taichi_skin.simulate import apply_overrides
     m = measurement(u, trial)
     spikes = spike_score(m, trial)
-    fr = fit(scene, [m], FREE, max_iter=12)
+    fr = fit(scene, [m], FREE, options=FitOptions(max_iter=12))
     fitted = apply_overrides(scene, fr.overrides)
     if len(trial["kinds"]) > 1:
         return dict(score_pair(trial, dg.diagnose_loop(

@@ -38,7 +38,7 @@ if str(ROOT) not in sys.path:
 
 import taichi_skin  # noqa: E402
 from taichi_skin import diagnose as dg  # noqa: E402
-from taichi_skin.fit import fit, write_fit  # noqa: E402
+from taichi_skin.fit import FitOptions, fit, write_fit  # noqa: E402
 from taichi_skin.measurements import Measurement, Protocol  # noqa: E402
 from taichi_skin.simulate import apply_overrides  # noqa: E402
 
@@ -85,7 +85,7 @@ def base_fit(scene, m: Measurement, out: Path, reuse: bool) -> tuple[float, dict
         values = {k: p["value"] for k, p in d["parameters"].items()}
         return d["rmse_m"], values, d["overrides"], d["wall_s"]
     t0 = time.time()
-    fr = fit(scene, [m], FREE, max_iter=12)
+    fr = fit(scene, [m], FREE, options=FitOptions(max_iter=12))
     write_fit(fr, out / "fit")
     return fr.rmse, fr.values, fr.overrides, time.time() - t0
 

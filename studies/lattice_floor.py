@@ -30,7 +30,7 @@ PROTOCOLS = {"young": ("young_in_vivo", {}),
 def floor(lattice: str, name: str) -> dict:
     """Fit `lattice` to the next finer preset's curve of protocol `name`."""
     import taichi_skin
-    from taichi_skin.fit import fit, resolve_free
+    from taichi_skin.fit import FitOptions, fit, resolve_free
     from taichi_skin.measurements import Measurement, Protocol
     from taichi_skin.scene import FINER_PRESET
     from taichi_skin.simulate import Simulation
@@ -49,7 +49,7 @@ def floor(lattice: str, name: str) -> dict:
     scene = taichi_skin.load_scene(path, {**ov, "lattice.preset": lattice})
     true = {n: resolve_free(scene, n).value for n in FREE}
     t0 = time.time()
-    fr = fit(scene, [m], FREE, max_iter=12, quiet=True, check_lattice=None)
+    fr = fit(scene, [m], FREE, options=FitOptions(max_iter=12, quiet=True, check_lattice=None))
     before = Simulation(scene, quiet=True).run()[0].deflection_at(t) - m.deflection_m
     return dict(protocol=name, lattice=lattice, finer=finer, truth_run_s=t_truth,
                 fit_s=time.time() - t0, evaluations=fr.n_evaluations,

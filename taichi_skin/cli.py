@@ -226,7 +226,7 @@ def _check_covered(scene, m):
 
 def cmd_fit(args):
     """Weighted least squares of --free parameters on the measurements (taichi_skin.fit)."""
-    from .fit import FitError, fit
+    from .fit import FitError, FitOptions, fit
     ov = _overrides(args)
     scene = _loop_scene(args, ov)
 
@@ -259,27 +259,27 @@ def cmd_fit(args):
         holdout = _read_data(args, args.holdout, say=False) if args.holdout else None
         data = _read_data(args)
         _writable(out)
+        options = FitOptions(max_iter=args.max_iter, quiet=args.quiet,
+                             check_lattice=_check_lattice(args.check_lattice, scene),
+                             jacobian_lattice=args.jacobian_lattice)
         res = fit(scene, data, free, start=start or None, bounds=bounds or None,
-                  lattice=None, max_iter=args.max_iter, holdout=holdout, out=out,
-                  quiet=args.quiet,
-                  check_lattice=_check_lattice(args.check_lattice, scene),
-                  jacobian_lattice=args.jacobian_lattice)
+                  holdout=holdout, out=out, options=options)
     except FitError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(res.table())
     for e in res.per_measurement:
-        m = e["metrics"]
-        print(f"{e['name']}: RMSE {m['rmse'] * 1e6:.3f} um (noise {m['noise'] * 1e6:.3f} um), "
-              f"e_rel {m['e_rel']:+.4f}; {e['structure']['verdict']}")
+        m = e.metrics
+        print(f"{e.name}: RMSE {m['rmse'] * 1e6:.3f} um (noise {m['noise'] * 1e6:.3f} um), "
+              f"e_rel {m['e_rel']:+.4f}; {e.structure['verdict']}")
     for e in res.holdout:
-        print(f"holdout {e['name']}: RMSE {e['metrics']['rmse'] * 1e6:.3f} um, "
-              f"e_rel {e['metrics']['e_rel']:+.4f}; {e['structure']['verdict']}")
+        print(f"holdout {e.name}: RMSE {e.metrics['rmse'] * 1e6:.3f} um, "
+              f"e_rel {e.metrics['e_rel']:+.4f}; {e.structure['verdict']}")
     if res.check:
-        for r in res.check["rows"]:
-            print(f"check on the {res.check['lattice']} lattice, {r['name']}: RMSE "
-                  f"{r['rmse_m'] * 1e6:.3f} um (fit lattice {r['rmse_fit_lattice_m'] * 1e6:.3f} "
-                  f"um), max deflection {r['max_deflection_change']:+.2%}")
+        for r in res.check.rows:
+            print(f"check on the {res.check.lattice} lattice, {r.name}: RMSE "
+                  f"{r.rmse_m * 1e6:.3f} um (fit lattice {r.rmse_fit_lattice_m * 1e6:.3f} "
+                  f"um), max deflection {r.max_deflection_change:+.2%}")
     for w in res.warnings:
         print(f"warning: {w}")
     print(f"verdict: {res.verdict}; reduced chi2 {res.reduced_chi2:.3g}; {res.n_evaluations} "

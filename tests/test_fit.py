@@ -64,7 +64,7 @@ def data(scene, tmp_path_factory):
 @pytest.fixture(scope="module")
 def fits_at_truth(scene, data):
     """Fits started at the true values: dwell A alone, dwell B alone, both jointly."""
-    return {k: F.fit(scene, ms, FREE, max_iter=6)
+    return {k: F.fit(scene, ms, FREE, options=F.FitOptions(max_iter=6))
             for k, ms in (("A", [data["A"]]), ("B", [data["B"]]), ("AB", [data["A"], data["B"]]))}
 
 
@@ -74,7 +74,8 @@ def fit_off(scene, data, tmp_path_factory):
     start = {"HY.E_inf_MPa": 1.3 * TRUTH["HY.E_inf_MPa"], "all.E1_MPa": 0.7 * TRUTH["all.E1_MPa"],
              "all.eta_d_MPa_s": 1.3 * TRUTH["all.eta_d_MPa_s"]}
     out = tmp_path_factory.mktemp("fit_out")
-    res = F.fit(scene, [data["A"]], FREE, start=start, max_iter=15, holdout=[data["B"]], out=out)
+    res = F.fit(scene, [data["A"]], FREE, start=start, holdout=[data["B"]], out=out,
+                options=F.FitOptions(max_iter=15))
     return res, out
 
 
@@ -109,12 +110,12 @@ def test_round_trip_from_30_percent_off(fit_off):
         assert abs(v - true) < 2 * se, (name, v, se, true)
     assert res.verdict == "consistent with noise", res.verdict
     assert res.status > 0 and res.n_evaluations <= 15
-    rmse = [i["rmse_m"] for i in res.iterations]
+    rmse = [i.rmse_m for i in res.iterations]
     assert rmse[-1] < 0.05 * rmse[0]                     # the error falls ...
     assert rmse[-1] * 1e6 == pytest.approx(NOISE_UM, rel=0.2)   # ... to the noise
     assert not [w for w in res.warnings if "bound" in w or "ill-conditioned" in w], res.warnings
     # holdout: the other dwell predicted from the fitted values, down to the noise
-    assert res.holdout[0]["metrics"]["rmse"] * 1e6 == pytest.approx(NOISE_UM, rel=0.3)
+    assert res.holdout[0].metrics["rmse"] * 1e6 == pytest.approx(NOISE_UM, rel=0.3)
 
 
 def test_outputs_rerun_the_fit(fit_off, scene):
@@ -132,10 +133,10 @@ def test_outputs_rerun_the_fit(fit_off, scene):
     assert rows[2]["unit"] == "MPa s" and float(rows[2]["std_error"]) > 0
     corr = list(csv.reader(open(out / "correlation.csv")))
     assert corr[0] == ["parameter", *FREE] and float(corr[1][1]) == 1.0
-    name = res.per_measurement[0]["name"]
+    name = res.per_measurement[0].name
     for f in ("overlay.png", "residual.png", "metrics.json", "metrics.md", "scene.toml", "model.csv"):
         assert (out / "compare" / name / f).is_file(), f
-    assert (out / "holdout" / res.holdout[0]["name"] / "overlay.png").is_file()
+    assert (out / "holdout" / res.holdout[0].name / "overlay.png").is_file()
     js = json.loads((out / "fit.json").read_text())
     assert js["n_evaluations"] == res.n_evaluations and js["verdict"] == res.verdict
     assert "Correlation" in (out / "fit.md").read_text()
@@ -169,14 +170,16 @@ def test_a_fit_stops_when_a_rival_is_out_of_reach(fit_off, fits_at_truth, scene,
     # converged: the Gauss-Newton forecast at the end has (almost) nothing left to gain
     assert res.chi2 - 1.0 < res.chi2_forecast <= res.chi2 * (1 + 1e-12)
     start = {k: res.start[k] for k in FREE}
-    stop = F.fit(scene, [data["A"]], FREE, start=start, max_iter=15,
-                 rival_chi2=0.01 * res.chi2, settle_gain=None)   # (it settles, else)
+    stop = F.fit(scene, [data["A"]], FREE, start=start,
+                 options=F.FitOptions(max_iter=15, rival_chi2=0.01 * res.chi2,
+                                      settle_gain=None))   # (it settles, else)
     assert stop.status == F.STATUS_OUT_OF_REACH and "out of reach" in stop.message
     assert any("stopped without converging" in w for w in stop.warnings)
     assert 2 <= len(stop.iterations) and stop.n_evaluations < 15     # before its limit
-    assert stop.rmse == stop.iterations[-1]["rmse_m"]          # the last accepted iterate
+    assert stop.rmse == stop.iterations[-1].rmse_m             # the last accepted iterate
     assert stop.chi2 > 2 * 0.01 * res.chi2
-    near = F.fit(scene, [data["A"]], FREE, max_iter=6, rival_chi2=fits_at_truth["A"].chi2)
+    near = F.fit(scene, [data["A"]], FREE,
+                 options=F.FitOptions(max_iter=6, rival_chi2=fits_at_truth["A"].chi2))
     assert near.status > 0 and near.n_evaluations == fits_at_truth["A"].n_evaluations
     for k, v in fits_at_truth["A"].values.items():      # reruns agree to round-off
         assert near.values[k] == pytest.approx(v, rel=1e-9), k
@@ -190,19 +193,18 @@ def test_start_models_replace_the_first_solve(scene, data):
     params = [F.resolve_free(base, n) for n in FREE]
     p0 = np.array([TRUTH[n] for n in FREE])
     g = forward.protocol_groups(base, [m])
-    solved = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g)
+    solved = F.Problem(g, params, p0, jacobian_groups=g)
     ev = solved.evaluate(np.zeros(len(FREE)))
-    reused = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g,
-                        start_models={id(m): ev["models"][0]})
+    reused = F.Problem(g, params, p0, jacobian_groups=g, start_models={id(m): ev.models[0]})
     ev2 = reused.evaluate(np.zeros(len(FREE)))
-    assert ev2["reused"] and not ev["reused"]
+    assert ev2.reused and not ev.reused
     assert reused.n_solves == solved.n_solves - 1 == 1           # the Jacobian's alone
-    assert np.array_equal(ev2["r"], ev["r"])
+    assert np.array_equal(ev2.r, ev.r)
     # the Jacobian's ensemble, solved again: the same to within the solver's tolerance over
     # the step (tol / h = 1e-8 / 1e-3 = 1e-5 of the largest entry; asserted 10x tighter).
     # Not bit-equal: the multithreaded force sums round differently from run to run
     # (measured 1.4e-10 and, in a later CI run, 1.03e-8)
-    dJ = np.abs(ev2["J_cheap"] - ev["J_cheap"]).max() / np.abs(ev["J_cheap"]).max()
+    dJ = np.abs(ev2.J_cheap - ev.J_cheap).max() / np.abs(ev.J_cheap).max()
     assert dJ < 0.1 * F.FIT_TOLERANCE / F.FD_STEP, dJ
     with pytest.raises(F.FitError, match="start_models: one curve per measurement"):
         F.fit(scene, [m], FREE, start_models=[np.zeros(3)])
@@ -221,12 +223,13 @@ def test_a_negative_parameter_keeps_its_sign(scene, data):
                         protocol=m.protocol)
     name = "effects.0.drift_um_per_s"
     start = drift(-0.2)                   # the fixture's scene holds the true material
-    fr = F.fit(start, [noisy], [name], max_iter=8)
+    fr = F.fit(start, [noisy], [name], options=F.FitOptions(max_iter=8))
     v, se = fr.values[name], fr.std_error[name]
     assert v < 0 and se > 0 and abs(v + 0.6) < max(4 * se, 0.01), (v, se, fr.message)
     assert fr.bounds[name][0] < v < fr.bounds[name][1] <= 0
     with pytest.raises(F.FitError, match="on its own side of 0"):
-        F.fit(start, [noisy], [name], bounds={name: (-1.0, 0.5)}, max_iter=1)
+        F.fit(start, [noisy], [name], bounds={name: (-1.0, 0.5)},
+              options=F.FitOptions(max_iter=1))
 
 
 def test_default_bounds_of_an_effect_stay_inside_its_param_bounds(scene):
@@ -248,55 +251,49 @@ def test_a_fit_settles_where_its_forecast_gains_nothing(fit_off, scene, data):
     own ftol (that tests a gain made) and at the same optimum to well inside its errors."""
     res, _ = fit_off
     assert res.status == F.STATUS_SETTLED and "settled" in res.message, res.message
-    dof = len(res.per_measurement[0]["t"]) - len(FREE)
+    dof = len(res.per_measurement[0].t) - len(FREE)
     assert res.chi2 - res.chi2_forecast < F.SETTLE_GAIN * res.chi2 / dof
     free_run = F.fit(scene, [data["A"]], FREE, start={k: res.start[k] for k in FREE},
-                     max_iter=15, settle_gain=None)
+                     options=F.FitOptions(max_iter=15, settle_gain=None))
     assert free_run.status in (1, 2, 3, 4) and free_run.n_evaluations > res.n_evaluations
     for k in FREE:
         assert abs(res.values[k] - free_run.values[k]) < 0.5 * res.std_error[k], k
 
 
-def _reach_state(chi2_path, J, r, max_iter, n_ev, rival):
-    """A _Problem at an accepted iterate: its chi2 history, Jacobian and residual there."""
-    prob = object.__new__(F._Problem)
-    prob.rival_chi2, prob.max_iter = rival, max_iter
-    prob.iterations = [{"chi2": c} for c in chi2_path]
-    prob.evaluations = [None] * n_ev
-    return prob, {"J": J, "r": r, "chi2": float(r @ r), "x": np.zeros(J.shape[1]),
-                  "index": n_ev - 1}
+def _check_reach(chi2_path, J, r, max_iter, n_ev, rival):
+    """check_reach at an accepted iterate: its chi2 history, Jacobian and residual there,
+    after n_ev of max_iter evaluations."""
+    ev = F.Evaluation(index=n_ev - 1, x=np.zeros(J.shape[1]), values=[], ok=True, r=r,
+                      chi2=float(r @ r), J=J)
+    F.check_reach(ev, chi2_path, rival, max_iter - n_ev)
 
 
 def test_out_of_reach_needs_both_the_forecast_and_the_pace():
-    """_check_reach: the Gauss-Newton optimum |r + J d|^2 and the pace (chi2 - evaluations
+    """check_reach: the Gauss-Newton optimum |r + J d|^2 and the pace (chi2 - evaluations
     left x last gain) must both stay above 2x the rival's chi2 for the fit to stop."""
     rng = np.random.default_rng(3)
     J = rng.normal(size=(200, 2))
     stuck = rng.normal(size=200) * 3.0                 # a misfit J cannot absorb: chi2 ~ 1800
     stuck -= J @ np.linalg.lstsq(J, stuck, rcond=None)[0]
     c = float(stuck @ stuck)
-    prob, ev = _reach_state([c + 5.0, c], J, stuck, 8, 4, rival=200.0)
-    with pytest.raises(F._OutOfReach, match="out of reach"):
-        prob._check_reach(ev)                          # slow pace, forecast far above: stop
-    prob, ev = _reach_state([c + 2000.0, c], J, stuck, 8, 4, rival=200.0)
-    prob._check_reach(ev)                              # a large last gain: go on
+    with pytest.raises(F.OutOfReach, match="out of reach"):   # slow pace, forecast far above
+        _check_reach([c + 5.0, c], J, stuck, 8, 4, rival=200.0)
+    _check_reach([c + 2000.0, c], J, stuck, 8, 4, rival=200.0)    # a large last gain: go on
     movable = stuck + J @ np.array([5.0, -3.0])        # J can take it back to chi2 c
-    prob, ev = _reach_state([float(movable @ movable) + 5.0, float(movable @ movable)], J,
-                            movable, 8, 4, rival=0.6 * c)
-    prob._check_reach(ev)                              # forecast c < 2 x rival: go on
-    prob, ev = _reach_state([c], J, stuck, 8, 1, rival=200.0)
-    prob._check_reach(ev)                              # the start alone: no pace yet
+    _check_reach([float(movable @ movable) + 5.0, float(movable @ movable)], J,
+                 movable, 8, 4, rival=0.6 * c)         # forecast c < 2 x rival: go on
+    _check_reach([c], J, stuck, 8, 1, rival=200.0)     # the start alone: no pace yet
 
 
 def test_evaluate_sets_ranks_the_truth_first(scene, data):
     sets = {"truth": TRUTH, "stiffer_HY": {**TRUTH, "HY.E_inf_MPa": 0.0024},
             "slow": {**TRUTH, "all.eta_d_MPa_s": 6e-3}}
     rows = F.evaluate_sets(scene, [data["A"]], sets)
-    by = {r["name"]: r for r in rows}
-    assert by["truth"]["rank_rmse"] == 1 and by["truth"]["rmse_m"] * 1e6 < 0.6
-    assert by["truth"]["abs_e_rel"] < by["stiffer_HY"]["abs_e_rel"]
-    assert [r["rank_e_rel"] for r in rows] == [1, 2, 3]
-    assert by["stiffer_HY"]["e_rel"] > 0                    # a stiffer model deflects less
+    by = {r.name: r for r in rows}
+    assert by["truth"].rank_rmse == 1 and by["truth"].rmse_m * 1e6 < 0.6
+    assert by["truth"].abs_e_rel < by["stiffer_HY"].abs_e_rel
+    assert [r.rank_e_rel for r in rows] == [1, 2, 3]
+    assert by["stiffer_HY"].e_rel > 0                       # a stiffer model deflects less
     assert "truth" in F.format_sets(rows)
 
 
@@ -350,7 +347,8 @@ def test_jacobian_from_a_cheaper_lattice(scene, tmp_path):
     m = _synth(tmp_path, coarse, DWELL_A, seed=21)
     start = {"HY.E_inf_MPa": 1.3 * TRUTH["HY.E_inf_MPa"], "all.E1_MPa": 0.7 * TRUTH["all.E1_MPa"],
              "all.eta_d_MPa_s": 1.3 * TRUTH["all.eta_d_MPa_s"]}
-    res = F.fit(coarse, [m], FREE, start=start, max_iter=15, jacobian_lattice="tiny")
+    res = F.fit(coarse, [m], FREE, start=start,
+                options=F.FitOptions(max_iter=15, jacobian_lattice="tiny"))
     assert res.status > 0, res.message
     assert res.rmse * 1e6 == pytest.approx(NOISE_UM, rel=0.2)
     assert res.fit_overrides["jacobian_lattice"] == "tiny"
@@ -359,15 +357,15 @@ def test_jacobian_from_a_cheaper_lattice(scene, tmp_path):
     base = forward.loop_scene(coarse, None, F.FIT_TOLERANCE)
     params = [F.resolve_free(base, n) for n in FREE]
     p = np.array([res.values[n] for n in FREE])
-    prob = F._Problem(forward.protocol_groups(base, [m]), params, p, F.FD_STEP, True)
+    prob = F.Problem(forward.protocol_groups(base, [m]), params, p)
     ev = prob.evaluate(np.zeros(len(FREE)))
-    step = -np.linalg.lstsq(ev["J"], ev["r"], rcond=None)[0]       # in ln p
+    step = -np.linalg.lstsq(ev.J, ev.r, rcond=None)[0]             # in ln p
     se_ln = np.array([res.std_error[n] / res.values[n] for n in FREE])
-    gain = ev["chi2"] - F._gauss_newton_optimum(ev["J"], ev["r"])
-    dof = ev["r"].size - len(FREE)
-    assert gain < F.SETTLE_GAIN * ev["chi2"] / dof, (gain, ev["chi2"] / dof, step, se_ln)
+    gain = ev.chi2 - F.gauss_newton_optimum(ev.J, ev.r)
+    dof = ev.r.size - len(FREE)
+    assert gain < F.SETTLE_GAIN * ev.chi2 / dof, (gain, ev.chi2 / dof, step, se_ln)
     # and its standard errors near the exact Jacobian's (measured: 0.83-1.13 of them)
-    cov = F._uncertainty(ev["J"], ev["r"], len(FREE))[0]
+    cov = F.uncertainty(ev.J, ev.r, len(FREE)).covariance_log
     assert np.all(np.abs(np.log(se_ln / np.sqrt(np.diag(cov)))) < math.log(1.33)), se_ln
 
 
@@ -389,10 +387,9 @@ def test_a_cheap_jacobian_is_scaled_by_the_ratio_of_the_two_lattices_curves(scen
         if len(members) == 1:                                     # the fit lattice's run
             return [[fine / s]], []
         return [[0.5 * fine / s]] + [[0.5 * (fine + dj) / s] for dj in d], []
-    prob = F._Problem(g, params, p0, F.FD_STEP, True, jgroups=g)
-    prob._solve = solve
+    prob = F.Problem(g, params, p0, jacobian_groups=g, solve=solve)
     ev = prob.evaluate(np.zeros(len(FREE)))
-    assert ev["cheap_scale"] == pytest.approx(2.0, rel=1e-12)
+    assert ev.cheap_scale == pytest.approx(2.0, rel=1e-12)
     want = np.column_stack([-(dj / s) / F.FD_STEP for dj in d])
     # to rounding: the columns are differences of curves 1e3x larger than the changes
-    assert np.allclose(ev["J_cheap"], want, rtol=0, atol=1e-9 * np.abs(want).max())
+    assert np.allclose(ev.J_cheap, want, rtol=0, atol=1e-9 * np.abs(want).max())
