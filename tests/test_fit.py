@@ -102,6 +102,19 @@ def test_names_units_and_paper_sets(scene):
     assert F.paper_relative_errors("elderly")["set111"] == 0.0311
 
 
+def test_fit_options_hold_the_defaults_and_are_frozen():
+    """FitOptions: the fit's defaults in one frozen value, varied by dataclasses.replace."""
+    import dataclasses
+    o = F.FitOptions()
+    assert (o.lattice, o.max_iter, o.tolerance, o.step, o.ftol, o.xtol, o.gtol) == \
+        (None, 20, F.FIT_TOLERANCE, F.FD_STEP, 1e-4, 1e-4, 1e-8)
+    assert (o.check_lattice, o.jacobian_lattice, o.rival_chi2, o.settle_gain, o.quiet) == \
+        (None, None, None, F.SETTLE_GAIN, True)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        o.max_iter = 3
+    assert dataclasses.replace(o, max_iter=3).max_iter == 3 and o.max_iter == 20
+
+
 def test_round_trip_from_30_percent_off(fit_off):
     res, _ = fit_off
     for name, true in TRUTH.items():

@@ -32,8 +32,10 @@ class FitError(ValueError):
 class FitOptions:
     """How a fit runs: its lattice, solver tolerance, optimiser tolerances and stop rules.
 
-    The defaults are those of `taichi-skin fit`; `dataclasses.replace(options, max_iter=6)`
-    derives a variant.
+    The defaults: the scene's lattice, 20 evaluations, `FIT_TOLERANCE`, `FD_STEP`,
+    ftol = xtol = 1e-4, gtol = 1e-8, `SETTLE_GAIN`, no lattice check, no cheaper Jacobian,
+    no rival, no log line per evaluation. `dataclasses.replace(options, max_iter=6)` derives
+    a variant.
 
     Parameters
     ----------
