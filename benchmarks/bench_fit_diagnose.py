@@ -60,7 +60,8 @@ def main():
     from taichi_skin import diagnose as dg
     from taichi_skin.fit import fit
     from taichi_skin.measurements import Measurement, Protocol, synth_noise
-    from taichi_skin.simulate import Simulation, apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
+    from taichi_skin.simulate import Simulation
 
     scene = taichi_skin.load_scene(SCENE, {"lattice.preset": args.lattice})
     sch = scene.schedule

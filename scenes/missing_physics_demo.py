@@ -19,7 +19,8 @@ import numpy as np
 import taichi_skin
 from taichi_skin import diagnose as dg
 from taichi_skin.measurements import Measurement, Protocol, synth_noise
-from taichi_skin.simulate import Simulation, apply_overrides
+from taichi_skin.scene_overrides import apply_overrides
+from taichi_skin.simulate import Simulation
 
 here = Path(__file__).parent
 HIDDEN = {"second_maxwell": {"E2_MPa": 3e-4, "tau2_s": 3.0},

@@ -289,7 +289,7 @@ def run_full(scene, trial, u, confirm_mode: str, tmp: Path, quiet=True) -> dict:
     """The user's pipeline: fit the base (fit.fit), then diagnose (one round, or two for a
     pair) with the confirmation mode of the CLI."""
     from taichi_skin.fit import fit
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     m = measurement(u, trial)
     spikes = spike_score(m, trial)
     fr = fit(scene, [m], FREE, max_iter=12)

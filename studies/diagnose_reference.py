@@ -40,7 +40,7 @@ import taichi_skin  # noqa: E402
 from taichi_skin import diagnose as dg  # noqa: E402
 from taichi_skin.fit import fit, write_fit  # noqa: E402
 from taichi_skin.measurements import Measurement, Protocol  # noqa: E402
-from taichi_skin.simulate import apply_overrides  # noqa: E402
+from taichi_skin.scene_overrides import apply_overrides  # noqa: E402
 
 FREE = ["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
 SCENES = {"young": ROOT / "scenes" / "young_in_vivo.toml",

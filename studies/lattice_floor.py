@@ -32,7 +32,7 @@ def floor(lattice: str, name: str) -> dict:
     import taichi_skin
     from taichi_skin.fit import fit, resolve_free
     from taichi_skin.measurements import Measurement, Protocol
-    from taichi_skin.scene import FINER_PRESET
+    from taichi_skin.lattice_presets import FINER_PRESET
     from taichi_skin.simulate import Simulation
     stem, ov = PROTOCOLS[name]
     finer = FINER_PRESET[lattice]

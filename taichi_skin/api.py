@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import Scene, load_scene
+from .scene import load_scene
+from .scene_schema import Scene
 from .version import __version__
 
 
@@ -20,7 +21,7 @@ def _versions():
 
 def _scene(scene, overrides=None):
     if isinstance(scene, Scene):
-        from .simulate import apply_overrides
+        from .scene_overrides import apply_overrides
         return apply_overrides(scene, overrides)
     return load_scene(scene, overrides)
 

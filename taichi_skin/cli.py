@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from . import log
-from .scene import LATTICE_PRESETS, LOOP_LATTICE
+from .lattice_presets import LATTICE_PRESETS, LOOP_LATTICE
 
 try:
     import tomllib
@@ -291,7 +291,7 @@ def cmd_fit(args):
 def _check_lattice(choice: str, scene) -> str | None:
     """--check-lattice: "finer" is the next preset above the scene's, of its geometry (none
     above fine and axi_fine)."""
-    from .scene import FINER_PRESET
+    from .lattice_presets import FINER_PRESET
     if choice == "none":
         return None
     if choice == "finer":
@@ -303,7 +303,7 @@ def cmd_diagnose(args):
     """Which effect is missing from a fitted scene (taichi_skin.diagnose)."""
     from .diagnose import DiagnoseError, diagnose, diagnose_loop
     from .fit import FitError
-    from .simulate import apply_overrides
+    from .scene_overrides import apply_overrides
     scene = _loop_scene(args)
     try:
         free = [n.strip() for item in args.free for n in item.split(",") if n.strip()]
@@ -498,7 +498,7 @@ def build_parser():
 def main(argv=None):
     from .measurements import MeasurementError
     from .records import OutputError, OutputLocked, RecordError, RecordWriteError
-    from .scene import SceneError
+    from .scene_schema import SceneError
     from .solver.relax import ConvergenceError
     args = build_parser().parse_args(argv)
     log.configure(verbose=getattr(args, "verbose", False), quiet=getattr(args, "quiet", False))

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import compare as cmp
 from .measurements import Measurement, read_measurements, screen_spikes
-from .scene import Scene
+from .scene_schema import Scene
 
 NOISE_FLOOR_REL = 1e-6             # noise-free (synthetic) data: sigma = 1e-6 x peak
 CACHE_SIZE = 6                     # Simulations kept per process (each holds its kernels)
@@ -130,7 +130,7 @@ def protocol_overrides(m: Measurement, scene: Scene) -> dict:
 
 def protocol_groups(scene: Scene, ms: list[Measurement]) -> list[ProtocolGroup]:
     """The measurements grouped by protocol, each group with the scene on its protocol."""
-    from .simulate import apply_overrides
+    from .scene_overrides import apply_overrides
     out: dict[tuple, ProtocolGroup] = {}
     for m in ms:
         ov = protocol_overrides(m, scene)
@@ -176,7 +176,7 @@ def as_measurements(items, drop_spikes=True) -> list[Measurement]:
 def loop_scene(scene: Scene, lattice: str | None = None, tolerance: float | None = None) -> Scene:
     """The scene on `lattice` (a preset; None keeps the scene's) with the solver tolerance
     tightened to `tolerance` when it is looser (the fit's and diagnosis's solves)."""
-    from .simulate import apply_overrides
+    from .scene_overrides import apply_overrides
     ov = {}
     if lattice:
         ov["lattice.preset"] = lattice

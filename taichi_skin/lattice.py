@@ -380,7 +380,7 @@ def to_meshio(lattice, point_data=None, cell_data=None):
 def build_lattice(scene) -> Lattice | RingLattice:
     """The lattice of a scene (uses the scene's own z node depths so probes sit on nodes):
     the quarter box, or for geometry "axisymmetric" the ring lattice of radius size_mm[0]."""
-    from .scene import z_node_depths_m
+    from .scene_schema import z_node_depths_m
     spec = scene.lattice
     Lx, Ly = scene.size_mm[0] * 1e-3, scene.size_mm[1] * 1e-3
     x = geometric_spacing(Lx, spec.nx, spec.dx0_mm * 1e-3)

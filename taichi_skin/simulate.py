@@ -16,15 +16,11 @@ import os
 
 import numpy as np
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
-
 from . import jet as jetmod
 from .lattice import build_lattice
 from .effects import EffectContext, MaterialArrays, axisymmetric_problems, build_effects
-from .scene import Scene, SceneError, load_scene, scene_to_toml
+from .scene_overrides import apply_overrides  # also re-exported for diagnose.py and fit.py
+from .scene_schema import Scene, SceneError
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
 from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation, StepStats
@@ -70,24 +66,6 @@ class RunResult:
         if t.min() < tt[0]:
             tt, u, ph = np.r_[t.min(), tt], np.r_[0.0, u], ["rest"] + ph
         return resample_model(tt, u, t, ph)
-
-
-def apply_overrides(scene: Scene, overrides: dict | None) -> Scene:
-    """The scene with dotted-key overrides. A `material.X` override means X in every layer:
-    the written-out scene holds every value per layer, and per-layer values win."""
-    if not overrides:
-        return scene
-    raw = tomllib.loads(scene_to_toml(scene))
-    expanded = {}
-    for key, val in overrides.items():
-        if key.startswith("material.") and key.count(".") == 1:
-            for layer in scene.layers:
-                expanded[f"layers.{layer.name}.{key.split('.', 1)[1]}"] = val
-        else:
-            expanded[key] = val
-    out = load_scene(raw, expanded)
-    out.source = scene.source          # relative paths (user effects) stay the scene's
-    return out
 
 
 def _move_term(effect, t_new, t_old):

@@ -32,7 +32,9 @@ import numpy as np
 
 from . import jsonio, records
 from .paper import targets
-from .scene import LOOP_LATTICE, SceneError, load_scene
+from .lattice_presets import LOOP_LATTICE
+from .scene import load_scene
+from .scene_schema import SceneError
 from .study_plan import (DWELLS, IN_VIVO, PAPER_YOUNG_MM, SUBJECTS, VARIANT_RETURN_S,  # noqa: F401
                          WIDTHS_MM, dwell_tag, paper_key, scene_name, scenes_dir, variants)
 
@@ -76,13 +78,13 @@ def _reusable(outdir: Path, scene) -> dict | None:
 
 
 def _scene_key(scene) -> str:
-    from .scene import scene_to_toml
+    from .scene_toml import scene_to_toml
     return scene_to_toml(scene)
 
 
 def _scene(name: str, lattice: str, overrides: dict):
-    """A study scene; `material.X` overrides mean X in every layer (simulate.apply_overrides)."""
-    from .simulate import apply_overrides
+    """A study scene; `material.X` overrides mean X in every layer (scene_overrides.apply_overrides)."""
+    from .scene_overrides import apply_overrides
     return apply_overrides(load_scene(scenes_dir() / f"{name}.toml", {"lattice.preset": lattice}),
                            overrides)
 

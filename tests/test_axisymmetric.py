@@ -199,7 +199,7 @@ def test_ring_load_resultant_and_follower_at_rest():
 
 def test_geometry_key_and_presets():
     import taichi_skin
-    from taichi_skin.scene import SceneError
+    from taichi_skin.scene_schema import SceneError
     s = taichi_skin.load_scene(YOUNG, {"lattice.preset": "axi_tiny"})
     assert s.geometry == "axisymmetric"
     assert taichi_skin.load_scene(YOUNG, {"lattice.preset": "tiny"}).geometry == "quarter"
@@ -216,7 +216,7 @@ def test_geometry_key_and_presets():
                                          r"lattice but rev.geometry is 'quarter'"):
         taichi_skin.load_scene(YOUNG, {"rev.geometry": "quarter"})
     # a written scene loads back equal, and a preset override switches the geometry
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     assert apply_overrides(s, {"lattice.preset": "coarse"}).geometry == "quarter"
     assert apply_overrides(s, {"schedule.dwell_s": 2.0}).geometry == "axisymmetric"
 
@@ -225,7 +225,7 @@ def test_symmetry_breaking_effects_refused(tmp_path):
     """Unequal pre-tension, or a user effect that does not declare itself axisymmetric: one
     line naming the effect and the way out, before any solve."""
     import taichi_skin
-    from taichi_skin.scene import SceneError
+    from taichi_skin.scene_schema import SceneError
     from taichi_skin.simulate import Simulation
     s = taichi_skin.load_scene(YOUNG, {"lattice.preset": "axi_tiny", "effects": [
         {"kind": "pretension", "sigma_x_kPa": 5.0, "sigma_y_kPa": 1.0}]})
@@ -428,7 +428,7 @@ def test_ring_preset_lattice(preset):
     on the axis and the rim, u_theta = 0)."""
     import taichi_skin
     from taichi_skin.lattice import build_lattice
-    from taichi_skin.scene import LATTICE_PRESETS
+    from taichi_skin.lattice_presets import LATTICE_PRESETS
     scene = taichi_skin.load_scene(YOUNG, {"lattice.preset": preset})
     lat = build_lattice(scene)
     spec = LATTICE_PRESETS[preset]

@@ -527,7 +527,8 @@ def test_plausible_data_does_not_warn(tmp_path):
 
 # --- paths ---------------------------------------------------------------------------------------
 def test_allow_any_path_reads_a_parent_outside(tmp_path):
-    from taichi_skin.scene import SceneError, load_scene
+    from taichi_skin.scene import load_scene
+    from taichi_skin.scene_schema import SceneError
     (tmp_path / "p.toml").write_text(HEAD)
     (tmp_path / "a").mkdir()
     scene = tmp_path / "a" / "scene.toml"

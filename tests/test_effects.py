@@ -236,7 +236,7 @@ def test_user_effect_from_a_file(tmp_path):
 def test_user_effect_path_survives_member_overrides(tmp_path):
     import taichi_skin
     from taichi_skin.effects import build_effects
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     (tmp_path / "my_effect.py").write_text(USER_EFFECT, encoding="utf-8")
     path = _scene_file(tmp_path, '[[effects]]\nkind = "my_effect.py:Crosslinks"\nG_kPa = 0.5')
     scene = taichi_skin.load_scene(path)
@@ -254,7 +254,7 @@ def test_user_effect_path_survives_member_overrides(tmp_path):
 ])
 def test_bad_effect_one_line_error(spec, words):
     import taichi_skin
-    from taichi_skin.scene import SceneError
+    from taichi_skin.scene_schema import SceneError
     from taichi_skin.simulate import Simulation
     scene = taichi_skin.load_scene(YOUNG, SHORT)
     with pytest.raises(SceneError) as exc:

@@ -5,8 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_skin.scene import (LATTICE_PRESETS, SceneError, load_scene, scene_from_dict,
-                               scene_to_toml, z_node_depths_m)
+from taichi_skin.lattice_presets import LATTICE_PRESETS
+from taichi_skin.scene import load_scene
+from taichi_skin.scene_checks import scene_from_dict
+from taichi_skin.scene_schema import SceneError, z_node_depths_m
+from taichi_skin.scene_toml import scene_to_toml
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 PRESETS = SCENES / "presets"
@@ -271,9 +274,15 @@ def test_missing_top_level_file():
         load_scene("does/not/exist.toml")
 
 
-def test_scene_module_does_not_import_taichi():
+SCENE_MODULES = ("scene", "scene_schema", "lattice_presets", "scene_checks", "scene_toml",
+                 "scene_overrides")
+
+
+@pytest.mark.parametrize("name", SCENE_MODULES)
+def test_scene_modules_do_not_import_taichi(name):
     import ast
-    import taichi_skin.scene as mod
+    import importlib
+    mod = importlib.import_module(f"taichi_skin.{name}")
     tree = ast.parse(Path(mod.__file__).read_text())
     imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
                 for a in n.names}
@@ -283,7 +292,7 @@ def test_scene_module_does_not_import_taichi():
     assert "taichi" not in imported and imported <= {"copy", "json", "math", "re", "types",
                                                      "typing", "dataclasses", "pathlib",
                                                      "numpy", "tomllib", "tomli", "effects",
-                                                     "warnings"}
+                                                     "warnings", *SCENE_MODULES}
 
 
 def test_preset_override_after_round_trip():
@@ -294,7 +303,7 @@ def test_preset_override_after_round_trip():
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     young = Path(__file__).resolve().parents[1] / "scenes" / "young_in_vivo.toml"
     tiny = load_scene(young, {"lattice.preset": "tiny"})
     coarse = apply_overrides(tiny, {"lattice.preset": "coarse"})
@@ -306,3 +315,38 @@ def test_preset_override_after_round_trip():
     assert own.lattice.nx == 5 and own.lattice.ny == 5 and own.lattice.dx0_mm == want["dx0_mm"]
     again = load_scene(tomllib.loads(scene_to_toml(tiny)))
     assert again.lattice == tiny.lattice
+
+
+def test_overrides_match_the_same_keys_read_from_a_file():
+    """A Scene overridden in place equals the file read with the same overrides, and a bad
+    value is refused with the same line as from the file."""
+    from taichi_skin.scene_overrides import apply_overrides
+    young = SCENES / "young_in_vivo.toml"
+    base = load_scene(young)
+    for ov in ({"layers.HY.E_inf_MPa": 3, "jet.flux_nl_min": 25, "schedule.dwell_s": 2.0},
+               {"lattice.preset": "coarse"}, {"lattice.cells_z.HY": 16},
+               {"solver.tolerance": 1e-8, "outputs.snapshot_times_s": [1.0]},
+               {"effects": [{"kind": "sensor_drift", "drift_um_per_s": 1.0}]}):
+        got = apply_overrides(base, ov)
+        assert got == load_scene(young, ov) and got.source == base.source
+        assert repr(got) == repr(load_scene(young, ov))      # ints became floats alike
+    assert base == load_scene(young)                          # the base is not changed
+    for ov in ({"layers.HY.E_inf_MPa": -1.0}, {"jet.foo": 1.0}, {"lattice.preset": "nope"},
+               {"solver.arch": "tpu"}, {"layers.XX.nu": 0.3},
+               {"outputs.snapshot_times_s": [99.0]}):
+        with pytest.raises(SceneError) as from_file:
+            load_scene(young, ov)
+        with pytest.raises(SceneError) as in_place:
+            apply_overrides(base, ov)
+        assert str(in_place.value) == str(from_file.value) and "\n" not in str(in_place.value)
+
+
+def test_material_override_sets_every_layer_and_none_deletes():
+    from taichi_skin.scene_overrides import apply_overrides
+    base = load_scene(SCENES / "young_in_vivo.toml")
+    got = apply_overrides(base, {"material.E1_MPa": 0.004, "layers.HY.E1_MPa": 0.01})
+    assert [l.E1_MPa for l in got.layers] == [0.004, 0.004, 0.004, 0.01]
+    assert apply_overrides(got, {"layers.HY.eta_v_MPa_s": math.inf}).layers[-1].tau_v_s == math.inf
+    assert apply_overrides(base, {"schedule.ramp_s": None}).schedule.ramp_s == 9.1
+    with pytest.raises(SceneError, match="layers.HY.E1_MPa: missing"):
+        apply_overrides(base, {"layers.HY.E1_MPa": None})

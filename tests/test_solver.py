@@ -18,8 +18,9 @@ import scipy.sparse.linalg as spla
 import taichi_skin
 from taichi_skin import jet
 from taichi_skin.lattice import build_lattice
-from taichi_skin.scene import LATTICE_PRESETS
-from taichi_skin.simulate import Simulation, apply_overrides
+from taichi_skin.lattice_presets import LATTICE_PRESETS
+from taichi_skin.scene_overrides import apply_overrides
+from taichi_skin.simulate import Simulation
 from taichi_skin.solver import stiffness
 
 from conftest import SHORT_SCHEDULE, YOUNG
