@@ -155,3 +155,47 @@ def _ring_load(lattice, u, a_m: float, order: int, follower: bool) -> np.ndarray
             np.add.at(f[:, 0], edges[:, c], -N[c] * p * normal[:, 0])
             np.add.at(f[:, 2], edges[:, c], -N[c] * p * normal[:, 1])
     return f
+
+
+def load_function(fext, g, lattice, scenes, effects):
+    """f_ext(u) when the load depends on the deformation (a follower pressure, or a load
+    effect that makes it depend on the deflection), else None (a dead load).
+
+    Parameters
+    ----------
+    fext : ndarray (B, n_nodes, 3)
+        The members' load of this step on the undeformed surface (N).
+    g : ndarray (B, n_nodes, 3)
+        The dead pattern of each member's jet (nodal_load): f_ext = amplitude * g.
+    lattice : Lattice or RingLattice
+        The lattice.
+    scenes : list of Scene
+        The members' scenes (jet.follower, jet.a_m).
+    effects : list
+        The run's effects; those with hook "load" may give a load_factor of the deflection.
+
+    Returns
+    -------
+    callable or None
+        u (B, n_nodes, 3) -> f_ext (B, n_nodes, 3), or None for a dead load.
+    """
+    B = len(scenes)
+    fx = [e for e in effects if e.hook == "load" and e.load_factor(np.zeros(B)) is not None]
+    follower = [s.jet.follower for s in scenes]
+    if not fx and not any(follower):
+        return None
+    top = lattice.top_node
+    # the amplitude of each member's load: f_ext = amp * g for the dead pattern g
+    gn = np.einsum("bni,bni->b", g, g)
+    amp = np.einsum("bni,bni->b", fext, g) / np.maximum(gn, 1e-300)
+
+    def fn(u):
+        w = -u[:, top, 2]
+        factor = np.ones(B)
+        for e in fx:
+            factor = factor * e.load_factor(w)
+        out = fext * factor[:, None, None]
+        for b in np.flatnonzero(follower):
+            out[b] = amp[b] * factor[b] * follower_load(lattice, u[b], scenes[b].jet.a_m)
+        return out
+    return fn

@@ -7,23 +7,22 @@ own state, convergence and failure.
 from __future__ import annotations
 
 import logging
-import math
-import sys
-import time
-from dataclasses import dataclass, field
-
 import os
+import time
 
 import numpy as np
 
 from . import jet as jetmod
-from .lattice import build_lattice
 from .effects import EffectContext, MaterialArrays, axisymmetric_problems, build_effects
+from .lattice import build_lattice
+from .member_tangents import assembled_tangent, group_members, lmax_twins, member_bounds
+from .run_result import RunHistory
 from .scene_overrides import apply_overrides  # also re-exported for diagnose.py and fit.py
 from .scene_schema import Scene, SceneError
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
 from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation, StepStats
+from .stepping import AdaptiveSteps, FixedSteps, Progress, StepPredictor
 from .zener import step_factors
 
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))   # solver traces (log.debug: --verbose)
@@ -31,41 +30,7 @@ log = logging.getLogger(__name__)
 
 # scene keys that change the lattice or the load pattern: equal in every ensemble member
 _SHARED = ("size_mm", "lattice", "probes", "schedule")   # one lattice, one time grid
-GROUP_RATIO = 1.5        # members with moduli within this factor share one preconditioner
 REBUILD_MODULI = 0.25    # rebuild the preconditioner when the step's tangent moduli move more
-
-
-@dataclass
-class RunResult:
-    scene: Scene
-    time_s: np.ndarray
-    phase: list
-    pressure_Pa: np.ndarray
-    probe_uz_m: np.ndarray            # (n_steps+1, n_probes), z up: negative under the jet
-    probe_szz_Pa: np.ndarray
-    iterations: np.ndarray            # DR iterations per step (0 for t = 0)
-    residual: np.ndarray
-    status: str = "ok"
-    wall_s: float = 0.0
-    info: dict = field(default_factory=dict)
-
-    observed_m: np.ndarray | None = None   # after measurement-side effects
-    interrupted: bool = False              # a KeyboardInterrupt ended the run early
-
-    @property
-    def deflection_m(self) -> np.ndarray:
-        """Top-centre deflection as the laser sees it, positive into the skin."""
-        return -self.probe_uz_m[:, 0] if self.observed_m is None else self.observed_m
-
-    def deflection_at(self, t, curve=None):
-        """The deflection (or `curve`, one value per step) at times t: a monotone cubic within
-        each phase (measurements.resample_model); before the ramp the skin is at rest."""
-        from .measurements import resample_model
-        t = np.atleast_1d(np.asarray(t, float))
-        tt, u, ph = self.time_s, self.deflection_m if curve is None else curve, list(self.phase)
-        if t.min() < tt[0]:
-            tt, u, ph = np.r_[t.min(), tt], np.r_[0.0, u], ["rest"] + ph
-        return resample_model(tt, u, t, ph)
 
 
 def _move_term(effect, t_new, t_old):
@@ -78,34 +43,6 @@ def _move_term(effect, t_new, t_old):
     for k, v in list(vars(effect).items()):
         if v is t_new:
             setattr(effect, k, t_old)
-
-
-class Progress:
-    """One status line on stderr, rewritten in place (no dependency)."""
-
-    def __init__(self, name, total_s, quiet=False):
-        self.name, self.total, self.quiet = name, total_s, quiet
-        self.t0 = time.time()
-        self.tty = sys.stderr.isatty()
-        self.last = 0.0
-
-    def update(self, t, step, phase, its, res):
-        if self.quiet:
-            return
-        now = time.time()
-        if not self.tty and now - self.last < 5.0 and t < self.total:
-            return
-        self.last = now
-        frac = min(1.0, t / self.total) if self.total > 0 else 1.0
-        bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
-        line = (f"[{self.name}] |{bar}| t={t:9.3f}/{self.total:.1f} s step {step:5d} "
-                f"{phase:6s} DR it {its:4d} res {res:8.1e} {now - self.t0:7.1f} s")
-        sys.stderr.write(("\r" if self.tty else "") + line + ("" if self.tty else "\n"))
-        sys.stderr.flush()
-
-    def done(self):
-        if not self.quiet and self.tty:
-            sys.stderr.write("\n")
 
 
 class Simulation:
@@ -294,56 +231,42 @@ class Simulation:
         cache = self._stiff_cache = self._stiff_cache or {}
 
         def tangent(b):
-            if u is None or sig is None or not finite[b]:
-                K, _ = stiffness.assemble(self.lattice, Ge[b], Ke[b], cache)
-            else:
-                S = stiffness.second_piola(self.lattice, u[b], sig[b], cache)
-                K, _ = stiffness.assemble(self.lattice, Ge[b], Ke[b], cache, u[b], S)
-            return stiffness.apply_dirichlet(K, fixed)
+            state = (u[b], sig[b]) if u is not None and sig is not None and finite[b] else ()
+            return assembled_tangent(self.lattice, Ge[b], Ke[b], cache, fixed, *state)
 
-        # members whose effective moduli are within a factor GROUP_RATIO of a group's first
-        # member share its preconditioner (kappa grows at most by that factor); others get one
-        reps, group_of, precs = [], np.zeros(self.B, int), []
-        for b in range(self.B):
-            g = next((i for i, r in enumerate(reps)
-                      if max(np.max(np.abs(np.log(Ge[b] / Ge[r]))),
-                             np.max(np.abs(np.log(Ke[b] / Ke[r])))) < math.log(GROUP_RATIO)), None)
-            if g is None:
-                reps.append(b)
-                g = len(reps) - 1
-            group_of[b] = g
-        # Lanczos Ritz values approach l_min from above. A rebuild of a group whose members
-        # share the first member's moduli (within 5 %) keeps the bounds of the last build: a
-        # Lanczos there never came out lower (coarse protocol, 6 rebuilds: l_min 0.294-0.324
-        # against 0.292 first) and a low l_min only slows the momentum; l_max, the stability
-        # bound, is measured anew on the true tangent below. Other members run a shorter
-        # Lanczos and keep the lower l_min. Both are refined from the iterates as they go.
+        def build(A0):
+            return precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed,
+                                      backend=self._mg_backend(), sweeps=self._mg_sweeps())
+
+        reps, group_of = group_members(Ge, Ke)
         prev = getattr(self, "_bounds_prev", None)
         if prev is not None and prev[0].shape != (self.B,):
             prev = None
-        lo, hi = np.zeros(self.B), np.zeros(self.B)
-        for g, r in enumerate(reps):
-            A0 = tangent(r)
-            Mg = precondition.build(self.base.solver.preconditioner, A0, self.lattice, fixed,
-                                    backend=self._mg_backend(),
-                                    sweeps=self._mg_sweeps())
-            precs.append(Mg)
-            mem = np.flatnonzero(group_of == g)
-            alike = [b == r or (np.max(np.abs(Ge[b] / Ge[r] - 1)) <= 0.05
-                                and np.max(np.abs(Ke[b] / Ke[r] - 1)) <= 0.05) for b in mem]
-            if prev is not None and all(alike) and np.array_equal(prev[2][mem], group_of[mem]):
-                lo[mem], hi[mem] = prev[0][mem], prev[1][mem]
-                continue
-            lz = 24 if prev is None else 12
-            rhs = (self.g[r] * self.free).reshape(-1, 1)
-            l0, h0 = precondition.lanczos_extremes(A0, Mg, rhs, iters=lz)
-            for b, same in zip(mem, alike):   # members with other moduli: own estimate
-                lo[b], hi[b] = (l0[0], h0[0]) if same else \
-                    (x[0] for x in precondition.lanczos_extremes(tangent(b), Mg, rhs, iters=lz))
-                if prev is not None:
-                    lo[b] = min(lo[b], prev[0][b])
+        lo, hi, precs = member_bounds(tangent, build,
+                                      lambda r: (self.g[r] * self.free).reshape(-1, 1),
+                                      Ge, Ke, reps, group_of, prev)
         self._bounds_prev = (lo.copy(), hi.copy(), group_of.copy())
         M = precs[0] if len(precs) == 1 else precondition.PerMember(precs, group_of)
+        self._set_relaxation(M, lo, hi)
+        if u is not None and self.base.solver.kinematics == "large":
+            # the assembled tangent is approximate: measure l_max on the true one; with the
+            # exact (direct) inverse the Lanczos bounds are 1 and everything rests on this
+            # estimate, so it starts afresh (warm, it can stay on an old mode at the release)
+            exact = getattr(M, "name", "") == "direct"
+            twin = lmax_twins(Ge, Ke, reps, group_of, [s.effects for s in self.scenes])
+            lmax = self.dr.estimate_lmax(u, iters=24 if exact else 12, fresh=exact,
+                                         members=np.unique(twin))
+            self.dr.hi = np.maximum(hi, 1.15 * lmax[twin])
+        self._built_for = Ge
+        self._stale = False
+        self._its_after_build = None
+        self.info.setdefault("preconditioner_builds", []).append(
+            {"dt_s": dt, "seconds": round(time.time() - t0, 3), "kappa": float(hi[0] / lo[0]),
+             "levels": getattr(M, "describe", lambda: "")()})
+
+    def _set_relaxation(self, M, lo, hi):
+        """The DR solver (made on first use, device or host loop) with preconditioner M and
+        bounds lo, hi."""
         sv = self.base.solver
         if self.dr is None:
             floor = sv.residual_floor_N
@@ -360,31 +283,8 @@ class Simulation:
         else:
             self.dr.M, self.dr.lo, self.dr.hi = M, lo, hi
         self.dr.adaptive_bounds = sv.adaptive_bounds
-        if u is not None and sv.kinematics == "large":
-            # the assembled tangent is approximate: measure l_max on the true one
-            # with the exact (direct) inverse the Lanczos bounds are 1: everything rests on
-            # this estimate, so it starts afresh (warm, it stayed on an old mode at the
-            # release of a fine ring lattice: l_max 1.1 against 4.7, and the step diverged)
-            exact = getattr(M, "name", "") == "direct"
-            # a member with its group's moduli (within 5 %) and effects shares its l_max (an
-            # anchored ensemble's members: one estimate instead of B)
-            twin = np.arange(self.B)
-            for b in range(self.B):
-                r = reps[group_of[b]]
-                if (np.max(np.abs(Ge[b] / Ge[r] - 1)) <= 0.05 and np.max(np.abs(Ke[b] / Ke[r] - 1))
-                        <= 0.05 and self.scenes[b].effects == self.scenes[r].effects):
-                    twin[b] = r
-            lmax = self.dr.estimate_lmax(u, iters=24 if exact else 12, fresh=exact,
-                                         members=np.unique(twin))
-            self.dr.hi = np.maximum(hi, 1.15 * lmax[twin])
-        self._built_for = Ge
-        self._stale = False
-        self._its_after_build = None
-        self.info.setdefault("preconditioner_builds", []).append(
-            {"dt_s": dt, "seconds": round(time.time() - t0, 3), "kappa": float(hi[0] / lo[0]),
-             "levels": getattr(M, "describe", lambda: "")()})
 
-    # ---- outputs -----------------------------------------------------------------------
+    # ---- solver choices ----------------------------------------------------------------
     def _mg_backend(self):
         """solver.multigrid_backend; auto: the Taichi V-cycle with the device loop, the host
         (scipy) cycle with the host loop, each the faster beside its loop (docs/history.md,
@@ -398,23 +298,18 @@ class Simulation:
     FEW_SWEEPS_DOFS = 40_000       # one member above this many dofs: 2 V-cycle sweeps
 
     def _mg_sweeps(self) -> int:
-        """solver.multigrid_sweeps; auto (0): a sweep costs about one sparse product of the
-        level, and on a large lattice the cycle outweighs the force kernel of one member, so
-        fewer sweeps (more, cheaper iterations) pay; with more members the force kernel
-        grows and the stronger cycle pays again. Measured, young in vivo protocol, 2 cores:
-        standard (88,209 dofs), one member: 2 sweeps 356.6 s (2,169 DR iterations), 4 sweeps
-        403.2 s (1,692); coarse (8,619 dofs): 4 sweeps 31.6 s, 2 sweeps 33.2 s; coarse, 8
-        members: 4 sweeps 112.9 s, 8 sweeps 141.9 s (docs/solver.md)."""
+        """solver.multigrid_sweeps; auto (0): 2 for one member above FEW_SWEEPS_DOFS (there
+        the cycle outweighs one member's force kernel, so more, cheaper iterations pay),
+        else 4 (the timings: docs/solver.md)."""
         n = self.base.solver.multigrid_sweeps
         if n > 0:
             return n
         return 2 if self.B == 1 and self.lattice.n_dofs > self.FEW_SWEEPS_DOFS else 4
 
     def _check_every(self) -> int:
-        """Iterations between the device loop's convergence checks: on the CPU a check (B
-        norms read from memory the host shares) costs far less than an iteration, so every
-        one (no member runs past convergence; the host loop's iterates: tiny protocol 728 ->
-        602 iterations); on a GPU a read synchronises the device, so every 4th (section 6)."""
+        """Iterations between the device loop's convergence checks (solver.check_every; auto:
+        every one on the CPU, where a check costs far less than an iteration, every 4th on a
+        GPU, where a read synchronises the device; docs/physics.md section 6)."""
         k = self.base.solver.check_every
         if k > 0:
             return k
@@ -424,17 +319,15 @@ class Simulation:
         return 4 if gpu else 1
 
     def _dr_backend(self):
-        """solver.dr_backend; auto: the device-resident loop on a GPU (no host round trip of
-        the vectors inside the iteration); on the CPU the numpy loop (zero-copy there) on
-        small lattices, the device loop with the Taichi V-cycle on large ones (measured,
-        young in vivo protocol, 2 cores: coarse, 8,619 dofs, host 18.8 s vs device 23.0 s;
-        standard, 88,209 dofs, host 373.9 s vs device 321.5 s; the switch lies between)."""
+        """solver.dr_backend; auto: the device-resident loop on a GPU; on the CPU the numpy
+        loop up to DEVICE_LOOP_DOFS, the device loop above (the timings: docs/solver.md)."""
         b = self.base.solver.dr_backend
         if b == "auto":
             b = ("host" if self.arch == "cpu" and self.lattice.n_dofs <= self.DEVICE_LOOP_DOFS
                  else "device")
         return b
 
+    # ---- outputs -----------------------------------------------------------------------
     def _surface_traction(self, szz, fext, u):
         """sigma_zz of a probe on the loaded top surface is its boundary value, minus the jet
         pressure on the axis (docs/physics.md 2-3): the cell mean of the 5 um top cell is a value
@@ -482,10 +375,8 @@ class Simulation:
         self.k.reset_state()
         for e in self.effects:
             e.reset()
-        u = np.zeros((B, self.lattice.n_nodes, 3))
-        times, phases, pres = [0.0], ["ramp"], [np.zeros(B)]
         uz0, szz0, _, _ = self.probe_values()
-        uzs, szzs, its, ress = [uz0], [szz0], [np.zeros(B, int)], [np.zeros(B)]
+        hist = RunHistory(uz0, szz0)
         status = ["ok"] * B
         alive = np.ones(B, dtype=bool)
         prog = Progress(self.base.name, sched.total_s, self.quiet)
@@ -495,13 +386,11 @@ class Simulation:
                 rec.step(0.0, "ramp", 0.0, uz0[0] * 0, szz0[0] * 0, 0, 0.0)
         stepper = (AdaptiveSteps(self, sched) if adaptive else
                    FixedSteps(jetmod.time_grid(sched, dt_scale)))
-        t, u_prev, dt_prev = 0.0, None, None
-        u_prev2, dt_prev2, t_prev2 = None, None, None
+        path = StepPredictor(np.zeros((B, self.lattice.n_nodes, 3)))
         release = sched.ramp_s + sched.dwell_s
-        seg_start = 0.0          # where the curve's smooth piece began (ramp end, release)
         self._fext_prev = None
         load_scale = np.zeros(B)               # the largest load so far: the force scale
-        n, interrupted = 0, False
+        t, n, interrupted = 0.0, 0, False
         try:
             while not stepper.done(t) and n < max_steps:
                 dt = stepper.next_dt(t)
@@ -513,26 +402,10 @@ class Simulation:
                 load_scale = np.maximum(load_scale, np.linalg.norm(
                     (fext * self.free[None]).reshape(B, -1), axis=1))
                 self._dt_now = dt
-                u0, pred, order = u.copy(), None, 0
-                smooth = u_prev is not None and stepper.smooth(t, t_new)
-                # the parabola needs three states of one smooth piece and a step that does
-                # not jump in size (a fixed schedule's phase change): else it overshoots
-                if smooth and t_prev2 is not None and t_prev2 >= seg_start - 1e-9 \
-                        and dt <= 2.0 * dt_prev * (1 + 1e-9):
-                    pred = quadratic_extrapolation(u_prev2, u_prev, u, dt_prev2, dt_prev, dt)
-                    u0, order = pred, 3                # local gap ~ dt^3 u'''
-                elif smooth:
-                    pred = u + (dt / dt_prev) * (u - u_prev)       # local gap ~ dt^2 u''
-                    u0 = u + min(dt / dt_prev, 1.0) * (u - u_prev)
-                    order = 2
-                members = np.flatnonzero(alive)
+                smooth = path.u_prev is not None and stepper.smooth(t, t_new)
+                u0, pred, order = path.start(dt, smooth)
                 self.dr.load_scale = load_scale
-                if self.anchor and alive[0] and members.size > 1:
-                    u_new, st = self._anchored_solve(u0, fext, members, self._load_fn(fext))
-                else:
-                    u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
-                if not st.converged[alive].all() and not getattr(self, "_continuing", False):
-                    u_new, st = self._continuation(u, fext, t_new, members)
+                u_new, st = self._solve_step(path.u, u0, fext, t_new, alive)
                 accept, dt_retry = stepper.check(self, t, dt, st, u_new, pred, order)
                 if _DEBUG:
                     log.debug(f"  step t={t_new:.5g} dt={dt:.3g} {phase} it={st.iterations.tolist()} "
@@ -553,21 +426,12 @@ class Simulation:
                 self._check_tangent(st, jump=stepper.jumps(t, t_new))
                 # the ramp end (a kink) or the release (a jump) starts a new smooth piece;
                 # tested here, not by stepper.jumps: a fixed schedule's stepper has no release
-                if abs(t_new - sched.ramp_s) < 1e-9 or t <= release + 1e-9 < t_new:
-                    seg_start = t_new
-                t_prev2 = t - dt_prev if dt_prev is not None else None
-                u_prev2, dt_prev2 = u_prev, dt_prev
-                u_prev, dt_prev, u, t = u, dt, u_new, t_new
+                path.accept(t, t_new, dt, u_new, abs(t_new - sched.ramp_s) < 1e-9
+                            or t <= release + 1e-9 < t_new)
+                t = t_new
                 n += 1
-                times.append(t); phases.append(phase); pres.append(frac * self.p_peak)
-                uzs.append(uz); szzs.append(szz); its.append(st.iterations); ress.append(st.residual)
-                for b, rec in enumerate(recorders or []):
-                    if rec is None:
-                        continue
-                    rec.step(t, phase, frac[b] * self.p_peak[b], uz[b], szz[b],
-                             int(st.iterations[b]), float(st.residual[b]))
-                    for label in [lab for ts, lab in snaps if abs(ts - t) < 1e-9]:
-                        rec.snapshot(t, label, ufull[b], sig[b])
+                hist.append(t, phase, frac * self.p_peak, uz, szz, st.iterations, st.residual)
+                self._record(recorders, snaps, t, phase, frac, st, (uz, szz, ufull, sig))
                 prog.update(t, n, phase, int(st.iterations[alive].max() if alive.any() else 0),
                             float(st.residual[alive].max() if alive.any() else 0))
         except KeyboardInterrupt:
@@ -576,23 +440,41 @@ class Simulation:
         finally:
             prog.done()
         wall = time.time() - wall0
-        its_arr = np.array(its)
-        out = []
-        for b in range(B):
-            info = dict(self.info, steps=n, total_dr_iterations=int(its_arr[:, b].sum()),
-                        mean_dr_iterations=float(its_arr[1:, b].mean()) if n else 0.0,
-                        max_dr_iterations=int(its_arr[:, b].max()))
-            r = RunResult(self.scenes[b], np.array(times), list(phases),
-                          np.array(pres)[:, b], np.array(uzs)[:, b], np.array(szzs)[:, b],
-                          its_arr[:, b], np.array(ress)[:, b], status[b], wall, info,
-                          interrupted=interrupted)
-            obs = -r.probe_uz_m[:, 0]
-            for e in self.effects:
-                if e.hook == "measurement":
-                    obs = e.observe(r.time_s, obs, self.base.schedule, b)
-            r.observed_m = None if obs is None or np.array_equal(obs, -r.probe_uz_m[:, 0]) else obs
-            out.append(r)
-        return out
+        return [self._observed(hist.result(b, self.scenes[b], n, status[b], wall, self.info,
+                                           interrupted), b) for b in range(B)]
+
+    def _solve_step(self, u, u0, fext, t_new, alive):
+        """Relax the step from u0 (anchored when asked), walking the load increment from the
+        last state u when a member did not converge."""
+        members = np.flatnonzero(alive)
+        if self.anchor and alive[0] and members.size > 1:
+            u_new, st = self._anchored_solve(u0, fext, members, self._load_fn(fext))
+        else:
+            u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
+        if not st.converged[alive].all() and not getattr(self, "_continuing", False):
+            u_new, st = self._continuation(u, fext, t_new, members)
+        return u_new, st
+
+    def _record(self, recorders, snaps, t, phase, frac, st, probes):
+        """One accepted step to each member's Recorder, and its field snapshots when due;
+        probes: (uz, szz, u, sig) as probe_values gives them."""
+        uz, szz, ufull, sig = probes
+        for b, rec in enumerate(recorders or []):
+            if rec is None:
+                continue
+            rec.step(t, phase, frac[b] * self.p_peak[b], uz[b], szz[b],
+                     int(st.iterations[b]), float(st.residual[b]))
+            for label in [lab for ts, lab in snaps if abs(ts - t) < 1e-9]:
+                rec.snapshot(t, label, ufull[b], sig[b])
+
+    def _observed(self, r, b):
+        """r with the deflection as the measurement effects make the laser see it (or None)."""
+        obs = -r.probe_uz_m[:, 0]
+        for e in self.effects:
+            if e.hook == "measurement":
+                obs = e.observe(r.time_s, obs, self.base.schedule, b)
+        r.observed_m = None if obs is None or np.array_equal(obs, -r.probe_uz_m[:, 0]) else obs
+        return r
 
     def _anchored_solve(self, u0, fext, members, load_fn):
         """Section 6, one step of an anchored ensemble: member 0 relaxes first, then every
@@ -623,28 +505,8 @@ class Simulation:
         return frac
 
     def _load_fn(self, fext):
-        """f_ext(u) when the load depends on the deformation (a follower pressure, or an
-        effect that makes it depend on the deflection), else None (dead load)."""
-        fx = [e for e in self.effects if e.hook == "load" and e.load_factor(np.zeros(self.B)) is not None]
-        follower = [s.jet.follower for s in self.scenes]
-        if not fx and not any(follower):
-            return None
-        top = self.lattice.top_node
-        # the amplitude of each member's load: f_ext = amp * g for the dead pattern g
-        gn = np.einsum("bni,bni->b", self.g, self.g)
-        amp = np.einsum("bni,bni->b", fext, self.g) / np.maximum(gn, 1e-300)
-
-        def fn(u):
-            w = -u[:, top, 2]
-            factor = np.ones(self.B)
-            for e in fx:
-                factor = factor * e.load_factor(w)
-            out = fext * factor[:, None, None]
-            for b in np.flatnonzero(follower):
-                out[b] = amp[b] * factor[b] * jetmod.follower_load(self.lattice, u[b],
-                                                                    self.scenes[b].jet.a_m)
-            return out
-        return fn
+        """f_ext(u) when the load depends on the deformation, else None (jet.load_function)."""
+        return jetmod.load_function(fext, self.g, self.lattice, self.scenes, self.effects)
 
     def _check_tangent(self, st, jump=False):
         """Mark the preconditioner stale when the iterations show that the tangent drifted:
@@ -715,136 +577,3 @@ class Simulation:
         return f", largest residual in layer {self.base.layers[lay].name} (node row {k})"
 
 
-def quadratic_extrapolation(u0, u1, u2, h1, h2, h):
-    """u at t2 + h from the parabola through (t2 - h2 - h1, u0), (t2 - h2, u1), (t2, u2):
-    the predictor of a step (Lagrange weights); its gap to the converged step ~ h^3 d3u/dt3."""
-    a, b, s = -(h1 + h2), -h2, h                    # the nodes relative to t2, the target
-    w0 = (s - b) * s / ((a - b) * a)
-    w1 = (s - a) * s / ((b - a) * b)
-    w2 = (s - a) * (s - b) / (a * b)
-    return w0 * u0 + w1 * u1 + w2 * u2
-
-
-class FixedSteps:
-    """The paper's fixed steps per phase (0.1 s ramp, 0.001 s dwell, 1 s return)."""
-
-    def __init__(self, grid):
-        self.grid = grid
-        self.i = 0
-
-    def done(self, t):
-        return self.i >= len(self.grid) - 1
-
-    def next_dt(self, t):
-        return self.grid[self.i + 1] - self.grid[self.i]
-
-    def smooth(self, t0, t1):
-        return True
-
-    def jumps(self, t0, t1):
-        return False
-
-    def check(self, sim, t, dt, st, u_new=None, pred=None, order=0):
-        self.i += 1
-        return True, None
-
-    def retry(self, dt):
-        pass
-
-
-class AdaptiveSteps:
-    """Rate-driven steps (fast-solver issue, item 4).
-
-    - ramp: the load may change by at most `load_tol` of its peak per step;
-    - everywhere: the local error of the step, measured as the gap between the converged
-      displacement and its extrapolation from the last three steps (quadratic, the gap
-      ~ dt^3 u''', the order of the step's own error: the Maxwell update is exact for a
-      strain linear in the step) or, just after a kink or jump, the last two (linear,
-      ~ dt^2 u''), must stay below `adaptive_tol` times the peak deflection; and the
-      Maxwell overstress may change by at most `q_tol` of its peak (the viscoelastic rate).
-    A step over 2x the tolerance is redone with half the step. The step just after the
-    release is short (dt_dwell_s, at most tau/50): an instantaneous jump is not a rate."""
-
-    load_tol = 0.15
-    q_tol = 0.25
-
-    def __init__(self, sim, sched):
-        self.s = sched
-        self.release = sched.ramp_s + sched.dwell_s
-        self.end = sched.total_s
-        self.dt = min(sched.dt_ramp_s, sched.ramp_s)
-        self.q_peak = np.zeros(sim.B)
-        self.u_peak = 1e-9
-        self.top = sim.lattice.top_node
-        self.tau_min = float(np.nanmin(np.where(sim.tau_d > 0, sim.tau_d, np.inf)))
-
-    def done(self, t):
-        return t >= self.end - 1e-9
-
-    def next_dt(self, t):
-        s = self.s
-        dt = self.dt
-        if t < s.ramp_s - 1e-12:                  # ramp: bound the load increment
-            df = 2.0 * max(t, 1e-6) / s.ramp_s ** 2 if s.ramp_shape == "linear_flux" else 1 / s.ramp_s
-            dt = min(dt, self.load_tol / df, s.dt_ramp_s * 5)
-        if abs(t - self.release) < 1e-9 and s.return_s > 0:
-            dt = min(s.dt_dwell_s, 0.02 * self.tau_min)   # first step after the release
-        elif abs(t - s.ramp_s) < 1e-9 and s.dwell_s > 0:
-            # the load stops rising: the ramp's overstress relaxes as exp(-t / tau), a
-            # change of 1 - exp(-0.5) = 39 % in tau / 2, within the q-rate bound of check
-            dt = min(dt, 0.5 * self.tau_min)
-        dt = float(np.clip(dt, s.dt_min_s, s.dt_max_s))
-        for tb in (s.ramp_s, self.release, self.end):     # land exactly on the next boundary
-            if t < tb - 1e-9:
-                if t + 1.2 * dt >= tb:
-                    dt = tb - t
-                break
-        return dt
-
-    def smooth(self, t0, t1):
-        # no extrapolation across the release, nor from the jump step itself, nor from the
-        # end of the ramp (the load rate jumps to zero there: a kink, not a curvature)
-        kink = self.s.dwell_s > 0 and abs(t0 - self.s.ramp_s) < 1e-9
-        return not self.jumps(t0, t1) and not self.after_jump and not kink
-
-    def jumps(self, t0, t1):
-        return t0 <= self.release + 1e-9 < t1
-
-    after_jump = False
-
-    def check(self, sim, t, dt, st, u_new=None, pred=None, order=2):
-        sim.k.overstress_change()
-        dq = np.sqrt(np.maximum(sim.k.dq2.to_numpy(), 0))
-        q = np.sqrt(np.maximum(sim.k.q2.to_numpy(), 0))
-        self.q_peak = np.maximum(self.q_peak, q)
-        rho_q = float(np.max(dq / np.maximum(self.q_peak, 1e-300))) / self.q_tol
-        top = float(np.max(np.abs(u_new[:, self.top, 2])))
-        self.u_peak = max(self.u_peak, top)
-        jump = t <= self.release + 1e-9 < t + dt
-        in_ramp = t + dt <= self.s.ramp_s + 1e-9
-        scale = self.u_peak
-        if in_ramp:      # early in the ramp, measure against the projected peak deflection
-            frac = float(jetmod.pressure_fraction(t + dt, self.s))
-            scale = max(scale, top / max(frac, 1e-3))
-        rho_u = 0.0
-        if pred is not None:
-            rho_u = float(np.max(np.abs(u_new - pred))) / scale / self.s.adaptive_tol
-        if in_ramp:
-            rho_q = 0.0
-        if not jump and max(rho_u, rho_q) > 2.0 and dt > 2 * self.s.dt_min_s:
-            return False, 0.5 * dt
-        self.after_jump = jump
-        # each bound scales as dt^p: the gap of a predictor of order p (2: linear, 3:
-        # quadratic); the overstress change as dt, grown at the square root to stay gentle
-        grow = 2.0
-        if not jump:
-            for rho, p in ((rho_u, max(order, 2)), (rho_q, 2)):
-                if rho > 1e-12:
-                    grow = min(grow, 0.9 / rho ** (1.0 / p))
-        self.dt = dt * float(np.clip(grow, 0.5, 2.0))
-        if _DEBUG:
-            log.debug(f"    rho_u {rho_u:.3g} (order {order}) rho_q {rho_q:.3g}")
-        return True, None
-
-    def retry(self, dt):
-        self.dt = dt

@@ -44,7 +44,7 @@ def test_adaptive_matches_fine_fixed_steps_coarse(subject):
 def test_quadratic_predictor_is_exact_on_a_parabola():
     """The adaptive stepper's predictor (the start of each relaxation, its gap the error
     estimate) reproduces any quadratic in time exactly on unequal steps."""
-    from taichi_skin.simulate import quadratic_extrapolation
+    from taichi_skin.stepping import quadratic_extrapolation
     u = lambda t: np.array([1.0 - 2.0 * t + 3.0 * t * t, 0.5 * t * t])
     t0, t1, t2, t3 = 0.3, 0.45, 0.9, 1.7
     pred = quadratic_extrapolation(u(t0), u(t1), u(t2), t1 - t0, t2 - t1, t3 - t2)
