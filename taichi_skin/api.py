@@ -49,9 +49,9 @@ def run(scene, overrides: dict | None = None, out: str | Path | None = None, arc
     RunResult
         Times, phases, the load, the probes' u_z and sigma_zz, DR statistics, status.
 
-    The output folder is claimed (created, locked) before Taichi starts: records.OutputError
+    The output folder is claimed (created, locked) before Taichi starts: outdir.OutputError
     or OutputLocked then, RecordWriteError when a write fails during the run."""
-    from .records import claim_outdir, release_outdir
+    from .outdir import claim_outdir, release_outdir
     scene = _scene(scene, overrides)
     if not write:
         from .simulate import Simulation
@@ -84,7 +84,8 @@ def _ended(exc: BaseException, rec) -> str:
 
 def _run_recorded(scene, outdir, arch, precision, quiet):
     """Simulation and Recorder into a claimed folder; the record is closed however it ends."""
-    from .records import Recorder, RecordWriteError, reserve_summary
+    from .outdir import reserve_summary
+    from .records import Recorder, RecordWriteError
     from .simulate import Simulation
     formats = tuple(scene.outputs.formats)
     sim = Simulation(scene, arch=arch, precision=precision, quiet=quiet)

@@ -116,13 +116,13 @@ def cmd_render(args):
 
 def _writable(folder: Path):
     """An output folder that can be written (it is created), said before any model runs."""
-    from .records import claim_outdir, release_outdir
+    from .outdir import claim_outdir, release_outdir
     release_outdir(claim_outdir(folder))
 
 
 def _writable_file(path: Path):
     """A file to write in an existing folder, said before any model runs."""
-    from .records import OutputError
+    from .outdir import OutputError
     if path.is_dir() or not path.parent.is_dir():
         problem = "is a folder" if path.is_dir() else f"its folder {path.parent} does not exist"
         raise OutputError(f"{path}: -o: {problem}; allowed: a file path in an existing folder")
@@ -497,7 +497,9 @@ def build_parser():
 
 def main(argv=None):
     from .measurements import MeasurementError
-    from .records import OutputError, OutputLocked, RecordError, RecordWriteError
+    from .outdir import OutputError, OutputLocked
+    from .record_readers import RecordError
+    from .records import RecordWriteError
     from .scene_schema import SceneError
     from .solver.relax import ConvergenceError
     args = build_parser().parse_args(argv)

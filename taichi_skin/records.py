@@ -1,8 +1,9 @@
-"""Records of a run: what lands in ``outputs/<scene>/`` and how it is read back.
+"""The record of a run, written into ``outputs/<scene>/`` as it goes (probes, cycles, fields),
+so that whatever was computed survives a crash or a kill, and the summary's numbers.
 
-One concept: the *record* of a creep test (probes, cycles, fields), written as the run goes so
-that whatever was computed survives a crash or a kill. Nothing here runs a solve, imports taichi
-or draws a picture (``render.py`` draws from these files alone).
+Nothing here runs a solve, imports taichi or draws a picture (``render.py`` draws from these
+files alone). The folder's lock and atomic writes are ``outdir.py``'s, the XDMF series
+``xdmf.py``'s, reading the files back ``record_readers.py``'s.
 
 Files written by :class:`Recorder` (see ``outputs/README.md`` for every column):
 
@@ -35,52 +36,35 @@ import contextlib
 import csv
 import json
 import math
-import os
 import re
 import signal
-import socket
 import threading
-import time
-import warnings
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
 
 from . import jsonio
+from .outdir import (LATTICE_NPZ, LATTICE_VTU, SNAPSHOT_DIR, SUMMARY, TIMESERIES, atomic_savez,
+                     write_summary)
+from .record_readers import read_summary
+from .xdmf import FieldSeries, cell_layer_ids, have_h5py, lattice_to_meshio
 
 __all__ = [
     "hysteresis_area",
     "cycle_gap",
     "Recorder",
-    "read_timeseries",
-    "read_summary",
-    "read_lattice",
-    "read_snapshots",
-    "lattice_to_meshio",
-    "voigt_to_tensor9",
-    "cell_layer_ids",
     "summarize_rows",
     "DEFAULT_PROBE_NAMES",
-    "RecordError",
-    "OutputError",
-    "OutputLocked",
     "RecordWriteError",
-    "claim_outdir",
-    "release_outdir",
-    "reserve_summary",
 ]
 
 DEFAULT_PROBE_NAMES = ["top_SC", "mid_SC", "SC_VE", "VE_DE", "mid_DE", "DE_HY", "mid_HY"]
 DEFAULT_PROBE_DEPTH_MM = [0.0, 0.005, 0.01, 0.11, 0.61, 1.11, 6.11]
 
-TIMESERIES = "timeseries.csv"
-SUMMARY = "summary.json"
-FIELDS_3D = "fields_3d.xdmf"
-FIELDS = "fields.xdmf"
-LATTICE_NPZ = "lattice.npz"
-LATTICE_VTU = "lattice.vtu"
-SNAPSHOT_DIR = "snapshots"
+
+class RecordWriteError(OSError):
+    """A write of the record that failed during the run (a full disk, an I/O error)."""
 
 
 # --------------------------------------------------------------------------- cycles
@@ -122,47 +106,6 @@ def cycle_gap(u_m: Sequence[float]) -> float:
 
 # --------------------------------------------------------------------------- helpers
 
-def voigt_to_tensor9(cauchy6: np.ndarray) -> np.ndarray:
-    """(n, 6) in the order xx, yy, zz, yz, xz, xy -> (n, 9) row-major full symmetric tensor."""
-    c = np.asarray(cauchy6, dtype=float)
-    xx, yy, zz, yz, xz, xy = (c[:, i] for i in range(6))
-    return np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=1)
-
-    return str(obj)
-
-
-def _tmp_path(path: Path) -> Path:
-    """A temporary name beside ``path`` (same file system, so os.replace is atomic); opened with
-    the ordinary umask, unlike tempfile.mkstemp's 0600."""
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    tmp = _tmp_path(path)
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _atomic_savez(path: Path, **arrays: Any) -> None:
-    path = Path(path)
-    tmp = _tmp_path(path)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _safe_label(label: str) -> str:
     s = re.sub(r"[^A-Za-z0-9_.+-]+", "_", str(label)).strip("._")
     return s or "snapshot"
@@ -195,112 +138,6 @@ def _scene_meta(scene: Any) -> dict:
             "schedule": schedule}
 
 
-def cell_layer_ids(lattice: Any) -> np.ndarray:
-    """(n_cells,) layer index of each cell (0 = top layer): ``lattice.cell_layer_id``, or, for a
-    lattice that only has ``cell_layer`` per cell row k, that table read at each cell's k (the
-    lowest node of a VTK hexahedron is its node 0; node id ``(i*(ny+1)+j)*(nz+1)+k``)."""
-    ids = getattr(lattice, "cell_layer_id", None)
-    if ids is not None:
-        return np.asarray(ids, dtype=np.int32)
-    rows = getattr(lattice, "cell_layer", None)
-    hexes = np.asarray(lattice.hexes, dtype=np.int64)
-    if rows is None:
-        return np.zeros(len(hexes), dtype=np.int32)
-    nz = len(np.asarray(lattice.z_m)) - 1
-    return np.asarray(rows, dtype=np.int32)[hexes[:, 0] % (nz + 1)]
-
-
-def _cell_type(lattice: Any) -> str:
-    return getattr(lattice, "cell_type", "hexahedron")
-
-
-def lattice_to_meshio(lattice: Any):
-    """The lattice as a ``meshio.Mesh`` of its cells (hexahedra, or the ring lattice's r-z
-    quads), with ``layer_id`` cell data."""
-    import meshio
-
-    points = np.asarray(lattice.points, dtype=float)
-    hexes = np.asarray(lattice.hexes, dtype=np.int64)
-    layer = cell_layer_ids(lattice)
-    return meshio.Mesh(points, [(_cell_type(lattice), hexes)], cell_data={"layer_id": [layer]})
-
-
-REVOLVE_SEGMENTS = 12                      # hexahedra over the quarter turn of fields_3d.xdmf
-
-
-def revolved_mesh(lattice: Any, segments: int = REVOLVE_SEGMENTS):
-    """The ring lattice revolved over 0 <= theta <= pi/2: points (n_theta * n_nodes, 3) and
-    hexahedra (segments * n_cells, 8); the axis nodes repeat (degenerate, wedge-like cells)."""
-    pts = np.asarray(lattice.points, dtype=float)
-    quads = np.asarray(lattice.hexes, dtype=np.int64)
-    th = np.linspace(0.0, 0.5 * np.pi, segments + 1)
-    n = len(pts)
-    P = np.concatenate([np.stack([pts[:, 0] * np.cos(t), pts[:, 0] * np.sin(t), pts[:, 2]], 1)
-                        for t in th])
-    # VTK hexahedron: bottom face (z low) counter-clockwise, then the top face
-    a, b, c, d = (quads[:, i] for i in range(4))       # (r,z) (r+,z) (r+,z+) (r,z+)
-    hexes = [np.stack([a + s * n, b + s * n, b + (s + 1) * n, a + (s + 1) * n,
-                       d + s * n, c + s * n, c + (s + 1) * n, d + (s + 1) * n], 1)
-             for s in range(segments)]
-    return P, np.concatenate(hexes), th
-
-
-def revolve_fields(lattice: Any, u: np.ndarray, c6: np.ndarray, th: np.ndarray):
-    """Nodal displacement (u_r, 0, u_z) and cell Cauchy stress in (r, theta, z) (Voigt rr,
-    tt, zz, tz, rz, rt) on the revolved mesh: x-y components at each theta (cells at their
-    mid-angle)."""
-    ux = np.concatenate([np.stack([u[:, 0] * np.cos(t), u[:, 0] * np.sin(t), u[:, 2]], 1)
-                         for t in th])
-    out = []
-    for t in 0.5 * (th[1:] + th[:-1]):
-        c, s = np.cos(t), np.sin(t)
-        rr, tt, zz, rz = c6[:, 0], c6[:, 1], c6[:, 2], c6[:, 4]
-        out.append(np.stack([c * c * rr + s * s * tt, s * s * rr + c * c * tt, zz,
-                             s * rz, c * rz, c * s * (rr - tt)], 1))
-    return ux, np.concatenate(out)
-
-
-def _series_writer_class():
-    """meshio's XDMF TimeSeriesWriter, with its .h5 beside the .xdmf (meshio puts it in the
-    current directory) and a ``flush()`` that rewrites the XML so the file is readable at any
-    time, not only after ``__exit__``."""
-    import meshio
-    from meshio.xdmf import time_series as _ts
-
-    write_xml = _ts.write_xml          # the serializer meshio itself uses at __exit__
-
-    class _SeriesWriter(meshio.xdmf.TimeSeriesWriter):
-        def __enter__(self):
-            if self.data_format == "HDF":
-                import h5py
-
-                self.h5_filename = str(self.filename.with_suffix(".h5"))
-                self.h5_file = h5py.File(self.h5_filename, "w")
-            return self
-
-        def flush(self):
-            if self.data_format == "HDF":
-                self.h5_file.flush()
-            tmp = _tmp_path(self.filename)
-            write_xml(tmp, self.xdmf_file)
-            os.replace(tmp, self.filename)
-
-        def __exit__(self, *_):
-            self.flush()
-            if self.data_format == "HDF":
-                self.h5_file.close()
-
-    return _SeriesWriter
-
-
-def _have_h5py() -> bool:
-    try:
-        import h5py  # noqa: F401
-    except Exception:
-        return False
-    return True
-
-
 # --------------------------------------------------------------------------- Recorder
 
 class Recorder:
@@ -329,13 +166,13 @@ class Recorder:
         self.n_probes = len(self.probe_names)
         self._rows: list[tuple] = []           # (t, phase, p0, uz[7], szz[7], iters, res)
         self._snapshots: list[dict] = []
-        self._series = None
+        self._fields: FieldSeries | None = None
         self._closed = False
         self._csv_file = None
         self._csv = None
         # XDMF heavy data: "HDF" (fields.h5, needs h5py) when h5py is importable, else "XML"
         # (arrays inline in fields.xdmf; fine for coarse and standard lattices)
-        self.xdmf_format = xdmf_data_format or ("HDF" if _have_h5py() else "XML")
+        self.xdmf_format = xdmf_data_format or ("HDF" if have_h5py() else "XML")
         if self.xdmf_format not in ("HDF", "XML"):
             raise ValueError(f"Recorder: xdmf_data_format {self.xdmf_format!r}; allowed: HDF, XML")
         if "csv" in self.formats:
@@ -377,7 +214,7 @@ class Recorder:
         hexes = np.asarray(lattice.hexes, dtype=np.int64)
         layer = cell_layer_ids(lattice)
         m = self.meta
-        _atomic_savez(
+        atomic_savez(
             self.outdir / LATTICE_NPZ,
             points=points, hexes=hexes, cell_layer_id=layer,
             x_m=np.asarray(lattice.x_m, dtype=float), y_m=np.asarray(lattice.y_m, dtype=float),
@@ -436,47 +273,14 @@ class Recorder:
         while str(path.relative_to(self.outdir)) in used:
             n += 1
             path = sdir / f"{stem}_{n}.npz"
-        _atomic_savez(path, t_s=np.float64(t_s), label=np.array(str(label)), u_m=u, cauchy_Pa=c6)
+        atomic_savez(path, t_s=np.float64(t_s), label=np.array(str(label)), u_m=u, cauchy_Pa=c6)
         self._snapshots.append({"label": str(label), "t_s": float(t_s),
                                 "file": str(path.relative_to(self.outdir))})
         if "xdmf" in self.formats:
-            self._write_xdmf(float(t_s), u, c6, mean)
+            if self._fields is None:
+                self._fields = FieldSeries(self.outdir, self.lattice, self.xdmf_format)
+            self._fields.write(float(t_s), u, c6, mean)
         return path
-
-    def _write_xdmf(self, t, u, c6, mean):
-        if self._series is None:
-            cls = _series_writer_class()
-            self._series = cls(self.outdir / FIELDS, data_format=self.xdmf_format)
-            self._series.__enter__()
-            self._series.write_points_cells(np.asarray(self.lattice.points, dtype=float),
-                                            [(_cell_type(self.lattice),
-                                              np.asarray(self.lattice.hexes, dtype=np.int64))])
-        layer = cell_layer_ids(self.lattice)
-        if getattr(self.lattice, "geometry", "quarter") == "axisymmetric":
-            self._write_xdmf_3d(t, u, c6, layer)
-        self._series.write_data(
-            t,
-            point_data={"displacement_m": u},
-            cell_data={"cauchy_Pa": [voigt_to_tensor9(c6)], "sigma_zz_Pa": [c6[:, 2].copy()],
-                       "mean_stress_Pa": [mean], "layer_id": [layer]},
-        )
-        self._series.flush()
-
-    def _write_xdmf_3d(self, t, u, c6, layer):
-        """The ring lattice's snapshot revolved over the quarter turn (fields_3d.xdmf)."""
-        if getattr(self, "_series3d", None) is None:
-            P, H, self._theta = revolved_mesh(self.lattice)
-            self._series3d = _series_writer_class()(self.outdir / FIELDS_3D,
-                                                    data_format=self.xdmf_format)
-            self._series3d.__enter__()
-            self._series3d.write_points_cells(P, [("hexahedron", H)])
-        ux, s6 = revolve_fields(self.lattice, u, c6, self._theta)
-        seg = len(self._theta) - 1
-        self._series3d.write_data(t, point_data={"displacement_m": ux},
-                                  cell_data={"cauchy_Pa": [voigt_to_tensor9(s6)],
-                                             "sigma_zz_Pa": [s6[:, 2].copy()],
-                                             "layer_id": [np.tile(layer, seg)]})
-        self._series3d.flush()
 
     # -- summary
     def summary(self) -> dict:
@@ -495,13 +299,9 @@ class Recorder:
                 self._csv_file.close()
         except Exception as e:  # pragma: no cover
             errors.append(f"csv: {e}")
-        for name in ("_series", "_series3d"):
-            try:
-                if getattr(self, name, None) is not None:
-                    getattr(self, name).__exit__(None, None, None)
-            except Exception as e:  # pragma: no cover
-                errors.append(f"xdmf: {e}")
-            setattr(self, name, None)
+        if self._fields is not None:
+            errors += self._fields.close()
+            self._fields = None
         try:
             summ = self.summary()
         except Exception as e:  # pragma: no cover
@@ -514,7 +314,7 @@ class Recorder:
             summ[str(k)] = v
         summ = jsonio.clean(summ)
         if "json" in self.formats:
-            self.write_error = _write_summary(
+            self.write_error = write_summary(
                 self.outdir / SUMMARY, json.dumps(summ, indent=2, allow_nan=False) + "\n")
         return summ
 
@@ -582,8 +382,6 @@ def summarize_rows(rows, meta: dict, snapshots: list | None = None) -> dict:
     return out
 
 
-# --------------------------------------------------------------------------- output folder
-
 @contextlib.contextmanager
 def _whole_row():
     """A Ctrl-C that lands while one row is written waits until the row is whole."""
@@ -598,223 +396,3 @@ def _whole_row():
         signal.signal(signal.SIGINT, old)
         if caught and callable(old):
             old(*caught[0])             # Python's own handler raises KeyboardInterrupt
-
-
-class RecordError(ValueError):
-    """A record file that cannot be read (one line: file, line, problem, what is allowed)."""
-
-
-class OutputError(OSError):
-    """An output folder that cannot be written (one line naming the folder and why)."""
-
-
-class OutputLocked(OutputError):
-    """An output folder that another run holds (its lock names the pid and host)."""
-
-
-class RecordWriteError(OSError):
-    """A write of the record that failed during the run (a full disk, an I/O error)."""
-
-
-LOCK = ".taichi-skin.lock"
-SUMMARY_RESERVE = 64 * 1024   # bytes kept for summary.json so that a full disk cannot stop it
-
-
-def _file_above(outdir: Path) -> Path | None:
-    """outdir itself or the first of its parents that exists as something else than a folder."""
-    for p in (outdir, *outdir.parents):
-        if p.exists() or p.is_symlink():
-            return None if p.is_dir() else p
-    return None
-
-
-def claim_outdir(outdir) -> Path:
-    """Create ``outdir`` and take its lock before anything runs; returns the lock's path.
-
-    A folder that is a file, under a file, read-only or locked by a live run raises
-    OutputError / OutputLocked with a one-line message; a stale lock (its pid gone on this
-    host) is taken over."""
-    outdir = Path(outdir)
-    blocker = _file_above(outdir)
-    if blocker is not None:
-        where = "is a file" if blocker == outdir else f"is under the file {blocker}"
-        raise OutputError(f"{outdir}: output folder: {where}; allowed: a folder path "
-                          "(created if missing)")
-    try:
-        outdir.mkdir(parents=True, exist_ok=True)
-        return _take_lock(outdir / LOCK)
-    except OutputError:
-        raise
-    except OSError as e:
-        raise OutputError(f"{outdir}: output folder: cannot write there ({e.strerror}); "
-                          "allowed: a writable folder") from None
-
-
-def _lock_text() -> str:
-    return json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                       "since": time.strftime("%Y-%m-%d %H:%M:%S")}) + "\n"
-
-
-def _holder(lock: Path) -> dict:
-    try:
-        return json.loads(lock.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-
-
-def _alive(pid) -> bool:
-    """Whether pid runs on this host (a pid we may not signal runs too)."""
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, ValueError, TypeError, OverflowError):
-        return True
-    return True
-
-
-def _take_lock(lock: Path, retry: bool = True) -> Path:
-    try:
-        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-    except FileExistsError:
-        h = _holder(lock)
-        here = h.get("host") == socket.gethostname()
-        if retry and here and "pid" in h and not _alive(h["pid"]):
-            lock.unlink(missing_ok=True)           # stale: its run is gone
-            warnings.warn(f"{lock.parent}: output folder: took over the lock of pid {h['pid']} "
-                          f"on {h['host']} (that process is gone)", stacklevel=3)
-            return _take_lock(lock, retry=False)
-        who = (f"pid {h.get('pid', '?')} on {h.get('host', '?')} since {h.get('since', '?')}"
-               if h else "an unreadable lock")
-        raise OutputLocked(f"{lock.parent}: output folder: in use by {who}; allowed: another "
-                           f"--out, or wait for that run (remove {lock} if it is gone)") from None
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(_lock_text())
-    return lock
-
-
-def release_outdir(lock: Path | None) -> None:
-    """Remove the lock that claim_outdir took (only if it is still this process's)."""
-    if lock is not None and _holder(Path(lock)).get("pid") == os.getpid():
-        Path(lock).unlink(missing_ok=True)
-
-
-def reserve_summary(outdir) -> None:
-    """A summary.json saying "running", padded so that the final one fits in its place even
-    on a full disk (Recorder.close rewrites it in place when the atomic write fails)."""
-    head = json.dumps({"status": "running (or killed before it could say how it ended)"})
-    _atomic_write_text(Path(outdir) / SUMMARY, head + " " * (SUMMARY_RESERVE - len(head) - 1)
-                       + "\n")
-
-
-def _write_summary(path: Path, text: str) -> str | None:
-    """Write summary.json atomically, else in place over its reserve; the reason if neither."""
-    try:
-        _atomic_write_text(path, text)
-        return None
-    except OSError as e:
-        first = e
-    data = text.encode("utf-8")
-    try:
-        if not path.is_file() or path.stat().st_size < len(data):
-            raise first
-        with open(path, "r+b") as f:
-            f.write(data)
-            f.truncate(len(data))
-            f.flush()
-            os.fsync(f.fileno())
-        return None
-    except OSError as e:
-        return f"{path}: not written ({e.strerror or e})"
-
-
-def _timeseries_rows(path: Path):
-    """(header, [(line, fields)], torn line number or None) of timeseries.csv."""
-    if not path.is_file():
-        raise RecordError(f"{path}: missing; allowed: the {TIMESERIES} that a run writes")
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise RecordError(f"{path}: byte 0x{e.object[e.start]:02x} is not UTF-8 text; "
-                          f"allowed: the {TIMESERIES} that a run writes") from None
-    lines = text.split("\n")
-    if not text.strip():
-        raise RecordError(f"{path}: empty (0 bytes or blank); allowed: a header line and "
-                          "rows, as a run writes them")
-    torn = len(lines) if lines[-1] != "" else None   # no newline at the end: cut mid-write
-    body = lines[:-1]                                # the torn part is left out
-    header = next(csv.reader([body[0]])) if body else None
-    if header is None or "time_s" not in header:
-        raise RecordError(f"{path}:1: header: {'cut before its end' if not body else 'no time_s'}"
-                          "; allowed: the header line that a run writes")
-    rows = []
-    for n, line in enumerate(body[1:], start=2):
-        fields = next(csv.reader([line])) if line else []
-        if len(fields) != len(header):
-            raise RecordError(f"{path}:{n}: row: {len(fields)} fields, header has "
-                              f"{len(header)}; allowed: rows as a run writes them")
-        rows.append((n, fields))
-    return header, rows, torn
-
-
-def _column(path: Path, col: str, rows, j: int) -> np.ndarray:
-    """Column j as numbers (dr_iterations as integers), a bad value named with its line."""
-    kind = int if col == "dr_iterations" else float
-    out = np.empty(len(rows), dtype=np.int64 if kind is int else float)
-    for i, (n, fields) in enumerate(rows):
-        try:
-            out[i] = kind(fields[j])
-        except ValueError:
-            raise RecordError(f"{path}:{n}: column '{col}': {fields[j]!r} is not a number; "
-                              "allowed: numbers as a run writes them") from None
-    return out
-
-
-# --------------------------------------------------------------------------- readers
-
-def read_timeseries(outdir) -> dict:
-    """``timeseries.csv`` as ``{column: float array}`` plus ``"phase"``: list of str and
-    ``"probe_names"``: list of str (in column order). A torn last line (a run killed or a disk
-    full mid-write) is left out and named in ``"torn_line"``; any other fault is a RecordError."""
-    path = Path(outdir) / TIMESERIES
-    header, rows, torn = _timeseries_rows(path)
-    out: dict[str, Any] = {"torn_line": torn}
-    for j, col in enumerate(header):
-        vals = [r[j] for _, r in rows]
-        if col == "phase":
-            out[col] = vals
-        else:
-            out[col] = _column(path, col, rows, j)
-    out["probe_names"] = [c[len("uz_"):-len("_mm")] for c in header
-                          if c.startswith("uz_") and c.endswith("_mm")]
-    return out
-
-
-def read_summary(outdir) -> dict:
-    with open(Path(outdir) / SUMMARY, encoding="utf-8") as f:
-        return json.load(f)
-
-
-def read_lattice(outdir) -> dict:
-    """``lattice.npz`` as a dict of arrays (str metadata as Python str / lists)."""
-    with np.load(Path(outdir) / LATTICE_NPZ, allow_pickle=False) as z:
-        out = {k: z[k] for k in z.files}
-    for k in ("scene_name",):
-        if k in out:
-            out[k] = str(out[k])
-    for k in ("layer_names", "probe_names"):
-        if k in out:
-            out[k] = [str(s) for s in out[k]]
-    return out
-
-
-def read_snapshots(outdir) -> list[dict]:
-    """Every ``snapshots/*.npz``, sorted by time: dicts with label, t_s, u_m, cauchy_Pa, file."""
-    sdir = Path(outdir) / SNAPSHOT_DIR
-    snaps = []
-    for p in sorted(sdir.glob("*.npz")) if sdir.is_dir() else []:
-        with np.load(p, allow_pickle=False) as z:
-            snaps.append({"label": str(z["label"]), "t_s": float(z["t_s"]), "u_m": z["u_m"],
-                          "cauchy_Pa": z["cauchy_Pa"], "file": p.name, "stem": p.stem})
-    snaps.sort(key=lambda s: s["t_s"])
-    return snaps

@@ -34,6 +34,8 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
+from . import outdir as od  # noqa: E402
+from . import record_readers as rr  # noqa: E402
 from . import records  # noqa: E402
 
 __all__ = ["render_outputs"]
@@ -69,11 +71,11 @@ PROBE_COLOURS = ["#000000", "#d62728", "#ff7f0e", "#2ca02c", "#1f77b4", "#9467bd
 def _load(outdir: Path) -> dict:
     data: dict[str, Any] = {"ts": None, "lat": None, "summary": None, "snaps": []}
     data["ts"], data["ts_note"] = _timeseries_or_note(outdir)
-    if (outdir / records.LATTICE_NPZ).exists():
-        data["lat"] = _readable(records.read_lattice, outdir, records.LATTICE_NPZ)
-    if (outdir / records.SUMMARY).exists():
-        data["summary"] = _readable(records.read_summary, outdir, records.SUMMARY)
-    data["snaps"] = _readable(records.read_snapshots, outdir, records.SNAPSHOT_DIR) or []
+    if (outdir / od.LATTICE_NPZ).exists():
+        data["lat"] = _readable(rr.read_lattice, outdir, od.LATTICE_NPZ)
+    if (outdir / od.SUMMARY).exists():
+        data["summary"] = _readable(rr.read_summary, outdir, od.SUMMARY)
+    data["snaps"] = _readable(rr.read_snapshots, outdir, od.SNAPSHOT_DIR) or []
     summ, lat = data["summary"] or {}, data["lat"] or {}
     data["scene"] = (summ.get("scene") or lat.get("scene_name") or outdir.name) + _ending(summ)
     probes = summ.get("probes") or {}
@@ -105,10 +107,10 @@ def _readable(read, outdir: Path, name: str):
 def _timeseries_or_note(outdir: Path):
     """(time series or None, why the time-series pictures are left out or what was dropped)."""
     try:
-        ts = records.read_timeseries(outdir)
-    except records.RecordError as e:
+        ts = rr.read_timeseries(outdir)
+    except rr.RecordError as e:
         return None, str(e)
-    path = outdir / records.TIMESERIES
+    path = outdir / od.TIMESERIES
     if not len(ts.get("time_s", [])):
         return None, f"{path}: header only, no rows; allowed: rows as a run writes them"
     if not ts["probe_names"]:

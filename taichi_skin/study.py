@@ -30,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import jsonio, records
+from . import jsonio
+from .outdir import SUMMARY
+from .record_readers import read_summary
 from .paper import targets
 from .lattice_presets import LOOP_LATTICE
 from .scene import load_scene
@@ -69,7 +71,7 @@ class StudyProgress:
 def _reusable(outdir: Path, scene) -> dict | None:
     """The summary of a finished run of exactly this scene, else None."""
     try:
-        s = records.read_summary(outdir)
+        s = read_summary(outdir)
     except (OSError, ValueError):
         return None
     if s.get("status") != "ok" or s.get("study_scene") != _scene_key(scene):
@@ -98,10 +100,10 @@ def full_run(name: str, overrides: dict, lattice: str, outdir: Path, fresh: bool
     if outdir.exists():
         shutil.rmtree(outdir)
     res = run(scene, out=outdir, quiet=quiet)
-    summary = records.read_summary(outdir)
+    summary = read_summary(outdir)
     summary["study_scene"] = _scene_key(scene)
     summary["wall_time_s"] = res.wall_s
-    jsonio.write(outdir / records.SUMMARY, summary, indent=1)
+    jsonio.write(outdir / SUMMARY, summary, indent=1)
     if res.status != "ok":
         raise RuntimeError(f"{name}: {res.status}")
     return summary

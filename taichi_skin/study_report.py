@@ -14,7 +14,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import jsonio, records  # noqa: E402
+from . import jsonio  # noqa: E402
+from .record_readers import read_timeseries  # noqa: E402
 from .render import PROBE_COLOURS, STYLE  # noqa: E402
 from .study_plan import DWELLS, SUBJECTS, dwell_tag, paper_key, scene_name  # noqa: E402
 
@@ -31,7 +32,7 @@ def _pct(x, digits=1):
 
 
 def _ts(res, out, name):
-    return records.read_timeseries(Path(out) / "runs" / name)
+    return read_timeseries(Path(out) / "runs" / name)
 
 
 def _felupe(name):

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_skin import records
+from taichi_skin import outdir, record_readers, records
 from taichi_skin.cli import (EXIT_INTERRUPTED, EXIT_LOCKED, EXIT_NOT_OK, EXIT_OK, EXIT_OUTPUT,
                              EXIT_WRITE, main)
 
@@ -60,7 +60,7 @@ def _sigint():
 
 
 def _rows(out: Path):
-    return records.read_timeseries(out)["time_s"]
+    return record_readers.read_timeseries(out)["time_s"]
 
 
 # --- Ctrl-C ---------------------------------------------------------------------------------------
@@ -86,7 +86,7 @@ def test_sigint(here, monkeypatch, capsys, when, status, rows):
     else:
         assert err.strip() == f"fault: {status}; {rows - 1} steps recorded in out (summary.json " \
                               "says so)"
-    assert not (here / "out" / records.LOCK).exists()      # the lock is given back
+    assert not (here / "out" / outdir.LOCK).exists()      # the lock is given back
     assert {p.name for p in here.iterdir()} == {"scene.toml", "out"}   # nothing outside out/
 
 
@@ -174,7 +174,7 @@ def test_full_disk(here, monkeypatch, capsys):
     assert summ["n_steps"] >= 4
 
 
-_HOLD = ("import sys; from taichi_skin.records import claim_outdir; claim_outdir(sys.argv[1]); "
+_HOLD = ("import sys; from taichi_skin.outdir import claim_outdir; claim_outdir(sys.argv[1]); "
          "print('held', flush=True); sys.stdin.readline()")
 
 
@@ -223,7 +223,7 @@ def test_real_ctrl_c_and_a_second_run_into_its_folder(here, capsys):
     assert "max deflection" not in out
     assert p_err.strip().splitlines()[-1] == (f"fault: {summ['status']}; {len(t) - 1} steps "
                                               "recorded in out (summary.json says so)")
-    assert not (here / "out" / records.LOCK).exists()
+    assert not (here / "out" / outdir.LOCK).exists()
 
 
 def test_a_stale_lock_is_taken_over(here):
@@ -233,15 +233,15 @@ def test_a_stale_lock_is_taken_over(here):
     holder = subprocess.Popen([sys.executable, "-c", _HOLD, "out"], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True, env=env)
     assert holder.stdout.readline().strip() == "held"
-    with pytest.raises(records.OutputLocked, match=f"in use by pid {holder.pid} on "):
-        records.claim_outdir(here / "out")                  # alive: refused
+    with pytest.raises(outdir.OutputLocked, match=f"in use by pid {holder.pid} on "):
+        outdir.claim_outdir(here / "out")                  # alive: refused
     holder.communicate("\n", timeout=30)                    # it exits without releasing
-    host = json.loads((here / "out" / records.LOCK).read_text())["host"]
+    host = json.loads((here / "out" / outdir.LOCK).read_text())["host"]
     with pytest.warns(UserWarning, match=f"took over the lock of pid {holder.pid} on {host} "
                       r"\(that process is gone\)"):
-        lock = records.claim_outdir(here / "out")
+        lock = outdir.claim_outdir(here / "out")
     assert json.loads(lock.read_text())["pid"] == os.getpid()
-    records.release_outdir(lock)
+    outdir.release_outdir(lock)
     assert not lock.exists()
 
 

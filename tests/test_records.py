@@ -11,8 +11,9 @@ from types import SimpleNamespace as NS
 import numpy as np
 import pytest
 
-from taichi_skin import records
-from taichi_skin.records import Recorder, cycle_gap, hysteresis_area, read_summary, read_timeseries
+from taichi_skin import record_readers
+from taichi_skin.record_readers import read_summary, read_timeseries
+from taichi_skin.records import Recorder, cycle_gap, hysteresis_area
 
 PROBES = ["top_SC", "mid_SC", "SC_VE", "VE_DE", "mid_DE", "DE_HY", "mid_HY"]
 DEPTHS = [0.0, 0.005, 0.01, 0.11, 0.61, 1.11, 6.11]
@@ -207,10 +208,10 @@ def test_fields_xdmf_and_snapshots_read_back(recorded):
     np.testing.assert_allclose(tens[:, 2, 1], 1.0)
     np.testing.assert_allclose(cd["mean_stress_Pa"][0], c[:, :3].mean(axis=1))
     np.testing.assert_array_equal(cd["layer_id"][0], lat.cell_layer_id)
-    snaps = records.read_snapshots(out)
+    snaps = record_readers.read_snapshots(out)
     assert [s["label"] for s in snaps] == ["end_ramp", "end dwell", "end_return"]
     np.testing.assert_allclose(snaps[1]["u_m"], u)
-    lz = records.read_lattice(out)
+    lz = record_readers.read_lattice(out)
     np.testing.assert_array_equal(lz["hexes"], lat.hexes)
     np.testing.assert_allclose(lz["z_m"], lat.z_m)
     assert lz["probe_names"] == PROBES
