@@ -16,7 +16,7 @@ import numpy as np  # noqa: E402
 
 from . import jsonio  # noqa: E402
 from .record_readers import read_timeseries  # noqa: E402
-from .render import PROBE_COLOURS, STYLE  # noqa: E402
+from .render.style import PROBE_COLOURS, STYLE  # noqa: E402
 from .study_plan import DWELLS, SUBJECTS, dwell_tag, paper_key, scene_name  # noqa: E402
 
 DWELL_COLOURS = ["#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#444444"]
