@@ -18,7 +18,8 @@ import numpy as np
 
 import taichi_skin
 from taichi_skin import diagnose as dg
-from taichi_skin.measurements import Measurement, Protocol, synth_noise
+from taichi_skin.curves import synth_noise
+from taichi_skin.measurements import Measurement, Protocol
 from taichi_skin.scene_overrides import apply_overrides
 from taichi_skin.simulate import Simulation
 

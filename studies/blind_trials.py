@@ -55,7 +55,8 @@ sys.path.insert(0, str(ROOT))
 
 import taichi_skin  # noqa: E402
 from taichi_skin import diagnose as dg  # noqa: E402
-from taichi_skin.measurements import Measurement, Protocol, synth_noise  # noqa: E402
+from taichi_skin.curves import synth_noise  # noqa: E402
+from taichi_skin.measurements import Measurement, Protocol  # noqa: E402
 
 OUT = ROOT / "outputs" / "blind_trials"
 YOUNG = ROOT / "scenes" / "young_in_vivo.toml"
@@ -196,7 +197,7 @@ def measurement(u, trial) -> Measurement:
 def spike_score(m, trial) -> str:
     """'found/injected' spike samples left out by the screening, and '+k' samples wrongly
     taken for spikes (none is right on a clean record)."""
-    from taichi_skin.measurements import screen_spikes
+    from taichi_skin.spikes import screen_spikes
     flagged = {round(float(t), 6) for t in screen_spikes(m, drop=False).spikes["time_s"]}
     true = {round(float(T[i + k]), 6) for i, n, _ in trial.get("spikes", []) for k in range(n)}
     extra = len(flagged - true)

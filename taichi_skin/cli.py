@@ -134,7 +134,8 @@ def _model_run(scene, quiet=True):
 
 
 def cmd_synth(args):
-    from .measurements import check_noise_corr, synth_noise, write_measurement
+    from .curves import check_noise_corr, synth_noise
+    from .measurements import write_measurement
     try:                                  # before the model run, not after it
         check_noise_corr(args.noise_corr, "--noise-corr")
     except ValueError as exc:
@@ -160,7 +161,8 @@ def cmd_synth(args):
 def _read_data(args, paths=None, say=True):
     """The measurements named on the command line, screened for isolated spikes (left out
     unless --keep-spikes; a line for each record that has any)."""
-    from .measurements import read_measurements, spikes_words
+    from .measurements import read_measurements
+    from .spikes import spikes_words
     ms = read_measurements(args.data if paths is None else paths,
                            drop_spikes=not args.keep_spikes)
     for m in ms:
@@ -394,7 +396,7 @@ def build_parser():
     def keep_spikes(q):
         q.add_argument("--keep-spikes", action="store_true",
                        help="keep the isolated laser spikes in the data (default: left out "
-                            "and listed; measurements.find_spikes)")
+                            "and listed; spikes.find_spikes)")
 
     q = sub.add_parser("run", help="run a scene and write outputs/<scene>/")
     common(q)

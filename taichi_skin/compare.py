@@ -12,14 +12,14 @@ import numpy as np
 from scipy import stats
 
 from . import jsonio
-from .measurements import noise_from_second_differences
+from .spikes import noise_from_second_differences
 
 PHASES = ("ramp", "dwell", "return")
 NOISE_ESTIMATOR = "MAD of second differences of the data / sqrt(6)"
 
 
 def estimate_noise(u) -> float:
-    """White-noise std of a smooth curve plus noise (see measurements.noise_from_second_differences)."""
+    """White-noise std of a smooth curve plus noise (see spikes.noise_from_second_differences)."""
     return noise_from_second_differences(u)
 
 

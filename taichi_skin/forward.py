@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from . import compare as cmp
-from .measurements import Measurement, read_measurements, screen_spikes
+from .measurements import Measurement, read_measurements
+from .spikes import screen_spikes
 from .scene_schema import Scene
 
 NOISE_FLOOR_REL = 1e-6             # noise-free (synthetic) data: sigma = 1e-6 x peak

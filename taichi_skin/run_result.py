@@ -34,8 +34,8 @@ class RunResult:
 
     def deflection_at(self, t, curve=None):
         """The deflection (or `curve`, one value per step) at times t: a monotone cubic within
-        each phase (measurements.resample_model); before the ramp the skin is at rest."""
-        from .measurements import resample_model
+        each phase (curves.resample_model); before the ramp the skin is at rest."""
+        from .curves import resample_model
         t = np.atleast_1d(np.asarray(t, float))
         tt, u, ph = self.time_s, self.deflection_m if curve is None else curve, list(self.phase)
         if t.min() < tt[0]:

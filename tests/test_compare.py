@@ -6,7 +6,8 @@ import pytest
 
 from taichi_skin.compare import (estimate_noise, metrics, phase_of, plot_compare,
                                  structure_test, write_metrics)
-from taichi_skin.measurements import Protocol, synth_noise
+from taichi_skin.curves import synth_noise
+from taichi_skin.measurements import Protocol
 
 PROTOCOL = Protocol(9.1, 1.0, 14.0, 20.0)
 T = np.arange(0.0, 24.1 + 1e-9, 0.01)  # 100 Hz over the in vivo protocol

@@ -4,9 +4,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from taichi_skin.measurements import (MeasurementError, Measurement, Protocol, detect_onset,
-                                      read_measurement, read_measurements, resample_model,
-                                      synth_noise, write_measurement)
+from taichi_skin.curves import detect_onset, resample_model, synth_noise
+from taichi_skin.measurements import (MeasurementError, Measurement, Protocol, read_measurement,
+                                      read_measurements, write_measurement)
 
 DATA = Path(__file__).parent / "data" / "measurements"
 GOOD = "time_s,deflection_mm\n0.0,0.0\n0.5,0.1\n1.0,0.2\n"
@@ -207,7 +207,7 @@ def test_cubic_read_of_long_steps_keeps_the_kink_and_the_jump():
     monotone cubic is several times closer to the true curve than straight lines, the jump is
     read linearly, and on the paper's 1 s return steps (the whole relaxation inside one step)
     it does not overshoot the step values."""
-    from taichi_skin.measurements import smooth_segments
+    from taichi_skin.curves import smooth_segments
     tau, ramp = 0.15, 2.0
 
     def true(t, rel):
@@ -263,7 +263,7 @@ def _creep(t, lag_s=0.0):
 def test_no_spikes_in_clean_records():
     """Noise-free, white (0.2-2 um), AR(1) (lag-1 0.6, 0.9), quantised to 1 um, a pulse, a
     valve-lagged release, 1 kHz sampling: nothing is taken for a spike."""
-    from taichi_skin.measurements import find_spikes
+    from taichi_skin.spikes import find_spikes
     t1k = np.round(np.arange(0.0, 6.0 + 1e-9, 0.001), 10)
     cases = [("noise-free", T6, _creep(T6)), ("noise-free lag", T6, _creep(T6, 0.03))]
     for seed in range(5):
@@ -283,7 +283,7 @@ def test_no_spikes_in_clean_records():
 def test_spikes_found_features_kept():
     """Runs of 1-3 samples, up or down, on the ramp, the dwell and the return are found; a
     decaying ringing after the release and a 10-sample dropout are features, not spikes."""
-    from taichi_skin.measurements import find_spikes
+    from taichi_skin.spikes import find_spikes
     y = synth_noise(_creep(T6), T6, 0.5, 0.0, 3)
     where = {50: 1, 120: 2, 250: 1, 330: 3, 420: 1, 560: 2}       # first sample: run length
     spiked = y.copy()
@@ -309,7 +309,7 @@ def test_spikes_close_together_are_found():
     a 3-sample run of -74 um and, 10 samples on, a single sample of -43 um, both kept before
     as a 'cluster', which spoiled the fit), are found; the ringing beside them is kept
     (test_spikes_found_features_kept)."""
-    from taichi_skin.measurements import find_spikes
+    from taichi_skin.spikes import find_spikes
     for seed, (gap, signs) in enumerate([(10, (-1, -1)), (11, (1, -1)), (12, (-1, 1))]):
         u = synth_noise(_creep(T6), T6, 0.5, 0.0, seed)
         u[61:64] += signs[0] * 30e-6
@@ -326,7 +326,7 @@ def test_spikes_on_a_steep_slope_are_found():
     direction the curve moves: monotone there, so the running median alone passes them (the
     detector before the chord test missed all four). Found, five noise draws; the lagged
     release beside them is not marked."""
-    from taichi_skin.measurements import find_spikes
+    from taichi_skin.spikes import find_spikes
     where = {170: (3, 1), 190: (2, 1), 312: (2, -1), 330: (3, -1)}   # run length, sign
     for seed in range(5):
         u = synth_noise(_creep(T6, 0.03), T6, 0.5, 0.0, seed)
@@ -341,7 +341,7 @@ def test_spikes_on_a_steep_slope_are_found():
 def test_screen_spikes_drops_lists_and_keeps(tmp_path):
     """screen_spikes leaves the spikes out of every column and lists them; drop=False keeps
     them listed; a screened record is not screened again; a CSV is screened when read."""
-    from taichi_skin.measurements import screen_spikes, spikes_words
+    from taichi_skin.spikes import screen_spikes, spikes_words
     y = synth_noise(_creep(T6), T6, 0.5, 0.0, 4)
     y[[100, 400]] += [30e-6, -25e-6]
     m = Measurement("s", "<s>", T6.copy(), y, flux_nl_min=np.full(T6.size, 5.0),
@@ -365,7 +365,7 @@ def test_screen_spikes_drops_lists_and_keeps(tmp_path):
 
 def test_heavy_tails_are_not_dropped_as_spikes():
     """More than 5 % of the samples standing out is heavy-tailed noise: kept, and said."""
-    from taichi_skin.measurements import screen_spikes, spikes_words
+    from taichi_skin.spikes import screen_spikes, spikes_words
     y = synth_noise(_creep(T6), T6, 0.5, 0.0, 5)
     idx = np.arange(10, 590, 15)                      # 39 of 601 samples, 6.5 %
     y[idx] += 20e-6 * (-1.0) ** np.arange(idx.size)
