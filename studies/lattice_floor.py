@@ -3,7 +3,7 @@ finer one once the free parameters absorb what they can.
 
     python studies/lattice_floor.py [--lattice axi_converged] [--protocols young elderly dwell10]
 
-For each protocol the next finer preset of the same geometry (scene.FINER_PRESET) computes the
+For each protocol the next finer preset of the same geometry (lattice_presets.FINER_PRESET) computes the
 "measured" curve (no noise, 100 Hz); the loop's lattice is then fitted to it (fit.py, the free
 parameters HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s, started from the true values). The RMS
 misfit after the refit is the floor a diagnosis would read as physics; the parameter shifts are

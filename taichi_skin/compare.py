@@ -1,7 +1,7 @@
 """Model against measurement: misfit metrics, a noise-or-structure test of the residual, plots.
 
 Pure numpy/scipy on arrays (SI: seconds, metres); the model curve must already be sampled at
-the measured times (`measurements.resample_model`). See docs/measurements.md.
+the measured times (`curves.resample_model`). See docs/measurements.md.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The record of a run, written into ``outputs/<scene>/`` as it goes (probes, cycles, fields),
 so that whatever was computed survives a crash or a kill, and the summary's numbers.
 
-Nothing here runs a solve, imports taichi or draws a picture (``render.py`` draws from these
+Nothing here runs a solve, imports taichi or draws a picture (``render/`` draws from these
 files alone). The folder's lock and atomic writes are ``outdir.py``'s, the XDMF series
 ``xdmf.py``'s, reading the files back ``record_readers.py``'s.
 

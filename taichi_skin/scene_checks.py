@@ -1,17 +1,13 @@
-"""Validating a scene: typed reads of raw TOML values, the checks of every section, and
-`scene_from_dict`, which builds the Scene from a merged raw dict.
+"""Validating a scene: the rules of every section and `scene_from_dict`, which builds the Scene
+from a merged raw dict.
 
 Every problem raises `SceneError` with one line `<source>: <dotted.key>: <problem>; allowed:
-<...>`; list elements are named `key[i]` in messages (`effects[0].kind`). The helpers here are
-public so that the reader (`scene`) and the overrides (`scene_overrides`) check values with the
-same rules and the same words. TOML has no null: `eta_v_MPa_s = "tau_d"` spells the default
-None (tau_v = tau_d), so a file can undo a parent's eta_v.
+<...>` (`scene_values`); list elements are named `key[i]` in messages (`effects[0].kind`). The
+section readers and checks are public so that the overrides (`scene_overrides`) check a
+changed value by the same rule as a file's. TOML has no null: `eta_v_MPa_s = "tau_d"` spells
+the default None (tau_v = tau_d), so a file can undo a parent's eta_v.
 """
-import copy
 import math
-import types
-import typing
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +15,9 @@ import numpy as np
 from .lattice_presets import (GEOMETRIES, LATTICE_PRESET_NAMES, LATTICE_PRESETS,
                               preset_geometry)
 from .scene_schema import (EffectSpec, Jet, Layer, LatticeSpec, Outputs, Probes, Scene,
-                           SceneError, Schedule, Solver, default_probes, layer_bounds_mm,
-                           z_nodes_mm)
+                           Schedule, Solver, default_probes, layer_bounds_mm, z_nodes_mm)
+from .scene_values import (as_table, check, check_choice, check_range, coerce, fail,
+                           no_unknown, read_section, show)
 
 PROFILES = ("gaussian",)
 WIDTH_CONVENTIONS = ("a", "sigma")
@@ -40,98 +37,41 @@ LAYER_KEYS = ("thickness_mm", *MATERIAL_KEYS)
 LATTICE_KEYS = ("preset", "nx", "ny", "dx0_mm", "cells_z", "hy_growth")
 DX0_MIN_MM = 1e-3
 PROBE_TOL_MM = 1e-6  # a probe must sit within 1 nm of a node depth
-NUMBER = "a number (int or float; bool is not a number)"
 
 
-# --- errors and typed reads ----------------------------------------------------------------------
-
-def fail(src: str, key: str, problem: str, allowed: str):
-    msg = f"{src}: {key}: {problem}; allowed: {allowed}"
-    raise SceneError(" ".join(msg.split()))  # one line, whatever the values contain
+def _float(v, key, src) -> float:
+    return coerce(v, float, key, src)
 
 
-def show(v) -> str:
-    s = repr(v)
-    return s if len(s) <= 60 else s[:57] + "..."
+def _int(v, key, src) -> int:
+    return coerce(v, int, key, src)
 
 
-def _join(prefix: str, key) -> str:
-    return f"{prefix}.{key}" if prefix else str(key)
-
-
-def check(ok: bool, src: str, key: str, problem: str, allowed: str):
-    if not ok:
-        fail(src, key, problem, allowed)
-
-
-def check_range(ok: bool, src: str, key: str, value, allowed: str):
-    check(ok, src, key, f"{value} is out of range", allowed)
-
-
-def as_float(v, key, src) -> float:
-    check(isinstance(v, (int, float)) and not isinstance(v, bool), src, key,
-          f"expected a number, got {show(v)}", NUMBER)
-    check(not math.isnan(v), src, key, "nan is not a value", NUMBER)
-    return float(v)
-
-
-def as_int(v, key, src) -> int:
-    check(isinstance(v, int) and not isinstance(v, bool), src, key,
-          f"expected an integer, got {show(v)}", "an integer")
-    return v
-
-
-def as_str(v, key, src) -> str:
-    check(isinstance(v, str), src, key, f"expected a string, got {show(v)}", "a string")
-    return v
-
-
-def as_bool(v, key, src) -> bool:
-    check(isinstance(v, bool), src, key, f"expected true or false, got {show(v)}", "true, false")
-    return v
-
-
-def as_table(v, key, src) -> dict:
-    check(isinstance(v, dict), src, key, f"expected a table, got {show(v)}", "a TOML table")
-    return v
-
-
-def no_unknown(tbl: dict, allowed, prefix: str, src: str):
-    for k in tbl:
-        check(k in allowed, src, _join(prefix, k), "unknown key", ", ".join(allowed))
-
-
-def coerce(v, hint, key, src):
-    """Check v against a dataclass field's type hint; ints become floats where floats belong."""
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):  # "X | None": TOML has no null
-        hint = next(a for a in typing.get_args(hint) if a is not type(None))
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (list, tuple):
-        check(isinstance(v, (list, tuple)), src, key, f"expected an array, got {show(v)}",
-              "an array")
-        if origin is tuple:
-            check(len(v) == len(args), src, key, f"expected {len(args)} values, got {len(v)}",
-                  f"an array of {len(args)} values")
-            return tuple(coerce(x, a, f"{key}[{i}]", src) for i, (x, a) in enumerate(zip(v, args)))
-        return [coerce(x, args[0], f"{key}[{i}]", src) for i, x in enumerate(v)]
-    return {float: as_float, int: as_int, str: as_str, bool: as_bool}[hint](v, key, src)
-
-
-def check_choice(v: str, choices, key, src):
-    check(v in choices, src, key, f"unknown value {show(v)}", ", ".join(choices))
-
-
-def read_section(raw: dict, key: str, cls, src: str):
-    """Build dataclass cls from table raw[key]: defaults for absent keys, no unknown keys."""
-    tbl = as_table(raw.get(key, {}), key, src)
-    hints = {f.name: f.type for f in fields(cls)}
-    no_unknown(tbl, tuple(hints), key, src)
-    return cls(**{k: coerce(v, hints[k], f"{key}.{k}", src) for k, v in tbl.items()})
+def _str(v, key, src) -> str:
+    return coerce(v, str, key, src)
 
 
 # --- sections --------------------------------------------------------------------------------
 
 def read_rev(raw, src) -> tuple[list[str], tuple[float, float], float | None]:
+    """The [rev] table: layer names, the lateral size and the depth if given.
+
+    Parameters
+    ----------
+    raw : dict
+        The merged raw scene.
+    src : str
+        The scene's source, named first in a message.
+
+    Returns
+    -------
+    names : list of str
+        The layers, top to bottom.
+    size_xy : tuple of float
+        The lateral size (mm).
+    size_z : float or None
+        rev.size_mm[2], which must equal the layers' sum, or None.
+    """
     check("rev" in raw, src, "rev", "missing", "a [rev] table with size_mm and layers")
     tbl = as_table(raw["rev"], "rev", src)
     no_unknown(tbl, ("size_mm", "layers", "geometry"), "rev", src)
@@ -153,12 +93,27 @@ def read_rev(raw, src) -> tuple[list[str], tuple[float, float], float | None]:
 
 def read_geometry(raw, preset: str, src) -> str:
     """rev.geometry: the preset's geometry unless given; a named preset of the other
-    geometry is refused (custom lattices take rev.geometry, default quarter)."""
+    geometry is refused (custom lattices take rev.geometry, default quarter).
+
+    Parameters
+    ----------
+    raw : dict
+        The merged raw scene (its [rev] table).
+    preset : str
+        lattice.preset.
+    src : str
+        The scene's source, named first in a message.
+
+    Returns
+    -------
+    str
+        "quarter" or "axisymmetric".
+    """
     made_for = preset_geometry(preset)
     given = raw["rev"].get("geometry")
     if given is None:
         return made_for or "quarter"
-    geometry = as_str(given, "rev.geometry", src)
+    geometry = _str(given, "rev.geometry", src)
     check_choice(geometry, GEOMETRIES, "rev.geometry", src)
     if made_for is not None and made_for != geometry:
         fits = [p for p in LATTICE_PRESETS if preset_geometry(p) == geometry]
@@ -173,7 +128,7 @@ def _check_layer_names(raw, names, src):
     said at rev.layers (else it would surface later as a missing cell count)."""
     tables = raw.get("layers", {})
     if not isinstance(tables, dict):
-        return                                   # read_layers says what is wrong with it
+        return                                   # _layers says what is wrong with it
     orphans = [k for k in tables if k not in names]
     for i, n in enumerate(names):
         check(n in tables or not orphans, src, f"rev.layers[{i}]",
@@ -183,24 +138,41 @@ def _check_layer_names(raw, names, src):
 
 
 def lattice_spec(raw, names, size_xy, src) -> LatticeSpec:
+    """The [lattice] table: the preset's values, any key given overriding them.
+
+    Parameters
+    ----------
+    raw : dict
+        The merged raw scene.
+    names : list of str
+        The layers (rev.layers): every one needs a cell count.
+    size_xy : tuple of float
+        The lateral size (mm), which bounds dx0_mm.
+    src : str
+        The scene's source, named first in a message.
+
+    Returns
+    -------
+    LatticeSpec
+    """
     tbl = as_table(raw.get("lattice", {}), "lattice", src)
     no_unknown(tbl, LATTICE_KEYS, "lattice", src)
-    preset = as_str(tbl.get("preset", "standard"), "lattice.preset", src)
+    preset = _str(tbl.get("preset", "standard"), "lattice.preset", src)
     check_choice(preset, LATTICE_PRESET_NAMES, "lattice.preset", src)
     base = LATTICE_PRESETS.get(preset, {})
     if preset == "custom":
         for k in ("nx", "dx0_mm", "cells_z"):
             check(k in tbl, src, f"lattice.{k}", "missing (preset custom)",
                   "nx, dx0_mm and cells_z set explicitly")
-    nx = as_int(tbl.get("nx", base.get("nx")), "lattice.nx", src)
-    ny = as_int(tbl.get("ny", nx), "lattice.ny", src)
+    nx = _int(tbl.get("nx", base.get("nx")), "lattice.nx", src)
+    ny = _int(tbl.get("ny", nx), "lattice.ny", src)
     for k, n in (("nx", nx), ("ny", ny)):
         check(n >= 1, src, f"lattice.{k}", f"{n} cells", "an integer >= 1")
-    dx0 = as_float(tbl.get("dx0_mm", base.get("dx0_mm")), "lattice.dx0_mm", src)
+    dx0 = _float(tbl.get("dx0_mm", base.get("dx0_mm")), "lattice.dx0_mm", src)
     dx_max = min(size_xy[0] / nx, size_xy[1] / ny)  # grading only coarsens away from the axis
     check(DX0_MIN_MM <= dx0 <= dx_max, src, "lattice.dx0_mm", f"{dx0} mm",
           f"{DX0_MIN_MM} to {dx_max:.6g} mm (quarter size / cells)")
-    growth = as_float(tbl.get("hy_growth", base.get("hy_growth", 1.0)), "lattice.hy_growth", src)
+    growth = _float(tbl.get("hy_growth", base.get("hy_growth", 1.0)), "lattice.hy_growth", src)
     check_range(1.0 <= growth < math.inf, src, "lattice.hy_growth", growth, "a ratio >= 1")
     return LatticeSpec(preset, nx, ny, dx0, _cells_z(tbl, base, names, src), growth)
 
@@ -213,7 +185,7 @@ def _cells_z(tbl, base, names, src) -> dict[str, int]:
     for n in names:
         key = f"lattice.cells_z.{n}"
         check(n in merged, src, key, "missing", "a cell count for every layer of rev.layers")
-        cells[n] = as_int(merged[n], key, src)
+        cells[n] = _int(merged[n], key, src)
         check(cells[n] >= 1, src, key, f"{cells[n]} cells", "an integer >= 1")
     # the middles of the 1st and 3rd layers carry default probes; the last one has two halves
     for i in sorted({0, 2, len(names) - 1} & set(range(len(names)))):
@@ -223,7 +195,7 @@ def _cells_z(tbl, base, names, src) -> dict[str, int]:
     return cells
 
 
-def read_layers(raw, names, cells, src) -> list[Layer]:
+def _layers(raw, names, cells, src) -> list[Layer]:
     material = as_table(raw.get("material", {}), "material", src)
     no_unknown(material, MATERIAL_KEYS, "material", src)
     tables = as_table(raw.get("layers", {}), "layers", src)
@@ -235,11 +207,11 @@ def read_layers(raw, names, cells, src) -> list[Layer]:
               f"a [layers.{n}] table with thickness_mm")
         own = as_table(tables[n], f"layers.{n}", src)
         no_unknown(own, LAYER_KEYS, f"layers.{n}", src)
-        layers.append(read_layer(n, own, material, cells[n], src))
+        layers.append(_layer(n, own, material, cells[n], src))
     return layers
 
 
-def read_layer(name, own, material, cells, src) -> Layer:
+def _layer(name, own, material, cells, src) -> Layer:
     """Layer `name` from its own table, [material] filling what it leaves out."""
     def get(k, required=True):
         key = f"layers.{name}.{k}" if k in own or k not in material else f"material.{k}"
@@ -275,10 +247,10 @@ def layer_value(k: str, v, key: str, src: str) -> float | None:
     if k == "eta_v_MPa_s":
         if v is None or v == "tau_d":  # "tau_d": the TOML spelling of None
             return None
-        x = as_float(v, key, src)
+        x = _float(v, key, src)
         check_range(x > 0, src, key, x, '> 0, inf, or "tau_d" (the default, tau_v = tau_d)')
         return x
-    x = as_float(v, key, src)
+    x = _float(v, key, src)
     if k == "nu":
         check_range(0 <= x < 0.5, src, key, x, "0 <= nu < 0.5")
     else:
@@ -289,6 +261,15 @@ def layer_value(k: str, v, key: str, src: str) -> float | None:
 
 
 def check_jet(j: Jet, src):
+    """Refuse a jet value out of its range or an unknown profile or width convention.
+
+    Parameters
+    ----------
+    j : Jet
+        The jet.
+    src : str
+        The scene's source, named first in a message.
+    """
     for k in ("flux_nl_min", "nozzle_diameter_mm", "standoff_mm", "rho_n_kg_m3", "width_mm"):
         v = getattr(j, k)
         check_range(0 < v < math.inf, src, f"jet.{k}", v, "a positive finite number")
@@ -301,6 +282,15 @@ def check_jet(j: Jet, src):
 
 
 def check_schedule(s: Schedule, src):
+    """Refuse schedule values out of range, an unknown ramp shape, a bad ramp table.
+
+    Parameters
+    ----------
+    s : Schedule
+        The schedule.
+    src : str
+        The scene's source, named first in a message.
+    """
     check_range(0 < s.ramp_s < math.inf, src, "schedule.ramp_s", s.ramp_s, "> 0")
     for k in ("dwell_s", "return_s"):
         v = getattr(s, k)
@@ -340,6 +330,17 @@ def _check_ramp_table(s: Schedule, src):
 
 
 def check_outputs(o: Outputs, s: Schedule, src):
+    """Refuse unknown or repeated formats and snapshot times outside the schedule.
+
+    Parameters
+    ----------
+    o : Outputs
+        The outputs.
+    s : Schedule
+        The schedule the snapshot times must lie in.
+    src : str
+        The scene's source, named first in a message.
+    """
     check(o.directory != "", src, "outputs.directory", "empty", "a directory path")
     for i, f in enumerate(o.formats):
         check_choice(f, FORMATS, f"outputs.formats[{i}]", src)
@@ -352,6 +353,15 @@ def check_outputs(o: Outputs, s: Schedule, src):
 
 
 def check_solver(v: Solver, src):
+    """Refuse solver values out of range and unknown choices.
+
+    Parameters
+    ----------
+    v : Solver
+        The solver settings.
+    src : str
+        The scene's source, named first in a message.
+    """
     check_range(0 < v.tolerance < 1, src, "solver.tolerance", v.tolerance, "0 < tolerance < 1")
     check_range(0 < v.residual_floor_N < math.inf, src, "solver.residual_floor_N",
                 v.residual_floor_N, "> 0")
@@ -370,6 +380,23 @@ def check_solver(v: Solver, src):
 
 
 def read_probes(raw, layers: list[Layer], hy_growth, src) -> Probes:
+    """The [probes] table (the paper's seven when absent), each probe on a node depth.
+
+    Parameters
+    ----------
+    raw : dict
+        The merged raw scene.
+    layers : list of Layer
+        The layers (their thicknesses and cells give the node depths).
+    hy_growth : float
+        lattice.hy_growth.
+    src : str
+        The scene's source, named first in a message.
+
+    Returns
+    -------
+    Probes
+    """
     tbl = as_table(raw.get("probes", {}), "probes", src)
     no_unknown(tbl, ("names", "depth_mm"), "probes", src)
     thick = [l.thickness_mm for l in layers]
@@ -397,6 +424,19 @@ def read_probes(raw, layers: list[Layer], hy_growth, src) -> Probes:
 
 
 def read_effects(raw, src) -> list[EffectSpec]:
+    """The [[effects]] tables as EffectSpecs, every parameter a finite number.
+
+    Parameters
+    ----------
+    raw : dict
+        The merged raw scene.
+    src : str
+        The scene's source, named first in a message.
+
+    Returns
+    -------
+    list of EffectSpec
+    """
     entries = raw.get("effects", [])
     check(isinstance(entries, list), src, "effects", "expected an array of tables",
           "[[effects]] tables")
@@ -406,23 +446,35 @@ def read_effects(raw, src) -> list[EffectSpec]:
         e = as_table(e, key, src)
         check("kind" in e, src, f"{key}.kind", "missing",
               'a built-in effect name or "file.py:ClassName"')
-        kind = as_str(e["kind"], f"{key}.kind", src)
+        kind = _str(e["kind"], f"{key}.kind", src)
         check(kind.strip() != "", src, f"{key}.kind", "empty", "an effect name")
-        params = {k: effect_param(v, f"{key}.{k}", src) for k, v in e.items() if k != "kind"}
+        params = {k: _effect_param(v, f"{key}.{k}", src) for k, v in e.items() if k != "kind"}
         out.append(EffectSpec(kind, params))
     return out
 
 
-def effect_param(v, key, src) -> float:
-    x = as_float(v, key, src)
+def _effect_param(v, key, src) -> float:
+    x = _float(v, key, src)
     check_range(math.isfinite(x), src, key, x, "a finite number within the effect's bounds")
     return x
 
 
 def check_name(name, src: str) -> str:
-    """The scene's name, which names its output folder: a string that is not a path."""
+    """The scene's name, which names its output folder: a string that is not a path.
+
+    Parameters
+    ----------
+    name : object
+        The raw name (None: missing).
+    src : str
+        The scene's source, named first in a message.
+
+    Returns
+    -------
+    str
+    """
     check(name is not None, src, "name", "missing", "a scene name")
-    name = as_str(name, "name", src)
+    name = _str(name, "name", src)
     check(name.strip(". ") != "" and not set("/\\\0") & set(name) and ".." not in name,
           src, "name", f"{show(name)} is a path, not a name (it names the output folder)",
           "a name without /, \\ or .. (outputs.directory or --out choose the folder)")
@@ -430,7 +482,19 @@ def check_name(name, src: str) -> str:
 
 
 def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
-    """Validate a merged raw scene dict (no `extends`) and build the Scene."""
+    """Validate a merged raw scene dict (no `extends`) and build the Scene.
+
+    Parameters
+    ----------
+    raw : dict
+        The scene as TOML gives it, `extends` resolved.
+    source : str, optional
+        The file it came from, named in messages ("<dict>" when None).
+
+    Returns
+    -------
+    Scene
+    """
     src = source or "<dict>"
     as_table(raw, "(scene)", src)
     check("extends" not in raw, src, "extends", "not resolved by scene_from_dict",
@@ -441,7 +505,7 @@ def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
     _check_layer_names(raw, names, src)
     lattice = lattice_spec(raw, names, size_xy, src)
     geometry = read_geometry(raw, lattice.preset, src)
-    layers = read_layers(raw, names, lattice.cells_z, src)
+    layers = _layers(raw, names, lattice.cells_z, src)
     depth_mm = layer_bounds_mm([l.thickness_mm for l in layers])[-1]
     if size_z is not None:
         check(abs(size_z - depth_mm) <= 1e-9 * depth_mm, src, "rev.size_mm[2]",
@@ -458,34 +522,3 @@ def scene_from_dict(raw: dict, source: str | None = None) -> Scene:
                  layers=layers, lattice=lattice, jet=jet, schedule=schedule,
                  probes=read_probes(raw, layers, lattice.hy_growth, src), outputs=outputs,
                  solver=solver, effects=read_effects(raw, src), geometry=geometry)
-
-
-# --- dotted keys --------------------------------------------------------------------------
-
-def _slot(node, part: str, parts: list[str], i: int, src: str):
-    """The (container, key) that dotted part i names inside node."""
-    if isinstance(node, dict):
-        return node, part
-    if isinstance(node, list):
-        check(part.isdigit() and int(part) < len(node), src, ".".join(parts[: i + 1]),
-              "no such array index", f"0 to {len(node) - 1}")
-        return node, int(part)
-    fail(src, ".".join(parts), f"{'.'.join(parts[:i])} is a value, not a table",
-         "a path of table keys")
-
-
-def set_dotted(raw: dict, overrides: dict, src: str):
-    """Set dotted keys ("layers.HY.E_inf_MPa") in raw; integer parts index arrays; None deletes."""
-    for dotted, value in overrides.items():
-        check(isinstance(dotted, str) and dotted != "", src, f"(override {show(dotted)})",
-              "not a dotted key", 'strings like "jet.flux_nl_min"')
-        parts = dotted.split(".")
-        node = raw
-        for i, part in enumerate(parts[:-1]):
-            container, key = _slot(node, part, parts, i, src)
-            node = container.setdefault(key, {}) if isinstance(container, dict) else container[key]
-        container, key = _slot(node, parts[-1], parts, len(parts) - 1, src)
-        if value is not None:
-            container[key] = copy.deepcopy(value)
-        elif isinstance(container, list) or key in container:
-            del container[key]

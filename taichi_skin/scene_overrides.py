@@ -22,11 +22,12 @@ import copy
 import dataclasses
 
 from .lattice_presets import preset_departures
-from .scene_checks import (LAYER_KEYS, MATERIAL_KEYS, TOP_KEYS, check, check_jet, check_name,
-                           check_outputs, check_schedule, check_solver, coerce, fail,
-                           lattice_spec, layer_value, no_unknown, read_effects, read_geometry,
-                           read_probes, read_rev, read_section, set_dotted, show)
+from .scene_checks import (LAYER_KEYS, MATERIAL_KEYS, TOP_KEYS, check_jet, check_name,
+                           check_outputs, check_schedule, check_solver, lattice_spec,
+                           layer_value, read_effects, read_geometry, read_probes, read_rev)
 from .scene_schema import Jet, Outputs, Scene, Schedule, Solver, layer_bounds_mm
+from .scene_values import (check, coerce, fail, no_unknown, read_section, set_dotted,
+                           show)
 
 _SECTIONS = {"jet": (Jet, check_jet), "schedule": (Schedule, check_schedule),
              "outputs": (Outputs, None), "solver": (Solver, check_solver)}

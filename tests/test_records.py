@@ -1,4 +1,4 @@
-"""records.py and render.py: hysteresis areas against the analytic ellipse, a Recorder round
+"""records and render: hysteresis areas against the analytic ellipse, a Recorder round
 trip on a fake 3x3x3 lattice, the pictures drawn from it, and a failed run's record."""
 
 import json

@@ -274,8 +274,8 @@ def test_missing_top_level_file():
         load_scene("does/not/exist.toml")
 
 
-SCENE_MODULES = ("scene", "scene_schema", "lattice_presets", "scene_checks", "scene_toml",
-                 "scene_overrides")
+SCENE_MODULES = ("scene", "scene_schema", "lattice_presets", "scene_values", "scene_checks",
+                 "scene_toml", "scene_overrides")
 
 
 @pytest.mark.parametrize("name", SCENE_MODULES)
