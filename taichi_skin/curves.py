@@ -41,11 +41,23 @@ def _onset_fit(t, y, frac):
 
 
 def detect_onset(m) -> tuple[float, str]:
-    """Start of the load ramp, in the record's time; returns (shift_s, sentence). Not applied.
+    """Start of the load ramp, in the record's time. Not applied.
 
     From the load column when there is one (it leaves zero at the ramp start), else from the
     deflection leaving its initial noise band. In both cases a hinge b + c*(t - t0)^k is
     fitted to the baseline and the early rise, so the onset is not biased late by the band.
+
+    Parameters
+    ----------
+    m : Measurement
+        The measurement.
+
+    Returns
+    -------
+    shift_s : float
+        The onset (0 when none is found).
+    sentence : str
+        What was found and what to do with it.
     """
     load = m.load
     if load is not None:
@@ -67,7 +79,20 @@ def detect_onset(m) -> tuple[float, str]:
 
 
 def check_noise_corr(corr, what="noise correlation"):
-    """The lag-1 correlation of AR(1) noise must lie in [0, 1) (0: white)."""
+    """The lag-1 correlation of AR(1) noise must lie in [0, 1) (0: white).
+
+    Parameters
+    ----------
+    corr : float
+        The correlation.
+    what : str
+        Its name in the message.
+
+    Raises
+    ------
+    ValueError
+        One line, when corr is out of range.
+    """
     if not 0.0 <= corr < 1.0:
         raise ValueError(f"{what} {corr:g}; allowed 0 <= corr < 1 (the lag-1 correlation "
                          "of AR(1) noise; 0: white)")
@@ -75,9 +100,27 @@ def check_noise_corr(corr, what="noise correlation"):
 
 def synth_noise(deflection_m, time_s, noise_um, drift_um_per_s=0.0, seed=0,
                 corr=0.0) -> np.ndarray:
-    """Add Gaussian laser noise (std noise_um) and a linear drift from the first time. corr:
-    the lag-1 correlation of AR(1) noise, e_i = corr e_i-1 + w_i (a sensor that filters
-    internally), stationary from the first sample; 0: white."""
+    """Add Gaussian laser noise and a linear drift from the first time.
+
+    Parameters
+    ----------
+    deflection_m, time_s : array_like
+        The curve (m) and its times (s).
+    noise_um : float
+        The noise std (um).
+    drift_um_per_s : float
+        The drift.
+    seed : int
+        The random generator's seed.
+    corr : float
+        The lag-1 correlation of AR(1) noise, e_i = corr e_i-1 + w_i (a sensor that filters
+        internally), stationary from the first sample; 0: white.
+
+    Returns
+    -------
+    ndarray
+        The noisy curve (m).
+    """
     u = np.asarray(deflection_m, float)
     t = np.asarray(time_s, float)
     check_noise_corr(corr)
@@ -94,7 +137,17 @@ def smooth_segments(phase) -> list[tuple[int, int]]:
     """Index ranges [i0, i1] (inclusive) of the model steps over which the curve is smooth:
     one per phase. The end of the ramp is a kink (the load rate stops), a knot shared by the
     ramp and the dwell; the release is a jump, so the interval before the first return step
-    belongs to no segment (linear there), as does anything before the ramp."""
+    belongs to no segment (linear there), as does anything before the ramp.
+
+    Parameters
+    ----------
+    phase : sequence of str
+        The phase of each model step.
+
+    Returns
+    -------
+    list of (int, int)
+    """
     cuts, start = [], 0
     for i in range(1, len(phase)):
         if phase[i] != phase[i - 1]:
@@ -105,11 +158,27 @@ def smooth_segments(phase) -> list[tuple[int, int]]:
 
 
 def resample_model(model_t, model_u, data_t, phase=None) -> np.ndarray:
-    """Model curve at the measured times (it must cover them). Given the phase of each model
-    step, a monotone cubic (PCHIP) through the steps of each smooth segment, so that long
-    adaptive steps are not read with the dt^2 u''/8 error of a straight line (at tau = 0.15 s
-    and dt = 0.05 s ~1 % of the relaxing part, above laser noise); unlike a spline it does
-    not overshoot beside a fast transient. Without phases, and between segments: linear."""
+    """Model curve at the measured times (it must cover them).
+
+    Given the phase of each model step, a monotone cubic (PCHIP) through the steps of each
+    smooth segment, so that long adaptive steps are not read with the dt^2 u''/8 error of a
+    straight line; unlike a spline it does not overshoot beside a fast transient. Without
+    phases, and between segments: linear.
+
+    Parameters
+    ----------
+    model_t, model_u : array_like
+        The model's times (strictly increasing) and values.
+    data_t : array_like
+        The measured times, within the model's span.
+    phase : sequence of str, optional
+        The phase of each model step.
+
+    Returns
+    -------
+    ndarray
+        The model at data_t.
+    """
     mt, mu, dt = (np.asarray(a, float) for a in (model_t, model_u, data_t))
     if mt.shape != mu.shape or mt.ndim != 1 or mt.size < 2:
         raise ValueError(f"model curve: time {mt.shape} and values {mu.shape} must be 1-D, "

@@ -33,7 +33,18 @@ LOOP_LATTICE = "axi_converged"     # the measurement loop's default lattice (con
 
 
 def preset_geometry(preset: str) -> str | None:
-    """The geometry a lattice preset is made for (None for custom: rev.geometry says)."""
+    """The geometry a lattice preset is made for.
+
+    Parameters
+    ----------
+    preset : str
+        A lattice preset name, or "custom".
+
+    Returns
+    -------
+    str or None
+        "quarter" or "axisymmetric"; None for custom (rev.geometry says).
+    """
     if preset == "custom":
         return None
     return "axisymmetric" if preset.startswith("axi_") else "quarter"

@@ -129,7 +129,18 @@ def _parse_header_meta(path, lineno, text):
 
 
 def sidecar_path(path: Path) -> Path | None:
-    """`data.toml` or `data.csv.toml` next to `data.csv` (both at once is ambiguous)."""
+    """`data.toml` or `data.csv.toml` next to `data.csv` (both at once is ambiguous).
+
+    Parameters
+    ----------
+    path : Path
+        The measurement CSV.
+
+    Returns
+    -------
+    Path or None
+        The sidecar, or None when there is none.
+    """
     found = [p for p in (path.with_suffix(".toml"), Path(str(path) + ".toml")) if p.is_file()]
     if len(found) > 1:
         _fail(path, None, "sidecar", f"both {found[0].name} and {found[1].name} exist",
@@ -339,7 +350,19 @@ def _split_lines(path, text):
 
 def read_measurement(path, drop_spikes=True) -> Measurement:
     """Read and validate one measurement CSV (plus its optional sidecar .toml), then screen
-    it for isolated spikes (screen_spikes: dropped, or only listed with drop_spikes=False)."""
+    it for isolated spikes (screen_spikes: dropped, or only listed with drop_spikes=False).
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file.
+    drop_spikes : bool
+        Leave isolated spikes out.
+
+    Returns
+    -------
+    Measurement
+    """
     path = Path(path)
     if not path.is_file():
         _fail(path, None, "file", "not found", "an existing CSV file")
@@ -376,7 +399,19 @@ def read_measurement(path, drop_spikes=True) -> Measurement:
 
 
 def read_measurements(paths, drop_spikes=True) -> list[Measurement]:
-    """Read several files; a directory stands for the *.csv files in it (sorted)."""
+    """Read several files; a directory stands for the *.csv files in it (sorted).
+
+    Parameters
+    ----------
+    paths : str, Path or sequence of them
+        Files or folders.
+    drop_spikes : bool
+        Leave isolated spikes out.
+
+    Returns
+    -------
+    list of Measurement
+    """
     if isinstance(paths, (str, Path)):
         paths = [paths]
     files = []
@@ -398,7 +433,24 @@ def _toml_value(value) -> str:
 
 def write_measurement(path, time_s, deflection_m, meta=None, flux_nl_min=None,
                       pressure_Pa=None, sigma_m=None) -> Path:
-    """Write the measurement format (SI arrays in, mm in the file); read back to validate."""
+    """Write the measurement format (SI arrays in, mm in the file); read back to validate.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file (its folder is created).
+    time_s, deflection_m : array_like
+        The samples (s, m).
+    meta : dict, optional
+        Header keys (subject, site, ramp_s, ...).
+    flux_nl_min, pressure_Pa, sigma_m : array_like, optional
+        Further columns (NL/min, Pa, m).
+
+    Returns
+    -------
+    Path
+        The file written; an invalid one is removed and its MeasurementError raised.
+    """
     path = Path(path)
     cols = {"time_s": np.asarray(time_s, float),
             "deflection_mm": np.asarray(deflection_m, float) * 1e3}

@@ -73,7 +73,19 @@ def group_members(Ge: np.ndarray, Ke: np.ndarray) -> tuple[list[int], np.ndarray
 
 
 def alike(Ge: np.ndarray, Ke: np.ndarray, b: int, r: int) -> bool:
-    """Whether member b's moduli are within ALIKE of member r's in every cell."""
+    """Whether member b's moduli are within ALIKE of member r's in every cell.
+
+    Parameters
+    ----------
+    Ge, Ke : ndarray (B, C)
+        The members' effective moduli.
+    b, r : int
+        The two members.
+
+    Returns
+    -------
+    bool
+    """
     return bool(np.max(np.abs(Ge[b] / Ge[r] - 1)) <= ALIKE
                 and np.max(np.abs(Ke[b] / Ke[r] - 1)) <= ALIKE)
 

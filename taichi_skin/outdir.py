@@ -32,12 +32,30 @@ class OutputLocked(OutputError):
 
 def tmp_path(path: Path) -> Path:
     """A temporary name beside ``path`` (same file system, so os.replace is atomic); opened with
-    the ordinary umask, unlike tempfile.mkstemp's 0600."""
+    the ordinary umask, unlike tempfile.mkstemp's 0600.
+
+    Parameters
+    ----------
+    path : Path
+        The file to be written.
+
+    Returns
+    -------
+    Path
+    """
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write text to path through a temporary file beside it, fsynced, then renamed."""
+    """Write text to path through a temporary file beside it, fsynced, then renamed.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    text : str
+        Its content (UTF-8).
+    """
     path = Path(path)
     tmp = tmp_path(path)
     try:
@@ -52,7 +70,15 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def atomic_savez(path: Path, **arrays: Any) -> None:
-    """np.savez_compressed to path through a temporary file beside it, then renamed."""
+    """np.savez_compressed to path through a temporary file beside it, then renamed.
+
+    Parameters
+    ----------
+    path : Path
+        The .npz file.
+    **arrays
+        The arrays, by name.
+    """
     path = Path(path)
     tmp = tmp_path(path)
     try:
@@ -77,11 +103,22 @@ def _file_above(outdir: Path) -> Path | None:
 
 
 def claim_outdir(outdir) -> Path:
-    """Create ``outdir`` and take its lock before anything runs; returns the lock's path.
+    """Create ``outdir`` and take its lock before anything runs.
 
     A folder that is a file, under a file, read-only or locked by a live run raises
     OutputError / OutputLocked with a one-line message; a stale lock (its pid gone on this
-    host) is taken over."""
+    host) is taken over.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder.
+
+    Returns
+    -------
+    Path
+        The lock's path (for release_outdir).
+    """
     outdir = Path(outdir)
     blocker = _file_above(outdir)
     if blocker is not None:
@@ -142,21 +179,46 @@ def _take_lock(lock: Path, retry: bool = True) -> Path:
 
 
 def release_outdir(lock: Path | None) -> None:
-    """Remove the lock that claim_outdir took (only if it is still this process's)."""
+    """Remove the lock that claim_outdir took (only if it is still this process's).
+
+    Parameters
+    ----------
+    lock : Path or None
+        claim_outdir's return (None: nothing to do).
+    """
     if lock is not None and _holder(Path(lock)).get("pid") == os.getpid():
         Path(lock).unlink(missing_ok=True)
 
 
 def reserve_summary(outdir) -> None:
     """A summary.json saying "running", padded so that the final one fits in its place even
-    on a full disk (Recorder.close rewrites it in place when the atomic write fails)."""
+    on a full disk (Recorder.close rewrites it in place when the atomic write fails).
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder.
+    """
     head = json.dumps({"status": "running (or killed before it could say how it ended)"})
     atomic_write_text(Path(outdir) / SUMMARY, head + " " * (SUMMARY_RESERVE - len(head) - 1)
                        + "\n")
 
 
 def write_summary(path: Path, text: str) -> str | None:
-    """Write summary.json atomically, else in place over its reserve; the reason if neither."""
+    """Write summary.json atomically, else in place over its reserve.
+
+    Parameters
+    ----------
+    path : Path
+        summary.json.
+    text : str
+        Its content.
+
+    Returns
+    -------
+    str or None
+        Why neither write worked, or None when one did.
+    """
     try:
         atomic_write_text(path, text)
         return None

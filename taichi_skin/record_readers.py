@@ -61,7 +61,17 @@ def _column(path: Path, col: str, rows, j: int) -> np.ndarray:
 def read_timeseries(outdir) -> dict:
     """``timeseries.csv`` as ``{column: float array}`` plus ``"phase"``: list of str and
     ``"probe_names"``: list of str (in column order). A torn last line (a run killed or a disk
-    full mid-write) is left out and named in ``"torn_line"``; any other fault is a RecordError."""
+    full mid-write) is left out and named in ``"torn_line"``; any other fault is a RecordError.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder.
+
+    Returns
+    -------
+    dict
+    """
     path = Path(outdir) / TIMESERIES
     header, rows, torn = _timeseries_rows(path)
     out: dict[str, Any] = {"torn_line": torn}
@@ -77,13 +87,33 @@ def read_timeseries(outdir) -> dict:
 
 
 def read_summary(outdir) -> dict:
-    """``summary.json`` as a dict."""
+    """``summary.json`` as a dict.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder.
+
+    Returns
+    -------
+    dict
+    """
     with open(Path(outdir) / SUMMARY, encoding="utf-8") as f:
         return json.load(f)
 
 
 def read_lattice(outdir) -> dict:
-    """``lattice.npz`` as a dict of arrays (str metadata as Python str / lists)."""
+    """``lattice.npz`` as a dict of arrays (str metadata as Python str / lists).
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder.
+
+    Returns
+    -------
+    dict
+    """
     with np.load(Path(outdir) / LATTICE_NPZ, allow_pickle=False) as z:
         out = {k: z[k] for k in z.files}
     for k in ("scene_name",):
@@ -96,7 +126,18 @@ def read_lattice(outdir) -> dict:
 
 
 def read_snapshots(outdir) -> list[dict]:
-    """Every ``snapshots/*.npz``, sorted by time: dicts with label, t_s, u_m, cauchy_Pa, file."""
+    """Every ``snapshots/*.npz``, sorted by time.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder.
+
+    Returns
+    -------
+    list of dict
+        label, t_s, u_m, cauchy_Pa, file, stem of each.
+    """
     sdir = Path(outdir) / SNAPSHOT_DIR
     snaps = []
     for p in sorted(sdir.glob("*.npz")) if sdir.is_dir() else []:

@@ -72,12 +72,22 @@ class RecordWriteError(OSError):
 def hysteresis_area(u_m: Sequence[float], s_Pa: Sequence[float]) -> float:
     """Loop integral of the stress over the deflection, ``A = closed-integral of s du`` [Pa*m].
 
-    ``u_m``: deflection positive into the skin (``-u_z``) in metres; ``s_Pa``: compressive-
-    positive stress (``-sigma_zz``) in pascals, one value per recorded time. Trapezoidal rule
-    over consecutive points, the loop closed by the segment from the last point back to the
-    first. A creep cycle (deflection lagging the load, clockwise in the (u, s) plane) gives a
-    positive area; an elastic (in-phase) path gives zero. For ``u = A sin(wt)``,
+    Trapezoidal rule over consecutive points, the loop closed by the segment from the last
+    point back to the first. A creep cycle (deflection lagging the load, clockwise in the (u, s)
+    plane) gives a positive area; an elastic (in-phase) path gives zero. For ``u = A sin(wt)``,
     ``s = B sin(wt + lag)`` over one period the value is ``pi A B sin(lag)``.
+
+    Parameters
+    ----------
+    u_m : sequence of float
+        Deflection positive into the skin (``-u_z``), m, one value per recorded time.
+    s_Pa : sequence of float
+        Compressive-positive stress (``-sigma_zz``), Pa, as many.
+
+    Returns
+    -------
+    float
+        The area (Pa*m = J/m^2); 0 with fewer than 2 finite points.
     """
     u = np.asarray(u_m, dtype=float).ravel()
     s = np.asarray(s_Pa, dtype=float).ravel()
@@ -93,7 +103,18 @@ def hysteresis_area(u_m: Sequence[float], s_Pa: Sequence[float]) -> float:
 
 
 def cycle_gap(u_m: Sequence[float]) -> float:
-    """Does the cycle close? ``|u_end - u_start| / max |u|`` (0 = closed; 0 for an all-zero u)."""
+    """Does the cycle close? ``|u_end - u_start| / max |u|`` (0 = closed; 0 for an all-zero u).
+
+    Parameters
+    ----------
+    u_m : sequence of float
+        The deflection, one value per recorded time.
+
+    Returns
+    -------
+    float
+        The gap (nan without a finite value).
+    """
     u = np.asarray(u_m, dtype=float).ravel()
     u = u[np.isfinite(u)]
     if u.size == 0:
@@ -320,7 +341,23 @@ class Recorder:
 
 
 def summarize_rows(rows, meta: dict, snapshots: list | None = None) -> dict:
-    """Summary numbers from recorded rows ``(t, phase, p0, uz[n], szz[n], iters, residual)``."""
+    """Summary numbers from recorded rows ``(t, phase, p0, uz[n], szz[n], iters, residual)``.
+
+    Parameters
+    ----------
+    rows : list of tuple
+        The Recorder's rows.
+    meta : dict
+        The scene's names: scene, probe_names, probe_depth_mm, layers, schedule.
+    snapshots : list of dict, optional
+        The snapshots written (label, t_s, file).
+
+    Returns
+    -------
+    dict
+        What summary.json holds: maximum deflection, end of dwell and return, hysteresis areas
+        and gaps per probe, DR iterations per phase.
+    """
     names = meta["probe_names"]
     depth = meta["probe_depth_mm"]
     out: dict[str, Any] = {

@@ -211,7 +211,18 @@ class Scene:
 
 
 def layer_bounds_mm(thickness_mm) -> list[float]:
-    """Depth of every layer interface below the top, top (0) to bottom, summed once here."""
+    """Depth of every layer interface below the top, top (0) to bottom, summed once here.
+
+    Parameters
+    ----------
+    thickness_mm : sequence of float
+        The layers' thicknesses, top to bottom.
+
+    Returns
+    -------
+    list of float
+        len(thickness_mm) + 1 depths (mm), first 0.
+    """
     out = [0.0]
     for t in thickness_mm:
         out.append(out[-1] + t)
@@ -228,6 +239,22 @@ def _split(a: float, c: float, n: int, growth: float) -> list[float]:
 
 
 def z_nodes_mm(thickness_mm, cells, hy_growth) -> list[float]:
+    """The node depths of one vertical line (mm), by the rule of the module docstring.
+
+    Parameters
+    ----------
+    thickness_mm : sequence of float
+        The layers' thicknesses, top to bottom.
+    cells : sequence of int
+        Their cell counts (the last one even).
+    hy_growth : float
+        The geometric ratio of the last layer's upper half.
+
+    Returns
+    -------
+    list of float
+        Increasing depths, first 0, every interface exact.
+    """
     bounds = layer_bounds_mm(thickness_mm)
     nodes = [0.0]
     last = len(cells) - 1
@@ -246,6 +273,15 @@ def z_node_depths_m(scene: Scene) -> np.ndarray:
     """Node depths below the top surface on every vertical line (m), increasing, first 0.
 
     The rule is in the module docstring; the lattice builds its z coordinates from this.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (its layers' thicknesses and cells, lattice.hy_growth).
+
+    Returns
+    -------
+    ndarray
     """
     layers = scene.layers
     nodes = z_nodes_mm([l.thickness_mm for l in layers], [l.cells for l in layers],
@@ -257,6 +293,17 @@ def default_probes(names: list[str], thickness_mm) -> Probes:
     """The paper's seven probes, placed from the layer stack.
 
     top, mid of layer 1, interfaces 1|2 and 2|3, mid of 3, interface 3|4, mid of 4.
+
+    Parameters
+    ----------
+    names : list of str
+        The layer names, top to bottom (at least 4).
+    thickness_mm : sequence of float
+        Their thicknesses.
+
+    Returns
+    -------
+    Probes
     """
     b = layer_bounds_mm(thickness_mm)
     mid = [b[i] + 0.5 * (b[i + 1] - b[i]) for i in range(len(thickness_mm))]

@@ -35,7 +35,21 @@ def _dataclass_items(obj):
 
 
 def scene_to_toml(scene: Scene) -> str:
-    """The scene as a complete, self-contained TOML file (no extends) that loads back equal."""
+    """The scene as a complete, self-contained TOML file (no extends) that loads back equal.
+
+    The [lattice] table holds only the keys that depart from the preset, so that a later
+    `lattice.preset` override brings the new preset's cells.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene.
+
+    Returns
+    -------
+    str
+        The TOML text.
+    """
     s = scene
     lines = [f"# Scene {s.name}: self-contained, written by taichi_skin.scene_toml.scene_to_toml",
              f"name = {_toml_value(s.name)}"]

@@ -22,6 +22,8 @@ from .scene_schema import Scene, SceneError
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
 from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation, StepStats
+from .solver_choices import (DEVICE_LOOP_DOFS, FEW_SWEEPS_DOFS, check_every, dr_backend,
+                             mg_backend, mg_sweeps)
 from .stepping import AdaptiveSteps, FixedSteps, Progress, StepPredictor
 from .zener import step_factors
 
@@ -195,7 +197,14 @@ class Simulation:
             self.p_peak[b] = s.jet.peak_pressure_Pa_effective
 
     def set_step(self, dt):
-        """Exponential-integrator coefficients of every layer for a step dt (docs/physics.md 5)."""
+        """Exponential-integrator coefficients of every layer for a step dt (docs/physics.md 5),
+        the effects told, the preconditioner rebuilt when the tangent moved.
+
+        Parameters
+        ----------
+        dt : float
+            The step (s).
+        """
         def coeffs(M1, tau):
             a, g = step_factors(dt, tau)
             return a, M1 * g
@@ -284,48 +293,22 @@ class Simulation:
             self.dr.M, self.dr.lo, self.dr.hi = M, lo, hi
         self.dr.adaptive_bounds = sv.adaptive_bounds
 
-    # ---- solver choices ----------------------------------------------------------------
-    def _mg_backend(self):
-        """solver.multigrid_backend; auto: the Taichi V-cycle with the device loop, the host
-        (scipy) cycle with the host loop, each the faster beside its loop (docs/history.md,
-        Solver: the V-cycle timings)."""
-        b = self.base.solver.multigrid_backend
-        if b == "auto":
-            b = "host" if self.arch == "cpu" and self._dr_backend() == "host" else "taichi"
-        return b
+    # ---- solver choices (solver_choices.py) -------------------------------------------
+    DEVICE_LOOP_DOFS = DEVICE_LOOP_DOFS     # class attributes, so that one may be moved
+    FEW_SWEEPS_DOFS = FEW_SWEEPS_DOFS
 
-    DEVICE_LOOP_DOFS = 40_000      # CPU: the device loop above this many dofs
-    FEW_SWEEPS_DOFS = 40_000       # one member above this many dofs: 2 V-cycle sweeps
+    def _mg_backend(self):
+        return mg_backend(self.base.solver, self.arch, self._dr_backend())
 
     def _mg_sweeps(self) -> int:
-        """solver.multigrid_sweeps; auto (0): 2 for one member above FEW_SWEEPS_DOFS (there
-        the cycle outweighs one member's force kernel, so more, cheaper iterations pay),
-        else 4 (the timings: docs/solver.md)."""
-        n = self.base.solver.multigrid_sweeps
-        if n > 0:
-            return n
-        return 2 if self.B == 1 and self.lattice.n_dofs > self.FEW_SWEEPS_DOFS else 4
+        return mg_sweeps(self.base.solver, self.B, self.lattice.n_dofs, self.FEW_SWEEPS_DOFS)
 
     def _check_every(self) -> int:
-        """Iterations between the device loop's convergence checks (solver.check_every; auto:
-        every one on the CPU, where a check costs far less than an iteration, every 4th on a
-        GPU, where a read synchronises the device; docs/physics.md section 6)."""
-        k = self.base.solver.check_every
-        if k > 0:
-            return k
-        from .solver.runtime import info
-        actual = info().get("actual", "")                 # e.g. Arch.x64, Arch.cuda
-        gpu = any(g in actual for g in ("cuda", "vulkan", "metal", "opengl", "amdgpu", "dx"))
-        return 4 if gpu else 1
+        return check_every(self.base.solver)
 
     def _dr_backend(self):
-        """solver.dr_backend; auto: the device-resident loop on a GPU; on the CPU the numpy
-        loop up to DEVICE_LOOP_DOFS, the device loop above (the timings: docs/solver.md)."""
-        b = self.base.solver.dr_backend
-        if b == "auto":
-            b = ("host" if self.arch == "cpu" and self.lattice.n_dofs <= self.DEVICE_LOOP_DOFS
-                 else "device")
-        return b
+        return dr_backend(self.base.solver, self.arch, self.lattice.n_dofs,
+                          self.DEVICE_LOOP_DOFS)
 
     # ---- outputs -----------------------------------------------------------------------
     def _surface_traction(self, szz, fext, u):
@@ -344,7 +327,17 @@ class Simulation:
         szz[:, on_top] = -amp[:, None]
 
     def probe_values(self):
-        """u_z and sigma_zz at the probe nodes for every member: (B, n_probes) each."""
+        """u_z and sigma_zz at the probe nodes for every member, from the current state.
+
+        Returns
+        -------
+        uz, szz : ndarray (B, n_probes)
+            m and Pa.
+        u : ndarray (B, n_nodes, 3)
+            The displacement.
+        sig : ndarray (B, n_cells, 6)
+            The Cauchy stress.
+        """
         self.k.cauchy()
         u = self.k.u.to_numpy()
         sig = self.k.sig.to_numpy()
@@ -362,7 +355,24 @@ class Simulation:
 
     # ---- time loop ---------------------------------------------------------------------
     def run(self, recorders=None, dt_scale=1.0, adaptive=None, max_steps=200000):
-        """Run the schedule for all members. recorders: list of B Recorder or None."""
+        """Run the schedule for all members (numpy's BLAS on one thread meanwhile).
+
+        Parameters
+        ----------
+        recorders : list of Recorder or None, optional
+            One per member (None: that member is not recorded).
+        dt_scale : float
+            Factor on the fixed steps of the schedule.
+        adaptive : bool, optional
+            Rate-driven steps; default schedule.adaptive.
+        max_steps : int
+            A bound on the steps taken.
+
+        Returns
+        -------
+        list of RunResult
+            One per member, in order.
+        """
         from .solver.runtime import blas_one_thread
         with blas_one_thread():
             return self._run(recorders, dt_scale, adaptive, max_steps)
@@ -497,7 +507,17 @@ class Simulation:
         return ub, st
 
     def load_fraction(self, t):
-        """Per-member p0(t) / p0_peak: the schedule (docs/physics.md 2), then the load effects."""
+        """Per-member p0(t) / p0_peak: the schedule (docs/physics.md 2), then the load effects.
+
+        Parameters
+        ----------
+        t : float
+            The time (s).
+
+        Returns
+        -------
+        ndarray (B,)
+        """
         frac = np.full(self.B, float(jetmod.pressure_fraction(t, self.base.schedule)))
         for e in self.effects:
             if e.hook == "load":

@@ -20,6 +20,16 @@ def noise_from_second_differences(u) -> float:
     Second differences u[i+1] - 2u[i] + u[i-1] cancel a smooth signal up to its curvature
     times dt^2 and turn white noise of std s into values of std s*sqrt(6); the MAD (x1.4826)
     ignores the few samples at jumps such as the load release.
+
+    Parameters
+    ----------
+    u : array_like
+        The signal.
+
+    Returns
+    -------
+    float
+        The noise std (0 for fewer than 3 samples).
     """
     u = np.asarray(u, float)
     if u.size < 3:
@@ -85,19 +95,38 @@ def _off_chord(t, u, k, side):
 
 
 def find_spikes(u, t=None, sigmas=SPIKE_SIGMAS, run=SPIKE_RUN) -> tuple[np.ndarray, float]:
-    """Isolated spikes of a laser record (speckle, a hair, a lost return): runs of at most
-    `run` samples that all stand out, on one side, by more than `sigmas` noise sigmas of the
-    straight lines through the two samples on either side of the run (so a slope, a kink,
-    the peak at the release and the release jump are not: one of the lines follows them),
-    and by half as much of the running median of 2 run + 1 samples (which passes monotone
-    pieces unchanged: a sharp but monotone transient, such as a valve-lagged release, is
-    not a spike) or of the chord through the run's neighbours (_off_chord: a spike on a
-    steep slope, in the slope's direction, is monotone but off the chord). The strongest
-    run is taken out and the rest looked at again (a spike next to a spike); runs within 10
-    samples of each other that swing up and down two or more times are a feature (a
-    ringing), kept. Returns the mask and the threshold (m). The sigma is the white-noise
-    level from second differences, at least the record's quantisation step and 1e-6 of its
-    peak."""
+    """Isolated spikes of a laser record (speckle, a hair, a lost return).
+
+    Runs of at most `run` samples that all stand out, on one side, by more than `sigmas` noise
+    sigmas of the straight lines through the two samples on either side of the run (so a slope,
+    a kink, the peak at the release and the release jump are not: one of the lines follows
+    them), and by half as much of the running median of 2 run + 1 samples (which passes
+    monotone pieces unchanged: a sharp but monotone transient, such as a valve-lagged release,
+    is not a spike) or of the chord through the run's neighbours (_off_chord: a spike on a steep
+    slope, in the slope's direction, is monotone but off the chord). The strongest run is taken
+    out and the rest looked at again (a spike next to a spike); runs within 10 samples of each
+    other that swing up and down two or more times are a feature (a ringing), kept. The sigma
+    is the white-noise level from second differences, at least the record's quantisation step
+    and 1e-6 of its peak.
+
+    Parameters
+    ----------
+    u : array_like
+        The deflection (m).
+    t : array_like, optional
+        The times (s); default the sample index.
+    sigmas : float
+        How many noise sigmas a spike stands out by.
+    run : int
+        The longest run of samples a spike may be.
+
+    Returns
+    -------
+    mask : ndarray of bool
+        The spikes' samples.
+    threshold : float
+        The threshold used (m); inf for a record too short to screen.
+    """
     u = np.asarray(u, float)
     n = u.size
     t = np.arange(n, dtype=float) if t is None else np.asarray(t, float)
@@ -168,7 +197,22 @@ def screen_spikes(m, drop=True, sigmas=SPIKE_SIGMAS):
     """The measurement with its isolated spikes (find_spikes) left out (drop=False: kept
     and only listed), the spikes' times and values in `spikes`. A record already screened
     is returned as it is; one where more than 5 % of the samples stand out keeps them all
-    (heavy-tailed noise, not spikes), said in `spikes["note"]`."""
+    (heavy-tailed noise, not spikes), said in `spikes["note"]`.
+
+    Parameters
+    ----------
+    m : Measurement
+        The measurement.
+    drop : bool
+        Leave the spikes out (True) or only list them.
+    sigmas : float
+        find_spikes' threshold in noise sigmas.
+
+    Returns
+    -------
+    Measurement
+        A copy with `spikes` set (m itself when already screened).
+    """
     if m.spikes is not None:
         return m
     mask, thr = find_spikes(m.deflection_m, m.time_s, sigmas)
@@ -184,7 +228,17 @@ def screen_spikes(m, drop=True, sigmas=SPIKE_SIGMAS):
 
 
 def spikes_words(m) -> str:
-    """One sentence on the spikes of a screened measurement ('' if none)."""
+    """One sentence on the spikes of a screened measurement ('' if none).
+
+    Parameters
+    ----------
+    m : Measurement
+        A screened measurement.
+
+    Returns
+    -------
+    str
+    """
     sp = m.spikes
     if not sp or not len(sp["time_s"]):
         return sp["note"] if sp else ""

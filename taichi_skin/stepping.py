@@ -23,7 +23,21 @@ log = logging.getLogger(__name__)
 
 def quadratic_extrapolation(u0, u1, u2, h1, h2, h):
     """u at t2 + h from the parabola through (t2 - h2 - h1, u0), (t2 - h2, u1), (t2, u2):
-    the predictor of a step (Lagrange weights); its gap to the converged step ~ h^3 d3u/dt3."""
+    the predictor of a step (Lagrange weights); its gap to the converged step ~ h^3 d3u/dt3.
+
+    Parameters
+    ----------
+    u0, u1, u2 : ndarray
+        The last three accepted states, oldest first.
+    h1, h2 : float
+        The two steps between them.
+    h : float
+        The step to extrapolate over.
+
+    Returns
+    -------
+    ndarray
+    """
     a, b, s = -(h1 + h2), -h2, h                    # the nodes relative to t2, the target
     w0 = (s - b) * s / ((a - b) * a)
     w1 = (s - a) * s / ((b - a) * b)

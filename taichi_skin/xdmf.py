@@ -13,16 +13,38 @@ from .outdir import FIELDS, FIELDS_3D, tmp_path
 
 
 def voigt_to_tensor9(cauchy6: np.ndarray) -> np.ndarray:
-    """(n, 6) in the order xx, yy, zz, yz, xz, xy -> (n, 9) row-major full symmetric tensor."""
+    """(n, 6) in the order xx, yy, zz, yz, xz, xy -> (n, 9) row-major full symmetric tensor.
+
+    Parameters
+    ----------
+    cauchy6 : ndarray (n, 6)
+        Voigt components.
+
+    Returns
+    -------
+    ndarray (n, 9)
+    """
     c = np.asarray(cauchy6, dtype=float)
     xx, yy, zz, yz, xz, xy = (c[:, i] for i in range(6))
     return np.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], axis=1)
 
 
 def cell_layer_ids(lattice: Any) -> np.ndarray:
-    """(n_cells,) layer index of each cell (0 = top layer): ``lattice.cell_layer_id``, or, for a
-    lattice that only has ``cell_layer`` per cell row k, that table read at each cell's k (the
-    lowest node of a VTK hexahedron is its node 0; node id ``(i*(ny+1)+j)*(nz+1)+k``)."""
+    """Layer index of each cell (0 = top layer).
+
+    ``lattice.cell_layer_id``, or, for a lattice that only has ``cell_layer`` per cell row k,
+    that table read at each cell's k (the lowest node of a VTK hexahedron is its node 0; node
+    id ``(i*(ny+1)+j)*(nz+1)+k``).
+
+    Parameters
+    ----------
+    lattice : Lattice, RingLattice or alike
+        The lattice (read duck-typed).
+
+    Returns
+    -------
+    ndarray (n_cells,) of int32
+    """
     ids = getattr(lattice, "cell_layer_id", None)
     if ids is not None:
         return np.asarray(ids, dtype=np.int32)
@@ -35,13 +57,33 @@ def cell_layer_ids(lattice: Any) -> np.ndarray:
 
 
 def cell_type(lattice: Any) -> str:
-    """The meshio cell type of the lattice's cells: "hexahedron" or (ring lattice) "quad"."""
+    """The meshio cell type of the lattice's cells: "hexahedron" or (ring lattice) "quad".
+
+    Parameters
+    ----------
+    lattice : Lattice, RingLattice or alike
+        The lattice.
+
+    Returns
+    -------
+    str
+    """
     return getattr(lattice, "cell_type", "hexahedron")
 
 
 def lattice_to_meshio(lattice: Any):
     """The lattice as a ``meshio.Mesh`` of its cells (hexahedra, or the ring lattice's r-z
-    quads), with ``layer_id`` cell data."""
+    quads), with ``layer_id`` cell data.
+
+    Parameters
+    ----------
+    lattice : Lattice, RingLattice or alike
+        The lattice (points, hexes, cell layers).
+
+    Returns
+    -------
+    meshio.Mesh
+    """
     import meshio
 
     points = np.asarray(lattice.points, dtype=float)
@@ -54,8 +96,22 @@ REVOLVE_SEGMENTS = 12                      # hexahedra over the quarter turn of 
 
 
 def revolved_mesh(lattice: Any, segments: int = REVOLVE_SEGMENTS):
-    """The ring lattice revolved over 0 <= theta <= pi/2: points (n_theta * n_nodes, 3) and
-    hexahedra (segments * n_cells, 8); the axis nodes repeat (degenerate, wedge-like cells)."""
+    """The ring lattice revolved over 0 <= theta <= pi/2; the axis nodes repeat (degenerate,
+    wedge-like cells).
+
+    Parameters
+    ----------
+    lattice : RingLattice
+        The ring lattice.
+    segments : int
+        Hexahedra over the quarter turn.
+
+    Returns
+    -------
+    points : ndarray (n_theta * n_nodes, 3)
+    hexahedra : ndarray (segments * n_cells, 8)
+    theta : ndarray (segments + 1,)
+    """
     pts = np.asarray(lattice.points, dtype=float)
     quads = np.asarray(lattice.hexes, dtype=np.int64)
     th = np.linspace(0.0, 0.5 * np.pi, segments + 1)
@@ -73,7 +129,24 @@ def revolved_mesh(lattice: Any, segments: int = REVOLVE_SEGMENTS):
 def revolve_fields(lattice: Any, u: np.ndarray, c6: np.ndarray, th: np.ndarray):
     """Nodal displacement (u_r, 0, u_z) and cell Cauchy stress in (r, theta, z) (Voigt rr,
     tt, zz, tz, rz, rt) on the revolved mesh: x-y components at each theta (cells at their
-    mid-angle)."""
+    mid-angle).
+
+    Parameters
+    ----------
+    lattice : RingLattice
+        The ring lattice.
+    u : ndarray (n_nodes, 3)
+        The displacement (m).
+    c6 : ndarray (n_cells, 6)
+        The Cauchy stress (Pa).
+    th : ndarray
+        revolved_mesh's angles.
+
+    Returns
+    -------
+    u : ndarray (n_theta * n_nodes, 3)
+    stress : ndarray (segments * n_cells, 6)
+    """
     ux = np.concatenate([np.stack([u[:, 0] * np.cos(t), u[:, 0] * np.sin(t), u[:, 2]], 1)
                          for t in th])
     out = []

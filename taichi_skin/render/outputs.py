@@ -98,8 +98,23 @@ def render_outputs(outdir, zoom_mm: tuple[float, float] = (4.0, 3.0), top_extent
                    ) -> list[Path]:
     """Draw every PNG that the files in ``outdir`` allow; return the paths written.
 
-    ``zoom_mm``: (x extent, depth) of the loaded-zone panel of the sections; ``top_extent_mm``:
-    half width of the top-surface view. Reads only files in ``outdir``."""
+    A picture that cannot be drawn (a damaged file, a diverged field) is left out with a
+    warning; the others are drawn. Reads only files in ``outdir``.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder of a run.
+    zoom_mm : tuple of float
+        (x extent, depth) of the loaded-zone panel of the sections (mm).
+    top_extent_mm : float
+        Half width of the top-surface view (mm).
+
+    Returns
+    -------
+    list of Path
+        The pictures written.
+    """
     outdir = Path(outdir)
     if not outdir.is_dir():
         raise FileNotFoundError(f"{outdir}: no such output directory")

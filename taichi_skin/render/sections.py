@@ -78,7 +78,21 @@ class Grid:
 
 
 def contour_levels(vmin, vmax, n=16, symmetric=False):
-    """Round contour levels covering [vmin, vmax] (about n bands)."""
+    """Round contour levels covering [vmin, vmax] (about n bands).
+
+    Parameters
+    ----------
+    vmin, vmax : float
+        The range (non-finite: 0 to 1).
+    n : int
+        About how many bands.
+    symmetric : bool
+        Levels symmetric about 0 (a signed stress).
+
+    Returns
+    -------
+    ndarray
+    """
     if not (math.isfinite(vmin) and math.isfinite(vmax)):
         vmin, vmax = 0.0, 1.0
     if vmax - vmin <= 1e-12 * max(1.0, abs(vmin), abs(vmax)):
@@ -201,6 +215,27 @@ def _snapshot_title(data, what, snap):
 
 
 def plot_uz_section(outdir, data, grid, snap, zoom) -> Path:
+    """uz_section_<label>.png: u_z on the section, the loaded zone beside the full depth,
+    the deformed top surface dashed.
+
+    Parameters
+    ----------
+    outdir : Path
+        The output folder, where the PNG goes.
+    data : dict
+        The record as render_outputs reads it (time series, probes, layers, scene name).
+    grid : Grid
+        The lattice's structured indices.
+    snap : dict
+        One snapshot (record_readers.read_snapshots).
+    zoom : tuple of float
+        (x extent, depth) of the loaded-zone panel (mm).
+
+    Returns
+    -------
+    Path
+        The picture written.
+    """
     uz = grid.node_plane_xz(snap["u_m"][:, 2]) * 1e3
     X = np.repeat(grid.x[:, None], grid.nz + 1, axis=1) * 1e3
     D = np.repeat(((grid.z_top - grid.z) * 1e3)[None, :], grid.nx + 1, axis=0)
@@ -219,6 +254,27 @@ def plot_uz_section(outdir, data, grid, snap, zoom) -> Path:
 
 
 def plot_mean_stress_section(outdir, data, grid, snap, zoom) -> Path:
+    """mean_stress_section_<label>.png: the mean Cauchy stress of the first cell row, the
+    colour scale the area-weighted 99th percentile of |value| in the loaded zone.
+
+    Parameters
+    ----------
+    outdir : Path
+        The output folder, where the PNG goes.
+    data : dict
+        The record as render_outputs reads it (time series, probes, layers, scene name).
+    grid : Grid
+        The lattice's structured indices.
+    snap : dict
+        One snapshot (record_readers.read_snapshots).
+    zoom : tuple of float
+        (x extent, depth) of the loaded-zone panel (mm).
+
+    Returns
+    -------
+    Path
+        The picture written.
+    """
     c6 = np.asarray(snap["cauchy_Pa"], dtype=float)
     mean = c6[:, :3].mean(axis=1) / 1e3
     V = grid.cell_plane_xz(mean)

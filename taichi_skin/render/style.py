@@ -37,6 +37,21 @@ PROBE_COLOURS = ["#000000", "#d62728", "#ff7f0e", "#2ca02c", "#1f77b4", "#9467bd
 
 
 def phase_colour(phase: str, fill: bool = True) -> str:
+    """The colour of a phase: its fill (shading) or its line colour; an unknown phase gets one
+    of a few spare colours, always the same for the same name.
+
+    Parameters
+    ----------
+    phase : str
+        The phase name.
+    fill : bool
+        The fill colour (True) or the line colour.
+
+    Returns
+    -------
+    str
+        A matplotlib colour.
+    """
     table = PHASE_COLOURS if fill else PHASE_LINE_COLOURS
     if phase in table:
         return table[phase]
@@ -46,7 +61,19 @@ def phase_colour(phase: str, fill: bool = True) -> str:
 
 def phase_spans(t: np.ndarray, phases: list[str]) -> list[tuple[str, float, float]]:
     """Contiguous runs of a phase as (phase, t_start, t_end); a step's row is at its end time,
-    so a run starts at the previous row's time (0 for the first row)."""
+    so a run starts at the previous row's time (0 for the first row).
+
+    Parameters
+    ----------
+    t : ndarray
+        The rows' times (s).
+    phases : list of str
+        The rows' phases.
+
+    Returns
+    -------
+    list of (str, float, float)
+    """
     spans = []
     if len(t) == 0:
         return spans
@@ -61,6 +88,22 @@ def phase_spans(t: np.ndarray, phases: list[str]) -> list[tuple[str, float, floa
 
 
 def shade(ax, spans, label_phases: bool = True):
+    """Shade each phase span of the axes in its colour.
+
+    Parameters
+    ----------
+    ax : matplotlib Axes
+        The axes.
+    spans : list of (str, float, float)
+        phase_spans.
+    label_phases : bool
+        Collect the phases shaded.
+
+    Returns
+    -------
+    set of str
+        The phases shaded (empty unless label_phases).
+    """
     seen = set()
     for ph, a, b in spans:
         if b <= a:
@@ -72,6 +115,17 @@ def shade(ax, spans, label_phases: bool = True):
 
 
 def phase_legend_handles(spans):
+    """One legend patch per phase, in order of appearance.
+
+    Parameters
+    ----------
+    spans : list of (str, float, float)
+        phase_spans.
+
+    Returns
+    -------
+    list of matplotlib Patch
+    """
     out, seen = [], set()
     for ph, a, b in spans:
         if ph in seen:
@@ -83,7 +137,19 @@ def phase_legend_handles(spans):
 
 def time_windows(t: np.ndarray, phases: list[str]) -> tuple[float, float] | None:
     """(t_left_end, t_end) when the record is long against its loaded part (so a second,
-    symmetric-log panel shows the long return), else None."""
+    symmetric-log panel shows the long return), else None.
+
+    Parameters
+    ----------
+    t : ndarray
+        The rows' times (s).
+    phases : list of str
+        The rows' phases.
+
+    Returns
+    -------
+    tuple of float or None
+    """
     if len(t) < 2:
         return None
     loaded = [i for i, ph in enumerate(phases) if ph in ("ramp", "loading", "dwell", "hold")]
@@ -95,6 +161,20 @@ def time_windows(t: np.ndarray, phases: list[str]) -> tuple[float, float] | None
 
 
 def time_axes(fig_w: float, fig_h: float, windows):
+    """A figure with one time panel, or two side by side when windows is given.
+
+    Parameters
+    ----------
+    fig_w, fig_h : float
+        The size of one panel's figure (inches); two panels widen it.
+    windows : tuple of float or None
+        time_windows.
+
+    Returns
+    -------
+    fig : matplotlib Figure
+    axs : list of matplotlib Axes
+    """
     if windows is None:
         fig, ax = plt.subplots(figsize=(fig_w, fig_h), constrained_layout=True)
         return fig, [ax]
@@ -104,6 +184,17 @@ def time_axes(fig_w: float, fig_h: float, windows):
 
 
 def finish_time_axes(axs, windows, t):
+    """Time limits, labels and titles of the time panels (the second one symmetric-log).
+
+    Parameters
+    ----------
+    axs : list of matplotlib Axes
+        time_axes' panels.
+    windows : tuple of float or None
+        time_windows.
+    t : ndarray
+        The rows' times (s).
+    """
     if windows is None:
         axs[0].set_xlim(min(0.0, float(t[0])), float(t[-1]))
         axs[0].set_xlabel("Time (s)")

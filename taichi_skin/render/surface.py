@@ -35,6 +35,26 @@ def _top_map_mirrored(grid, uz):
 
 
 def plot_uz_top(outdir, data, grid, snap, extent_mm) -> Path:
+    """uz_top_<label>.png: u_z on the top surface over the full disc.
+
+    Parameters
+    ----------
+    outdir : Path
+        The output folder, where the PNG goes.
+    data : dict
+        The record as render_outputs reads it (time series, probes, layers, scene name).
+    grid : Grid
+        The lattice's structured indices.
+    snap : dict
+        One snapshot (record_readers.read_snapshots).
+    extent_mm : float
+        Half width of the view (mm).
+
+    Returns
+    -------
+    Path
+        The picture written.
+    """
     uz = grid.node_plane_xy(snap["u_m"][:, 2]) * 1e3          # (nx+1, ny+1), x >= 0, y >= 0
     if grid.axisymmetric:
         X, Y, uf, how = _top_map_revolved(grid, uz[:, 0])

@@ -19,6 +19,20 @@ from .style import (PROBE_COLOURS, finish_time_axes, phase_colour, phase_legend_
 
 
 def plot_load(outdir, data) -> Path:
+    """load.png: the peak jet pressure p0 against time, phases shaded.
+
+    Parameters
+    ----------
+    outdir : Path
+        The output folder, where the PNG goes.
+    data : dict
+        The record as render_outputs reads it (time series, probes, layers, scene name).
+
+    Returns
+    -------
+    Path
+        The picture written.
+    """
     ts = data["ts"]
     t, ph = ts["time_s"], ts["phase"]
     spans, win = phase_spans(t, ph), time_windows(t, ph)
@@ -52,6 +66,21 @@ def _probe_label(name, depth):
 
 
 def plot_deflection(outdir, data) -> Path:
+    """deflection.png: the probes' deflection (positive into the skin) against time, the
+    shallowest probe bold with its maximum marked.
+
+    Parameters
+    ----------
+    outdir : Path
+        The output folder, where the PNG goes.
+    data : dict
+        The record as render_outputs reads it (time series, probes, layers, scene name).
+
+    Returns
+    -------
+    Path
+        The picture written.
+    """
     ts = data["ts"]
     t, ph = ts["time_s"], ts["phase"]
     names = ts["probe_names"]
@@ -128,7 +157,33 @@ def _arrow_on_path(ax, x, y, frac):
                 arrowprops=dict(arrowstyle="-|>", color="0.15", lw=0.8, mutation_scale=10))
 
 
+def _cycles_legend(ax, t, ph):
+    """The phases' line colours and the dotted loop closure, as a legend in ax."""
+    handles, seen = [], set()
+    for q, _, _ in phase_spans(t, ph):
+        if q not in seen:
+            seen.add(q)
+            handles.append(Line2D([], [], color=phase_colour(q, fill=False), lw=1.6, label=q))
+    handles.append(Line2D([], [], color="0.45", ls=":", lw=0.9, label="loop closure"))
+    ax.legend(handles=handles, loc="center left", frameon=False, title="Phase", alignment="left")
+
+
 def plot_cycles(outdir, data) -> Path:
+    """cycles.png: -sigma_zz against the deflection at each probe, coloured by phase, with
+    the hysteresis area, its ratio to the top probe's and the cycle's gap.
+
+    Parameters
+    ----------
+    outdir : Path
+        The output folder, where the PNG goes.
+    data : dict
+        The record as render_outputs reads it (time series, probes, layers, scene name).
+
+    Returns
+    -------
+    Path
+        The picture written.
+    """
     ts = data["ts"]
     ph = ts["phase"]
     names = ts["probe_names"]
@@ -178,15 +233,7 @@ def plot_cycles(outdir, data) -> Path:
             ax.set_xlabel("Deflection (mm)")
     for ax in axs[n:]:
         ax.axis("off")
-    leg_ax = axs[n] if len(axs) > n else axs[-1]
-    spans = phase_spans(ts["time_s"], ph)
-    handles, seen = [], set()
-    for q, _, _ in spans:
-        if q not in seen:
-            seen.add(q)
-            handles.append(Line2D([], [], color=phase_colour(q, fill=False), lw=1.6, label=q))
-    handles.append(Line2D([], [], color="0.45", ls=":", lw=0.9, label="loop closure"))
-    leg_ax.legend(handles=handles, loc="center left", frameon=False, title="Phase", alignment="left")
+    _cycles_legend(axs[n] if len(axs) > n else axs[-1], ts["time_s"], ph)
     fig.text(0.005, -0.005, "A: loop integral of $-\\sigma_{zz}$ over the deflection, closed from the "
              "last point to the first (dotted); 1 J/m$^2$ = 1 kPa$\\cdot$mm.  "
              "gap: |d$_{end}$ - d$_{start}$| / max d.", fontsize=7.5, color="0.25", ha="left", va="top")
