@@ -1,10 +1,13 @@
 """Parameter overrides on a Scene already built: dotted keys (`{"layers.HY.E_inf_MPa": 0.003}`,
-`--set`, a fit's members) applied to the nested dataclasses with `dataclasses.replace`.
+`--set`, a fit's members) applied to the nested dataclasses, nothing written out as TOML.
 
-Each value is checked by the same rules, and refused with the same one-line `SceneError`, as
-the key would be in a scene file (`scene_checks`); what a change implies is checked again (a
-layer's thickness or a new lattice against the probes' node depths, the schedule against the
-snapshot times). Keys:
+A layer's values and the fields of jet, schedule, outputs and solver are replaced one by one
+(`dataclasses.replace`); the tables whose values hang together (rev, lattice, probes, effects)
+are read again by their section reader from the table a file would hold, the override set in
+it. Each value is checked by the same rules, and refused with the same one-line `SceneError`,
+as the key would be in a scene file (`scene_checks`); what a change implies is checked again
+(a layer's thickness or a new lattice against the probes' node depths, the schedule against
+the snapshot times). Keys:
 
 - `name`; `rev.size_mm`, `rev.geometry` (`rev.layers` is the scene's and not overridden);
 - `material.X`: X in every layer; `layers.NAME.X`: X in that layer;
@@ -26,8 +29,7 @@ from .scene_checks import (LAYER_KEYS, MATERIAL_KEYS, TOP_KEYS, check_jet, check
                            check_outputs, check_schedule, check_solver, lattice_spec,
                            layer_value, read_effects, read_geometry, read_probes, read_rev)
 from .scene_schema import Jet, Outputs, Scene, Schedule, Solver, layer_bounds_mm
-from .scene_values import (check, coerce, fail, no_unknown, read_section, set_dotted,
-                           show)
+from .scene_values import check, coerce, fail, no_unknown, read_section, set_dotted, show
 
 _SECTIONS = {"jet": (Jet, check_jet), "schedule": (Schedule, check_schedule),
              "outputs": (Outputs, None), "solver": (Solver, check_solver)}
