@@ -58,8 +58,9 @@ def main():
     args = ap.parse_args()
     import taichi_skin
     from taichi_skin import diagnose as dg
+    from taichi_skin.curves import synth_noise
     from taichi_skin.fit import fit
-    from taichi_skin.measurements import Measurement, Protocol, synth_noise
+    from taichi_skin.measurements import Measurement, Protocol
     from taichi_skin.scene_overrides import apply_overrides
     from taichi_skin.simulate import Simulation
 
