@@ -21,10 +21,10 @@ from .scene_overrides import apply_overrides  # also re-exported for diagnose.py
 from .scene_schema import Scene, SceneError
 from .solver import kernels as kmod
 from .solver import precondition, stiffness
-from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation, StepStats
+from .solver.relax import ConvergenceError, DeviceRelaxation, DynamicRelaxation
 from .solver_choices import (DEVICE_LOOP_DOFS, FEW_SWEEPS_DOFS, check_every, dr_backend,
                              mg_backend, mg_sweeps)
-from .stepping import AdaptiveSteps, FixedSteps, Progress, StepPredictor
+from .stepping import AdaptiveSteps, FixedSteps, Progress, StepPredictor, anchored_solve
 from .zener import step_factors
 
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))   # solver traces (log.debug: --verbose)
@@ -54,7 +54,7 @@ class Simulation:
                  precision=None, quiet=False, terms_factory=None, anchor=False):
         self.base = scene
         # members that are small perturbations of the first (a fit's Jacobian, a diagnosis's
-        # fingerprints) start each step from its solution: _anchored_solve
+        # fingerprints) start each step from its solution: stepping.anchored_solve
         self.anchor = bool(anchor)
         self.scenes = self._member_scenes(members or [None])
         self.B = len(self.scenes)
@@ -458,7 +458,7 @@ class Simulation:
         last state u when a member did not converge."""
         members = np.flatnonzero(alive)
         if self.anchor and alive[0] and members.size > 1:
-            u_new, st = self._anchored_solve(u0, fext, members, self._load_fn(fext))
+            u_new, st = anchored_solve(self.dr, u0, fext, members, self._load_fn(fext))
         else:
             u_new, st = self.dr.solve(u0, fext, members, self._load_fn(fext))
         if not st.converged[alive].all() and not getattr(self, "_continuing", False):
@@ -485,26 +485,6 @@ class Simulation:
                 obs = e.observe(r.time_s, obs, self.base.schedule, b)
         r.observed_m = None if obs is None or np.array_equal(obs, -r.probe_uz_m[:, 0]) else obs
         return r
-
-    def _anchored_solve(self, u0, fext, members, load_fn):
-        """Section 6, one step of an anchored ensemble: member 0 relaxes first, then every
-        other member from its own start shifted by member 0's correction, u0_b + (u_0 -
-        u0_0): the predictor's error is common to members that differ a little, so they
-        start near equilibrium and need fewer iterations (the same equilibrium is sought;
-        only the start differs, so members agree with their single runs to the tolerance,
-        not to round-off). If member 0 fails, the step is relaxed jointly as usual."""
-        ua, sa = self.dr.solve(u0, fext, [0], load_fn)
-        if not sa.converged[0]:
-            return self.dr.solve(u0, fext, members, load_fn)
-        start = u0 + (ua[0] - u0[0])[None]
-        start[0] = ua[0]
-        rest = members[members != 0]
-        ub, sb = self.dr.solve(start, fext, rest, load_fn)
-        residual = sb.residual.copy()
-        residual[0] = sa.residual[0]
-        st = StepStats(sa.iterations + sb.iterations, residual, sa.converged | sb.converged,
-                       sa.restarts + sb.restarts, list(sa.messages) + list(sb.messages))
-        return ub, st
 
     def load_fraction(self, t):
         """Per-member p0(t) / p0_peak: the schedule (docs/physics.md 2), then the load effects.

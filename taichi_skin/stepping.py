@@ -1,5 +1,6 @@
 """A run's time steps: the fixed steps of the schedule or rate-driven (adaptive) ones, the
-predictor of a step's start, and the progress line (docs/physics.md section 6).
+predictor of a step's start, the anchored ensemble's relaxation of a step, and the progress
+line (docs/physics.md section 6).
 
 A stepper answers the time loop of `simulate.Simulation.run`: `done(t)`, `next_dt(t)`,
 `smooth(t0, t1)` (may the predictor extrapolate across this step), `jumps(t0, t1)` (does the
@@ -16,6 +17,7 @@ import time
 import numpy as np
 
 from . import jet as jetmod
+from .solver.relax import StepStats
 
 _DEBUG = bool(os.environ.get("TAICHI_SKIN_DEBUG"))   # step traces (log.debug: --verbose)
 log = logging.getLogger(__name__)
@@ -43,6 +45,47 @@ def quadratic_extrapolation(u0, u1, u2, h1, h2, h):
     w1 = (s - a) * s / ((b - a) * b)
     w2 = (s - a) * (s - b) / (a * b)
     return w0 * u0 + w1 * u1 + w2 * u2
+
+
+def anchored_solve(dr, u0, fext, members, load_fn):
+    """Section 6, one step of an anchored ensemble: member 0 relaxes first, then every other
+    member from its own start shifted by member 0's correction, u0_b + (u_0 - u0_0): the
+    predictor's error is common to members that differ a little, so they start near
+    equilibrium and need fewer iterations (the same equilibrium is sought; only the start
+    differs, so members agree with their single runs to the tolerance, not to round-off).
+    If member 0 fails, the step is relaxed jointly as usual.
+
+    Parameters
+    ----------
+    dr : DynamicRelaxation or DeviceRelaxation
+        The run's DR solver.
+    u0 : ndarray (B, n_nodes, 3)
+        The members' starts.
+    fext : ndarray (B, n_nodes, 3)
+        The step's load.
+    members : ndarray of int
+        The members to relax (0 among them).
+    load_fn : callable or None
+        f_ext(u) for a deformation-dependent load (jet.load_function).
+
+    Returns
+    -------
+    u : ndarray (B, n_nodes, 3)
+    stats : StepStats
+        Both solves' iterations and restarts summed.
+    """
+    ua, sa = dr.solve(u0, fext, [0], load_fn)
+    if not sa.converged[0]:
+        return dr.solve(u0, fext, members, load_fn)
+    start = u0 + (ua[0] - u0[0])[None]
+    start[0] = ua[0]
+    rest = members[members != 0]
+    ub, sb = dr.solve(start, fext, rest, load_fn)
+    residual = sb.residual.copy()
+    residual[0] = sa.residual[0]
+    st = StepStats(sa.iterations + sb.iterations, residual, sa.converged | sb.converged,
+                   sa.restarts + sb.restarts, list(sa.messages) + list(sb.messages))
+    return ub, st
 
 
 class FixedSteps:
