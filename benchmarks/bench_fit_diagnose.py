@@ -58,9 +58,11 @@ def main():
     args = ap.parse_args()
     import taichi_skin
     from taichi_skin import diagnose as dg
+    from taichi_skin.curves import synth_noise
     from taichi_skin.fit import FitOptions, fit
-    from taichi_skin.measurements import Measurement, Protocol, synth_noise
-    from taichi_skin.simulate import Simulation, apply_overrides
+    from taichi_skin.measurements import Measurement, Protocol
+    from taichi_skin.scene_overrides import apply_overrides
+    from taichi_skin.simulate import Simulation
 
     scene = taichi_skin.load_scene(SCENE, {"lattice.preset": args.lattice})
     sch = scene.schedule

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import Scene, load_scene
+from .scene import load_scene
+from .scene_schema import Scene
 from .version import __version__
 
 
@@ -20,7 +21,7 @@ def _versions():
 
 def _scene(scene, overrides=None):
     if isinstance(scene, Scene):
-        from .simulate import apply_overrides
+        from .scene_overrides import apply_overrides
         return apply_overrides(scene, overrides)
     return load_scene(scene, overrides)
 
@@ -48,9 +49,9 @@ def run(scene, overrides: dict | None = None, out: str | Path | None = None, arc
     RunResult
         Times, phases, the load, the probes' u_z and sigma_zz, DR statistics, status.
 
-    The output folder is claimed (created, locked) before Taichi starts: records.OutputError
+    The output folder is claimed (created, locked) before Taichi starts: outdir.OutputError
     or OutputLocked then, RecordWriteError when a write fails during the run."""
-    from .records import claim_outdir, release_outdir
+    from .outdir import claim_outdir, release_outdir
     scene = _scene(scene, overrides)
     if not write:
         from .simulate import Simulation
@@ -83,7 +84,8 @@ def _ended(exc: BaseException, rec) -> str:
 
 def _run_recorded(scene, outdir, arch, precision, quiet):
     """Simulation and Recorder into a claimed folder; the record is closed however it ends."""
-    from .records import Recorder, RecordWriteError, reserve_summary
+    from .outdir import reserve_summary
+    from .records import Recorder, RecordWriteError
     from .simulate import Simulation
     formats = tuple(scene.outputs.formats)
     sim = Simulation(scene, arch=arch, precision=precision, quiet=quiet)

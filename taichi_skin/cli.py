@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from . import log
-from .scene import LATTICE_PRESETS, LOOP_LATTICE
+from .lattice_presets import LATTICE_PRESETS, LOOP_LATTICE
 
 try:
     import tomllib
@@ -116,13 +116,13 @@ def cmd_render(args):
 
 def _writable(folder: Path):
     """An output folder that can be written (it is created), said before any model runs."""
-    from .records import claim_outdir, release_outdir
+    from .outdir import claim_outdir, release_outdir
     release_outdir(claim_outdir(folder))
 
 
 def _writable_file(path: Path):
     """A file to write in an existing folder, said before any model runs."""
-    from .records import OutputError
+    from .outdir import OutputError
     if path.is_dir() or not path.parent.is_dir():
         problem = "is a folder" if path.is_dir() else f"its folder {path.parent} does not exist"
         raise OutputError(f"{path}: -o: {problem}; allowed: a file path in an existing folder")
@@ -134,7 +134,8 @@ def _model_run(scene, quiet=True):
 
 
 def cmd_synth(args):
-    from .measurements import check_noise_corr, synth_noise, write_measurement
+    from .curves import check_noise_corr, synth_noise
+    from .measurements import write_measurement
     try:                                  # before the model run, not after it
         check_noise_corr(args.noise_corr, "--noise-corr")
     except ValueError as exc:
@@ -160,7 +161,8 @@ def cmd_synth(args):
 def _read_data(args, paths=None, say=True):
     """The measurements named on the command line, screened for isolated spikes (left out
     unless --keep-spikes; a line for each record that has any)."""
-    from .measurements import read_measurements, spikes_words
+    from .measurements import read_measurements
+    from .spikes import spikes_words
     ms = read_measurements(args.data if paths is None else paths,
                            drop_spikes=not args.keep_spikes)
     for m in ms:
@@ -291,7 +293,7 @@ def cmd_fit(args):
 def _check_lattice(choice: str, scene) -> str | None:
     """--check-lattice: "finer" is the next preset above the scene's, of its geometry (none
     above fine and axi_fine)."""
-    from .scene import FINER_PRESET
+    from .lattice_presets import FINER_PRESET
     if choice == "none":
         return None
     if choice == "finer":
@@ -303,7 +305,7 @@ def cmd_diagnose(args):
     """Which effect is missing from a fitted scene (taichi_skin.diagnose)."""
     from .diagnose import DiagnoseError, diagnose, diagnose_loop
     from .fit import FitError
-    from .simulate import apply_overrides
+    from .scene_overrides import apply_overrides
     scene = _loop_scene(args)
     try:
         free = [n.strip() for item in args.free for n in item.split(",") if n.strip()]
@@ -394,7 +396,7 @@ def build_parser():
     def keep_spikes(q):
         q.add_argument("--keep-spikes", action="store_true",
                        help="keep the isolated laser spikes in the data (default: left out "
-                            "and listed; measurements.find_spikes)")
+                            "and listed; spikes.find_spikes)")
 
     q = sub.add_parser("run", help="run a scene and write outputs/<scene>/")
     common(q)
@@ -497,8 +499,10 @@ def build_parser():
 
 def main(argv=None):
     from .measurements import MeasurementError
-    from .records import OutputError, OutputLocked, RecordError, RecordWriteError
-    from .scene import SceneError
+    from .outdir import OutputError, OutputLocked
+    from .record_readers import RecordError
+    from .records import RecordWriteError
+    from .scene_schema import SceneError
     from .solver.relax import ConvergenceError
     args = build_parser().parse_args(argv)
     log.configure(verbose=getattr(args, "verbose", False), quiet=getattr(args, "quiet", False))

@@ -30,9 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import jsonio, records
+from . import jsonio
+from .outdir import SUMMARY
+from .record_readers import read_summary
 from .paper import targets
-from .scene import LOOP_LATTICE, SceneError, load_scene
+from .lattice_presets import LOOP_LATTICE
+from .scene import load_scene
+from .scene_schema import SceneError
 from .study_plan import (DWELLS, IN_VIVO, PAPER_YOUNG_MM, SUBJECTS, VARIANT_RETURN_S,  # noqa: F401
                          WIDTHS_MM, dwell_tag, paper_key, scene_name, scenes_dir, variants)
 
@@ -67,7 +71,7 @@ class StudyProgress:
 def _reusable(outdir: Path, scene) -> dict | None:
     """The summary of a finished run of exactly this scene, else None."""
     try:
-        s = records.read_summary(outdir)
+        s = read_summary(outdir)
     except (OSError, ValueError):
         return None
     if s.get("status") != "ok" or s.get("study_scene") != _scene_key(scene):
@@ -76,13 +80,13 @@ def _reusable(outdir: Path, scene) -> dict | None:
 
 
 def _scene_key(scene) -> str:
-    from .scene import scene_to_toml
+    from .scene_toml import scene_to_toml
     return scene_to_toml(scene)
 
 
 def _scene(name: str, lattice: str, overrides: dict):
-    """A study scene; `material.X` overrides mean X in every layer (simulate.apply_overrides)."""
-    from .simulate import apply_overrides
+    """A study scene; `material.X` overrides mean X in every layer (scene_overrides.apply_overrides)."""
+    from .scene_overrides import apply_overrides
     return apply_overrides(load_scene(scenes_dir() / f"{name}.toml", {"lattice.preset": lattice}),
                            overrides)
 
@@ -96,10 +100,10 @@ def full_run(name: str, overrides: dict, lattice: str, outdir: Path, fresh: bool
     if outdir.exists():
         shutil.rmtree(outdir)
     res = run(scene, out=outdir, quiet=quiet)
-    summary = records.read_summary(outdir)
+    summary = read_summary(outdir)
     summary["study_scene"] = _scene_key(scene)
     summary["wall_time_s"] = res.wall_s
-    jsonio.write(outdir / records.SUMMARY, summary, indent=1)
+    jsonio.write(outdir / SUMMARY, summary, indent=1)
     if res.status != "ok":
         raise RuntimeError(f"{name}: {res.status}")
     return summary
