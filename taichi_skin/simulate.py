@@ -222,6 +222,10 @@ class Simulation:
         one it was built on (many iterations or a restart): checked, not assumed."""
         Ge, Ke = stiffness.effective_moduli(self.G_inf, self.K_inf, self.G1, self.K1,
                                             self.tau_d, self.tau_v, dt)
+        for e in self.effects:                   # the stress terms' declared share
+            share = e.tangent_moduli(dt) if e.hook == "stress" else None
+            if share is not None:
+                Ge, Ke = Ge + share[0], Ke + share[1]
         if self._built_for is not None and not self._stale:
             if np.max(np.abs(Ge / self._built_for - 1.0)) < REBUILD_MODULI:
                 return
