@@ -1,4 +1,4 @@
-"""Command line: taichi-skin run | render | synth | compare | fit | diagnose.
+"""Command line: taichi-skin run | render | synth | compare | fit | diagnose | cohort.
 
 Errors in scenes or data files end the command with their one-line message (no traceback);
 a solve that fails names the step, time, layer and residual, and keeps what it wrote.
@@ -197,7 +197,7 @@ def cmd_compare(args):
               f"{met['max_abs_error'] * 1e6:.2f} um, e_rel {met['e_rel']:+.4f}; "
               f"{st['verdict']} -> {outdir}")
         worst = max(worst, EXIT_OK if st["verdict"].startswith("consistent") else EXIT_NOT_OK)
-    return worst
+    return EXIT_OK if args.exit_zero else worst
 
 
 def _record_overrides(m, base_ov: dict) -> dict:
@@ -355,6 +355,25 @@ def cmd_diagnose(args):
     return 0
 
 
+def cmd_cohort(args):
+    """A cohort manifest's rows on the Dask engine (taichi_skin.cohort)."""
+    from .cohort import CohortOptions, ManifestError, run_cohort
+    try:
+        res = run_cohort(args.manifest, CohortOptions(
+            out=args.out, workers=args.workers, scheduler=args.scheduler, redo=args.redo,
+            quiet=args.quiet))
+    except ManifestError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    for r in res.records:
+        if r is not None and r.status != "ok":
+            print(f"{r.row_id}: failed: {r.message}", file=sys.stderr)
+    print(f"cohort: {len(res.records) - len(res.failed)} rows ok, {len(res.failed)} failed "
+          f"({len(res.ran)} run, {len(res.skipped)} done before); {res.table}"
+          + (f", {res.report}" if res.report else ""))
+    return EXIT_OK if res.ok else EXIT_NOT_OK
+
+
 def cmd_study(args):
     from .study import DWELLS, run_dwell_study
     res = run_dwell_study(lattice=args.lattice, out=args.out, do_variants=not args.no_variants,
@@ -418,6 +437,9 @@ def build_parser():
     q.add_argument("data", nargs="+", help="measurement CSV files or folders")
     keep_spikes(q)
     q.add_argument("--out")
+    q.add_argument("--exit-zero", action="store_true",
+                   help="exit 0 whatever the verdict (default: 1 when a verdict is not "
+                        "consistent with noise)")
     q.set_defaults(func=cmd_compare)
     q = sub.add_parser("fit", help="fit parameters to measurements (weighted least squares)")
     q.add_argument("scene", help="scene TOML file, or the name of a shipped scene")
@@ -479,6 +501,17 @@ def build_parser():
     keep_spikes(q)
     q.add_argument("--out", help="report folder (default outputs/<scene>/diagnose)")
     q.set_defaults(func=cmd_diagnose)
+    q = sub.add_parser("cohort", help="compare, fit and diagnose a cohort's rows (Dask)")
+    q.add_argument("manifest", help="cohort manifest (TOML, or CSV; docs/cohort.md)")
+    q.add_argument("--workers", type=int, metavar="N",
+                   help="worker processes of the embedded cluster (default: one per core)")
+    q.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing Dask cluster, e.g. tcp://host:8786")
+    q.add_argument("--out", help="output folder (default outputs/cohort_<name>)")
+    q.add_argument("--redo", action="store_true", help="run the rows that are done too")
+    q.add_argument("--quiet", action="store_true", help="no progress lines")
+    verbose(q)
+    q.set_defaults(func=cmd_cohort)
     q = sub.add_parser("study", help="the paper's dwell-time study (report with figures)")
     q.add_argument("which", choices=("dwell",))
     q.add_argument("--lattice", choices=LATTICES, default=LOOP_LATTICE,
