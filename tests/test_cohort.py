@@ -306,3 +306,14 @@ def test_a_killed_worker_row_runs_again_elsewhere(cohort_dir, tmp_path):
     rid = lost.split("-")[1]
     rec = _row_json(res.out, rid)
     assert rec.status == "ok" and not rec.worker.endswith(f":{killed['pid']}")
+
+
+def test_compare_exit_status_follows_its_verdict(cohort_dir, tmp_path):
+    """The base model against Y3's data (a hidden second Maxwell branch): a systematic misfit
+    exits 1; --exit-zero keeps the old status 0."""
+    from taichi_skin.cli import main
+    sets = [a for k, v in SHORT.items() for a in ("--set", f"{k}={str(v).lower()}")]
+    args = ["compare", str(YOUNG), str(cohort_dir / "data" / "Y3.csv"), "--lattice",
+            "axi_tiny", *sets, "--out", str(tmp_path / "c"), "--quiet"]
+    assert main(args) == 1
+    assert main(args + ["--exit-zero"]) == 0

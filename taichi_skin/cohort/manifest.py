@@ -278,9 +278,20 @@ def _csv_rows(text: str, path: Path) -> list[tuple[int, dict]]:
     return out
 
 
-def _rows_lines(text: str) -> list[int]:
-    """The line of each `[[rows]]` header (TOML keeps no line numbers)."""
-    return [i + 1 for i, ln in enumerate(text.splitlines()) if ln.strip().startswith("[[rows]]")]
+def _rows_lines(text: str, rows: list) -> list:
+    """The line of each TOML row (TOML keeps no line numbers): its `[[rows]]` header, or, in
+    an inline array of rows, the line that names its subject; '?' when neither is found."""
+    lines = text.splitlines()
+    heads = [i + 1 for i, ln in enumerate(lines) if ln.strip().startswith("[[rows]]")]
+    if len(heads) == len(rows):
+        return heads
+    out, start = [], 0
+    for r in rows:
+        pat = re.compile(r"subject\s*=\s*[\"']" + re.escape(str(r.get("subject", ""))) + "[\"']")
+        hit = next((i for i in range(start, len(lines)) if pat.search(lines[i])), None)
+        out.append("?" if hit is None else hit + 1)
+        start = start if hit is None else hit + 1
+    return out
 
 
 def _read_text(path: Path) -> str:
@@ -333,15 +344,19 @@ def read_manifest(path) -> Manifest:
         _fail(path, "defaults", "not a table", "a [defaults] table of row keys")
     for k in defaults:
         if k not in ROW_KEYS + groups:
-            _fail(path, f"defaults.{k}", "unknown key", ", ".join(ROW_KEYS + groups))
+            hint = (" (a top-level key: write it above [defaults], TOML puts a key below a "
+                    "table header in that table)" if k in TOP_KEYS else "")
+            _fail(path, f"defaults.{k}", "unknown key" + hint, ", ".join(ROW_KEYS + groups))
     base = path.resolve().parent
     raw: list[tuple[str, dict]] = []
     if path.suffix == ".csv":
         raw = [(f"{path}:{ln}", r) for ln, r in _csv_rows(text, path)]
     else:
-        lines = _rows_lines(text)
-        for k, r in enumerate(top.get("rows", [])):
-            raw.append((f"{path}:{lines[k] if k < len(lines) else '?'}", r))
+        rows_toml = top.get("rows", [])
+        if not isinstance(rows_toml, list) or not all(isinstance(r, dict) for r in rows_toml):
+            _fail(path, "rows", "not an array of tables", "[[rows]] tables or rows = [{...}]")
+        for ln, r in zip(_rows_lines(text, rows_toml), rows_toml):
+            raw.append((f"{path}:{ln}", r))
         if top.get("rows_csv"):
             table = base / top["rows_csv"]
             raw += [(f"{table}:{ln}", r) for ln, r in _csv_rows(_read_text(table), table)]

@@ -50,8 +50,8 @@ class CohortResult:
 class Progress:
     """One line per row that ends: rows done / running / failed and the time left."""
 
-    def __init__(self, total: int, done: int, workers: int, quiet: bool):
-        self.total, self.done, self.failed, self.ran = total, done, 0, 0
+    def __init__(self, total: int, done: int, failed: int, workers: int, quiet: bool):
+        self.total, self.done, self.failed, self.ran = total, done, failed, 0
         self.workers, self.quiet, self.t0 = max(1, workers), quiet, time.time()
 
     def say(self, text: str):
@@ -129,7 +129,7 @@ def run_cohort(manifest, options: CohortOptions | None = None) -> CohortResult:
         for rec in failed:
             write_row(rows_dir, RowOutcome(rec, {}))
         res = CohortResult(out=out, records=[], skipped=[r.row_id for r in skipped])
-        prog = Progress(len(m.rows), len(skipped), o.workers or 1, o.quiet)
+        prog = Progress(len(m.rows), len(skipped), len(failed), o.workers or 1, o.quiet)
         prog.say(f"{m.name}: {len(m.rows)} rows, {len(skipped)} done before, "
                  f"{len(failed)} failed before running, {len(jobs)} to run")
         for rec in failed:

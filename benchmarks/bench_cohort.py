@@ -1,0 +1,130 @@
+"""Cohort engine benchmark: rows per hour with 1 and 2 Dask workers, and the engine's overhead
+per row against a plain loop of the same fits in one process (figures printed; docs/cohort.md).
+
+N synthetic subjects (young set 5 with HY.E_inf, E1, eta_d spread by +-15 %, 0.5 um noise, 50
+Hz) on a short fixed-step protocol (2 s ramp, 1 s dwell, 3 s return); each row fits
+HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s (max 10 evaluations, no lattice check). Three runs,
+each from a fresh process state (compiles included, as a user's run has them):
+
+- plain loop: one process, one Taichi thread, `fit.fit` row after row (with its output folder);
+- `run_cohort` with 1 worker and with 2 workers (embedded LocalCluster, fresh output folders).
+
+    python benchmarks/bench_cohort.py [--rows 8] [--lattice axi_tiny] [--out outputs/bench_cohort]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+YOUNG = ROOT / "scenes" / "young_in_vivo.toml"
+RAMP, DWELL, RETURN = 2.0, 1.0, 3.0
+SHORT = {"schedule.ramp_s": RAMP, "schedule.dwell_s": DWELL, "schedule.return_s": RETURN,
+         "schedule.adaptive": False, "schedule.dt_ramp_s": 0.2, "schedule.dt_dwell_s": 0.25,
+         "schedule.return_growth": 1.35, "schedule.dt_return_first_s": 0.01}
+FREE = ["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
+LAYERS = ("SC", "VE", "DE", "HY")
+
+
+def make_data(out: Path, n: int, lattice: str) -> list[Path]:
+    from taichi_skin.forward import solve_members
+    from taichi_skin.measurements import synth_noise, write_measurement
+    from taichi_skin.scene import load_scene
+    rng = np.random.default_rng(7)
+    scene = load_scene(YOUNG, {**SHORT, "lattice.preset": lattice, "solver.tolerance": 1e-8})
+    members = []
+    for _ in range(n):
+        f = rng.uniform(0.85, 1.15, 3)
+        ov = {"layers.HY.E_inf_MPa": 0.002 * f[0]}
+        ov.update({f"layers.{lay}.E1_MPa": 2.9e-3 * f[1] for lay in LAYERS})
+        ov.update({f"layers.{lay}.eta_d_MPa_s": 3e-4 * f[2] for lay in LAYERS})
+        members.append(ov)
+    t = np.round(np.arange(0.0, RAMP + DWELL + RETURN + 1e-9, 0.02), 10)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k, run in enumerate(solve_members(scene, members)):
+        u = synth_noise(run.deflection_at(t), t, 0.5, seed=k)
+        paths.append(write_measurement(out / f"S{k:03d}.csv", t, u, meta={
+            "subject": f"S{k:03d}", "ramp_s": RAMP, "dwell_s": DWELL, "return_s": RETURN,
+            "flux_nl_min": 20.0}))
+    return paths
+
+
+def manifest(path: Path, data: list[Path], lattice: str) -> Path:
+    sets = ", ".join(f'"{k}" = {str(v).lower() if isinstance(v, bool) else v}'
+                     for k, v in SHORT.items())
+    rows = "\n".join(f'  {{ subject = "{p.stem}", band = "{"a" if k % 2 else "b"}", '
+                     f'data = "{p}" }},' for k, p in enumerate(data))
+    path.write_text(f'name = "bench"\ngroups = ["band"]\nrows = [\n{rows}\n]\n\n[defaults]\n'
+                    f'scene = "{YOUNG}"\nlattice = "{lattice}"\nset = {{ {sets} }}\n'
+                    f'do = "fit"\nfree = {FREE}\nfit = {{ max_iter = 10 }}\n', encoding="utf-8")
+    return path
+
+
+def plain_loop(man: Path, out: Path) -> float:
+    """The rows' fits one after the other in this process (one Taichi thread)."""
+    from taichi_skin.cohort import read_manifest
+    from taichi_skin.fit import fit
+    from taichi_skin.scene import load_scene
+    from taichi_skin.solver import runtime
+    t0 = time.time()
+    runtime.init("cpu", "f64", threads=1)
+    for r in read_manifest(man).rows:
+        fit(load_scene(r.scene, dict(r.overrides)), list(r.data), list(r.free),
+            max_iter=r.fit.max_iter, out=out / r.row_id, quiet=True)
+    return time.time() - t0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, default=8)
+    ap.add_argument("--lattice", default="axi_tiny")
+    ap.add_argument("--out", default="outputs/bench_cohort")
+    ap.add_argument("--plain-loop", metavar="MANIFEST", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    if args.plain_loop:                  # the child process of the plain loop
+        print(json.dumps({"plain_s": plain_loop(Path(args.plain_loop), out / "plain")}))
+        return
+    from taichi_skin.cohort import CohortOptions, run_cohort
+    data = make_data(out / "data", args.rows, args.lattice)
+    man = manifest(out / "bench.toml", data, args.lattice)
+    env = {**os.environ, "TAICHI_SKIN_THREADS": "1", "OMP_NUM_THREADS": "1",
+           "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    shutil.rmtree(out / "plain", ignore_errors=True)
+    child = subprocess.run([sys.executable, __file__, "--plain-loop", str(man), "--out",
+                            str(out)], env=env, capture_output=True, text=True, check=True)
+    plain = json.loads(child.stdout.strip().splitlines()[-1])["plain_s"]
+    walls = {}
+    for w in (1, 2):
+        shutil.rmtree(out / f"w{w}", ignore_errors=True)
+        t0 = time.time()
+        res = run_cohort(man, CohortOptions(out=out / f"w{w}", workers=w, quiet=True))
+        walls[w] = time.time() - t0
+        assert res.ok, res.failed
+    n = args.rows
+    fig = {"rows": n, "lattice": args.lattice, "plain_loop_s": plain,
+           "workers_1_s": walls[1], "workers_2_s": walls[2],
+           "rows_per_hour_plain": 3600 * n / plain, "rows_per_hour_1": 3600 * n / walls[1],
+           "rows_per_hour_2": 3600 * n / walls[2], "speedup_2_over_1": walls[1] / walls[2],
+           "overhead_per_row_s": (walls[1] - plain) / n, "cpus": os.cpu_count(),
+           "load_average_1min_at_end": os.getloadavg()[0]}
+    (out / "bench.json").write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+    print(f"{n} rows ({args.lattice}, 3-parameter fits): plain loop {plain:.1f} s "
+          f"({fig['rows_per_hour_plain']:.0f} rows/h); 1 worker {walls[1]:.1f} s "
+          f"({fig['rows_per_hour_1']:.0f} rows/h); 2 workers {walls[2]:.1f} s "
+          f"({fig['rows_per_hour_2']:.0f} rows/h, x{fig['speedup_2_over_1']:.2f}); engine "
+          f"overhead {fig['overhead_per_row_s']:+.2f} s per row; load average "
+          f"{fig['load_average_1min_at_end']:.1f} on {os.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    main()
