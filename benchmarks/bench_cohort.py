@@ -90,7 +90,7 @@ def main(argv=None):
     ap.add_argument("--out", default="outputs/bench_cohort")
     ap.add_argument("--plain-loop", metavar="MANIFEST", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    out = Path(args.out)
+    out = Path(args.out).resolve()
     if args.plain_loop:                  # the child process of the plain loop
         print(json.dumps({"plain_s": plain_loop(Path(args.plain_loop), out / "plain")}))
         return
@@ -101,7 +101,9 @@ def main(argv=None):
            "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     shutil.rmtree(out / "plain", ignore_errors=True)
     child = subprocess.run([sys.executable, __file__, "--plain-loop", str(man), "--out",
-                            str(out)], env=env, capture_output=True, text=True, check=True)
+                            str(out)], env=env, capture_output=True, text=True)
+    if child.returncode:
+        raise SystemExit(f"the plain loop failed:\n{child.stderr[-3000:]}")
     plain = json.loads(child.stdout.strip().splitlines()[-1])["plain_s"]
     walls = {}
     for w in (1, 2):

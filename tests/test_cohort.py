@@ -317,3 +317,31 @@ def test_compare_exit_status_follows_its_verdict(cohort_dir, tmp_path):
             "axi_tiny", *sets, "--out", str(tmp_path / "c"), "--quiet"]
     assert main(args) == 1
     assert main(args + ["--exit-zero"]) == 0
+
+
+def test_ctrl_c_leaves_only_whole_rows(cohort_dir, tmp_path):
+    """SIGINT to `taichi-skin cohort` once a first row is written: exit 130, every row folder
+    on disk whole (row.json, an ok record), no .partial left (the diagnosing rows are still
+    running then)."""
+    import subprocess
+    import sys
+    man = tmp_path / "int.toml"
+    man.write_text(_manifest_text(cohort_dir / "data"), encoding="utf-8")
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_skin", "cohort", str(man), "--out",
+                             str(out), "--workers", "2", "--quiet"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t_end = time.time() + 240
+    while time.time() < t_end and not list((out / "rows").glob("*/row.json")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    done = [p.parent.name for p in (out / "rows").glob("*/row.json")]
+    assert 1 <= len(done) < len(SUBJECTS)
+    assert sorted(p.name for p in (out / "rows").iterdir()) == sorted(done)   # no .partial
+    for rid in done:
+        assert _row_json(out, rid).status == "ok"
+        assert (out / "rows" / rid / "fit" / "fit.json").is_file()

@@ -37,7 +37,8 @@ def _g(x: float, digits: int = 6) -> str:
 def _lines(rec: RowRecord, groups, params) -> list[dict]:
     base = {"row_id": rec.row_id, "subject": rec.subject,
             **{g: rec.groups.get(g, "") for g in groups},
-            "status": rec.status, "message": rec.message, "tasks": ";".join(rec.tasks)}
+            "status": rec.status, "message": rec.message, "tasks": ";".join(rec.tasks),
+            "key": rec.key, "worker": rec.worker, "wall_s": f"{rec.wall_s:.2f}"}
     s = rec.summary
     if s is None:
         return [{**base, "measurement": m} for m in rec.data or ("",)]
@@ -50,8 +51,7 @@ def _lines(rec: RowRecord, groups, params) -> list[dict]:
     common.update(reduced_chi2=_g(s.reduced_chi2),
                   diagnosis_code=d.code if d else "", diagnosed_effect=(d.effect or "") if d else "",
                   effect_params=" ".join(f"{k}={v:.6g}" for k, v in d.effect_values.items())
-                  if d else "",
-                  key=rec.key, worker=rec.worker, wall_s=f"{rec.wall_s:.2f}")
+                  if d else "")
     fits = {c.measurement: c for c in s.fit}
     comps = {c.measurement: c for c in s.compare}
     out = []
