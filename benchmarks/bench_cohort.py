@@ -7,7 +7,11 @@ HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s (max 10 evaluations, no lattice check)
 each from a fresh process state (compiles included, as a user's run has them):
 
 - plain loop: one process, one Taichi thread, `fit.fit` row after row (with its output folder);
-- `run_cohort` with 1 worker and with 2 workers (embedded LocalCluster, fresh output folders).
+- `run_cohort` with 1 worker and with 2 workers (embedded LocalCluster, fresh output folders);
+- a scaling check: the same 4 fits on each of 1, then 2, workers at once (the warm fit's wall
+  time per worker, and CPU time over wall: 1.0 is one thread).
+The end-to-end figures include each worker's start and first compile; "warm" ones leave each
+worker's first row out. On a shared machine, read the load averages printed with them.
 
     python benchmarks/bench_cohort.py [--rows 8] [--lattice axi_tiny] [--out outputs/bench_cohort]
 """
@@ -69,18 +73,72 @@ def manifest(path: Path, data: list[Path], lattice: str) -> Path:
     return path
 
 
-def plain_loop(man: Path, out: Path) -> float:
-    """The rows' fits one after the other in this process (one Taichi thread)."""
+def plain_loop(man: Path, out: Path) -> tuple[float, list]:
+    """The rows' fits one after the other in this process (one Taichi thread): the total and
+    each row's wall time."""
     from taichi_skin.cohort import read_manifest
     from taichi_skin.fit import fit
     from taichi_skin.scene import load_scene
     from taichi_skin.solver import runtime
     t0 = time.time()
     runtime.init("cpu", "f64", threads=1)
+    walls = []
     for r in read_manifest(man).rows:
+        t1 = time.time()
         fit(load_scene(r.scene, dict(r.overrides)), list(r.data), list(r.free),
             max_iter=r.fit.max_iter, out=out / r.row_id, quiet=True)
-    return time.time() - t0
+        walls.append(time.time() - t1)
+    return time.time() - t0, walls
+
+
+def fits_on_a_worker(manifest_path: str, n: int) -> list:
+    """A worker's task of the scaling check: the first n rows' fits, (wall s, CPU s) each."""
+    from taichi_skin.cohort import read_manifest
+    from taichi_skin.cohort.engine import worker_setup
+    from taichi_skin.fit import fit
+    from taichi_skin.scene import load_scene
+    worker_setup()
+    out = []
+    for r in read_manifest(manifest_path).rows[:n]:
+        t0, c0 = time.time(), time.process_time()
+        fit(load_scene(r.scene, dict(r.overrides)), list(r.data), list(r.free),
+            max_iter=r.fit.max_iter, quiet=True)
+        out.append((time.time() - t0, time.process_time() - c0))
+    return out
+
+
+def scaling(man: Path, n: int = 4) -> dict:
+    """The same n fits on each of 1, then 2, workers at once (an embedded cluster each): the
+    mean warm fit (after the first) per worker and its CPU time over wall (1: one thread)."""
+    from taichi_skin.cohort.engine import Engine, EngineOptions
+    out = {}
+    for w in (1, 2):
+        with Engine(EngineOptions(workers=w)) as eng:
+            futs = [eng.client.submit(fits_on_a_worker, str(man), n, pure=False)
+                    for _ in range(w)]
+            res = [f.result() for f in futs]
+        warm = [x for r in res for x in r[1:]]
+        out[w] = {"warm_fit_s": float(np.mean([a for a, _ in warm])),
+                  "cpu_over_wall": float(sum(b for _, b in warm) / sum(a for a, _ in warm))}
+    return out
+
+
+def warm_rate(rows_dir: Path) -> tuple[float, float]:
+    """(rows per hour once every worker has run its first row, mean row wall on a warm worker):
+    the rows that end after the last worker's first one, over the time they took."""
+    recs = []
+    for p in rows_dir.glob("*/row.json"):
+        r = json.loads(p.read_text(encoding="utf-8"))
+        recs.append((p.stat().st_mtime, r["worker"], r["wall_s"]))
+    recs.sort()
+    first: dict[str, float] = {}
+    for t, w, _ in recs:
+        first.setdefault(w, t)
+    t0 = max(first.values())
+    warm = [(t, wall) for t, w, wall in recs if t > t0 and first[w] != t]
+    if not warm:
+        return float("nan"), float("nan")
+    return 3600 * len(warm) / (warm[-1][0] - t0), float(np.mean([w for _, w in warm]))
 
 
 def main(argv=None):
@@ -92,9 +150,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()
     if args.plain_loop:                  # the child process of the plain loop
-        print(json.dumps({"plain_s": plain_loop(Path(args.plain_loop), out / "plain")}))
+        total, walls = plain_loop(Path(args.plain_loop), out / "plain")
+        print(json.dumps({"plain_s": total, "walls": walls}))
         return
     from taichi_skin.cohort import CohortOptions, run_cohort
+    load0 = os.getloadavg()[0]
     data = make_data(out / "data", args.rows, args.lattice)
     man = manifest(out / "bench.toml", data, args.lattice)
     env = {**os.environ, "TAICHI_SKIN_THREADS": "1", "OMP_NUM_THREADS": "1",
@@ -104,28 +164,42 @@ def main(argv=None):
                             str(out)], env=env, capture_output=True, text=True)
     if child.returncode:
         raise SystemExit(f"the plain loop failed:\n{child.stderr[-3000:]}")
-    plain = json.loads(child.stdout.strip().splitlines()[-1])["plain_s"]
-    walls = {}
+    got = json.loads(child.stdout.strip().splitlines()[-1])
+    plain, plain_warm = got["plain_s"], float(np.mean(got["walls"][1:]))
+    walls, warm = {}, {}
     for w in (1, 2):
         shutil.rmtree(out / f"w{w}", ignore_errors=True)
         t0 = time.time()
         res = run_cohort(man, CohortOptions(out=out / f"w{w}", workers=w, quiet=True))
         walls[w] = time.time() - t0
         assert res.ok, res.failed
+        warm[w] = warm_rate(out / f"w{w}" / "rows")
+    sc = scaling(man)
     n = args.rows
-    fig = {"rows": n, "lattice": args.lattice, "plain_loop_s": plain,
+    fig = {"scaling": sc, "rows": n, "lattice": args.lattice, "plain_loop_s": plain,
            "workers_1_s": walls[1], "workers_2_s": walls[2],
            "rows_per_hour_plain": 3600 * n / plain, "rows_per_hour_1": 3600 * n / walls[1],
            "rows_per_hour_2": 3600 * n / walls[2], "speedup_2_over_1": walls[1] / walls[2],
            "overhead_per_row_s": (walls[1] - plain) / n, "cpus": os.cpu_count(),
+           "warm_row_wall_plain_s": plain_warm, "warm_rows_per_hour_plain": 3600 / plain_warm,
+           "warm_overhead_per_row_s": warm[1][1] - plain_warm,
+           "warm_rows_per_hour_1": warm[1][0], "warm_rows_per_hour_2": warm[2][0],
+           "warm_row_wall_1_s": warm[1][1], "warm_row_wall_2_s": warm[2][1],
+           "load_average_1min_at_start": load0,
            "load_average_1min_at_end": os.getloadavg()[0]}
     (out / "bench.json").write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
     print(f"{n} rows ({args.lattice}, 3-parameter fits): plain loop {plain:.1f} s "
           f"({fig['rows_per_hour_plain']:.0f} rows/h); 1 worker {walls[1]:.1f} s "
           f"({fig['rows_per_hour_1']:.0f} rows/h); 2 workers {walls[2]:.1f} s "
           f"({fig['rows_per_hour_2']:.0f} rows/h, x{fig['speedup_2_over_1']:.2f}); engine "
-          f"overhead {fig['overhead_per_row_s']:+.2f} s per row; load average "
-          f"{fig['load_average_1min_at_end']:.1f} on {os.cpu_count()} cores")
+          f"overhead {fig['overhead_per_row_s']:+.2f} s per row; warm (after each worker's "
+          f"first row): plain {plain_warm:.1f} s a row, "
+          f"{warm[1][0]:.0f} rows/h (1), {warm[2][0]:.0f} rows/h (2), a row "
+          f"{warm[1][1]:.1f} s (1) and {warm[2][1]:.1f} s (2); load average {load0:.1f} "
+          f"at the start, {fig['load_average_1min_at_end']:.1f} at the end, {os.cpu_count()} "
+          f"cores; scaling check, 4 fits on each worker at once: a warm fit "
+          f"{sc[1]['warm_fit_s']:.2f} s on 1 worker, {sc[2]['warm_fit_s']:.2f} s on each of 2 "
+          f"(CPU/wall {sc[1]['cpu_over_wall']:.2f}, {sc[2]['cpu_over_wall']:.2f})")
 
 
 if __name__ == "__main__":

@@ -3,9 +3,10 @@
 Six synthetic subjects in two age bands, on the cheapest lattice (axi_tiny) and a short
 fixed-step protocol (2 s ramp, 1 s dwell, 3 s return, 50 Hz, 0.5 um noise): three young and
 three elderly parameter sets, two of them (Y3, E3) with a second Maxwell branch hidden in
-their data. Each row fits HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s; Y3, E3 and the control
-Y1 also diagnose the fit (two candidates, linear confirmation, no floor). Shown: each row's fit equals the same fit
-run alone; the hidden effect is named in those two rows and no effect in the control; a
+their data. Each row fits HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s; Y3 and E3 also diagnose
+the fit (two candidates, linear confirmation, no floor; the diagnosis's own tests hold its
+controls). Shown: each row's fit equals the same fit
+run alone; the hidden effect is named in those two rows; a
 rerun skips all six; a changed data file reruns that row only; a corrupt one fails its row
 with its one-line message while the other five stay complete; a worker killed mid-run has
 its row run again on another worker and the cohort completes. About 3 minutes on 2 cores.
@@ -34,7 +35,7 @@ FREE = ["HY.E_inf_MPa", "all.E1_MPa", "all.eta_d_MPa_s"]
 LAYERS = ("SC", "VE", "DE", "HY")
 HIDDEN = {"Y3": {"kind": "second_maxwell", "E2_MPa": 3e-4, "tau2_s": 3.0},
           "E3": {"kind": "second_maxwell", "E2_MPa": 4e-4, "tau2_s": 3.0}}
-DIAGNOSED = ("Y1", "Y3", "E3")        # the two hidden effects and a control; the rest fit only
+DIAGNOSED = ("Y3", "E3")              # the two hidden effects; the rest fit only
 SUBJECTS = {"Y1": ("young", 0.0020, 2.9e-3, 3.0e-4), "Y2": ("young", 0.0022, 2.6e-3, 3.3e-4),
             "Y3": ("young", 0.0019, 3.1e-3, 2.8e-4), "E1": ("elderly", 0.0035, 4.0e-3, 5e-4),
             "E2": ("elderly", 0.0032, 4.4e-3, 5.5e-4), "E3": ("elderly", 0.0038, 3.8e-3, 4.6e-4)}
@@ -116,8 +117,8 @@ def test_manifest_rows_and_defaults(cohort_dir):
     m = read_manifest(cohort_dir / "cohort.toml")
     assert [r.row_id for r in m.rows] == list(SUBJECTS)
     r = m.rows[0]
-    assert r.groups == {"age_band": "young"} and r.tasks == ("fit", "diagnose")
-    assert m.rows[1].tasks == ("fit",)
+    assert r.groups == {"age_band": "young"} and r.tasks == ("fit",)
+    assert m.rows[2].tasks == ("fit", "diagnose")
     assert r.overrides["lattice.preset"] == "axi_tiny" and r.free == tuple(FREE)
     assert r.fit.max_iter == 10 and r.diagnose.candidates == ("second_maxwell", "sensor_drift")
     assert r.diagnose.confirm == "linear" and r.diagnose.floor is False
@@ -321,12 +322,11 @@ def test_compare_exit_status_follows_its_verdict(cohort_dir, tmp_path):
 
 def test_ctrl_c_leaves_only_whole_rows(cohort_dir, tmp_path):
     """SIGINT to `taichi-skin cohort` once a first row is written: exit 130, every row folder
-    on disk whole (row.json, an ok record), no .partial left (the diagnosing rows are still
-    running then)."""
+    on disk whole (row.json, an ok record), no .partial left."""
     import subprocess
     import sys
     man = tmp_path / "int.toml"
-    man.write_text(_manifest_text(cohort_dir / "data"), encoding="utf-8")
+    man.write_text(_manifest_text(cohort_dir / "data", only=set(SUBJECTS)), encoding="utf-8")
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "taichi_skin", "cohort", str(man), "--out",
