@@ -5,11 +5,11 @@ fixed-step protocol (2 s ramp, 1 s dwell, 3 s return, 50 Hz, 0.5 um noise): thre
 three elderly parameter sets, two of them (Y3, E3) with a second Maxwell branch hidden in
 their data. Each row fits HY.E_inf_MPa, all.E1_MPa, all.eta_d_MPa_s; Y3 and E3 also diagnose
 the fit (two candidates, linear confirmation, no floor; the diagnosis's own tests hold its
-controls). Shown: each row's fit equals the same fit
-run alone; the hidden effect is named in those two rows; a
-rerun skips all six; a changed data file reruns that row only; a corrupt one fails its row
-with its one-line message while the other five stay complete; a worker killed mid-run has
-its row run again on another worker and the cohort completes. About 3 minutes on 2 cores.
+controls). Shown: each row's fit equals the same fit run alone; the hidden effect is named in
+those two rows; a rerun skips all six; a changed data file reruns that row only; a corrupt one
+fails its row with its one-line message while the other five stay complete; a worker killed
+mid-run has its row run again on another worker and the cohort completes; Ctrl-C leaves whole
+rows only; compare's exit status. 3.0 min on 2 cores shared with other jobs (load 3-4), 9.5 min at load 6-8.
 """
 from __future__ import annotations
 
