@@ -345,3 +345,20 @@ def test_ctrl_c_leaves_only_whole_rows(cohort_dir, tmp_path):
     for rid in done:
         assert _row_json(out, rid).status == "ok"
         assert (out / "rows" / rid / "fit" / "fit.json").is_file()
+
+
+def test_a_csv_file_is_a_manifest(tmp_path):
+    """A CSV manifest: its header table in `# key = value` lines; a short row is named."""
+    text = (f'# name = "sheet"\n# groups = ["sex"]\n# defaults = {{ scene = "{YOUNG}", '
+            'free = "HY.E_inf_MPa", do = "all" }\n'
+            "subject,sex,data,diagnose.candidates\n"
+            "S01,f,a.csv,second_maxwell;valve_lag\n")
+    (tmp_path / "m.csv").write_text(text, encoding="utf-8")
+    m = read_manifest(tmp_path / "m.csv")
+    assert m.name == "sheet" and m.group_columns == ("sex",)
+    r = m.rows[0]
+    assert r.tasks == ("compare", "fit", "diagnose") and r.groups == {"sex": "f"}
+    assert r.diagnose.candidates == ("second_maxwell", "valve_lag")
+    (tmp_path / "m.csv").write_text(text + "S02,m\n", encoding="utf-8")
+    with pytest.raises(ManifestError, match=r"m\.csv:6: row: 2 fields, the header has 4"):
+        read_manifest(tmp_path / "m.csv")
