@@ -9,7 +9,8 @@ controls). Shown: each row's fit equals the same fit run alone; the hidden effec
 those two rows; a rerun skips all six; a changed data file reruns that row only; a corrupt one
 fails its row with its one-line message while the other five stay complete; a worker killed
 mid-run has its row run again on another worker and the cohort completes; Ctrl-C leaves whole
-rows only; compare's exit status. 2.3-3.0 min on 2 cores shared with other jobs (load 2-4), 9.5 min at load 6-8.
+rows only; compare's exit status. 2.3-3.0 min on 2 cores shared with other jobs (load 2-4),
+9.5 min at load 6-8.
 """
 from __future__ import annotations
 
