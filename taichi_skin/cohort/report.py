@@ -54,7 +54,8 @@ def paper_values(parameter: str) -> dict:
         vals = {}
         for name, ov in sets.items():
             if head in ("all", "material"):
-                hit = [v for k, v in ov.items() if k.startswith("layers.") and k.endswith("." + key)]
+                hit = [v for k, v in ov.items()
+                       if k.startswith("layers.") and k.endswith("." + key)]
             else:
                 hit = [ov[f"layers.{parameter}"]] if f"layers.{parameter}" in ov else []
             if hit:

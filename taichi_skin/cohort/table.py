@@ -49,7 +49,8 @@ def _lines(rec: RowRecord, groups, params) -> list[dict]:
         common[f"se_{p}"] = _g(est[p].std_error) if p in est else ""
     d = s.diagnosis
     common.update(reduced_chi2=_g(s.reduced_chi2),
-                  diagnosis_code=d.code if d else "", diagnosed_effect=(d.effect or "") if d else "",
+                  diagnosis_code=d.code if d else "",
+                  diagnosed_effect=(d.effect or "") if d else "",
                   effect_params=" ".join(f"{k}={v:.6g}" for k, v in d.effect_values.items())
                   if d else "")
     fits = {c.measurement: c for c in s.fit}
