@@ -1,11 +1,10 @@
-"""Command line: taichi-skin run | render | synth | compare | fit | diagnose | cohort.
+"""Command line: taichi-skin run | render | synth | compare | fit | diagnose | cohort | study.
 
 Errors in scenes or data files end the command with their one-line message (no traceback);
 a solve that fails names the step, time, layer and residual, and keeps what it wrote.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import warnings
 from pathlib import Path
@@ -13,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from . import log
-from .lattice_presets import LATTICE_PRESETS, LOOP_LATTICE
+from .cli_parser import build_parser
 
 try:
     import tomllib
@@ -31,10 +30,6 @@ EXIT_LOCKED = 5          # another run holds the output folder
 EXIT_WRITE = 6           # a write failed during the run (a full disk)
 EXIT_INTERRUPTED = 130   # Ctrl-C (SIGINT)
 
-LATTICES = tuple(LATTICE_PRESETS)
-LATTICE_HELP = ("lattice preset (default: the scene's; the shipped scenes use "
-                "axi_converged); the quarter: tiny, coarse, standard, fine; axisymmetric: "
-                "axi_tiny, axi_coarse, axi_converged, axi_fine")
 
 
 def _overrides(args) -> dict:
@@ -385,149 +380,8 @@ def cmd_study(args):
     return 0
 
 
-def build_parser():
-    from .version import __version__
-    p = argparse.ArgumentParser(prog="taichi-skin", description=__doc__.splitlines()[0])
-    p.add_argument("--version", action="version", version=f"taichi-skin {__version__}")
-    sub = p.add_subparsers(dest="cmd", required=True)
-
-    def common(q):
-        q.add_argument("scene", help="scene TOML file, or the name of a shipped scene")
-        any_path(q)
-        q.add_argument("--lattice", choices=LATTICES, help=LATTICE_HELP)
-        q.add_argument("--arch", choices=("cpu", "cuda", "vulkan", "auto"))
-        q.add_argument("--precision", choices=("f64", "f32"))
-        q.add_argument("--set", action="append", metavar="KEY=VALUE",
-                       help="override a scene key, e.g. --set schedule.dwell_s=2.0")
-        q.add_argument("--quiet", action="store_true",
-                       help="no progress line, only warnings and errors (no Taichi banner)")
-        verbose(q)
-
-    def verbose(q):
-        q.add_argument("--verbose", action="store_true",
-                       help="also the debug messages (solver traces with TAICHI_SKIN_DEBUG=1)")
-
-    def any_path(q):
-        q.add_argument("--allow-any-path", action="store_true",
-                       help="let `extends` and user effect files (Python code that runs) lie "
-                            "outside the scene's folder and the shipped scenes")
-
-    def keep_spikes(q):
-        q.add_argument("--keep-spikes", action="store_true",
-                       help="keep the isolated laser spikes in the data (default: left out "
-                            "and listed; spikes.find_spikes)")
-
-    q = sub.add_parser("run", help="run a scene and write outputs/<scene>/")
-    common(q)
-    q.add_argument("--out", help="output folder (default outputs/<scene name>)")
-    q.set_defaults(func=cmd_run)
-    q = sub.add_parser("render", help="redraw the pictures of a finished run")
-    q.add_argument("outdir")
-    q.set_defaults(func=cmd_render)
-    q = sub.add_parser("synth", help="measurement-like data from a scene")
-    common(q)
-    q.add_argument("--noise-um", type=float, default=0.5)
-    q.add_argument("--drift-um-per-s", type=float, default=0.0)
-    q.add_argument("--noise-corr", type=float, default=0.0,
-                   help="lag-1 correlation of AR(1) noise (a sensor that filters; 0: white)")
-    q.add_argument("--rate-hz", type=float, default=100.0)
-    q.add_argument("--seed", type=int, default=1)
-    q.add_argument("-o", required=True, help="CSV file to write")
-    q.set_defaults(func=cmd_synth)
-    q = sub.add_parser("compare", help="run the model on each measurement's protocol")
-    common(q)
-    q.add_argument("data", nargs="+", help="measurement CSV files or folders")
-    keep_spikes(q)
-    q.add_argument("--out")
-    q.add_argument("--exit-zero", action="store_true",
-                   help="exit 0 whatever the verdict (default: 1 when a verdict is not "
-                        "consistent with noise)")
-    q.set_defaults(func=cmd_compare)
-    q = sub.add_parser("fit", help="fit parameters to measurements (weighted least squares)")
-    q.add_argument("scene", help="scene TOML file, or the name of a shipped scene")
-    any_path(q)
-    q.add_argument("data", nargs="+", help="measurement CSV files or folders, fitted jointly")
-    q.add_argument("--free", required=True, metavar="NAMES",
-                   help="comma-separated: HY.E_inf_MPa,all.E1_MPa,all.eta_d_MPa_s,jet.width_mm")
-    q.add_argument("--start", action="append", metavar="NAME=VALUE",
-                   help="start value of a free parameter (default: the scene's value)")
-    q.add_argument("--bound", action="append", metavar="NAME=LO:HI",
-                   help="bounds of a free parameter (default start/100 .. start*100)")
-    q.add_argument("--holdout", action="append", metavar="DATA",
-                   help="measurement predicted with the fitted values, not fitted")
-    q.add_argument("--lattice", choices=LATTICES, help=LATTICE_HELP)
-    q.add_argument("--arch", choices=("cpu", "cuda", "vulkan", "auto"))
-    q.add_argument("--precision", choices=("f64", "f32"))
-    q.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a scene key, e.g. --set solver.preconditioner=line")
-    q.add_argument("--max-iter", type=int, default=20, help="most model evaluations (20)")
-    q.add_argument("--check-lattice", default="finer",
-                   choices=("finer", "none", *LATTICES),
-                   help="rerun the fitted set once on a finer lattice (default: the next "
-                        "finer than the fit's, of its geometry: axi_converged -> axi_fine, "
-                        "coarse -> standard, ...; none to skip)")
-    q.add_argument("--jacobian-lattice", choices=LATTICES,
-                   help="compute the Jacobian on this cheaper lattice, secant-corrected "
-                        "(residual and fitted curve stay on --lattice): fewer member runs")
-    keep_spikes(q)
-    q.add_argument("--out", help="output folder (default outputs/<scene>_fit)")
-    q.add_argument("--quiet", action="store_true", help="no line per model evaluation")
-    verbose(q)
-    q.set_defaults(func=cmd_fit)
-    q = sub.add_parser("diagnose", help="which physical effect is missing from a fitted scene")
-    common(q)
-    q.add_argument("data", nargs="+", help="measurement CSV files or folders")
-    q.add_argument("--free", required=True, nargs="+", metavar="NAME",
-                   help="the fitted parameters (space- or comma-separated), e.g. "
-                        "HY.E_inf_MPa all.E1_MPa all.eta_d_MPa_s")
-    q.add_argument("--candidates", metavar="KINDS",
-                   help="comma-separated effect kinds (default: every built-in one); "
-                        "a user effect as file.py:Class")
-    q.add_argument("--add-effect", action="append", nargs="+", metavar="KIND [PARAM=VALUE]",
-                   help="switch an effect on in the fitted scene first, e.g. --add-effect "
-                        "second_maxwell E2_MPa=1e-4 tau2_s=50 (free it as effects.N.E2_MPa)")
-    q.add_argument("--confirm", choices=("auto", "fit", "linear", "none"), default="fit",
-                   help="refit the top candidates with fit.py (default), evaluate them at "
-                        "the linear estimate (one solve), auto (linear, refits when no "
-                        "linear estimate reaches the noise), or not at all")
-    q.add_argument("--top", type=int, default=3, help="candidates confirmed (3)")
-    q.add_argument("--rounds", type=int, default=1,
-                   help="add the winner, refit and diagnose again, up to N rounds")
-    q.add_argument("--max-iter", type=int, default=12, help="model evaluations per refit (12)")
-    q.add_argument("--jacobian-lattice", choices=LATTICES,
-                   help="the fingerprints (effect columns, free-parameter Jacobian) and "
-                        "the refits' Jacobian (secant-corrected, as in fit) on this cheaper "
-                        "lattice; the residual and every refitted curve stay on --lattice")
-    q.add_argument("--no-floor", action="store_true",
-                   help="skip the numerical error floor (finer steps, tolerance, lattice)")
-    keep_spikes(q)
-    q.add_argument("--out", help="report folder (default outputs/<scene>/diagnose)")
-    q.set_defaults(func=cmd_diagnose)
-    q = sub.add_parser("cohort", help="compare, fit and diagnose a cohort's rows (Dask)")
-    q.add_argument("manifest", help="cohort manifest (TOML, or CSV; docs/cohort.md)")
-    q.add_argument("--workers", type=int, metavar="N",
-                   help="worker processes of the embedded cluster (default: one per core)")
-    q.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on an existing Dask cluster, e.g. tcp://host:8786")
-    q.add_argument("--out", help="output folder (default outputs/cohort_<name>)")
-    q.add_argument("--redo", action="store_true", help="run the rows that are done too")
-    q.add_argument("--quiet", action="store_true", help="no progress lines")
-    verbose(q)
-    q.set_defaults(func=cmd_cohort)
-    q = sub.add_parser("study", help="the paper's dwell-time study (report with figures)")
-    q.add_argument("which", choices=("dwell",))
-    q.add_argument("--lattice", choices=LATTICES, default=LOOP_LATTICE,
-                   help=f"{LOOP_LATTICE} (default), or a quarter lattice (coarse, standard)")
-    q.add_argument("--out", default="outputs/dwell_study")
-    q.add_argument("--dwells", type=float, nargs="+", help="subset of 0.1 0.5 1 2 100")
-    q.add_argument("--variant-dwells", type=float, nargs="+",
-                   help="dwells at which the open modelling choices are tried (default: all)")
-    q.add_argument("--no-variants", action="store_true", help="skip the open choices")
-    q.add_argument("--fresh", action="store_true", help="redo runs already on disk")
-    q.add_argument("--quiet", action="store_true", help="no progress lines")
-    verbose(q)
-    q.set_defaults(func=cmd_study)
-    return p
+COMMANDS = {"run": cmd_run, "render": cmd_render, "synth": cmd_synth, "compare": cmd_compare,
+            "fit": cmd_fit, "diagnose": cmd_diagnose, "cohort": cmd_cohort, "study": cmd_study}
 
 
 def main(argv=None):
@@ -542,7 +396,7 @@ def main(argv=None):
     shown = warnings.formatwarning
     warnings.formatwarning = _one_line_warning
     try:
-        return args.func(args)
+        return COMMANDS[args.cmd](args)
     except (SceneError, MeasurementError, RecordError, FileNotFoundError) as exc:
         return _say(f"error: {exc}", EXIT_INPUT)
     except OutputLocked as exc:

@@ -72,16 +72,16 @@ def fit_curves(scene, measurements, free, settings: FitSettings, out: Path) -> F
     -------
     FitOutcome
     """
-    from ..fit import fit
+    from ..fit import FitOptions, fit
+    options = FitOptions(max_iter=settings.max_iter, quiet=True,
+                         check_lattice=settings.check_lattice,
+                         jacobian_lattice=settings.jacobian_lattice)
     res = fit(scene, measurements, list(free), start=dict(settings.start) or None,
-              bounds=dict(settings.bounds) or None, max_iter=settings.max_iter, out=out,
-              quiet=True, check_lattice=settings.check_lattice,
-              jacobian_lattice=settings.jacobian_lattice)
+              bounds=dict(settings.bounds) or None, out=out, options=options)
     est = tuple(Estimate(name=p.name, value=float(res.values[p.name]),
                          std_error=float(res.std_error[p.name]), unit=p.unit,
                          at_bound=res.at_bound[p.name]) for p in res.params)
-    curves = tuple(_curve(e["name"], e["metrics"], e["structure"], "fit")
-                   for e in res.per_measurement)
+    curves = tuple(_curve(e.name, e.metrics, e.structure, "fit") for e in res.per_measurement)
     return FitOutcome(estimates=est, curves=curves, verdict=res.verdict,
                       reduced_chi2=float(res.reduced_chi2), fitted_scene=res.scene)
 
