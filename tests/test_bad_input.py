@@ -78,12 +78,14 @@ SCENES = [
      "allowed: the name of a class deriving from taichi_skin.effects.Effect"),
     ("effect_file_missing", {"scene.toml": HEAD + '[[effects]]\nkind = "gone.py:E"\n'},
      EXIT_INPUT, "error: scene.toml: effects[0].kind: file gone.py not found; allowed: a "
-     "built-in effect (incomplete_recovery, pretension, second_maxwell, sensor_drift, "
-     "standoff_jet, strain_stiffening, valve_lag, volumetric_creep) or 'file.py:ClassName'"),
+     "built-in effect (demiray, incomplete_recovery, mooney_rivlin, neo_hookean, pretension, "
+     "second_maxwell, sensor_drift, standoff_jet, strain_stiffening, valve_lag, "
+     "volumetric_creep) or 'file.py:ClassName'"),
     ("effect_unknown_kind", {"scene.toml": HEAD + '[[effects]]\nkind = "second_maxwel"\n'},
      EXIT_INPUT, "error: scene.toml: effects[0].kind: unknown effect 'second_maxwel'; allowed: "
-     "incomplete_recovery, pretension, second_maxwell, sensor_drift, standoff_jet, "
-     "strain_stiffening, valve_lag, volumetric_creep or 'file.py:ClassName'"),
+     "demiray, incomplete_recovery, mooney_rivlin, neo_hookean, pretension, second_maxwell, "
+     "sensor_drift, standoff_jet, strain_stiffening, valve_lag, volumetric_creep or "
+     "'file.py:ClassName'"),
     ("effect_unknown_param", {"scene.toml": HEAD + '[[effects]]\nkind = "valve_lag"\n'
                               "tau_s = 0.1\n"}, EXIT_INPUT,
      "error: scene.toml: effects[0].tau_s: unknown parameter of valve_lag; allowed: tau_valve_s"),
