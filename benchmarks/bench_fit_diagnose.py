@@ -122,9 +122,9 @@ def main():
                 cached.write_text(json.dumps(base_ov))
         t0 = time.time()
         fitted = apply_overrides(start, base_ov)
-        res = dg.diagnose(fitted, [m], FREE, confirm_mode="fit", floor=False,
-                          out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8,
-                          jacobian_lattice=args.jacobian_lattice, quiet=not args.verbose)
+        res = dg.diagnose(fitted, [m], FREE, options=dg.DiagnoseOptions(
+            confirm_mode="fit", floor=False, max_iter=8, jacobian_lattice=args.jacobian_lattice,
+            quiet=not args.verbose), out=ROOT / "outputs" / "benchmarks" / "diagnose")
         out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,
                                verdict=res.verdict, fingerprints_s=res.fingerprints.wall_s,
                                members=res.fingerprints.n_members,

@@ -207,16 +207,15 @@ def score_single(trial, ana, v, confs) -> dict:
     noise = ana["noise_m"]
     rel = ana["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6)
     hidden = trial["kinds"][0] if trial["kinds"] else None
-    named = [v.get("winner")] + list(v.get("alternatives", [])) if v["code"] == \
-        "missing_physics" else []
+    named = [v.winner] + list(v.alternatives) if v.code == "missing_physics" else []
     win = next((c for c in confs if c["kind"] == hidden and c.get("status") == "ok"), None)
     # against the noise as drawn too: the white-noise estimate undercounts correlated noise
     reached = win is not None and win["rmse_m"] <= dg.NOISE_REACHED * max(
         noise, trial["noise_um"] * 1e-6)
     if hidden is None:
-        outcome = "ok" if v["code"] == "no_effect_needed" else "false claim"
+        outcome = "ok" if v.code == "no_effect_needed" else "false claim"
     elif hidden in named and reached:
-        outcome = "found, strict" if v["winner"] == hidden else "found"
+        outcome = "found, strict" if v.winner == hidden else "found"
     elif hidden in named:
         outcome = "named, refit above the noise"
     elif named:
@@ -224,9 +223,9 @@ def score_single(trial, ana, v, confs) -> dict:
     elif rel >= MUST_FIND:
         outcome = "missed"
     else:
-        outcome = "ok (absorbed)" if v["code"] == "no_effect_needed" else "weak"
-    return dict(rel=rel, code=v["code"], winner=v.get("winner") or "-",
-                alternatives="+".join(v.get("alternatives", [])) or "-", outcome=outcome,
+        outcome = "ok (absorbed)" if v.code == "no_effect_needed" else "weak"
+    return dict(rel=rel, code=v.code, winner=v.winner or "-",
+                alternatives="+".join(v.alternatives) or "-", outcome=outcome,
                 refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
                 top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
 
@@ -237,25 +236,25 @@ def score_unknown(trial, ana, v, confs) -> dict:
     tell); one whose refit does not is acceptable only when the verdict says it explains
     the misfit in part (complete False), else a false claim."""
     noise = ana["noise_m"]
-    win = next((c for c in confs if c["kind"] == v.get("winner") and c.get("status") == "ok"),
+    win = next((c for c in confs if c["kind"] == v.winner and c.get("status") == "ok"),
                None)
-    if v["code"] == "no_effect_needed":
+    if v.code == "no_effect_needed":
         outcome = "ok (absorbed)"
-    elif v["code"] == "unexplained":
+    elif v.code == "unexplained":
         outcome = "ok (unexplained)"
     elif win is not None and win["rmse_m"] <= dg.NOISE_REACHED * max(
             noise, trial["noise_um"] * 1e-6):
         outcome = "look-alike"
-    elif v.get("complete") is False:
+    elif v.complete is False:
         outcome = "named, said partial"
     else:
         outcome = "false claim"
-    per = [p for p in (v.get("periodic") or []) if p]
-    if not per and "periodic part at" in v["text"]:
+    per = [p for p in (v.periodic or []) if p]
+    if not per and "periodic part at" in v.text:
         per = [True]
-    return dict(rel=ana["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6), code=v["code"],
-                winner=v.get("winner") or "-",
-                alternatives="+".join(v.get("alternatives", [])) or "-",
+    return dict(rel=ana["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6), code=v.code,
+                winner=v.winner or "-",
+                alternatives="+".join(v.alternatives) or "-",
                 outcome=outcome + (", periodic found" if per else ""),
                 refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
                 top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
@@ -281,7 +280,8 @@ def score_pair(trial, res) -> dict:
 
 def run_pair(scene, trial, u, tmp: Path) -> dict:
     return score_pair(trial, dg.diagnose_loop(
-        scene, [measurement(u, trial)], FREE, rounds=2, fit_base=False, confirm_mode="linear",
+        scene, [measurement(u, trial)], FREE, rounds=2, fit_base=False,
+        options=dg.DiagnoseOptions(confirm_mode="linear", floor=False),
         out=tmp / f"pair_{trial['id']}"))
 
 
@@ -294,12 +294,12 @@ def run_full(scene, trial, u, confirm_mode: str, tmp: Path, quiet=True) -> dict:
     spikes = spike_score(m, trial)
     fr = fit(scene, [m], FREE, max_iter=12)
     fitted = apply_overrides(scene, fr.overrides)
+    opts = dg.DiagnoseOptions(confirm_mode=confirm_mode, floor=False, quiet=quiet)
     if len(trial["kinds"]) > 1:
         return dict(score_pair(trial, dg.diagnose_loop(
-            fitted, [m], FREE, rounds=2, fit_base=False, confirm_mode=confirm_mode,
-            out=tmp / f"trial_{trial['id']}", quiet=quiet)), spikes=spikes)
-    res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm_mode, floor=False,
-                      out=tmp / f"trial_{trial['id']}", quiet=quiet)
+            fitted, [m], FREE, rounds=2, fit_base=False, options=opts,
+            out=tmp / f"trial_{trial['id']}")), spikes=spikes)
+    res = dg.diagnose(fitted, [m], FREE, options=opts, out=tmp / f"trial_{trial['id']}")
     score = score_unknown if trial.get("unknown") else score_single
     return dict(score(trial, res.analysis, dg.verdict(res.analysis, res.confirmations),
                       res.confirmations), spikes=spikes)
@@ -426,8 +426,9 @@ def main():
     if singles:
         print(f"confirming {len(singles)} single trials ({time.time() - t0:.0f} s so far)",
               flush=True)
-    confs = dict(zip(singles, dg.confirm(fp, [anas[i] for i in singles], top=3,
-                                         mode="linear"))) if singles else {}
+    linear = dg.DiagnoseOptions(confirm_mode="linear")
+    confs = dict(zip(singles, dg.confirm(fp, [anas[i] for i in singles], linear))) \
+        if singles else {}
     rows = []
     for i, t in enumerate(trials):
         if t["id"] in bad:

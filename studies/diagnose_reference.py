@@ -101,8 +101,8 @@ def run_curve(name: str, lattice: str, return_s: float, confirm: str, reuse: boo
           f"{', '.join(f'{k} {v:.4g}' for k, v in values.items())}", flush=True)
     fitted = apply_overrides(scene, overrides)
     t0 = time.time()
-    res = dg.diagnose(fitted, [m], FREE, confirm_mode=confirm, floor=("steps", "solver"),
-                      out=out / "diagnose", max_iter=8)
+    res = dg.diagnose(fitted, [m], FREE, options=dg.DiagnoseOptions(
+        confirm_mode=confirm, floor=("steps", "solver"), max_iter=8), out=out / "diagnose")
     t_dg = time.time() - t0
     print(f"[{name}] diagnose in {t_dg:.0f} s: {res.verdict}", flush=True)
     return dict(curve=name, lattice=lattice, return_s=return_s, points=int(m.time_s.size),
@@ -114,7 +114,7 @@ def run_curve(name: str, lattice: str, return_s: float, confirm: str, reuse: boo
                                     delta_bic=float(c.get("delta_bic", float("nan"))),
                                     values=c.get("values"))
                                for c in res.confirmations],
-                floor_um=(res.floor or {}).get("floor_m", float("nan")) * 1e6,
+                floor_um=(res.floor.floor_m if res.floor else float("nan")) * 1e6,
                 diagnose_wall_s=t_dg, report=str(res.report))
 
 

@@ -301,7 +301,7 @@ def _check_lattice(choice: str, scene) -> str | None:
 
 def cmd_diagnose(args):
     """Which effect is missing from a fitted scene (taichi_skin.diagnose)."""
-    from .diagnose import DiagnoseError, diagnose, diagnose_loop
+    from .diagnose import DiagnoseError, DiagnoseOptions, diagnose, diagnose_loop
     from .fit import FitError
     from .simulate import apply_overrides
     scene = _loop_scene(args)
@@ -330,16 +330,14 @@ def cmd_diagnose(args):
         data = _read_data(args)
         if out:
             _writable(out)
+        opts = DiagnoseOptions(candidates=cands, top=args.top, confirm_mode=args.confirm,
+                               floor=floor, max_iter=args.max_iter, quiet=args.quiet,
+                               jacobian_lattice=args.jacobian_lattice)
         if args.rounds > 1:
-            results = diagnose_loop(scene, data, free, rounds=args.rounds, candidates=cands,
-                                    out=out, fit_base=False, confirm_mode=args.confirm,
-                                    floor=floor, max_iter=args.max_iter, quiet=args.quiet,
-                                    jacobian_lattice=args.jacobian_lattice)
+            results = diagnose_loop(scene, data, free, rounds=args.rounds, fit_base=False,
+                                    options=opts, out=out)
         else:
-            results = [diagnose(scene, data, free, cands, out, top=args.top,
-                                confirm_mode=args.confirm, floor=floor,
-                                max_iter=args.max_iter, quiet=args.quiet,
-                                jacobian_lattice=args.jacobian_lattice)]
+            results = [diagnose(scene, data, free, options=opts, out=out)]
     except (DiagnoseError, FitError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -68,7 +68,7 @@ def setup(tmp_path_factory):
     kind = f"{folder / 'rupture.py'}:RupturingMaxwell"
     scene = taichi_skin.load_scene(YOUNG, {**SHORT_SCHEDULE, "lattice.preset": "tiny"})
     fp = dg.fingerprints(scene, [_meas(np.zeros_like(T), 0, "template")], FREE,
-                         candidates=[kind, "second_maxwell"],
+                         options=dg.DiagnoseOptions(candidates=[kind, "second_maxwell"]),
                          extra_members=[{"effects": [{"kind": "second_maxwell", **HIDDEN}]}])
     assert fp.extra[0][0].status == "ok" and not fp.failed
     return folder, kind, fp, fp.extra[0][0].deflection_at(T)
@@ -81,7 +81,8 @@ def diverged(setup, tmp_path_factory):
     folder, kind, fp, truth = setup
     out = tmp_path_factory.mktemp("diverged")
     res = dg.diagnose(fp.scene, [_meas(truth, 3, "hidden_branch")], FREE, fp=fp,
-                      confirm_mode="linear", floor=False, out=out / "diag")
+                      options=dg.DiagnoseOptions(confirm_mode="linear", floor=False),
+                      out=out / "diag")
     return res, out / "diag"
 
 
@@ -114,15 +115,14 @@ def test_a_floor_check_that_failed_is_named_beside_the_verdict(diverged):
     res, _ = diverged
     check = dg.FailedSolve("floor", "lattice tiny -> coarse", {},
                            "member 0 (young_in_vivo): diverged at step 3")
-    floor = {"floor_m": 1e-9, "variants": {
-        "steps": {"label": "fixed steps halved", "rms_m": 1e-9, "max_abs_m": 2e-9,
-                  "rms_after_refit_m": 1e-9},
-        "lattice": {"label": check.kind, "failed": check}}}
+    floor = dg.Floor({"steps": dg.FloorVariant("fixed steps halved", rms_m=1e-9,
+                                               max_abs_m=2e-9, rms_after_refit_m=1e-9),
+                      "lattice": dg.FloorVariant(check.kind, failed=check)}, floor_m=1e-9)
     v = dg.verdict(res.analysis, res.confirmations, floor)
-    assert v["code"] == "missing_physics" and v["winner"] == "second_maxwell", v["text"]
-    assert v["text"].endswith(" The numerical floor leaves out a check that failed: "
-                              f"{check.words()}."), v["text"]
-    assert v["failed"] == [res.failed[0].kind, check.kind]
+    assert v.code == "missing_physics" and v.winner == "second_maxwell", v.text
+    assert v.text.endswith(" The numerical floor leaves out a check that failed: "
+                           f"{check.words()}."), v.text
+    assert v.failed == [res.failed[0].kind, check.kind]
     assert dg.failures(res.analysis, res.confirmations, floor) == res.failed + [check]
 
 
@@ -138,7 +138,8 @@ def test_an_interrupted_diagnosis_leaves_its_ranking_on_disk(setup, tmp_path):
     try:
         with pytest.raises(KeyboardInterrupt):
             dg.diagnose(fp.scene, [_meas(truth, 4, "interrupted")], FREE, fp=fp,
-                        confirm_mode="linear", floor=False, out=tmp_path / "diag")
+                        options=dg.DiagnoseOptions(confirm_mode="linear", floor=False),
+                        out=tmp_path / "diag")
     finally:
         (folder / "ctrl_c").unlink()
     report = (tmp_path / "diag" / "report.md").read_text()
@@ -170,21 +171,17 @@ def test_a_single_run_that_diverges_is_a_failed_model_not_a_solver_exception(set
             jacobian_lattice="coarse")
 
 
-def test_auto_keeps_the_linear_figures_of_a_refit_that_failed_and_says_so(monkeypatch):
-    """confirm(mode="auto") with its linear and fit steps faked (the public confirm): a
-    candidate whose refit failed keeps its linear figures, the failure beside them
-    (refit_failed), and every entry is handed to on_entry as it ends."""
+def test_auto_keeps_the_linear_figures_of_a_refit_that_failed_and_says_so():
+    """confirm_auto with its linear and fit steps faked: a candidate whose refit failed
+    keeps its linear figures, the failure beside them (refit_failed), and every entry is
+    handed to on_entry as it ends."""
     from taichi_skin import diagnose as dg
-    real = dg.confirm
+    from taichi_skin.diagnose.confirm import confirm_auto
     failure = dg.FailedSolve("refit", "b", {"E2_MPa": 2e-4}, "the model fails at the start "
                              "values: [(0, 'member 0: diverged at step 1')]")
 
-    def fake(fp, ana, top=3, mode="fit", lattice=None, max_iter=12, quiet=True, kinds=None,
-             jacobian_lattice=None, on_entry=None):
-        if mode == "auto":
-            return real(fp, ana, top, mode, lattice, max_iter, quiet, kinds,
-                        jacobian_lattice, on_entry)
-        if mode == "linear":
+    def fake(fp, ana, options, kinds=None, on_entry=None):
+        if options.confirm_mode == "linear":
             out = [dict(kind=k, status="ok", mode="linear", rmse_m=r, delta_bic=-100.0)
                    for k, r in (("a", 0.9e-6), ("b", 1.0e-6))]
         else:                             # neither reaches the noise linearly: refits
@@ -194,9 +191,9 @@ def test_auto_keeps_the_linear_figures_of_a_refit_that_failed_and_says_so(monkey
         for i in range(len(out)):
             on_entry(out[:i + 1])
         return out
-    monkeypatch.setattr(dg, "confirm", fake)
     seen = []
-    out = dg.confirm(None, {"noise_m": 0.5e-6}, mode="auto", on_entry=seen.append)
+    out = confirm_auto(None, {"noise_m": 0.5e-6}, dg.DiagnoseOptions(confirm_mode="auto"),
+                       on_entry=seen.append, step=fake)
     assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear")]
     assert out[1]["status"] == "ok" and out[1]["refit_failed"] is failure
     assert [len(s) for s in seen] == [1, 2, 2, 2] and seen[-1] == out
