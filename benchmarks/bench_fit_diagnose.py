@@ -128,11 +128,10 @@ def main():
         out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,
                                verdict=res.verdict, fingerprints_s=res.fingerprints.wall_s,
                                members=res.fingerprints.n_members,
-                               confirmations=[(c["kind"], c.get("n_evaluations"),
-                                               c.get("rmse_m", float("nan")) * 1e6,
-                                               bool(c.get("out_of_reach")))
+                               confirmations=[(c.kind, c.n_evaluations, c.rmse_m * 1e6,
+                                               bool(c.out_of_reach))
                                               for c in res.confirmations],
-                               ranking=[(r["kind"], r["explained"]) for r in res.ranking],
+                               ranking=[(r.kind, r.explained) for r in res.ranking],
                                ladder=[(lab, v * 1e6) for lab, v in res.ladder])
         print(f"diagnose ({len(res.fingerprints.candidates)} candidates, top 3 refitted): "
               f"{out['diagnose']['wall_s']:.0f} s (fingerprints {res.fingerprints.n_members} "

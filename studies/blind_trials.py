@@ -204,13 +204,13 @@ def spike_score(m, trial) -> str:
 
 
 def score_single(trial, ana, v, confs) -> dict:
-    noise = ana["noise_m"]
-    rel = ana["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6)
+    noise = ana.noise_m
+    rel = ana.rmse_lin_m / max(noise, trial["noise_um"] * 1e-6)
     hidden = trial["kinds"][0] if trial["kinds"] else None
     named = [v.winner] + list(v.alternatives) if v.code == "missing_physics" else []
-    win = next((c for c in confs if c["kind"] == hidden and c.get("status") == "ok"), None)
+    win = next((c for c in confs if c.kind == hidden and c.ok), None)
     # against the noise as drawn too: the white-noise estimate undercounts correlated noise
-    reached = win is not None and win["rmse_m"] <= dg.NOISE_REACHED * max(
+    reached = win is not None and win.rmse_m <= dg.NOISE_REACHED * max(
         noise, trial["noise_um"] * 1e-6)
     if hidden is None:
         outcome = "ok" if v.code == "no_effect_needed" else "false claim"
@@ -226,8 +226,8 @@ def score_single(trial, ana, v, confs) -> dict:
         outcome = "ok (absorbed)" if v.code == "no_effect_needed" else "weak"
     return dict(rel=rel, code=v.code, winner=v.winner or "-",
                 alternatives="+".join(v.alternatives) or "-", outcome=outcome,
-                refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
-                top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
+                refit_over_noise=(win.rmse_m / noise) if win else float("nan"),
+                top=ana.ranking[0].kind, noise_est_um=noise * 1e6)
 
 
 def score_unknown(trial, ana, v, confs) -> dict:
@@ -235,14 +235,13 @@ def score_unknown(trial, ana, v, confs) -> dict:
     right; a named effect whose refit reaches the noise is a look-alike (the data cannot
     tell); one whose refit does not is acceptable only when the verdict says it explains
     the misfit in part (complete False), else a false claim."""
-    noise = ana["noise_m"]
-    win = next((c for c in confs if c["kind"] == v.winner and c.get("status") == "ok"),
-               None)
+    noise = ana.noise_m
+    win = next((c for c in confs if c.kind == v.winner and c.ok), None)
     if v.code == "no_effect_needed":
         outcome = "ok (absorbed)"
     elif v.code == "unexplained":
         outcome = "ok (unexplained)"
-    elif win is not None and win["rmse_m"] <= dg.NOISE_REACHED * max(
+    elif win is not None and win.rmse_m <= dg.NOISE_REACHED * max(
             noise, trial["noise_um"] * 1e-6):
         outcome = "look-alike"
     elif v.complete is False:
@@ -252,12 +251,12 @@ def score_unknown(trial, ana, v, confs) -> dict:
     per = [p for p in (v.periodic or []) if p]
     if not per and "periodic part at" in v.text:
         per = [True]
-    return dict(rel=ana["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6), code=v.code,
+    return dict(rel=ana.rmse_lin_m / max(noise, trial["noise_um"] * 1e-6), code=v.code,
                 winner=v.winner or "-",
                 alternatives="+".join(v.alternatives) or "-",
                 outcome=outcome + (", periodic found" if per else ""),
-                refit_over_noise=(win["rmse_m"] / noise) if win else float("nan"),
-                top=ana["ranking"][0]["kind"], noise_est_um=noise * 1e6)
+                refit_over_noise=(win.rmse_m / noise) if win else float("nan"),
+                top=ana.ranking[0].kind, noise_est_um=noise * 1e6)
 
 
 def score_pair(trial, res) -> dict:
@@ -266,15 +265,15 @@ def score_pair(trial, res) -> dict:
     gone = {r.replaces for r in res if getattr(r, "replaces", None)}   # stepwise revision
     found = [r.winner for r in res if r.code == "missing_physics" and r.winner not in gone]
     last = res[-1].ladder[-1][1] if res[-1].ladder else float("nan")
-    noise = res[0].analysis["noise_m"]
+    noise = res[0].analysis.noise_m
     at_noise = last <= dg.NOISE_REACHED * max(noise, trial["noise_um"] * 1e-6)
     outcome = ("found, strict" if set(trial["kinds"]) <= set(found) and at_noise else
                "false claim" if set(found) - set(trial["kinds"]) else
                "found one, the other absorbed" if found and at_noise else "missed")
-    return dict(rel=res[0].analysis["rmse_lin_m"] / max(noise, trial["noise_um"] * 1e-6),
+    return dict(rel=res[0].analysis.rmse_lin_m / max(noise, trial["noise_um"] * 1e-6),
                 code=res[-1].code,
                 winner="+".join(found) or "-", alternatives="-", outcome=outcome,
-                refit_over_noise=last / noise, top=res[0].analysis["ranking"][0]["kind"],
+                refit_over_noise=last / noise, top=res[0].analysis.ranking[0].kind,
                 noise_est_um=noise * 1e6)
 
 

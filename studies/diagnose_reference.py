@@ -108,11 +108,11 @@ def run_curve(name: str, lattice: str, return_s: float, confirm: str, reuse: boo
     return dict(curve=name, lattice=lattice, return_s=return_s, points=int(m.time_s.size),
                 fit_rmse_um=rmse * 1e6, fit_values=values, fit_wall_s=t_fit,
                 code=res.code, winner=res.winner, verdict=res.verdict,
-                ranking=[(r["kind"], float(r["explained"])) for r in res.ranking],
-                confirmations=[dict(kind=c["kind"], status=c.get("status"),
-                                    rmse_um=float(c.get("rmse_m", float("nan"))) * 1e6,
-                                    delta_bic=float(c.get("delta_bic", float("nan"))),
-                                    values=c.get("values"))
+                ranking=[(r.kind, float(r.explained)) for r in res.ranking],
+                confirmations=[dict(kind=c.kind, status=c.status, rmse_um=float(c.rmse_m) * 1e6,
+                                    delta_bic=float("nan" if c.delta_bic is None
+                                                    else c.delta_bic),
+                                    values=c.values)
                                for c in res.confirmations],
                 floor_um=(res.floor.floor_m if res.floor else float("nan")) * 1e6,
                 diagnose_wall_s=t_dg, report=str(res.report))

@@ -344,7 +344,7 @@ def cmd_diagnose(args):
     for k, res in enumerate(results):
         head = ("revision: " if res.replaces else f"round {k + 1}: ") if len(results) > 1 \
             else ""
-        ranking = ", ".join(f"{r['kind']} {r['explained']:.0%}" for r in res.ranking[:4])
+        ranking = ", ".join(f"{r.kind} {r.explained:.0%}" for r in res.ranking[:4])
         print(f"{head}{res.verdict}")
         print(f"{head}ranking (explained fraction): {ranking}; report {res.report}")
     if len(results) > 1:

@@ -75,6 +75,16 @@ def _opts(mode, **kw):
     return DiagnoseOptions(confirm_mode=mode, **{"floor": False, **kw})
 
 
+def _cf(kind, mode="fit", **fields):
+    """A hand-made confirmation entry (mode "fit" unless given)."""
+    from taichi_skin.diagnose import Confirmation
+    return Confirmation(kind, mode, **fields)
+
+
+def _nan(x):
+    return math.nan if x is None else x
+
+
 def _truths(fp, names):
     return {n: r.deflection_at(T) for n, r in zip(names, fp.extra[0])}
 
@@ -117,22 +127,22 @@ def test_hidden_sizes_are_realistic(model):
 def test_hidden_effect_found(cases, kind):
     from taichi_skin import diagnose as dg
     m, ana, confs = cases[kind]
-    assert ana["systematic"], ana["per_measurement"][0]["structure"]
-    ranking = ana["ranking"]
-    assert ranking[0]["kind"] == kind, [(r["kind"], round(r["explained"], 4)) for r in ranking]
-    assert ranking[0]["explained"] > 0.9
+    assert ana.systematic, ana.per_measurement[0]["structure"]
+    ranking = ana.ranking
+    assert ranking[0].kind == kind, [(r.kind, round(r.explained, 4)) for r in ranking]
+    assert ranking[0].explained > 0.9
     assert len(confs) >= 3
     v = dg.verdict(ana, confs)
     assert v.code == "missing_physics" and v.winner == kind, v.text
-    win = next(c for c in confs if c["kind"] == kind)
-    assert win["rmse_m"] <= 1.3 * NOISE, (win["rmse_m"], win["values"])
-    assert win["delta_bic"] < -100
-    others = [c for c in confs if c["kind"] != kind and c["status"] == "ok"]
-    assert all(c["delta_bic"] > win["delta_bic"] for c in others)
+    win = next(c for c in confs if c.kind == kind)
+    assert win.rmse_m <= 1.3 * NOISE, (win.rmse_m, win.values)
+    assert win.delta_bic < -100
+    others = [c for c in confs if c.kind != kind and c.status == "ok"]
+    assert all(c.delta_bic > win.delta_bic for c in others)
     # the effect's parameters come back near the truth
     for k, v_true in HIDDEN[kind].items():
-        if k in win["values"]:
-            assert win["values"][k] == pytest.approx(v_true, rel=0.2), (k, win["values"])
+        if k in win.values:
+            assert win.values[k] == pytest.approx(v_true, rel=0.2), (k, win.values)
 
 
 def test_fast_volumetric_creep_is_found_below_off(model):
@@ -145,16 +155,16 @@ def test_fast_volumetric_creep_is_found_below_off(model):
     d = truths["fast_volumetric_creep"] - truths["none"]
     assert np.sqrt(np.mean(d ** 2)) >= 5 * NOISE
     ana = dg.analyse(fp, [_meas(truths["fast_volumetric_creep"], 29, "fast_vc")])
-    assert ana["systematic"]
-    top = ana["ranking"][0]
-    assert top["kind"] == "volumetric_creep", [(r["kind"], r["explained"]) for r in
-                                               ana["ranking"]]
-    assert top["estimate"]["tau_v_ratio"] < 0.3
+    assert ana.systematic
+    top = ana.ranking[0]
+    assert top.kind == "volumetric_creep", [(r.kind, r.explained) for r in
+                                               ana.ranking]
+    assert top.estimate["tau_v_ratio"] < 0.3
     confs = dg.confirm(fp, [ana], _opts("linear"))[0]
     v = dg.verdict(ana, confs)
     assert v.code == "missing_physics" and v.winner == "volumetric_creep", v.text
-    win = next(c for c in confs if c["kind"] == "volumetric_creep")
-    assert win["rmse_m"] <= 1.3 * NOISE and win["values"]["tau_v_ratio"] < 0.3
+    win = next(c for c in confs if c.kind == "volumetric_creep")
+    assert win.rmse_m <= 1.3 * NOISE and win.values["tau_v_ratio"] < 0.3
 
 
 def test_no_hidden_effect_no_effect_needed(model):
@@ -165,7 +175,7 @@ def test_no_hidden_effect_no_effect_needed(model):
         ana = dg.analyse(fp, [_meas(truths["none"], 100 + seed, f"noise_{seed}")])
         v = dg.verdict(ana)
         assert v.code == "no_effect_needed", (seed, v.text)
-        assert ana["rmse_lin_m"] < 1.1 * NOISE
+        assert ana.rmse_lin_m < 1.1 * NOISE
 
 
 def _ar1(phi, seed, sigma=NOISE):
@@ -188,10 +198,10 @@ def test_correlated_noise_alone_needs_no_effect(model):
     fp, truths = model
     for i, phi in enumerate((0.3, 0.6, 0.85)):
         ana = dg.analyse(fp, [_with_noise(truths["none"], _ar1(phi, 60 + i), f"ar_{phi}")])
-        assert ana["systematic"], phi                  # the white-noise test is fooled
+        assert ana.systematic, phi                  # the white-noise test is fooled
         v = dg.verdict(ana)
         assert v.code == "no_effect_needed" and "correlated noise" in v.text, v.text
-        p = ana["correlated_noise"]["per_measurement"][0]
+        p = ana.correlated_noise["per_measurement"][0]
         assert abs(p["phi"] - phi) < 0.1 and abs(p["sigma_m"] / NOISE - 1) < 0.2, p
     smooth = 0.6 * NOISE * np.sin(2 * np.pi * T / T[-1])
     cn = dg.correlated_noise([smooth + _ar1(0.0, 70)], [T])
@@ -296,11 +306,11 @@ def test_hidden_effect_refit_with_fit(model, cases, kind):
     from taichi_skin import diagnose as dg
     m, ana, _ = cases[kind]
     conf = dg.confirm(model[0], ana, _opts("fit", max_iter=6), kinds=[kind])[0]
-    assert conf["status"] == "ok", conf["status"]
-    assert conf["rmse_m"] <= 1.1 * NOISE
-    assert conf["delta_bic"] < -100
+    assert conf.status == "ok", conf.status
+    assert conf.rmse_m <= 1.1 * NOISE
+    assert conf.delta_bic < -100
     for k, v_true in HIDDEN[kind].items():
-        assert conf["values"][k] == pytest.approx(v_true, rel=0.05), conf["values"]
+        assert conf.values[k] == pytest.approx(v_true, rel=0.05), conf.values
 
 
 def test_report_files_and_words(model, tmp_path):
@@ -323,19 +333,19 @@ def test_report_files_and_words(model, tmp_path):
 def test_verdict_rules_pure():
     """The verdict's refusal and fallback rules on a hand-made analysis."""
     from taichi_skin import diagnose as dg
-    from taichi_skin.diagnose import rules
+    from dataclasses import replace
+    from taichi_skin.diagnose import Analysis, RankEntry, rules
     from taichi_skin.diagnose.floor import Floor, FloorVariant
     st = {"verdict": "systematic misfit, strongest in the return phase", "lag1_autocorr": 0.97,
           "rms": 8e-6, "noise": 0.5e-6, "rms_over_noise_phase": {"ramp": 2, "return": 16},
           "ljung_box_p": 0.0, "runs_z": -20.0, "rejected_by": ["Ljung-Box", "runs"]}
-    row = {"kind": "second_maxwell", "description": "A second, slower Maxwell branch",
-           "explained": 0.94, "explained_excess": 0.99, "delta_bic_lin": -5000.0,
-           "rmse_pred_m": 0.52e-6, "status": "ok"}
+    row = RankEntry("second_maxwell", "A second, slower Maxwell branch", explained=0.94,
+                    explained_excess=0.99, delta_bic_lin=-5000.0, rmse_pred_m=0.52e-6)
     t = np.linspace(0.0, 1.0, 600)
     r = 8e-6 * np.sqrt(2.0) * np.sin(2 * np.pi * t)          # RMS 8 um
-    ana = {"n_points": 600, "noise_m": 0.5e-6, "chi2_lin": 600 * 256.0, "rmse_lin_m": 8e-6,
-           "systematic": True, "per_measurement": [{"structure": st}], "ranking": [row],
-           "residual_lin": [r], "sigma": [np.full(600, 0.5e-6)]}
+    ana = Analysis(n_points=600, noise_m=0.5e-6, chi2_lin=600 * 256.0, rmse_lin_m=8e-6,
+                   systematic=True, per_measurement=[{"structure": st}], ranking=[row],
+                   residual_lin=[r], sigma=[np.full(600, 0.5e-6)])
     assert dg.verdict(ana).code == "missing_physics"
     # a floor of 5 um whose curve has the residual's shape explains it: refused
     along = Floor({"lattice": FloorVariant("lattice", change_perp_m=0.625 * r)}, floor_m=5e-6)
@@ -353,46 +363,45 @@ def test_verdict_rules_pure():
     assert dg.floor_share(ana, small).rms_after_m == pytest.approx(
         0.6 * np.sqrt(np.mean(r ** 2)), rel=1e-6)
     assert dg.verdict(ana, None, small).code == "missing_physics"
-    conf = [{"kind": "second_maxwell", "status": "ok", "delta_bic": -4000.0, "mode": "fit",
-             "rmse_m": 0.52e-6, "base_rmse_m": 7.9e-6, "free_added": ["tau2_s"],
-             "values": {"tau2_s": 210.0}, "std_error": {"tau2_s": 15.0},
-             "units": {"tau2_s": "s"}}]
+    conf = [_cf("second_maxwell", delta_bic=-4000.0, mode="fit", rmse_m=0.52e-6,
+                base_rmse_m=7.9e-6, free_added=["tau2_s"], values={"tau2_s": 210.0},
+                std_error={"tau2_s": 15.0}, units={"tau2_s": "s"})]
     v = dg.verdict(ana, conf)
     assert "7.90 um -> 0.52 um" in v.text and "tau2_s = 210 +- 15 s" in v.text
     assert v.alternatives == []
     # a rival that comes as close when neither reaches the noise is named with the winner
-    near = [dict(conf[0], rmse_m=0.75e-6, delta_bic=-4900.0),
-            dict(conf[0], kind="volumetric_creep", rmse_m=0.84e-6, delta_bic=-4800.0),
-            dict(conf[0], kind="incomplete_recovery", rmse_m=1.6e-6, delta_bic=-4000.0)]
+    near = [replace(conf[0], rmse_m=0.75e-6, delta_bic=-4900.0),
+            replace(conf[0], kind="volumetric_creep", rmse_m=0.84e-6, delta_bic=-4800.0),
+            replace(conf[0], kind="incomplete_recovery", rmse_m=1.6e-6, delta_bic=-4000.0)]
     v = dg.verdict(ana, near)
     assert v.winner == "second_maxwell" and v.alternatives == ["volumetric_creep"]
     assert "Not separable" in v.text and "volumetric_creep" in v.text
-    assert dg.verdict(ana, [dict(near[0], rmse_m=0.55e-6), near[1]]).alternatives == []
+    assert dg.verdict(ana, [replace(near[0], rmse_m=0.55e-6), near[1]]).alternatives == []
     # linearised refits only: a rival predicted at the noise by the linear analysis is not
     # rejected by a winner whose own linearised refit stays above it (the two-round case)
-    ir = {**row, "kind": "incomplete_recovery", "rmse_pred_m": 0.98e-6}
-    lin = [dict(conf[0], kind="incomplete_recovery", mode="linear", rmse_m=0.93e-6,
+    ir = replace(row, kind="incomplete_recovery", rmse_pred_m=0.98e-6)
+    lin = [replace(conf[0], kind="incomplete_recovery", mode="linear", rmse_m=0.93e-6,
                 delta_bic=-39921.0),
-           dict(conf[0], mode="linear", rmse_m=1.16e-6, delta_bic=-38694.0)]
-    v = dg.verdict(dict(ana, ranking=[row, ir]), lin)
+           replace(conf[0], mode="linear", rmse_m=1.16e-6, delta_bic=-38694.0)]
+    v = dg.verdict(replace(ana, ranking=[row, ir]), lin)
     assert v.winner == "incomplete_recovery" and v.alternatives == ["second_maxwell"]
     assert v.complete is False and "confirm fit" in v.text, v.text
-    v = dg.verdict(dict(ana, ranking=[row, ir]), [dict(c, mode="fit") for c in lin])
+    v = dg.verdict(replace(ana, ranking=[row, ir]), [replace(c, mode="fit") for c in lin])
     assert v.alternatives == []                   # fit refits: their RMSEs decide
-    assert dg.verdict(ana, [dict(conf[0], delta_bic=+3.0)]).code == "unexplained"
+    assert dg.verdict(ana, [replace(conf[0], delta_bic=+3.0)]).code == "unexplained"
     # parameters the data see alike (their own columns equal): an unequal pair is said to
     # be determined as a pair only
-    pt = {**row, "kind": "pretension", "interchangeable": [["sigma_x_kPa", "sigma_y_kPa"]]}
-    unequal = dict(conf[0], kind="pretension", free_added=["sigma_x_kPa", "sigma_y_kPa"],
+    pt = replace(row, kind="pretension", interchangeable=[["sigma_x_kPa", "sigma_y_kPa"]])
+    unequal = replace(conf[0], kind="pretension", free_added=["sigma_x_kPa", "sigma_y_kPa"],
                    values={"sigma_x_kPa": 1.0, "sigma_y_kPa": 20.0}, std_error={},
                    units={"sigma_x_kPa": "kPa", "sigma_y_kPa": "kPa"})
-    text = dg.verdict(dict(ana, ranking=[pt]), [unequal]).text
+    text = dg.verdict(replace(ana, ranking=[pt]), [unequal]).text
     assert "sigma_x_kPa and sigma_y_kPa act alike" in text, text
-    equal = dict(unequal, values={"sigma_x_kPa": 5.0, "sigma_y_kPa": 5.0})
-    assert "act alike" not in dg.verdict(dict(ana, ranking=[pt]), [equal]).text
-    art = dg.verdict(dict(ana, ranking=[dict(row, artefact=True)]), conf)
+    equal = replace(unequal, values={"sigma_x_kPa": 5.0, "sigma_y_kPa": 5.0})
+    assert "act alike" not in dg.verdict(replace(ana, ranking=[pt]), [equal]).text
+    art = dg.verdict(replace(ana, ranking=[replace(row, artefact=True)]), conf)
     assert "measurement artefact" in art.text and "Most likely missing" not in art.text
-    weak = dict(ana, ranking=[dict(row, explained=0.3, explained_excess=0.3)])
+    weak = replace(ana, ranking=[replace(row, explained=0.3, explained_excess=0.3)])
     assert dg.verdict(weak).code == "unexplained"
     # ... a linear screening that a large, nonlinear effect defeats: the confirmation still
     # runs (the misfit is 16x the noise), and a model with the effect that reaches the noise
@@ -403,15 +412,16 @@ def test_verdict_rules_pure():
     assert v.code == "missing_physics" and v.winner == "second_maxwell"
     assert "as a linear fingerprint, under the screening's 50%" in v.text, v.text
     assert v.complete is True
-    assert dg.verdict(weak, [dict(conf[0], rmse_m=1.6e-6)]).code == "unexplained"
-    assert dg.verdict(dict(ana, systematic=False)).code == "no_effect_needed"
+    assert dg.verdict(weak, [replace(conf[0], rmse_m=1.6e-6)]).code == "unexplained"
+    assert dg.verdict(replace(ana, systematic=False)).code == "no_effect_needed"
 
 
 def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise():
     """confirm_auto (its linear and fit steps faked: no solve): the linear confirmation
     stands when its best (lowest BIC) entry is within 1.3x the noise; otherwise the same
     candidates are refitted with fit.py, and a refit that fails keeps its linear figures."""
-    from taichi_skin.diagnose import DiagnoseOptions, rules
+    from dataclasses import replace
+    from taichi_skin.diagnose import Analysis, DiagnoseOptions, rules
     from taichi_skin.diagnose.confirm import confirm_auto
     calls = []
     lin_rmse = {}
@@ -421,45 +431,45 @@ def test_confirm_auto_refits_only_when_no_linear_estimate_reaches_the_noise():
         calls.append((mode, kinds))
         assert options.jacobian_lattice == (None if mode == "linear" else "tiny")
         if mode == "linear":
-            return [dict(kind=k, status="ok", mode="linear", rmse_m=r, delta_bic=-100.0 / r)
+            return [_cf(kind=k, status="ok", mode="linear", rmse_m=r, delta_bic=-100.0 / r)
                     for k, r in lin_rmse.items()]
-        return [dict(kind="a", status="ok", mode="fit", rmse_m=0.5e-6, delta_bic=-900.0),
-                dict(kind="b", status="refit failed: diverged", mode="fit", rmse_m=math.nan)]
+        return [_cf(kind="a", status="ok", mode="fit", rmse_m=0.5e-6, delta_bic=-900.0),
+                _cf(kind="b", status="refit failed: diverged", mode="fit", rmse_m=math.nan)]
 
-    ana = {"noise_m": 0.5e-6}
+    ana = Analysis(noise_m=0.5e-6)
     auto = DiagnoseOptions(confirm_mode="auto")
     tiny = DiagnoseOptions(confirm_mode="auto", jacobian_lattice="tiny")
     lin_rmse.update(a=0.6e-6, b=2e-6)                       # decisive: a reaches the noise
     out = confirm_auto(None, ana, auto, step=step)
-    assert [c[0] for c in calls] == ["linear"] and [e["mode"] for e in out] == ["linear"] * 2
+    assert [c[0] for c in calls] == ["linear"] and [e.mode for e in out] == ["linear"] * 2
     calls.clear()
     lin_rmse.update(a=0.8e-6, b=0.9e-6)                     # not decisive: refits
     out = confirm_auto(None, ana, tiny, step=step)
     assert calls == [("linear", None), ("fit", ["a", "b"])]
-    assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear")]
+    assert [(e.kind, e.mode) for e in out] == [("a", "fit"), ("b", "linear")]
     calls.clear()
     lin_rmse.clear()
     lin_rmse.update(a=0.6e-6, b=0.9e-6, c=3e-6)    # a reaches the noise, b is close: refit both
     out = confirm_auto(None, ana, tiny, step=step)
     assert calls == [("linear", None), ("fit", ["a", "b"])]
-    assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear"),
+    assert [(e.kind, e.mode) for e in out] == [("a", "fit"), ("b", "linear"),
                                                       ("c", "linear")]
     # a candidate the linear step could not evaluate (out of range) but the ranking predicts
     # near the noise: not decisive, refitted with the winner
-    oor = dict(kind="p", status="linear estimate out of range", rmse_m=math.nan,
+    oor = _cf(kind="p", status="linear estimate out of range", rmse_m=math.nan,
                rmse_pred_m=0.7e-6)
-    ok = [dict(kind="a", status="ok", rmse_m=0.6e-6, delta_bic=-300.0)]
+    ok = [_cf(kind="a", status="ok", rmse_m=0.6e-6, delta_bic=-300.0)]
     assert not rules.linear_decisive(ok + [oor], 0.5e-6)
     assert rules.refit_kinds(ok + [oor], 0.5e-6) == ["a", "p"]
-    assert rules.linear_decisive(ok + [{**oor, "rmse_pred_m": 1.2e-6}], 0.5e-6)
-    assert not rules.linear_decisive([dict(kind="a", status="ok", rmse_m=math.nan)], 0.5e-6)
+    assert rules.linear_decisive(ok + [replace(oor, rmse_pred_m=1.2e-6)], 0.5e-6)
+    assert not rules.linear_decisive([_cf(kind="a", status="ok", rmse_m=math.nan)], 0.5e-6)
     assert not rules.linear_decisive([], 0.5e-6)
     # evaluated far worse than the ranking predicted (the linearisation failed there, as for
     # a standoff exponent of 1.28 in a blind trial): only a refit can tell, with the winner
-    poor = dict(kind="s", status="ok", rmse_m=2.3e-6, delta_bic=-100.0, rmse_pred_m=0.8e-6)
+    poor = _cf(kind="s", status="ok", rmse_m=2.3e-6, delta_bic=-100.0, rmse_pred_m=0.8e-6)
     assert not rules.linear_decisive(ok + [poor], 0.5e-6)
     assert rules.refit_kinds(ok + [poor], 0.5e-6) == ["a", "s"]
-    assert rules.linear_decisive(ok + [{**poor, "rmse_pred_m": 1.5e-6}], 0.5e-6)
+    assert rules.linear_decisive(ok + [replace(poor, rmse_pred_m=1.5e-6)], 0.5e-6)
 
 
 def test_untrustworthy_linear_ranks_are_confirmed_beyond_the_top():
@@ -468,22 +478,23 @@ def test_untrustworthy_linear_ranks_are_confirmed_beyond_the_top():
     nonlinear fingerprint far beyond its levels (a pre-tension of 24 kPa from columns of at
     most 5 kPa, nonlinearity 1.5); not a nonlinear one within its levels, not a linear one
     far out, and none when the first explains most of the residual."""
+    from dataclasses import replace
     from taichi_skin import diagnose as dg
-    from taichi_skin.diagnose import rules
+    from taichi_skin.diagnose import Analysis, RankEntry, rules
     from taichi_skin.diagnose.families import level_of_estimate
 
     def row(kind, ef, level, eta):
-        return dict(kind=kind, status="ok", explained=ef, level_of_estimate=level,
-                    nonlinearity=[{"eta": eta}, {"eta": eta / 2}])
+        return RankEntry(kind, explained=ef, level_of_estimate=level,
+                         nonlinearity=[{"eta": eta}, {"eta": eta / 2}])
     ranking = [row("a", 0.16, 0.5, 0.1), row("b", 0.15, 0.3, 0.7), row("c", 0.07, 0.1, 0.0),
                row("d", 0.05, 0.9, 0.0), row("p", 0.04, 4.8, 1.5), row("v", 0.03, 0.003, 2.7),
                row("f", 0.02, 6.0, 0.1), row("q", 0.01, 3.0, 0.9), row("r", 0.01, 9.0, 2.0),
-               row("x", 0.0, 0.0, 0.0), dict(kind="bad", status="failed")]
-    ana = {"ranking": ranking}
-    assert [r["kind"] for r in rules.chosen(ana, 3)] == ["a", "b", "c", "p", "q"]
-    ana["ranking"] = [{**ranking[0], "explained": 0.9}] + ranking[1:]
-    assert [r["kind"] for r in rules.chosen(ana, 3)] == ["a", "b", "c"]
-    assert [r["kind"] for r in rules.chosen(ana, 3, kinds=["p"])] == ["p"]
+               row("x", 0.0, 0.0, 0.0), RankEntry("bad", status="failed")]
+    ana = Analysis(ranking=ranking)
+    assert [r.kind for r in rules.chosen(ana, 3)] == ["a", "b", "c", "p", "q"]
+    ana.ranking = [replace(ranking[0], explained=0.9)] + ranking[1:]
+    assert [r.kind for r in rules.chosen(ana, 3)] == ["a", "b", "c"]
+    assert [r.kind for r in rules.chosen(ana, 3, kinds=["p"])] == ["p"]
     from taichi_skin.effects import effect_class
     c = dg.Candidate("pretension", effect_class("pretension"), "", ["sigma_x_kPa", "sigma_y_kPa"],
                      [], [], [])
@@ -513,6 +524,7 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     model nests the base, so it was stopped in a bad region) is run again from the effect
     switched on a little at the base's free values; when both end above, the entry reports
     the base point (effect off, "no_gain", Delta BIC = +k ln N) and the verdict rejects it."""
+    from dataclasses import replace
     from types import SimpleNamespace
     from taichi_skin import diagnose as dg, fit as fitmod
     from taichi_skin.diagnose.candidates import clip_values, kind_for_scene
@@ -521,12 +533,11 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     from taichi_skin.simulate import apply_overrides
     scene = _scene()
     c = dg.build_candidates(["pretension"])[0]
-    row = {"kind": "pretension", "estimate": {"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0},
-           "estimate_se": {}, "dtheta_ln": [0.1, 0.0, 0.0],
-           "tied": [["sigma_x_kPa", "sigma_y_kPa"]]}
+    row = dg.RankEntry("pretension", estimate={"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0},
+                       dtheta_ln=[0.1, 0.0, 0.0], tied=[["sigma_x_kPa", "sigma_y_kPa"]])
     N = 600
-    ana = {"n_points": N, "chi2_actual": 1000.0, "rmse_actual_m": 3e-7, "noise_m": 3e-7,
-           "residual_actual": [np.zeros(N)]}
+    ana = dg.Analysis(n_points=N, chi2_actual=1000.0, rmse_actual_m=3e-7, noise_m=3e-7,
+                      residual_actual=[np.zeros(N)])
     ctx = _refit_context(scene, ana)
     fp = ctx.fp
     tied = "effects.0.sigma_x_kPa+effects.0.sigma_y_kPa"
@@ -552,15 +563,15 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     assert calls[1][1][tied] < 1.0                                # then switched on a little
     assert calls[1][2] == pytest.approx(scene.layers[-1].E_inf_MPa)   # at the base's values
     assert calls[0][2] == pytest.approx(scene.layers[-1].E_inf_MPa * math.exp(0.1))
-    assert e["status"] == "ok" and not e.get("no_gain") and e["chi2"] == 800.0
-    assert e["values"]["sigma_x_kPa"] == e["values"]["sigma_y_kPa"] < 1.0
-    assert e["tied"] == [["sigma_x_kPa", "sigma_y_kPa"]]
+    assert e.status == "ok" and not e.no_gain and e.chi2 == 800.0
+    assert e.values["sigma_x_kPa"] == e.values["sigma_y_kPa"] < 1.0
+    assert e.tied == [["sigma_x_kPa", "sigma_y_kPa"]]
     calls.clear()
     chi2_of_start = lambda x: 1500.0                            # noqa: E731  never better
     e = refit(ctx, c, row)
-    assert len(calls) == 2 and e["no_gain"] and e["chi2"] == 1000.0
-    assert e["rmse_m"] == 3e-7 and e["values"] == {"sigma_x_kPa": 0.0, "sigma_y_kPa": 0.0}
-    assert e["delta_bic"] == pytest.approx(2 * math.log(N))
+    assert len(calls) == 2 and e.no_gain and e.chi2 == 1000.0
+    assert e.rmse_m == 3e-7 and e.values == {"sigma_x_kPa": 0.0, "sigma_y_kPa": 0.0}
+    assert e.delta_bic == pytest.approx(2 * math.log(N))
     assert set(jac) == {None}                    # the cheaper Jacobian only when asked for
     cheap = _refit_context(scene, ana, jacobian_lattice="tiny")
     refit(cheap, c, row)
@@ -571,8 +582,9 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     spec = {"kind": kind_for_scene(c.kind, Path(scene.source).parent),
             **clip_values(c, est)}
     curves = [np.ones(N)]
-    lin = {"status": "ok", "chi2": 900.0, "point": {"estimate": est, "dtheta_ln": dth},
-           "scene_overrides": with_effect(fp.scene, fp.params, dth, spec), "model": curves}
+    lin = _cf("pretension", mode="linear", chi2=900.0,
+              point={"estimate": est, "dtheta_ln": dth},
+              scene_overrides=with_effect(fp.scene, fp.params, dth, spec), model=curves)
     chi2_of_start = lambda x: 800.0                             # noqa: E731
     seen.clear()
     refit(cheap, c, row, lin=lin)
@@ -581,7 +593,7 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     refit(ctx, c, row, lin=lin)                                 # exact Jacobian: no reuse
     assert seen == [None]
     seen.clear()
-    other = {**lin, "point": {"estimate": est, "dtheta_ln": [0.06, 0.0, 0.0]}}
+    other = replace(lin, point={"estimate": est, "dtheta_ln": [0.06, 0.0, 0.0]})
     refit(cheap, c, row, lin=other)
     assert seen == [None]                                       # another point: solved
     # a tied name is one free parameter over both keys, refused where their values differ
@@ -601,19 +613,20 @@ def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
     size's values (a continuation); it stops where the model fails or the misfit rises and
     returns the best point. profiled_refit profiles the joint direction and, for a tied
     pair, each alone, then refits from the best point (untied when an alone one won)."""
+    from dataclasses import replace
     from types import SimpleNamespace
     from taichi_skin import diagnose as dg, fit as fitmod
     from taichi_skin.diagnose.candidates import level_value
     from taichi_skin.diagnose.refit import profile, profiled_refit
     from taichi_skin.diagnose.words import status_words
     scene = _scene()
-    ana = {"n_points": 1000, "noise_m": 3e-7, "chi2_actual": 1000.0, "rmse_actual_m": 3e-7,
-           "residual_actual": [np.zeros(1000)]}
+    ana = dg.Analysis(n_points=1000, noise_m=3e-7, chi2_actual=1000.0, rmse_actual_m=3e-7,
+                      residual_actual=[np.zeros(1000)])
     ctx = _refit_context(scene, ana)
     c = dg.build_candidates(["pretension"])[0]
-    row = {"kind": "pretension", "estimate": {"sigma_x_kPa": 27.0, "sigma_y_kPa": 27.0},
-           "estimate_se": {}, "dtheta_ln": [0.1, 0.0, 0.0], "level_of_estimate": 5.4,
-           "tied": [["sigma_x_kPa", "sigma_y_kPa"]], "singles": []}
+    row = dg.RankEntry("pretension", estimate={"sigma_x_kPa": 27.0, "sigma_y_kPa": 27.0},
+                       dtheta_ln=[0.1, 0.0, 0.0], level_of_estimate=5.4,
+                       tied=[["sigma_x_kPa", "sigma_y_kPa"]])
     seen = []
 
     def fake_fit(sc, ms, free, start=None, bounds=None, **kw):
@@ -648,8 +661,8 @@ def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
     assert len(seen) == 2 and pt["scale"] == 0.5             # rose: stopped
     seen.clear()     # an estimate below off: profiled on that side, within the bounds
     lo = c.cls.params["sigma_y_kPa"].lower        # where a compression wrinkles the skin
-    pt = profile(ctx, c, dict(row, estimate={"sigma_x_kPa": -9.0, "sigma_y_kPa": -9.0},
-                              level_of_estimate=1.8), ["sigma_y_kPa"])
+    pt = profile(ctx, c, replace(row, estimate={"sigma_x_kPa": -9.0, "sigma_y_kPa": -9.0},
+                                 level_of_estimate=1.8), ["sigma_y_kPa"])
     assert lo > -2.5 and seen == [] and pt is None    # 0.5 x typical is -2.5 kPa: beyond
     # the refit from the best point (sigma_y alone at 4 x typical): one start, untied, at
     # that point's effect values and free parameters (four profile steps of HY x 0.9)
@@ -660,11 +673,11 @@ def test_a_far_nonlinear_estimate_is_profiled_before_its_refit(monkeypatch):
     assert free[len(FREE):] == ["effects.0.sigma_x_kPa", "effects.0.sigma_y_kPa"]   # untied
     assert sy == 20.0 and start["effects.0.sigma_y_kPa"] == 20.0
     assert hy == pytest.approx(scene.layers[-1].E_inf_MPa * 0.9 ** 4)
-    assert e["untied"] and e["profiled"]["lead"] == ["sigma_y_kPa"]
+    assert e.untied and e.profiled["lead"] == ["sigma_y_kPa"]
     assert "from a profile of its size: best at 4 x typical of sigma_y_kPa" in status_words(
-        {"status": "ok", "untied": True, "profiled": dict(e["profiled"], rmse_m=3e-7)})
+        _cf("pretension", untied=True, profiled=dict(e.profiled, rmse_m=3e-7)))
     seen.clear()                                # seen alike: one alone direction only
-    profiled_refit(ctx, c, dict(row, interchangeable=[["sigma_x_kPa", "sigma_y_kPa"]]), None)
+    profiled_refit(ctx, c, replace(row, interchangeable=[["sigma_x_kPa", "sigma_y_kPa"]]), None)
     assert any(x > y for x, y, *_ in seen) and not any(y > x for x, y, *_ in seen)
 
 
@@ -692,7 +705,8 @@ def test_a_pair_short_of_the_noise_revises_its_first_choice(monkeypatch, tmp_pat
     def result(winner, last, code="missing_physics", scene=sc2):
         return SimpleNamespace(code=code, winner=winner, scene_with_winner=scene,
                                free_with_winner=free2, ladder=[("base", 9e-6), ("x", last)],
-                               analysis={"noise_m": noise}, verdict="v.", replaces=None,
+                               analysis=SimpleNamespace(noise_m=noise), verdict="v.",
+                               replaces=None,
                                report=None)
     greedy = [result("sensor_drift", 3e-6), result("standoff_jet", 1.2e-6)]
     assert rules.pair_short(greedy)
@@ -736,8 +750,9 @@ class _FakeRefitter:
 
 def _refine(rows, noise, refit, profiled=None):
     """confirm mode "fit"'s refits of `rows` (the kinds, or ranking rows) with faked refits."""
+    from taichi_skin.diagnose import RankEntry
     from taichi_skin.diagnose.confirm import refine_refits
-    rows = [r if isinstance(r, dict) else {"kind": r} for r in rows]
+    rows = [r if isinstance(r, RankEntry) else RankEntry(r) for r in rows]
     return refine_refits(rows, noise, _FakeRefitter(refit, profiled))
 
 
@@ -746,29 +761,27 @@ def test_confirm_profiles_only_an_untrustworthy_loser_and_keeps_the_better():
     untrustworthy (estimate > 2x typical, nonlinearity > 0.5) and that lost is profiled;
     the profiled refit replaces it only when it is better; a failed one changes nothing;
     the winner, and a trustworthy loser, are not profiled."""
+    from taichi_skin.diagnose import RankEntry
     noise = 0.5e-6
     far = {"level_of_estimate": 5.0, "nonlinearity": [{"eta": 1.5}]}
     chi2s = {"w": 900.0, "p": 1000.0, "t": 1100.0}
 
     def fake_refit(row, which, prior, rival, untie):
-        chi2 = chi2s[row["kind"]]
-        return {"kind": row["kind"], "status": "ok", "rmse_m": noise, "chi2": chi2,
-                "delta_bic": chi2 - 1200.0}
-    rows = [{"kind": "w", **far}, {"kind": "p", **far}, {"kind": "t"}]
+        chi2 = chi2s[row.kind]
+        return _cf(row.kind, rmse_m=noise, chi2=chi2, delta_bic=chi2 - 1200.0)
+    rows = [RankEntry("w", **far), RankEntry("p", **far), RankEntry("t")]
     profiled, answer = [], {}
 
     def fake_profiled(row, rival):
-        profiled.append(row["kind"])
+        profiled.append(row.kind)
         return answer["p"]
-    for alt, chi2 in (({"kind": "p", "status": "ok", "chi2": 800.0, "delta_bic": -400.0,
-                        "rmse_m": noise}, 800.0),
-                      ({"kind": "p", "status": "ok", "chi2": 1050.0, "delta_bic": -150.0,
-                        "rmse_m": noise}, 1000.0),
-                      ({"kind": "p", "status": "refit failed: diverged"}, 1000.0), (None, 1000.0)):
+    for alt, chi2 in ((_cf("p", chi2=800.0, delta_bic=-400.0, rmse_m=noise), 800.0),
+                      (_cf("p", chi2=1050.0, delta_bic=-150.0, rmse_m=noise), 1000.0),
+                      (_cf("p", status="refit failed: diverged"), 1000.0), (None, 1000.0)):
         profiled.clear()
         answer["p"] = alt
-        out = {e["kind"]: e for e in _refine(rows, noise, fake_refit, fake_profiled)}
-        assert profiled == ["p"] and out["p"]["chi2"] == chi2
+        out = {e.kind: e for e in _refine(rows, noise, fake_refit, fake_profiled)}
+        assert profiled == ["p"] and out["p"].chi2 == chi2
     # a winner at the noise (rmse_m <= 1.3 noise) and this loser beyond 2x its chi2: a tie
     # at best, not profiled
     profiled.clear()
@@ -810,14 +823,14 @@ def test_second_refit_start_only_where_it_can_change_the_answer():
         rivals.clear()
 
         def fake_refit(row, which, prior, rival, untie):
-            calls.append((row["kind"], which, prior is not None))
-            rivals.append((row["kind"], which, rival))
-            r = rmse_first[row["kind"]]
+            calls.append((row.kind, which, prior is not None))
+            rivals.append((row.kind, which, rival))
+            r = rmse_first[row.kind]
             r = 0.9 * (r or 2 * noise) if which == (1,) else r
-            e = {"kind": row["kind"], "status": "ok", "rmse_m": r or 2 * noise}
-            e["chi2"] = 1000.0 * (e["rmse_m"] / noise) ** 2
+            e = _cf(row.kind, rmse_m=r or 2 * noise)
+            e.chi2 = 1000.0 * (e.rmse_m / noise) ** 2
             if r is None:
-                e["no_gain"] = True
+                e.no_gain = True
             return e
         return _refine(list(rmse_first), noise, fake_refit)
 
@@ -831,7 +844,7 @@ def test_second_refit_start_only_where_it_can_change_the_answer():
     assert sorted(c[0] for c in calls if c[1] == (1,)) == ["a", "b", "c"]
     assert all(c[2] for c in calls if c[1] == (1,))    # each against its first fit
     assert all(r is None for *_, r in rivals)          # and with no rival to stop it
-    assert [e["rmse_m"] for e in out] == pytest.approx([0.81e-6, 1.35e-6, 1.8e-6])
+    assert [e.rmse_m for e in out] == pytest.approx([0.81e-6, 1.35e-6, 1.8e-6])
 
 
 def test_a_tied_refit_that_loses_is_run_untied_from_a_one_sided_start(monkeypatch):
@@ -847,11 +860,11 @@ def test_a_tied_refit_that_loses_is_run_untied_from_a_one_sided_start(monkeypatc
     from taichi_skin.diagnose.refit import refit, untied_start
     c = dg.build_candidates(["pretension"])[0]
     lab = {col.amp: col.label for col in c.columns if len(col.amp) == 1}
-    row = {"kind": "pretension", "estimate": {"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0},
-           "estimate_se": {}, "dtheta_ln": [0.1, 0.0, 0.0],
-           "tied": [["sigma_x_kPa", "sigma_y_kPa"]],
-           "singles": [{"column": lab[("sigma_x_kPa",)], "explained": 0.5, "coef": 3.0},
-                       {"column": lab[("sigma_y_kPa",)], "explained": 0.6, "coef": 2.0}]}
+    row = dg.RankEntry(
+        "pretension", estimate={"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0},
+        dtheta_ln=[0.1, 0.0, 0.0], tied=[["sigma_x_kPa", "sigma_y_kPa"]],
+        singles=[{"column": lab[("sigma_x_kPa",)], "explained": 0.5, "coef": 3.0},
+                 {"column": lab[("sigma_y_kPa",)], "explained": 0.6, "coef": 2.0}])
     start = untied_start(c, row, {"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0})
     level = level_value(c.cls.params["sigma_y_kPa"], dg.SCAN_LEVEL)
     assert start["sigma_y_kPa"] == pytest.approx(2.0 * level)       # the better single
@@ -860,8 +873,8 @@ def test_a_tied_refit_that_loses_is_run_untied_from_a_one_sided_start(monkeypatc
     # refit untie=True: each parameter its own free name, from the base's free values
     scene = _scene()
     N = 600
-    ana = {"n_points": N, "chi2_actual": 1000.0, "rmse_actual_m": 3e-7, "noise_m": 3e-7,
-           "residual_actual": [np.zeros(N)]}
+    ana = dg.Analysis(n_points=N, chi2_actual=1000.0, rmse_actual_m=3e-7, noise_m=3e-7,
+                      residual_actual=[np.zeros(N)])
     ctx = _refit_context(scene, ana)
     calls = []
 
@@ -877,8 +890,8 @@ def test_a_tied_refit_that_loses_is_run_untied_from_a_one_sided_start(monkeypatc
                                                             "effects.0.sigma_y_kPa"]
     assert calls[0][1]["effects.0.sigma_y_kPa"] == pytest.approx(start["sigma_y_kPa"])
     assert calls[0][2] == pytest.approx(scene.layers[-1].E_inf_MPa)
-    assert e["untied"] and e["tied"] == [] and e["values"]["sigma_y_kPa"] != \
-        e["values"]["sigma_x_kPa"]
+    assert e.untied and e.tied == [] and e.values["sigma_y_kPa"] != \
+        e.values["sigma_x_kPa"]
     # a start where the model fails is moved halfway toward a little on, at most twice
     calls.clear()
     real_fit = fake_fit
@@ -894,11 +907,11 @@ def test_a_tied_refit_that_loses_is_run_untied_from_a_one_sided_start(monkeypatc
     ys = [cl[1]["effects.0.sigma_y_kPa"] for cl in calls]
     assert ys == pytest.approx([start_y, 0.5 * (start_y + little),
                                 0.25 * (start_y + 3 * little)])
-    assert e["status"] == "ok" and e["start"]["sigma_y_kPa"] == pytest.approx(start_y)
+    assert e.status == "ok" and e.start["sigma_y_kPa"] == pytest.approx(start_y)
     start_y = 0.0                                            # never runs: reported failed
     calls.clear()
     e = refit(ctx, c, row, untie=True)
-    assert len(calls) == 3 and e["status"].startswith("refit failed")
+    assert len(calls) == 3 and e.status.startswith("refit failed")
     monkeypatch.setattr(fitmod, "fit", fake_fit)
     # confirm: only a tied entry that is not the winner; the better refit kept
     noise = 0.5e-6
@@ -908,18 +921,18 @@ def test_a_tied_refit_that_loses_is_run_untied_from_a_one_sided_start(monkeypatc
         log.clear()
 
         def fake_refit(row, which, prior, rival, untie):
-            kind = row["kind"]
+            kind = row.kind
             log.append((kind, untie))
             chi2 = untied_chi2 if untie else 1000.0 + bic[kind]
-            return {"kind": kind, "status": "ok", "rmse_m": noise, "chi2": chi2,
-                    "delta_bic": chi2 - 1100.0, "tied": [] if untie or kind != "p" else
-                    [["sigma_x_kPa", "sigma_y_kPa"]], "untied": untie}
-        return {e["kind"]: e for e in _refine(list(bic), noise, fake_refit)}
+            return _cf(kind, rmse_m=noise, chi2=chi2, delta_bic=chi2 - 1100.0,
+                       tied=[] if untie or kind != "p" else [["sigma_x_kPa", "sigma_y_kPa"]],
+                       untied=untie)
+        return {e.kind: e for e in _refine(list(bic), noise, fake_refit)}
     out = run({"v": -50.0, "p": -10.0}, 900.0)         # the tied one loses: untied, wins
-    assert ("p", True) in log and out["p"]["untied"] and out["p"]["chi2"] == 900.0
-    assert out["p"]["tied_refit_rmse_m"] == noise
+    assert ("p", True) in log and out["p"].untied and out["p"].chi2 == 900.0
+    assert out["p"].tied_refit_rmse_m == noise
     out = run({"v": -50.0, "p": -10.0}, 995.0)         # untied no better: the tied kept
-    assert ("p", True) in log and not out["p"]["untied"] and out["p"]["chi2"] == 990.0
+    assert ("p", True) in log and not out["p"].untied and out["p"].chi2 == 990.0
     run({"v": -5.0, "p": -10.0}, 900.0)                # the tied one wins: left as it is
     assert ("p", True) not in log
 
@@ -937,41 +950,42 @@ def test_a_refit_stopped_by_its_limit_within_reach_runs_on():
     calls = []
 
     def fake_refit(row, which, prior, rival, untie):
-        kind = row["kind"]
+        kind = row.kind
         calls.append((kind, which))
         dbic, st, fc = first[kind] if which != (2,) else (after, 2 if after < -100 else 0, 1060.0)
         chi2 = 1100.0 + (dbic + 100.0)
-        return {"kind": kind, "status": "ok", "rmse_m": noise, "chi2": chi2, "delta_bic": dbic,
-                "fit": SimpleNamespace(status=st, chi2=chi2, chi2_forecast=fc)}
+        return _cf(kind, rmse_m=noise, chi2=chi2, delta_bic=dbic,
+                   fit=SimpleNamespace(status=st, chi2=chi2, chi2_forecast=fc))
     after = -105.0                               # run on, it overtakes the first
     out = _refine(list(first), noise, fake_refit)
     assert [c for c in calls if c[1] == (2,)] == [("b", (2,))]
-    b = next(e for e in out if e["kind"] == "b")
-    assert b["resumed"] and not b["unsettled"] and b["delta_bic"] == -105.0
+    b = next(e for e in out if e.kind == "b")
+    assert b.resumed and not b.unsettled and b.delta_bic == -105.0
     calls.clear()
     after = -82.0                                # run on, still at its limit, still in reach
     out = _refine(list(first), noise, fake_refit)
-    b = next(e for e in out if e["kind"] == "b")
-    assert b["unsettled"]
-    win = next(e for e in out if e["kind"] == "a")
-    assert [cf["kind"] for cf in rules.inseparable(win, out, noise)] == ["b"]
+    b = next(e for e in out if e.kind == "b")
+    assert b.unsettled
+    win = next(e for e in out if e.kind == "a")
+    assert [cf.kind for cf in rules.inseparable(win, out, noise)] == ["b"]
 
 
 def test_rivals_that_both_reach_the_noise_are_reported_inseparable():
     """Two confirmed effects that both reach the noise with BICs less than 10 apart explain
     the data equally well: the verdict names the rival; 10 or more apart, the data decide;
     a rival above the noise is no rival when the winner reaches it."""
+    from dataclasses import replace
     from taichi_skin.diagnose import rules
     noise = 0.5e-6
-    win = dict(kind="second_maxwell", rmse_m=0.50e-6, delta_bic=-800.0)
-    near = dict(kind="volumetric_creep", rmse_m=0.51e-6, delta_bic=-795.0)
-    far = dict(kind="volumetric_creep", rmse_m=0.55e-6, delta_bic=-700.0)
-    above = dict(kind="strain_stiffening", rmse_m=0.9e-6, delta_bic=-799.0)
+    win = _cf(kind="second_maxwell", rmse_m=0.50e-6, delta_bic=-800.0)
+    near = _cf(kind="volumetric_creep", rmse_m=0.51e-6, delta_bic=-795.0)
+    far = _cf(kind="volumetric_creep", rmse_m=0.55e-6, delta_bic=-700.0)
+    above = _cf(kind="strain_stiffening", rmse_m=0.9e-6, delta_bic=-799.0)
     assert rules.inseparable(win, [win, near, above], noise) == [near]
     assert rules.inseparable(win, [win, far, above], noise) == []
     # neither reaches the noise: a rival within 1.2x the winner's RMSE is as plausible
-    w2 = dict(win, rmse_m=2e-6)
-    assert rules.inseparable(w2, [w2, dict(above, rmse_m=2.3e-6)], noise) != []
+    w2 = replace(win, rmse_m=2e-6)
+    assert rules.inseparable(w2, [w2, replace(above, rmse_m=2.3e-6)], noise) != []
 
 
 def test_candidate_columns():
@@ -1069,22 +1083,22 @@ def test_matrix_all_seven(model_all, kind, capsys):
     raw = np.sqrt(np.mean((truths[kind] - truths["none"]) ** 2))
     with capsys.disabled():
         print(f"\n[{kind}] raw RMS {raw * 1e6:.2f} um, after linear base refit "
-              f"{ana['rmse_lin_m'] * 1e6:.2f} um; verdict {v.code} {v.winner}")
-        for r in ana["ranking"][:4]:
-            print(f"   {r['rank']}. {r['kind']:20s} EF {r['explained']:.4f}")
+              f"{ana.rmse_lin_m * 1e6:.2f} um; verdict {v.code} {v.winner}")
+        for r in ana.ranking[:4]:
+            print(f"   {r.rank}. {r.kind:20s} EF {r.explained:.4f}")
         for c in confs:
             print(f"   confirm {c['kind']:20s} ({c['mode']}) "
-                  f"RMSE {c.get('rmse_m', math.nan) * 1e6:.3f} um "
-                  f"dBIC {c.get('delta_bic', math.nan):+.1f} {c.get('values')}")
+                  f"RMSE {c.rmse_m * 1e6:.3f} um "
+                  f"dBIC {_nan(c.delta_bic):+.1f} {c.values}")
     assert raw >= 5 * NOISE
-    assert ana["systematic"] or ana["rmse_lin_m"] < 1.1 * NOISE   # absorbed by the refit
-    if ana["rmse_lin_m"] >= 2 * NOISE:        # what the base cannot absorb must be found
-        assert ana["systematic"]
+    assert ana.systematic or ana.rmse_lin_m < 1.1 * NOISE   # absorbed by the refit
+    if ana.rmse_lin_m >= 2 * NOISE:        # what the base cannot absorb must be found
+        assert ana.systematic
         # the ranking's first, or the refits' choice where they overrule it
-        assert kind in (ana["ranking"][0]["kind"], v.winner), ana["ranking"][0]["kind"]
+        assert kind in (ana.ranking[0].kind, v.winner), ana.ranking[0].kind
         assert v.code == "missing_physics" and v.winner == kind, v.text
-        win = next(c for c in confs if c["kind"] == kind)
-        assert win["rmse_m"] <= 1.3 * NOISE, (win["rmse_m"], win["values"])
+        win = next(c for c in confs if c.kind == kind)
+        assert win.rmse_m <= 1.3 * NOISE, (win.rmse_m, win.values)
 
 
 @pytest.mark.slow
@@ -1122,8 +1136,8 @@ def test_blind_pipeline_with_fit(tmp_path):
     res = dg.diagnose(fitted, [m], FREE, out=tmp_path / "blind",
                       options=_opts("fit", floor=("steps", "solver"), max_iter=8))
     assert res.code == "missing_physics" and res.winner == "valve_lag", res.verdict
-    win = next(c for c in res.confirmations if c["kind"] == "valve_lag")
-    assert win["rmse_m"] <= 1.3 * NOISE
+    win = next(c for c in res.confirmations if c.kind == "valve_lag")
+    assert win.rmse_m <= 1.3 * NOISE
     assert res.floor.floor_m < 0.5 * NOISE
     assert len(res.confirmations) >= 3
 

@@ -93,11 +93,11 @@ def test_a_candidate_that_diverges_is_named_and_the_others_judged(setup, diverge
     evaluated and why."""
     folder, kind, fp, truth = setup
     res, out = diverged
-    assert {r["kind"] for r in res.ranking[:2]} == {kind, "second_maxwell"}
+    assert {r.kind for r in res.ranking[:2]} == {kind, "second_maxwell"}
     assert res.code == "missing_physics" and res.winner == "second_maxwell", res.verdict
-    conf = {c["kind"]: c for c in res.confirmations}
-    assert conf["second_maxwell"]["status"] == "ok"
-    assert conf[kind]["status"].startswith("the model with this effect failed")
+    conf = {c.kind: c for c in res.confirmations}
+    assert conf["second_maxwell"].status == "ok"
+    assert conf[kind].status.startswith("the model with this effect failed")
     (lost,) = res.failed
     assert lost.kind == kind and lost.stage == "linear confirmation"
     assert "diverged" in lost.message and lost.values["E2_MPa"] > 1.5e-4, lost
@@ -182,19 +182,19 @@ def test_auto_keeps_the_linear_figures_of_a_refit_that_failed_and_says_so():
 
     def fake(fp, ana, options, kinds=None, on_entry=None):
         if options.confirm_mode == "linear":
-            out = [dict(kind=k, status="ok", mode="linear", rmse_m=r, delta_bic=-100.0)
+            out = [dg.Confirmation(k, "linear", rmse_m=r, delta_bic=-100.0)
                    for k, r in (("a", 0.9e-6), ("b", 1.0e-6))]
         else:                             # neither reaches the noise linearly: refits
-            out = [dict(kind="a", status="ok", mode="fit", rmse_m=0.5e-6, delta_bic=-900.0),
-                   dict(kind="b", status=f"refit failed: {failure.message}", mode="fit",
-                        rmse_m=float("nan"), failed=failure)]
+            out = [dg.Confirmation("a", "fit", rmse_m=0.5e-6, delta_bic=-900.0),
+                   dg.Confirmation("b", "fit", status=f"refit failed: {failure.message}",
+                                   rmse_m=float("nan"), failed=failure)]
         for i in range(len(out)):
             on_entry(out[:i + 1])
         return out
     seen = []
-    out = confirm_auto(None, {"noise_m": 0.5e-6}, dg.DiagnoseOptions(confirm_mode="auto"),
-                       on_entry=seen.append, step=fake)
-    assert [(e["kind"], e["mode"]) for e in out] == [("a", "fit"), ("b", "linear")]
-    assert out[1]["status"] == "ok" and out[1]["refit_failed"] is failure
+    out = confirm_auto(None, dg.Analysis(noise_m=0.5e-6),
+                       dg.DiagnoseOptions(confirm_mode="auto"), on_entry=seen.append, step=fake)
+    assert [(e.kind, e.mode) for e in out] == [("a", "fit"), ("b", "linear")]
+    assert out[1].status == "ok" and out[1].refit_failed is failure
     assert [len(s) for s in seen] == [1, 2, 2, 2] and seen[-1] == out
-    assert dg.failures({"failed": []}, out) == [failure]
+    assert dg.failures(dg.Analysis(), out) == [failure]

@@ -34,16 +34,17 @@ from .loop import diagnose_loop
 from .options import DiagnoseOptions
 from .pipeline import DiagnoseResult, diagnose
 from .report import PARTIAL_CODES, write_report
-from .results import DiagnoseError, FailedSolve
+from .results import Analysis, Confirmation, DiagnoseError, FailedSolve, RankEntry
 from .rules import (BIC_DECISIVE, BIC_MIN, CLOSE_FACTOR, EF_MIN, FLOOR_FACTOR, NOISE_REACHED,
                     VerdictFacts)
 from .screening import analyse, correlated_noise
 from .verdict import Verdict, failures, not_evaluated, verdict
 
 __all__ = ["BIC_DECISIVE", "BIC_MIN", "CLOSE_FACTOR", "EF_MIN", "FLOOR_FACTOR", "LEVELS",
-           "NOISE_REACHED", "PARTIAL_CODES", "SCAN_LEVEL", "Candidate", "Column",
-           "DiagnoseError", "DiagnoseOptions", "DiagnoseResult", "FailedSolve", "Fingerprints",
-           "Floor", "FloorShare", "FloorVariant", "Verdict", "VerdictFacts", "analyse",
-           "build_candidates", "candidates_for_geometry", "confirm", "confirm_linear",
-           "correlated_noise", "diagnose", "diagnose_loop", "error_floor", "failures",
-           "fingerprints", "floor_share", "not_evaluated", "verdict", "write_report"]
+           "NOISE_REACHED", "PARTIAL_CODES", "SCAN_LEVEL", "Analysis", "Candidate", "Column",
+           "Confirmation", "DiagnoseError", "DiagnoseOptions", "DiagnoseResult", "FailedSolve",
+           "Fingerprints", "Floor", "FloorShare", "FloorVariant", "RankEntry", "Verdict",
+           "VerdictFacts", "analyse", "build_candidates", "candidates_for_geometry", "confirm",
+           "confirm_linear", "correlated_noise", "diagnose", "diagnose_loop", "error_floor",
+           "failures", "fingerprints", "floor_share", "not_evaluated", "verdict",
+           "write_report"]

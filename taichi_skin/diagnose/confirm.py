@@ -17,7 +17,7 @@ from .fingerprints import Fingerprints
 from .options import CONFIRM_MODES, DiagnoseOptions
 from .refit import (RefitContext, aic_bic, effect_free_params, fit_free, profiled_refit,
                     refit)
-from .results import DiagnoseError, FailedSolve
+from .results import Confirmation, DiagnoseError, FailedSolve
 from .rules import (chosen, linear_decisive, needs_second_start, profile_replaces,
                     reaches, refit_kinds, rival_chi2, should_profile, should_untie,
                     unsettled, untie_replaces)
@@ -34,7 +34,7 @@ def confirm(fp: Fingerprints, ana, options: DiagnoseOptions | None = None, *, ki
     Parameters
     ----------
     fp : Fingerprints
-    ana : dict or list of dict
+    ana : Analysis or list of Analysis
         The analysis (`screening.analyse`); mode "linear" takes a list of analyses of data
         on the same fingerprints (one solve for all; a list of lists back).
     options : DiagnoseOptions, optional
@@ -54,7 +54,7 @@ def confirm(fp: Fingerprints, ana, options: DiagnoseOptions | None = None, *, ki
 
     Returns
     -------
-    list of dict
+    list of Confirmation
         One entry per candidate, in ranked order: status, chi2, RMSE, Delta AIC / BIC, the
         effect's values. A candidate whose solves all fail has a status other than "ok" and
         `failed` (a FailedSolve: stage, values, message).
@@ -93,23 +93,34 @@ def confirm_auto(fp, ana, options: DiagnoseOptions, *, kinds=None, on_entry=None
 
     Returns
     -------
-    list of dict
+    list of Confirmation
         The entries, in the linear confirmation's order.
     """
     step = step or confirm
     lin = step(fp, ana, dataclasses.replace(options, confirm_mode="linear",
                                             jacobian_lattice=None),
                kinds=kinds, on_entry=on_entry)
-    if linear_decisive(lin, ana["noise_m"]):
+    if linear_decisive(lin, ana.noise_m):
         return lin
 
+    kept = {}               # one entry per linear entry and failed refit: the same object
+
     def merged(fits):
-        fits = {e["kind"]: e for e in fits}
-        return [fits[e["kind"]] if fits.get(e["kind"], {}).get("status") == "ok" else
-                dict(e, refit_failed=fits[e["kind"]]["failed"])
-                if "failed" in fits.get(e["kind"], {}) else e for e in lin]
+        fits = {e.kind: e for e in fits}
+
+        def one(e):
+            f = fits.get(e.kind)
+            if f is not None and f.ok:
+                return f
+            if f is not None and f.failed is not None:
+                key = (e.kind, id(f.failed))
+                if key not in kept:
+                    kept[key] = (f.failed, dataclasses.replace(e, refit_failed=f.failed))
+                return kept[key][1]
+            return e
+        return [one(e) for e in lin]
     fits = step(fp, ana, dataclasses.replace(options, confirm_mode="fit"),
-                kinds=refit_kinds(lin, ana["noise_m"]),
+                kinds=refit_kinds(lin, ana.noise_m),
                 on_entry=(lambda so_far: on_entry(merged(so_far))) if on_entry else None)
     return merged(fits)
 
@@ -124,13 +135,13 @@ class Refitter:
     def refit(self, row, which, *, prior=None, rival=None, untie=False, from_path=False):
         """`refit.refit` of the row's candidate from the starts `which` (from_path: its
         linearised path's best point is the first start)."""
-        lin = self.lin.get(row["kind"]) if from_path else None
-        return refit(self.ctx, self.candidates[row["kind"]], row, lin=lin, which=which,
+        lin = self.lin.get(row.kind) if from_path else None
+        return refit(self.ctx, self.candidates[row.kind], row, lin=lin, which=which,
                      prior=prior, rival=rival, untie=untie)
 
     def profiled(self, row, rival):
         """`refit.profiled_refit` of the row's candidate."""
-        return profiled_refit(self.ctx, self.candidates[row["kind"]], row, rival)
+        return profiled_refit(self.ctx, self.candidates[row.kind], row, rival)
 
 
 def confirm_fit(fp: Fingerprints, ana, options: DiagnoseOptions, *, kinds=None,
@@ -139,10 +150,10 @@ def confirm_fit(fp: Fingerprints, ana, options: DiagnoseOptions, *, kinds=None,
     (its best point a refit's start), then the refits (`refine_refits`)."""
     ms = analysed_data(fp, ana)
     cands = {c.kind: c for c in fp.candidates}
-    lin = {e["kind"]: e for e in confirm_linear(fp, [ana], options.top, kinds=kinds,
+    lin = {e.kind: e for e in confirm_linear(fp, [ana], options.top, kinds=kinds,
                                                 path=True, quiet=options.quiet)[0]}
     refitter = Refitter(RefitContext(fp, ana, ms, options), cands, lin)
-    return refine_refits(chosen(ana, options.top, kinds), ana["noise_m"], refitter, on_entry)
+    return refine_refits(chosen(ana, options.top, kinds), ana.noise_m, refitter, on_entry)
 
 
 def refine_refits(rows, noise, refitter, on_entry=None) -> list:
@@ -158,7 +169,7 @@ def refine_refits(rows, noise, refitter, on_entry=None) -> list:
 
     Parameters
     ----------
-    rows : list of dict
+    rows : list of RankEntry
         The candidates' ranking rows (`rules.chosen`).
     noise : float
         The noise (m).
@@ -169,7 +180,7 @@ def refine_refits(rows, noise, refitter, on_entry=None) -> list:
 
     Returns
     -------
-    list of dict
+    list of Confirmation
         One entry per row.
     """
     out = []
@@ -183,7 +194,7 @@ def refine_refits(rows, noise, refitter, on_entry=None) -> list:
     any_reached = any(reaches(e, noise) for e in out)
     for i, (row, e) in enumerate(zip(rows, out)):
         if needs_second_start(e, any_reached, noise):
-            out[i] = refitter.refit(row, (1,), prior=e if e.get("status") == "ok" else None,
+            out[i] = refitter.refit(row, (1,), prior=e if e.ok else None,
                                     rival=rival_chi2(out[:i] + out[i + 1:], noise),
                                     from_path=True)
             ended()
@@ -201,13 +212,14 @@ def refine_refits(rows, noise, refitter, on_entry=None) -> list:
             alt = refitter.refit(row, (0,), untie=True,
                                  rival=rival_chi2(out[:i] + out[i + 1:], noise))
             if untie_replaces(alt, e):
-                alt["tied_refit_rmse_m"] = e.get("rmse_m", math.nan)
+                alt.tied_refit_rmse_m = e.rmse_m
                 out[i] = alt
                 ended()
     for i, (row, e) in enumerate(zip(rows, out)):
         if unsettled(e, out):
             out[i] = refitter.refit(row, (2,), prior=e)
-            out[i].update(resumed=True, unsettled=unsettled(out[i], out))
+            out[i].resumed = True
+            out[i].unsettled = unsettled(out[i], out)
             ended()
     return out
 
@@ -217,7 +229,7 @@ def analysed_data(fp: Fingerprints, ana) -> list:
     (analyse() takes other data on the fingerprints' times: the refits must fit those)."""
     return [m if np.array_equal(m.deflection_m, d) else
             dataclasses.replace(m, deflection_m=np.asarray(d, float))
-            for m, d in zip(fp.measurements, ana["data_m"])]
+            for m, d in zip(fp.measurements, ana.data_m)]
 
 
 def path_points(c: Candidate, row, fractions=PATH_FRACTIONS) -> list:
@@ -227,13 +239,13 @@ def path_points(c: Candidate, row, fractions=PATH_FRACTIONS) -> list:
     large one does), and the best of these is where a refit starts."""
     out = []
     for f in fractions:
-        est = dict(row["estimate"])
+        est = dict(row.estimate)
         for q in c.amp:
             if q in est:
                 p, v = c.cls.params[q], est[q]
                 est[q] = (p.off * (v / p.off) ** f if p.log and p.off > 0 and v > 0
                           else p.off + f * (v - p.off))
-        out.append((est, [f * d for d in row["dtheta_ln"]]))
+        out.append((est, [f * d for d in row.dtheta_ln]))
     return out
 
 
@@ -244,7 +256,7 @@ def confirm_linear(fp: Fingerprints, anas: list, top=3, *, kinds=None, path=Fals
     Parameters
     ----------
     fp : Fingerprints
-    anas : list of dict
+    anas : list of Analysis
         Analyses of data on these fingerprints (`screening.analyse`).
     top : int
         Candidates per analysis (`rules.chosen`).
@@ -258,7 +270,7 @@ def confirm_linear(fp: Fingerprints, anas: list, top=3, *, kinds=None, path=Fals
 
     Returns
     -------
-    list of list of dict
+    list of list of Confirmation
         Per analysis, the entries in ranked order (mode "linear"; the best point tried);
         a candidate whose linear estimate is out of range is an entry without figures.
     """
@@ -274,26 +286,27 @@ def confirm_linear(fp: Fingerprints, anas: list, top=3, *, kinds=None, path=Fals
     cands = {c.kind: c for c in fp.candidates}
     out = [[] for _ in anas]
     for (a, kind), (chi, (est, dth), (i, status), n_tried) in best_of.items():
-        row = next(r for r in anas[a]["ranking"] if r["kind"] == kind)
+        row = next(r for r in anas[a].ranking if r.kind == kind)
         entry = _linear_entry(fp, anas[a], cands[kind], row, base_of[a], est, dth, n_tried)
         if chi is None:
-            entry.update(status=f"the model with this effect failed: {status}", rmse_m=math.nan,
-                         failed=FailedSolve("linear confirmation", kind, dict(est), status))
+            entry.status = f"the model with this effect failed: {status}"
+            entry.failed = FailedSolve("linear confirmation", kind, dict(est), status)
         else:
             k0 = len(fp.free)
-            k, N = k0 + len(entry["free_added"]), anas[a]["n_points"]
+            k, N = k0 + len(entry.free_added), anas[a].n_points
             aic0, bic0 = aic_bic(base_of[a][0], k0, N)
             aic, bic = aic_bic(chi[0], k, N)
             got = {key_m: u for key_m, u, _ in curves[i]}
-            entry.update(status="ok", chi2=chi[0], rmse_m=chi[1], k=k, delta_aic=aic - aic0,
-                         delta_bic=bic - bic0, residual=chi[2], scene_overrides=members[i],
-                         model=[got[id(m)] for m in fp.measurements])
+            entry = dataclasses.replace(
+                entry, chi2=chi[0], rmse_m=chi[1], k=k, delta_aic=aic - aic0,
+                delta_bic=bic - bic0, residual=chi[2], scene_overrides=members[i],
+                model=[got[id(m)] for m in fp.measurements])
         out[a].append(entry)
     for a, row in out_of_range:
-        out[a].append(_out_of_range_entry(cands[row["kind"]], row, base_of[a]))
+        out[a].append(_out_of_range_entry(cands[row.kind], row, base_of[a]))
     for a in range(len(out)):
-        rank = {r["kind"]: i for i, r in enumerate(anas[a]["ranking"])}
-        out[a].sort(key=lambda e: rank.get(e["kind"], 99))
+        rank = {r.kind: i for i, r in enumerate(anas[a].ranking)}
+        out[a].sort(key=lambda e: rank.get(e.kind, 99))
     return out
 
 
@@ -305,18 +318,18 @@ def _linear_members(fp, anas, top, kinds, path):
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
     members, meta, out_of_range = [], [], []
     for a, ana in enumerate(anas):
-        members.append(overrides_at(fp.params, ana["dtheta_ln"]))
+        members.append(overrides_at(fp.params, ana.dtheta_ln))
         meta.append((a, None, None))
         for j, row in enumerate(chosen(ana, top, kinds)):
-            c = cands[row["kind"]]
-            if not row.get("linear_in_range", True):
+            c = cands[row.kind]
+            if not row.linear_in_range:
                 out_of_range.append((a, row))
                 continue
-            points = [(row["estimate"], row["dtheta_ln"])] + (path_points(c, row) if path
+            points = [(row.estimate, row.dtheta_ln)] + (path_points(c, row) if path
                                                                else [])
             if j == 0 and not path:       # the first: trials along its nonlinear parameter
                 # (not for the refits' starts: a refit moves that parameter itself)
-                points += [(t["estimate"], t["dtheta_ln"]) for t in row.get("trials", [])]
+                points += [(t["estimate"], t["dtheta_ln"]) for t in row.trials]
             for est, dth in points:
                 spec = {"kind": kind_for_scene(c.kind, base_dir), **clip_values(c, est)}
                 members.append(with_effect(fp.scene, fp.params, dth, spec))
@@ -337,14 +350,14 @@ def _best_points(fp, anas, meta, curves):
         if any(u is None for u in us):
             chi = None
         else:
-            rs = [d - u for d, u in zip(ana["data_m"], us)]
-            rw = stack([r / sg for r, sg in zip(rs, ana["sigma"])])     # the data's noise
+            rs = [d - u for d, u in zip(ana.data_m, us)]
+            rw = stack([r / sg for r, sg in zip(rs, ana.sigma)])     # the data's noise
             chi = (float(rw @ rw), float(np.sqrt(np.mean(stack(rs) ** 2))), rs)
         if row is None:
-            base_of[a] = chi or (ana["chi2_actual"], ana["rmse_actual_m"],
-                                 ana["residual_actual"])
+            base_of[a] = chi or (ana.chi2_actual, ana.rmse_actual_m,
+                                 ana.residual_actual)
             continue
-        key = (a, row["kind"])
+        key = (a, row.kind)
         status = next((st for _, st in got.values() if st != "ok"), "ok")
         n_tried = best_of.get(key, (None, None, None, 0))[3] + 1
         prev = best_of.get(key)
@@ -355,26 +368,25 @@ def _best_points(fp, anas, meta, curves):
     return base_of, best_of
 
 
-def _linear_entry(fp, ana, c, row, base, est, dth, n_tried) -> dict:
+def _linear_entry(fp, ana, c, row, base, est, dth, n_tried) -> Confirmation:
     """A linear confirmation entry without its figures."""
     names = effect_free_params(c, row)
-    return {"kind": row["kind"], "mode": "linear", "free_added": names,
-            "fit_free": fit_free(names, est), "values": {k: est[k] for k in names},
-            "std_error": {k: row["estimate_se"].get(k, math.nan) for k in names},
-            "units": {k: c.cls.params[k].unit for k in names},
-            "base_chi2": base[0], "base_rmse_m": base[1], "points_tried": n_tried,
-            "point": {"estimate": dict(est), "dtheta_ln": dth},
-            "rmse_pred_m": row.get("rmse_pred_m", math.nan)}
+    return Confirmation(row.kind, "linear", free_added=names, fit_free=fit_free(names, est),
+                        values={k: est[k] for k in names},
+                        std_error={k: row.estimate_se.get(k, math.nan) for k in names},
+                        units={k: c.cls.params[k].unit for k in names},
+                        base_chi2=base[0], base_rmse_m=base[1], points_tried=n_tried,
+                        point={"estimate": dict(est), "dtheta_ln": dth},
+                        rmse_pred_m=row.rmse_pred_m)
 
 
-def _out_of_range_entry(c, row, base) -> dict:
+def _out_of_range_entry(c, row, base) -> Confirmation:
     """The entry of a candidate whose linear estimate is out of range (a refit is needed)."""
     names = effect_free_params(c, row)
-    return {"kind": row["kind"], "mode": "linear", "free_added": names,
-            "values": {k: row["estimate"][k] for k in names},
-            "std_error": {k: math.nan for k in names},
-            "units": {k: c.cls.params[k].unit for k in names},
-            "base_chi2": base[0], "base_rmse_m": base[1],
-            "status": "linear estimate out of range (a refit is needed)",
-            "rmse_m": math.nan, "points_tried": 0,
-            "rmse_pred_m": row.get("rmse_pred_m", math.nan)}
+    return Confirmation(row.kind, "linear", free_added=names,
+                        values={k: row.estimate[k] for k in names},
+                        std_error={k: math.nan for k in names},
+                        units={k: c.cls.params[k].unit for k in names},
+                        base_chi2=base[0], base_rmse_m=base[1],
+                        status="linear estimate out of range (a refit is needed)",
+                        rmse_m=math.nan, points_tried=0, rmse_pred_m=row.rmse_pred_m)

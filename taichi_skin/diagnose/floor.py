@@ -157,7 +157,7 @@ def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=Tr
     return out
 
 
-def floor_share(ana: dict, floor: Floor) -> FloorShare:
+def floor_share(ana, floor: Floor) -> FloorShare:
     """How much of the residual the numerical floor explains.
 
     The residual of the linearised base refit against the floor's curves after the same
@@ -166,7 +166,7 @@ def floor_share(ana: dict, floor: Floor) -> FloorShare:
 
     Parameters
     ----------
-    ana : dict
+    ana : Analysis
         The analysis (`screening.analyse`): its linearised residual and noise.
     floor : Floor
         The floor (`error_floor`).
@@ -177,8 +177,8 @@ def floor_share(ana: dict, floor: Floor) -> FloorShare:
         The coefficients, the explained fraction and the RMS left.
     """
     from scipy.optimize import lsq_linear
-    r = stack(ana["residual_lin"])
-    s = stack(ana["sigma"])
+    r = stack(ana.residual_lin)
+    s = stack(ana.sigma)
     cols = [v.change_perp_m for v in floor.variants.values()
             if v.change_perp_m is not None and np.any(v.change_perp_m)]
     if not cols or not np.any(r):

@@ -77,7 +77,7 @@ def diagnose_loop(scene, measurements, free: list[str], *, rounds=2, fit_base=Tr
             rev.report = write_report(rev, root / "revision")
             results.append(rev)
             ladder = rev.ladder
-    write_ladder(root / "ladder.png", ladder, results[-1].analysis["noise_m"],
+    write_ladder(root / "ladder.png", ladder, results[-1].analysis.noise_m,
                  results[-1].floor)
     return results
 

@@ -16,6 +16,7 @@ from .fingerprints import Fingerprints, fingerprints
 from .floor import Floor, error_floor
 from .options import DiagnoseOptions, say
 from .report import write_report
+from .results import Analysis, Confirmation
 from .rules import screened_out
 from .screening import analyse
 from .verdict import failures, verdict
@@ -27,7 +28,7 @@ class DiagnoseResult:
     verdict: str                          # the verdict in words
     code: str                             # the verdict's code (report.PARTIAL_CODES: none)
     winner: str | None
-    analysis: dict                        # screening.analyse
+    analysis: Analysis                    # screening.analyse
     confirmations: list                   # confirm.confirm's entries
     floor: Floor | None
     fingerprints: Fingerprints
@@ -43,7 +44,7 @@ class DiagnoseResult:
     @property
     def ranking(self) -> list:
         """The candidates ranked by explained fraction (the analysis's ranking)."""
-        return self.analysis["ranking"]
+        return self.analysis.ranking
 
 
 def diagnose(scene_fitted, measurements, free: list[str], *,
@@ -96,9 +97,9 @@ def diagnose(scene_fitted, measurements, free: list[str], *,
         fp = fingerprints(scene, ms, free, options=dataclasses.replace(opts, lattice=None))
         say(opts.quiet, f"diagnose: {fp.n_members} members in {fp.wall_s:.0f} s")
     ana = analyse(fp, ms, opts.top)
-    say(opts.quiet, "diagnose: ranking " + ", ".join(f"{r['kind']} {r['explained']:.0%}"
-                                                     for r in ana["ranking"][:4]))
-    lad = list(ladder) if ladder else [(model_label(fp.scene), ana["rmse_actual_m"])]
+    say(opts.quiet, "diagnose: ranking " + ", ".join(f"{r.kind} {r.explained:.0%}"
+                                                     for r in ana.ranking[:4]))
+    lad = list(ladder) if ladder else [(model_label(fp.scene), ana.rmse_actual_m)]
     part = _Partial(fp, ana, lad, outdir, t0, "the error floor" if opts.floor else
                     "the confirmation")
     part.write()
@@ -178,8 +179,7 @@ def _steps(part: _Partial, ms, opts: DiagnoseOptions) -> DiagnoseResult:
         confs = confirm(fp, ana, copts, on_entry=ended)
         part.confirmations = list(confs)
         say(opts.quiet, "diagnose: " + "; ".join(
-            f"{c['kind']} ({c.get('mode')}) " + (f"RMSE {c['rmse_m'] * 1e6:.3g} um"
-                                                 if c.get("status") == "ok" else c["status"])
+            f"{c.kind} ({c.mode}) " + (f"RMSE {c.rmse_m * 1e6:.3g} um" if c.ok else c.status)
             for c in confs))
     part.stage = "the verdict"
     v = verdict(ana, confs, fl)
@@ -190,10 +190,9 @@ def _steps(part: _Partial, ms, opts: DiagnoseOptions) -> DiagnoseResult:
     lad = list(part.ladder)
     winner_conf = None
     if v.code == "missing_physics" and confs:
-        winner_conf = next((c for c in confs if c["kind"] == v.winner
-                            and c.get("status") == "ok"), None)
+        winner_conf = next((c for c in confs if c.kind == v.winner and c.ok), None)
         if winner_conf is not None:
-            lad.append((f"{model_label(fp.scene)} + {v.winner}", winner_conf["rmse_m"]))
+            lad.append((f"{model_label(fp.scene)} + {v.winner}", winner_conf.rmse_m))
     res = DiagnoseResult(text, v.code, v.winner, ana, confs or [], fl, fp, None, lad, 0.0,
                          complete=v.complete, failed=failures(ana, confs, fl))
     if winner_conf is not None:
@@ -201,7 +200,7 @@ def _steps(part: _Partial, ms, opts: DiagnoseOptions) -> DiagnoseResult:
     return res
 
 
-def scene_with(fp: Fingerprints, conf: dict) -> tuple[Scene, list]:
+def scene_with(fp: Fingerprints, conf: Confirmation) -> tuple[Scene, list]:
     """The scene with the confirmed effect added at its refitted (or linear) values.
 
     Returns
@@ -210,11 +209,11 @@ def scene_with(fp: Fingerprints, conf: dict) -> tuple[Scene, list]:
         (the scene, the free names extended by the effect's).
     """
     from ..simulate import apply_overrides
-    if conf["mode"] == "fit":
-        sc = copy.deepcopy(conf["fit"].scene)
+    if conf.mode == "fit":
+        sc = copy.deepcopy(conf.fit.scene)
         sc.name = fp.scene.name
-        return sc, list(conf["free"])
-    sc = apply_overrides(fp.scene, dict(conf["scene_overrides"]))
+        return sc, list(conf.free)
+    sc = apply_overrides(fp.scene, dict(conf.scene_overrides))
     i = len(fp.scene.effects)
-    return sc, list(fp.free) + [f"effects.{i}.{k}" for k in conf.get("fit_free",
-                                                                     conf["free_added"])]
+    names = conf.fit_free if conf.fit_free is not None else conf.free_added
+    return sc, list(fp.free) + [f"effects.{i}.{k}" for k in names]

@@ -5,6 +5,7 @@ effect's size that finds a start for a far, nonlinear estimate (docs/effects.md,
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +19,7 @@ from .candidates import (LEVELS, Candidate, a_little, clip_values, from_coeffici
                          kind_for_scene, level_of, level_value)
 from .fingerprints import Fingerprints
 from .options import DiagnoseOptions, say
-from .results import FailedSolve
+from .results import Analysis, Confirmation, FailedSolve
 from .rules import NOISE_REACHED
 from .solves import with_effect
 
@@ -53,7 +54,7 @@ class RefitContext:
     """What every refit of one analysis shares: the fingerprints, the analysis, the data it
     ran on (`analysed_data`) and the options (lattice, max_iter, quiet, jacobian_lattice)."""
     fp: Fingerprints
-    ana: dict
+    ana: Analysis
     ms: list
     options: DiagnoseOptions
 
@@ -68,8 +69,8 @@ def effect_free_params(c: Candidate, row) -> list[str]:
     scan) its shape parameters, those away from their off value (positive ones for log
     parameters); the rest stay at the estimate."""
     names = list(c.amp) + list(c.shape)
-    return [n for n in names if n in row["estimate"] and row["estimate"][n] != c.cls.params[n].off
-            and (row["estimate"][n] > 0 or not c.cls.params[n].log)]
+    return [n for n in names if n in row.estimate and row.estimate[n] != c.cls.params[n].off
+            and (row.estimate[n] > 0 or not c.cls.params[n].log)]
 
 
 def fit_free(names, est) -> list[str]:
@@ -80,12 +81,12 @@ def fit_free(names, est) -> list[str]:
     return [n for n in names if est.get(n, 0) != 0]
 
 
-def start_and_bounds(c: Candidate, row, names) -> tuple[dict, dict]:
-    """Start at the linear estimate (inside the effect's bounds), bounds the effect's."""
+def start_and_bounds(c: Candidate, estimate: dict, names) -> tuple[dict, dict]:
+    """Start at the linear `estimate` (inside the effect's bounds), bounds the effect's."""
     start, bounds = {}, {}
     for k in names:
         p = c.cls.params[k]
-        v = row["estimate"][k]
+        v = estimate[k]
         if math.isfinite(v) and v < 0:        # a signed parameter below 0 stays below 0
             lo, hi = p.lower, min(p.upper, 0.0)
             v = min(max(v, lo / 1.05), hi * 1.05 if hi < 0 else v)
@@ -110,9 +111,9 @@ def _tie_groups(row, fit_names) -> list[list[str]]:
     """The fitted parameters the chosen fingerprint column moves together (one column with
     several amplitudes, e.g. sigma_x = sigma_y): refitted as one value, since data that
     only saw them together cannot split them (a degenerate pair stalls the optimiser)."""
-    groups = [[q for q in g if q in fit_names] for g in row.get("tied", [])]
+    groups = [[q for q in g if q in fit_names] for g in row.tied]
     groups = [g for g in groups if len(g) > 1
-              and len({round(row["estimate"][q] / row["estimate"][g[0]], 9) for q in g}) == 1]
+              and len({round(row.estimate[q] / row.estimate[g[0]], 9) for q in g}) == 1]
     tied = {q for g in groups for q in g}
     return groups + [[q] for q in fit_names if q not in tied]
 
@@ -145,15 +146,15 @@ def profile(ctx: RefitContext, c: Candidate, row, lead) -> dict | None:
     from ..simulate import apply_overrides
     fp, opts = ctx.fp, ctx.options
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
-    top = max(1.5 * row.get("level_of_estimate", 0.0), 2.0)
-    est = row["estimate"]        # on the side of off where the estimate lies
+    top = max(1.5 * row.level_of_estimate, 2.0)
+    est = row.estimate        # on the side of off where the estimate lies
     side = {q: -1.0 if math.isfinite(est.get(q, math.nan))
             and c.cls.params[q].typical != c.cls.params[q].off
             and level_of(c.cls.params[q], est[q]) < 0 else 1.0 for q in lead}
     theta = [0.0] * len(fp.free)
     best = None
     for s in [x for x in PROFILE_SCALES if x <= top]:
-        vals = dict(clip_values(c, row["estimate"]))
+        vals = dict(clip_values(c, row.estimate))
         for q in c.amp:
             p = c.cls.params[q]
             vals[q] = level_value(p, side[q] * s) if q in lead else a_little(p, 1.0)
@@ -181,30 +182,31 @@ def profile(ctx: RefitContext, c: Candidate, row, lead) -> dict | None:
     return best
 
 
-def profiled_refit(ctx: RefitContext, c: Candidate, row, rival) -> dict | None:
+def profiled_refit(ctx: RefitContext, c: Candidate, row, rival) -> Confirmation | None:
     """`profile` along the estimate's direction (all amplitudes together) and, for
     amplitudes a column tied, along each alone; `refit` from the best point (untied when
     that was an alone direction; of parameters the data see alike, one only).
 
     Returns
     -------
-    dict or None
+    Confirmation or None
         The refit's confirmation entry, `profiled` (scale, lead, RMSE) added when it ran;
         None when no profile point ran.
     """
-    dirs, alike = [list(c.amp)], row.get("interchangeable", [])
-    for q in [q for g in row.get("tied", []) for q in g if len(c.amp) > 1]:
+    dirs, alike = [list(c.amp)], row.interchangeable
+    for q in [q for g in row.tied for q in g if len(c.amp) > 1]:
         if not any(q in g and d[0] in g for g in alike for d in dirs[1:]):
             dirs.append([q])
     pts = [pt for pt in (profile(ctx, c, row, d) for d in dirs) if pt is not None]
     if not pts:
         return None
     pt = min(pts, key=lambda x: x["chi2"])
-    e = refit(ctx, c, {**row, "estimate": {**row["estimate"], **pt["values"]}}, which=(0,),
-              rival=rival, untie=len(pt["lead"]) < len(c.amp) and bool(row.get("tied")),
+    e = refit(ctx, c, dataclasses.replace(row, estimate={**row.estimate, **pt["values"]}),
+              which=(0,), rival=rival,
+              untie=len(pt["lead"]) < len(c.amp) and bool(row.tied),
               start_at=(pt["dtheta_ln"], pt["values"]))
-    if e.get("status") == "ok":
-        e["profiled"] = {"scale": pt["scale"], "lead": pt["lead"], "rmse_m": pt["rmse_m"]}
+    if e.ok:
+        e.profiled = {"scale": pt["scale"], "lead": pt["lead"], "rmse_m": pt["rmse_m"]}
     return e
 
 
@@ -217,11 +219,11 @@ def untied_start(c: Candidate, row, start_v: dict) -> dict:
     """One-sided start of an untied refit: in each group a column tied, the parameter whose
     own ("alone") column explains most, at that column's linear estimate (else the group's
     sum), the others switched on a little."""
-    singles = {s["column"]: s for s in row.get("singles", [])}
+    singles = {s["column"]: s for s in row.singles}
     alone = {col.amp[0]: (col, singles[col.label]) for col in c.columns
              if len(col.amp) == 1 and not col.shape and col.label in singles}
     out = dict(start_v)
-    for g in row.get("tied", []):
+    for g in row.tied:
         g = [q for q in g if q in start_v]
         if len(g) < 2:
             continue
@@ -235,11 +237,11 @@ def untied_start(c: Candidate, row, start_v: dict) -> dict:
         for q in g:
             if q != lead:
                 out[q] = a_little(c.cls.params[q], out[lead])
-    return start_and_bounds(c, {"estimate": out}, list(out))[0]
+    return start_and_bounds(c, out, list(out))[0]
 
 
 def refit(ctx: RefitContext, c: Candidate, row, *, lin=None, which=(0, 1), prior=None,
-          rival=None, untie=False, start_at=None) -> dict:
+          rival=None, untie=False, start_at=None) -> Confirmation:
     """fit.fit with the free parameters plus the candidate's (mode "fit" of confirm).
 
     Start: the best point of the linearised path (`lin`), else the linear estimate. The
@@ -258,13 +260,13 @@ def refit(ctx: RefitContext, c: Candidate, row, *, lin=None, which=(0, 1), prior
     c : Candidate
     row : dict
         The candidate's ranking entry (`screening.analyse`).
-    lin : dict, optional
+    lin : Confirmation, optional
         Its linear confirmation along the path (`confirm.confirm_linear`, path=True).
     which : tuple of int
         The starts to try, by preference (0: the path's point where it beat the base, else
         the effect switched on a little; 1: the other; 2: on from the end of prior's fit,
         for a refit stopped by its evaluation limit).
-    prior : dict, optional
+    prior : Confirmation, optional
         An entry of an earlier call whose fit competes with these.
     rival : float, optional
         The chi2 of another candidate's refit that reached the noise: fit.fit stops once
@@ -277,7 +279,7 @@ def refit(ctx: RefitContext, c: Candidate, row, *, lin=None, which=(0, 1), prior
 
     Returns
     -------
-    dict
+    Confirmation
         The confirmation entry: status, chi2, RMSE, Delta AIC / BIC against the base, the
         effect's fitted values and standard errors, the fit.
     """
@@ -286,9 +288,8 @@ def refit(ctx: RefitContext, c: Candidate, row, *, lin=None, which=(0, 1), prior
         which = (0,)
     best, errors, n_ev = _run_starts(ctx, c, row, su, which, prior, rival, lin)
     if best is None:
-        su.entry.update(status=f"refit failed: {errors[0].message}", rmse_m=math.nan,
-                        failed=errors[0])
-        return su.entry
+        return dataclasses.replace(su.entry, status=f"refit failed: {errors[0].message}",
+                                   rmse_m=math.nan, failed=errors[0])
     return _refit_entry(ctx, c, row, su, best, n_ev)
 
 
@@ -304,7 +305,7 @@ class _Setup:
     starts: list             # (dtheta_ln, effect values, start values) per start
     free2: list              # the free names of the fit
     index: int               # the effect's index in the scene
-    entry: dict
+    entry: Confirmation     # so far: what every outcome has
 
 
 def _gname(i, g) -> str:
@@ -316,36 +317,34 @@ def _setup(ctx, c, row, untie, start_at, lin) -> _Setup:
     fp, ana = ctx.fp, ctx.ana
     k0 = len(fp.free)
     names = effect_free_params(c, row)
-    fit_names = fit_free(names, row["estimate"])
+    fit_names = fit_free(names, row.estimate)
     groups = [[q] for q in fit_names] if untie else _tie_groups(row, fit_names)
-    start_v, bnds = start_and_bounds(c, row, fit_names)
+    start_v, bnds = start_and_bounds(c, row.estimate, fit_names)
     if start_at is not None:
-        start_v = start_and_bounds(c, {"estimate": {q: start_at[1][q] for q in fit_names}},
-                                   fit_names)[0]
+        start_v = start_and_bounds(c, {q: start_at[1][q] for q in fit_names}, fit_names)[0]
     elif untie:
         start_v = untied_start(c, row, start_v)
-    vals = clip_values(c, row["estimate"])
+    vals = clip_values(c, row.estimate)
     vals.update(start_v)
     i = len(fp.scene.effects)
-    entry = {"kind": row["kind"], "mode": "fit", "free_added": names, "fit_free": fit_names,
-             "base_chi2": ana["chi2_actual"], "base_rmse_m": ana["rmse_actual_m"],
-             "units": {q: c.cls.params[q].unit for q in names}, "start": start_v,
-             "tied": [g for g in groups if len(g) > 1]}
+    entry = Confirmation(row.kind, "fit", free_added=names, fit_free=fit_names,
+                         base_chi2=ana.chi2_actual, base_rmse_m=ana.rmse_actual_m,
+                         units={q: c.cls.params[q].unit for q in names}, start=start_v,
+                         tied=[g for g in groups if len(g) > 1], untied=untie)
     small = {q: a_little(c.cls.params[q], start_v[q]) for q in fit_names}
-    starts = [(row["dtheta_ln"], {**vals, **start_v}, start_v),
+    starts = [(row.dtheta_ln, {**vals, **start_v}, start_v),
               ([0.0] * k0, {**vals, **small}, small)]
-    entry["untied"] = untie
     if start_at is not None:
         starts[0] = (list(start_at[0]), {**vals, **start_v}, start_v)
     elif untie:          # from the base's free values; a start with all a little on is
         starts[0] = ([0.0] * k0, {**vals, **start_v}, start_v)    # equal again: not tried
-    elif lin and lin.get("status") == "ok" and lin.get("point"):   # the path's best point
-        pt = lin["point"]
-        sv = start_and_bounds(c, {"estimate": pt["estimate"]}, fit_names)[0]
+    elif lin and lin.ok and lin.point:   # the path's best point
+        pt = lin.point
+        sv = start_and_bounds(c, pt["estimate"], fit_names)[0]
         first = (pt["dtheta_ln"], {**clip_values(c, pt["estimate"]), **sv}, sv)
-        starts = [first, starts[1]] if lin["chi2"] < ana["chi2_actual"] else \
+        starts = [first, starts[1]] if lin.chi2 < ana.chi2_actual else \
             [starts[1], first]
-        entry["start"] = sv
+        entry.start = sv
     free2 = list(fp.free) + [_gname(i, g) for g in groups]
     return _Setup(names, fit_names, groups, vals, bnds, small, starts, free2, i, entry)
 
@@ -356,15 +355,14 @@ def _start_scene(ctx, c, su, j, prior, lin):
     from ..simulate import apply_overrides
     fp = ctx.fp
     if j == 2:                 # on from where the prior refit stopped (rules.unsettled)
-        sc = copy.deepcopy(prior["fit"].scene)
-        sv = {q: prior["fit"].values[_gname(su.index, g)] for g in su.groups for q in g}
+        sc = copy.deepcopy(prior.fit.scene)
+        sv = {q: prior.fit.values[_gname(su.index, g)] for g in su.groups for q in g}
         return sc, sv, {**su.vals, **sv}, None, "on from its evaluation limit at"
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
     dtheta, start_vals, sv = su.starts[j]
     spec = {"kind": kind_for_scene(c.kind, base_dir), **start_vals}
     ov = with_effect(fp.scene, fp.params, dtheta, spec)
-    solved = (lin.get("model") if lin and lin.get("status") == "ok"
-              and lin.get("scene_overrides") == ov
+    solved = (lin.model if lin and lin.ok and lin.scene_overrides == ov
               and ctx.options.lattice in (None, fp.scene.lattice.preset) else None)
     return apply_overrides(fp.scene, ov), sv, start_vals, solved, "from"
 
@@ -373,9 +371,9 @@ def _run_starts(ctx, c, row, su, which, prior, rival, lin):
     """The refits from the starts `which` (each moved back toward a little on where the
     model fails at it); returns (the best fit, the failures, the evaluations)."""
     fp, ana, opts = ctx.fp, ctx.ana, ctx.options
-    N = ana["n_points"]
-    best, errors = (prior or {}).get("fit"), []
-    n_ev = (prior or {}).get("n_evaluations", 0)
+    N = ana.n_points
+    best, errors = (prior.fit if prior else None), []
+    n_ev = (prior.n_evaluations or 0) if prior else 0
     for j in which:
         for _ in range(START_BACKOFFS + 1):
             sc, sv, start_vals, solved, how = _start_scene(ctx, c, su, j, prior, lin)
@@ -394,7 +392,7 @@ def _run_starts(ctx, c, row, su, which, prior, rival, lin):
                 break
             except (FitError, ValueError, ConvergenceError) as exc:
                 fr = None
-                errors.append(FailedSolve("refit", row["kind"], dict(start_vals), str(exc)))
+                errors.append(FailedSolve("refit", row.kind, dict(start_vals), str(exc)))
                 # a start beyond where the model runs (an extrapolated linear estimate of a
                 # nonlinear effect: a 30 kPa uniaxial pre-tension diverges at once) is moved
                 # halfway toward the effect switched on a little, at most twice
@@ -407,37 +405,39 @@ def _run_starts(ctx, c, row, su, which, prior, rival, lin):
         n_ev += fr.n_evaluations
         if best is None or fr.chi2 < best.chi2:
             best = fr
-        if best.chi2 <= ana["chi2_actual"] and best.rmse <= NOISE_REACHED * ana["noise_m"]:
+        if best.chi2 <= ana.chi2_actual and best.rmse <= NOISE_REACHED * ana.noise_m:
             break                       # the other start only where this one fell short
     return best, errors, n_ev
 
 
-def _refit_entry(ctx, c, row, su, best, n_ev) -> dict:
+def _refit_entry(ctx, c, row, su, best, n_ev) -> Confirmation:
     """The entry of a refit that ran: its best fit, or the base point where it gained nothing."""
-    ana, entry, names, i = ctx.ana, su.entry, su.names, su.index
-    N, k0 = ana["n_points"], len(ctx.fp.free)
+    ana, names, i = ctx.ana, su.names, su.index
+    N, k0 = ana.n_points, len(ctx.fp.free)
     k = k0 + len(names)              # held parameters count too
     fitted = {q: best.values[_gname(i, g)] for g in su.groups for q in g}
     ses = {q: best.std_error[_gname(i, g)] for g in su.groups for q in g}
-    entry.update(status="ok", k=k, free=su.free2, fit=best, n_evaluations=n_ev,
-                 warnings=list(best.warnings), free_values=dict(best.values),
-                 out_of_reach=best.status == fitmod.STATUS_OUT_OF_REACH)
-    if best.chi2 > ana["chi2_actual"]:
-        entry.update(no_gain=True, chi2=ana["chi2_actual"], rmse_m=ana["rmse_actual_m"],
-                     values={q: c.cls.params[q].off for q in names},
-                     std_error={q: math.nan for q in names},
-                     residual=[r for r in ana["residual_actual"]],
-                     refit_rmse_m=best.rmse)
-        entry["warnings"].append(
+    entry = dataclasses.replace(su.entry, status="ok", k=k, free=su.free2, fit=best,
+                                n_evaluations=n_ev, warnings=list(best.warnings),
+                                free_values=dict(best.values),
+                                out_of_reach=best.status == fitmod.STATUS_OUT_OF_REACH)
+    if best.chi2 > ana.chi2_actual:
+        entry = dataclasses.replace(entry, no_gain=True, chi2=ana.chi2_actual,
+                                    rmse_m=ana.rmse_actual_m,
+                                    values={q: c.cls.params[q].off for q in names},
+                                    std_error={q: math.nan for q in names},
+                                    residual=[r for r in ana.residual_actual],
+                                    refit_rmse_m=best.rmse)
+        entry.warnings.append(
             f"both refits ended above the base (RMSE {best.rmse * 1e6:.3g} um > "
-            f"{ana['rmse_actual_m'] * 1e6:.3g} um): the best point seen is the effect off")
+            f"{ana.rmse_actual_m * 1e6:.3g} um): the best point seen is the effect off")
     else:
-        entry.update(chi2=best.chi2, rmse_m=best.rmse,
-                     values={q: fitted.get(q, _effect_value(best, i, q, su.vals))
-                             for q in names},
-                     std_error={q: ses.get(q, row["estimate_se"].get(q, math.nan)) for q in names},
-                     residual=[e["data"] - e["model"] for e in best.per_measurement])
-    aic0, bic0 = aic_bic(ana["chi2_actual"], k0, N)
-    aic, bic = aic_bic(entry["chi2"], k, N)
-    entry.update(delta_aic=aic - aic0, delta_bic=bic - bic0)
+        entry = dataclasses.replace(
+            entry, chi2=best.chi2, rmse_m=best.rmse,
+            values={q: fitted.get(q, _effect_value(best, i, q, su.vals)) for q in names},
+            std_error={q: ses.get(q, row.estimate_se.get(q, math.nan)) for q in names},
+            residual=[e["data"] - e["model"] for e in best.per_measurement])
+    aic0, bic0 = aic_bic(ana.chi2_actual, k0, N)
+    aic, bic = aic_bic(entry.chi2, k, N)
+    entry.delta_aic, entry.delta_bic = aic - aic0, bic - bic0
     return entry

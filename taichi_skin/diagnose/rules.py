@@ -1,11 +1,13 @@
 """Every decision of the diagnosis and its thresholds: which candidates are confirmed and how,
 when a linear answer is decisive, which rivals stay inseparable, and the verdict code with
 the facts it rests on (`decide`). Pure functions of the stages' results; no solves, no words
-(the sentences are `words.py`'s)."""
+(the sentences are `words.py`'s); it imports only the result types."""
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+
+from .results import Confirmation, RankEntry
 
 # ---------------------------------------------------------------- thresholds
 EF_MIN = 0.5                     # an effect must explain at least half of the residual's
@@ -32,8 +34,8 @@ def rank_untrustworthy(row) -> bool:
     """A linear rank that says little: the estimate extrapolates a strongly nonlinear
     fingerprint far beyond its levels (a pre-tension of 18 kPa seen through columns of
     1.25-5 kPa explained 4 % where its refit may explain all)."""
-    eta = max((x["eta"] for x in row.get("nonlinearity", [])), default=0.0)
-    return (row.get("level_of_estimate", 0.0) > EXTRAPOLATED_LEVEL
+    eta = max((x["eta"] for x in row.nonlinearity), default=0.0)
+    return (row.level_of_estimate > EXTRAPOLATED_LEVEL
             and eta > NONLINEAR_ETA)
 
 
@@ -42,11 +44,11 @@ def chosen(ana, top, kinds=None) -> list:
     first explains less than WEAK_FIRST of the residual (the ranking has not found its
     cause), up to EXTRA_REFITS more whose linear rank is untrustworthy (rank_untrustworthy).
     kinds: these candidates instead (in ranked order)."""
-    ok = [r for r in ana["ranking"] if r.get("status") == "ok"]
+    ok = [r for r in ana.ranking if r.ok]
     if kinds:
-        return [r for r in ok if r["kind"] in kinds]
+        return [r for r in ok if r.kind in kinds]
     rows = ok[:max(top, 1)]
-    if ok and ok[0]["explained"] < WEAK_FIRST:
+    if ok and ok[0].explained < WEAK_FIRST:
         rows += [r for r in ok[len(rows):] if rank_untrustworthy(r)][:EXTRA_REFITS]
     return rows
 
@@ -65,30 +67,34 @@ def ar1_consistent(phi: float, whitened_verdict: str, s1_ratio: float) -> bool:
 
 
 # ---------------------------------------------------------------- confirmations
+def _or_inf(x) -> float:
+    """x, or inf where it does not apply (None)."""
+    return math.inf if x is None else x
+
+
 def usable(entries) -> list:
     """Confirmations that ran ("ok") with a finite RMSE."""
-    return [e for e in entries if e.get("status") == "ok" and math.isfinite(e.get("rmse_m",
-                                                                                math.nan))]
+    return [e for e in entries if e.ok and math.isfinite(e.rmse_m)]
 
 
 def bic_best(entries):
     """The entry with the lowest Delta BIC among usable confirmations that gained (None if
     none; linear ones never carry no_gain)."""
-    ok = [e for e in usable(entries) if not e.get("no_gain")]
-    return min(ok, key=lambda e: e["delta_bic"]) if ok else None
+    ok = [e for e in usable(entries) if not e.no_gain]
+    return min(ok, key=lambda e: e.delta_bic) if ok else None
 
 
 def reaches(e, noise) -> bool:
     """A confirmation entry whose refit explains the data to the noise (NOISE_REACHED)."""
-    return (e.get("status") == "ok" and not e.get("no_gain")
-            and e.get("rmse_m", math.inf) <= NOISE_REACHED * noise)
+    return (e.ok and not e.no_gain
+            and e.rmse_m <= NOISE_REACHED * noise)
 
 
 def rival_chi2(entries, noise):
     """The lowest chi2 among refits that reached the noise (None if none did): a refit that
     cannot come near it is stopped (fit's rival_chi2), since the BIC decision between the
     two is already taken by a wide margin (docs/effects.md, "Confirmation")."""
-    chis = [e["chi2"] for e in entries if reaches(e, noise)]
+    chis = [e.chi2 for e in entries if reaches(e, noise)]
     return min(chis) if chis else None
 
 
@@ -100,9 +106,9 @@ def close_rivals(entries, noise) -> list:
     so only a refit can tell."""
     ok = usable(entries)
     win = bic_best(entries)
-    return [e for e in entries if e["kind"] != win["kind"]
-            and min(e["rmse_m"] if e in ok else math.inf,
-                    e.get("rmse_pred_m", math.inf)) <= CLOSE_FACTOR * noise]
+    return [e for e in entries if e.kind != win.kind
+            and min(e.rmse_m if e in ok else math.inf,
+                    _or_inf(e.rmse_pred_m)) <= CLOSE_FACTOR * noise]
 
 
 def linear_decisive(entries, noise) -> bool:
@@ -112,23 +118,23 @@ def linear_decisive(entries, noise) -> bool:
     win = bic_best(entries)
     if win is None:
         return False
-    return win["rmse_m"] <= NOISE_REACHED * noise and not close_rivals(entries, noise)
+    return win.rmse_m <= NOISE_REACHED * noise and not close_rivals(entries, noise)
 
 
 def refit_kinds(entries, noise) -> list:
     """What auto mode refits when the linear answer is not decisive: every entry when no
     linear estimate reaches the noise, else the winner and its close rivals."""
     win = bic_best(entries)
-    if win is not None and win["rmse_m"] <= NOISE_REACHED * noise:
-        return [win["kind"]] + [e["kind"] for e in close_rivals(entries, noise)]
-    return [e["kind"] for e in entries]
+    if win is not None and win.rmse_m <= NOISE_REACHED * noise:
+        return [win.kind] + [e.kind for e in close_rivals(entries, noise)]
+    return [e.kind for e in entries]
 
 
 def needs_second_start(e, any_reached: bool, noise) -> bool:
     """A refit is run once more from its other start where it failed or ended above the
     base (no_gain), and, while no candidate has reached the noise (`any_reached`), where it
     fell short of it (a local minimum may hide the effect that explains the data)."""
-    return e.get("status") != "ok" or bool(e.get("no_gain")) or not (
+    return not e.ok or bool(e.no_gain) or not (
         any_reached or reaches(e, noise))
 
 
@@ -137,43 +143,43 @@ def should_profile(row, e, entries, rival, rival_factor) -> bool:
     profiled along its size; not where another refit reached the noise (chi2 `rival`) and
     this one ended beyond rival_factor x it: at its best it could tie, not replace it."""
     return (rank_untrustworthy(row) and e is not bic_best(entries) and not (
-        rival is not None and e.get("chi2", math.inf) > rival_factor * rival))
+        rival is not None and _or_inf(e.chi2) > rival_factor * rival))
 
 
 def profile_replaces(alt, e) -> bool:
     """A profiled refit `alt` replaces the entry `e` when it ran, and `e` failed, gained
     nothing, or ended at a higher chi2."""
-    return (alt is not None and alt.get("status") == "ok"
-            and (e.get("status") != "ok" or e.get("no_gain") or alt["chi2"] < e["chi2"]))
+    return (alt is not None and alt.ok
+            and (not e.ok or e.no_gain or alt.chi2 < e.chi2))
 
 
 def untie_replaces(alt, e) -> bool:
     """An untied refit `alt` replaces the tied entry `e` when it ran and gained, and `e`
     failed or ended at a higher chi2."""
-    return (alt.get("status") == "ok" and not alt.get("no_gain")
-            and (e.get("status") != "ok" or alt["chi2"] < e["chi2"]))
+    return (alt.ok and not alt.no_gain
+            and (not e.ok or alt.chi2 < e.chi2))
 
 
 def should_untie(e, entries) -> bool:
     """A tied refit (its column moved several amplitudes together) that is not the BIC best:
     the data may want them unequal, which only an untied refit can reach."""
-    return bool(e.get("tied")) and e is not bic_best(entries)
+    return bool(e.tied) and e is not bic_best(entries)
 
 
 def unsettled(e, entries) -> bool:
     """A refit that hit its evaluation limit (fit status 0) behind the best of `entries`
     whose Gauss-Newton forecast (FitResult.chi2_forecast, in BIC) comes within
     BIC_DECISIVE of that best: the comparison is not decided yet."""
-    fr = e.get("fit")
-    if e.get("status") != "ok" or e.get("no_gain") or fr is None or fr.status != 0:
+    fr = e.fit
+    if not e.ok or e.no_gain or fr is None or fr.status != 0:
         return False
-    others = [x for x in entries if x["kind"] != e["kind"] and x.get("status") == "ok"
-              and not x.get("no_gain")]
+    others = [x for x in entries if x.kind != e.kind and x.ok
+              and not x.no_gain]
     if not others:
         return False
-    best = min(x["delta_bic"] for x in others)
-    gain = e["chi2"] - min(fr.chi2_forecast, e["chi2"])
-    return e["delta_bic"] > best and e["delta_bic"] - gain < best + BIC_DECISIVE
+    best = min(x.delta_bic for x in others)
+    gain = e.chi2 - min(fr.chi2_forecast, e.chi2)
+    return e.delta_bic > best and e.delta_bic - gain < best + BIC_DECISIVE
 
 
 def inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED,
@@ -185,12 +191,12 @@ def inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED,
     BIC within BIC_DECISIVE of the winner's explains the data as well. A rival whose refit
     is still unsettled (at its evaluation limit twice, forecast within reach) is not
     rejected either."""
-    rivals = [cf for cf in confirmed if cf is not win and cf["kind"] != win["kind"]]
-    if win["rmse_m"] <= noise_factor * noise:
-        return [cf for cf in rivals if (cf["rmse_m"] <= noise_factor * noise
-                and cf["delta_bic"] - win["delta_bic"] < BIC_DECISIVE) or cf.get("unsettled")]
-    return [cf for cf in rivals if cf["rmse_m"] <= rmse_ratio * win["rmse_m"]
-            or cf.get("unsettled")]
+    rivals = [cf for cf in confirmed if cf is not win and cf.kind != win.kind]
+    if win.rmse_m <= noise_factor * noise:
+        return [cf for cf in rivals if (cf.rmse_m <= noise_factor * noise
+                and cf.delta_bic - win.delta_bic < BIC_DECISIVE) or cf.unsettled]
+    return [cf for cf in rivals if cf.rmse_m <= rmse_ratio * win.rmse_m
+            or cf.unsettled]
 
 
 def screened_out(code: str, ana) -> bool:
@@ -198,9 +204,9 @@ def screened_out(code: str, ana) -> bool:
     misfit well above the noise (RMSE > CLOSE_FACTOR x noise) with candidates that change
     the model. Linear fingerprints, built at sizes up to `typical`, can underrate an effect
     much larger than that; a refit does not."""
-    ranked = [r for r in ana["ranking"] if r.get("status") == "ok"]
+    ranked = [r for r in ana.ranking if r.ok]
     return (code == "unexplained" and bool(ranked)
-            and ana["rmse_lin_m"] > CLOSE_FACTOR * ana["noise_m"])
+            and ana.rmse_lin_m > CLOSE_FACTOR * ana.noise_m)
 
 
 def pair_short(results) -> bool:
@@ -208,7 +214,7 @@ def pair_short(results) -> bool:
     if len(results) != 2 or any(r.code != "missing_physics" or r.scene_with_winner is None
                                 for r in results):
         return False
-    return results[1].ladder[-1][1] > NOISE_REACHED * results[1].analysis["noise_m"]
+    return results[1].ladder[-1][1] > NOISE_REACHED * results[1].analysis.noise_m
 
 
 def revision_replaces(first, second, revised) -> bool:
@@ -237,15 +243,15 @@ class VerdictFacts:
     band: float                       # chi2 per point within 1 + 3 sqrt(2 / N): at the noise
     structure: dict                   # the structure test of the worst measurement
     phase: str | None                 # its phase of the largest misfit
-    best: dict | None = None          # the first ranked candidate that ran
+    best: RankEntry | None = None     # the first ranked candidate
     floor_m: float | None = None      # the floor where the residual is near it
     floor_share: object = None        # floor.FloorShare where near it
     heavy_tailed: bool = False        # white, but chi2 per point far above the band
     correlated: dict | None = None    # rule correlated_noise: the most correlated measurement
     explains_linear: bool = False     # the best explains >= EF_MIN and lowers the BIC
     best_lost: bool = False           # the best's confirmation could not be evaluated
-    row: dict | None = None           # missing_physics: the named candidate's ranking row
-    win: dict | None = None           # its confirmation (None: not confirmed)
+    row: RankEntry | None = None      # missing_physics: the named candidate
+    win: Confirmation | None = None   # its confirmation (None: not confirmed)
     screened_out: bool = False        # named by its confirmation, under the screening's EF_MIN
     swap: list = field(default_factory=list)          # parameter groups the data see alike
     judged_noise_m: float | None = None               # the noise the winner is judged against
@@ -260,9 +266,9 @@ def decide(ana, confirmations=None, floor=None, share=None, judged=None) -> Verd
 
     Parameters
     ----------
-    ana : dict
+    ana : Analysis
         The analysis (`screening.analyse`).
-    confirmations : list of dict, optional
+    confirmations : list of Confirmation, optional
         The confirmations (`confirm.confirm`); None: not run.
     floor : floor.Floor, optional
         The numerical floor (`floor.error_floor`).
@@ -285,78 +291,78 @@ def decide(ana, confirmations=None, floor=None, share=None, judged=None) -> Verd
         reaches the noise names its effect whatever its linear fraction), with the rivals
         its data cannot reject.
     """
-    N, noise = ana["n_points"], ana["noise_m"]
-    worst = max(ana["per_measurement"], key=lambda e: e["structure"].get("rms", 0) / max(
+    N, noise = ana.n_points, ana.noise_m
+    worst = max(ana.per_measurement, key=lambda e: e["structure"].get("rms", 0) / max(
         e["structure"].get("noise", 0) or 1e-300, 1e-300))
     st = worst["structure"]
     phases = st.get("rms_over_noise_phase", {})
-    chi2n = ana["chi2_lin"] / max(N, 1)
-    ranking = [r for r in ana["ranking"] if r.get("status") == "ok"]
+    chi2n = ana.chi2_lin / max(N, 1)
+    ranking = [r for r in ana.ranking if r.ok]
     best = ranking[0] if ranking else None
-    facts = dict(n_points=N, noise_m=noise, rmse_lin_m=ana["rmse_lin_m"],
+    facts = dict(n_points=N, noise_m=noise, rmse_lin_m=ana.rmse_lin_m,
                  chi2_per_point=chi2n, band=1.0 + 3.0 * math.sqrt(2.0 / max(N, 1)),
                  structure=st, phase=max(phases, key=phases.get) if phases else None,
                  best=best)
-    if not ana["systematic"]:
+    if not ana.systematic:
         return VerdictFacts("no_effect_needed", "white", **facts,
                             heavy_tailed=chi2n > facts["band"] + 1.0)
-    near = floor is not None and near_floor(ana["rmse_lin_m"], floor.floor_m)
+    near = floor is not None and near_floor(ana.rmse_lin_m, floor.floor_m)
     if near:
         facts.update(floor_m=floor.floor_m, floor_share=share)
         if share.rms_after_m <= NOISE_REACHED * noise:
             return VerdictFacts("below_floor", "floor", **facts)
     judged = judged or {}
-    noise_of = lambda cf: judged.get(cf["kind"], (noise, None))  # noqa: E731
-    explains = best is not None and best["explained_excess"] >= EF_MIN and \
-        best["delta_bic_lin"] < -BIC_MIN
-    confirmed = [cf for cf in (confirmations or []) if cf.get("status") == "ok"
-                 and cf["delta_bic"] < -BIC_MIN]
+    noise_of = lambda cf: judged.get(cf.kind, (noise, None))  # noqa: E731
+    explains = best is not None and best.explained_excess >= EF_MIN and \
+        best.delta_bic_lin < -BIC_MIN
+    confirmed = [cf for cf in (confirmations or []) if cf.ok
+                 and cf.delta_bic < -BIC_MIN]
     # a large or strongly nonlinear effect defeats the linear screening, not a solve: a
     # confirmation that reaches the noise explains the misfit whatever its linear fraction
     reached = [] if explains or chi2n <= facts["band"] else [
-        cf for cf in confirmed if cf["rmse_m"] <= NOISE_REACHED * noise_of(cf)[0]]
+        cf for cf in confirmed if cf.rmse_m <= NOISE_REACHED * noise_of(cf)[0]]
     if reached:
         confirmed = reached
     if not (explains or reached) or (confirmations is not None and not confirmed):
         return _not_named(ana, confirmations, facts, explains)
-    win = min(confirmed, key=lambda cf: cf["delta_bic"]) if confirmed else None
-    row = next(r for r in ranking if r["kind"] == (win["kind"] if win else best["kind"]))
+    win = min(confirmed, key=lambda cf: cf.delta_bic) if confirmed else None
+    row = next(r for r in ranking if r.kind == (win.kind if win else best.kind))
     named = dict(row=row, win=win, screened_out=bool(reached),
-                 best_lost=best["kind"] in _lost(confirmations))
+                 best_lost=best.kind in _lost(confirmations))
     if win is None:
         return VerdictFacts("missing_physics", "named", **facts, **named,
                             explains_linear=explains)
     judged_noise, rest_cn = noise_of(win)
     alts = inseparable(win, confirmed, judged_noise)
-    if win["mode"] == "linear" and win["rmse_m"] > NOISE_REACHED * judged_noise:
+    if win.mode == "linear" and win.rmse_m > NOISE_REACHED * judged_noise:
         # a linear-mode evaluation holds the other parameters at their linear values: a
         # rival that the linear analysis predicts at the noise is not rejected by it
-        pred = {r["kind"]: r.get("rmse_pred_m", math.inf) for r in ranking}
-        alts += [cf for cf in confirmed if cf["kind"] != win["kind"] and cf not in alts
-                 and pred.get(cf["kind"], math.inf) <= NOISE_REACHED * judged_noise]
-    swap = [g for g in row.get("interchangeable", [])
-            if len({round(win["values"].get(q, 0.0), 12) for q in g}) > 1]
+        pred = {r.kind: r.rmse_pred_m for r in ranking}
+        alts += [cf for cf in confirmed if cf.kind != win.kind and cf not in alts
+                 and pred.get(cf.kind, math.inf) <= NOISE_REACHED * judged_noise]
+    swap = [g for g in row.interchangeable
+            if len({round(win.values.get(q, 0.0), 12) for q in g}) > 1]
     return VerdictFacts("missing_physics", "named", **facts, **named, explains_linear=explains,
                         swap=swap, judged_noise_m=judged_noise, rest_correlated=rest_cn,
                         alternatives=alts,
-                        complete=bool(win["rmse_m"] <= NOISE_REACHED * judged_noise))
+                        complete=bool(win.rmse_m <= NOISE_REACHED * judged_noise))
 
 
 def _lost(confirmations) -> set:
     """The kinds whose confirmation failed to run."""
-    return {cf["kind"] for cf in confirmations or [] if cf.get("status") != "ok"
-            and cf.get("failed") is not None}
+    return {cf.kind for cf in confirmations or [] if not cf.ok
+            and cf.failed is not None}
 
 
 def _not_named(ana, confirmations, facts, explains) -> VerdictFacts:
     """No candidate is named: at the noise level, correlated noise, or unexplained."""
     if facts["chi2_per_point"] <= facts["band"]:
         return VerdictFacts("no_effect_needed", "at_noise", **facts, explains_linear=explains)
-    cn = ana.get("correlated_noise", {})
+    cn = ana.correlated_noise
     if cn.get("consistent"):
         p = max(cn["per_measurement"], key=lambda e: e["phi"])
         return VerdictFacts("no_effect_needed", "correlated_noise", **facts, correlated=p,
                             explains_linear=explains)
     best = facts["best"]
     return VerdictFacts("unexplained", "unexplained", **facts, explains_linear=explains,
-                        best_lost=best is not None and best["kind"] in _lost(confirmations))
+                        best_lost=best is not None and best.kind in _lost(confirmations))

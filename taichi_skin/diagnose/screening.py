@@ -17,7 +17,7 @@ from .candidates import one_sided
 from .families import (estimate, estimate_se, family_fit, interchangeable, level_of_estimate,
                        nonlinearity)
 from .fingerprints import Fingerprints, fingerprint_failures
-from .results import DiagnoseError
+from .results import Analysis, DiagnoseError, RankEntry
 from .rules import MAX_LINEAR_STEP, ar1_consistent
 
 
@@ -62,7 +62,7 @@ def _structure(ms, resid, fp):
     return out
 
 
-def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
+def analyse(fp: Fingerprints, measurements=None, top=3) -> Analysis:
     """Rank the candidates against the data (linear algebra on the fingerprints, no solves).
 
     Parameters
@@ -77,7 +77,7 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
 
     Returns
     -------
-    dict
+    Analysis
         The residual's figures (chi2, RMSE of the model as given and after the linearised
         refit of the free parameters, its structure test per measurement, correlated noise)
         and `ranking`, per candidate (by explained fraction): `explained` (EF, the fraction
@@ -115,24 +115,21 @@ def analyse(fp: Fingerprints, measurements=None, top=3) -> dict:
     rows = []
     for c in fp.candidates:
         row = _rank_candidate(c, pj)
-        row.setdefault("kind", c.kind)
-        row.setdefault("description", c.description)
-        row.setdefault("artefact", bool(getattr(c.cls, "artefact", False)))
+        row.artefact = bool(getattr(c.cls, "artefact", False))
         rows.append(row)
-    rows.sort(key=lambda row: -row["explained"])
+    rows.sort(key=lambda row: -row.explained)
     for i, row in enumerate(rows):
-        row["rank"] = i + 1
-    return {"n_points": N, "noise_m": float(np.sqrt(np.mean(s ** 2))),
-            "failed": fingerprint_failures(fp),
-            "chi2_actual": chi2_actual, "chi2_lin": chi2_lin, "chi2_excess": excess,
-            "rmse_actual_m": float(np.sqrt(np.mean(r ** 2))),
-            "rmse_lin_m": float(np.sqrt(np.mean(r_lin ** 2))),
-            "dtheta_ln": dtheta.tolist(), "residual_lin": resid_lin,
-            "residual_actual": np.split(r, splits), "per_measurement": per,
-            "systematic": systematic, "ranking": rows, "top": [x["kind"] for x in rows[:top]],
-            "correlated_noise": correlated_noise(resid_lin, [m.time_s for m in ms]),
-            "free": list(fp.free), "sigma": np.split(s, splits),
-            "data_m": [m.deflection_m for m in ms], "time_s": [m.time_s for m in ms]}
+        row.rank = i + 1
+    return Analysis(
+        n_points=N, noise_m=float(np.sqrt(np.mean(s ** 2))), failed=fingerprint_failures(fp),
+        chi2_actual=chi2_actual, chi2_lin=chi2_lin, chi2_excess=excess,
+        rmse_actual_m=float(np.sqrt(np.mean(r ** 2))),
+        rmse_lin_m=float(np.sqrt(np.mean(r_lin ** 2))), dtheta_ln=dtheta.tolist(),
+        residual_lin=resid_lin, residual_actual=np.split(r, splits), per_measurement=per,
+        systematic=systematic, ranking=rows, top=[x.kind for x in rows[:top]],
+        correlated_noise=correlated_noise(resid_lin, [m.time_s for m in ms]),
+        free=list(fp.free), sigma=np.split(s, splits), data_m=[m.deflection_m for m in ms],
+        time_s=[m.time_s for m in ms])
 
 
 def correlated_noise(residuals, times) -> dict:
@@ -218,19 +215,19 @@ def _best_combo(c, pj: _Projected, Fp, combos) -> tuple[dict, list]:
     return best, singles
 
 
-def _rank_candidate(c, pj: _Projected) -> dict:
+def _rank_candidate(c, pj: _Projected) -> RankEntry:
     """The best column (or pair) of one candidate by linearised BIC, and what it predicts."""
     cols = [col for col in c.columns if col.status == "ok"]
     if not cols:
-        return {"explained": 0.0, "explained_excess": 0.0,
-                "status": "every fingerprint run failed: " + c.columns[0].status}
+        return RankEntry(c.kind, c.description,
+                         status="every fingerprint run failed: " + c.columns[0].status)
     Q, Jw, rw, rp, s, N = pj.Q, pj.Jw, pj.rw, pj.rp, pj.s, pj.N
     Fw = {id(col): stack(col.curve) / s for col in cols}
     Fp = {k: perp(Q, v) for k, v in Fw.items()}
     combos = _combos(c, pj, Fp)
     if not combos:
-        return {"explained": 0.0, "explained_excess": 0.0,
-                "status": "switching it on does not change the model"}
+        return RankEntry(c.kind, c.description,
+                         status="switching it on does not change the model")
     best, singles = _best_combo(c, pj, Fp, combos)
     combo, coef = best["combo"], best["coef"]
     Fc = np.column_stack([Fw[id(col)] for col in combo])
@@ -261,26 +258,25 @@ def _rank_candidate(c, pj: _Projected) -> dict:
                                trials=fam["trials"] if fam is not None else []))
 
 
-def _entry(c, pj: _Projected, b) -> dict:
+def _entry(c, pj: _Projected, b) -> RankEntry:
     """The ranking entry of a candidate's best combination `b`."""
     est, beta_J, combo = b["est"], b["beta_J"], b["combo"]
     gain = pj.chi2_lin - b["chi2"]
     in_range = bool(np.all(np.abs(beta_J) <= MAX_LINEAR_STEP)) and all(
         c.cls.params[k].lower <= v <= c.cls.params[k].upper for k, v in est.items()
         if v != c.cls.params[k].off)
-    return {"kind": c.kind, "description": c.description, "explained": b["explained"],
-            "fit": b["fit"], "linear_in_range": in_range,
-            "explained_excess": (float(min(gain / pj.excess, 1.0)) if pj.excess > 0 else 0.0),
-            "columns": [col.label for col in combo], "coef": b["coef"].tolist(),
-            "k": len(combo), "tied": [list(col.amp) for col in combo if len(col.amp) > 1],
-            "interchangeable": interchangeable(c, b["Fw"]),
-            "delta_bic_lin": b["bic_lin"] - pj.chi2_lin,
-            "rmse_pred_m": float(np.sqrt(np.mean((b["e_w"] * pj.s) ** 2))),
-            "estimate": est, "estimate_se": b["se"], "singles": b["singles"],
-            "dtheta_ln": beta_J.tolist(), "nonlinearity": nonlinearity(c, b["Fp"]),
-            "level_of_estimate": level_of_estimate(c, est),
-            "explained_curve_m": np.split(pj.s * (pj.rp - b["e_w"]), pj.splits),
-            "status": "ok",
-            "trials": [{"estimate": est_t, "dtheta_ln": (np.linalg.lstsq(
-                pj.Jw, pj.rw - col_t, rcond=None)[0].tolist() if pj.Jw.shape[1] else [])}
-                for est_t, col_t in b["trials"]]}
+    return RankEntry(
+        c.kind, c.description, explained=b["explained"], fit=b["fit"],
+        linear_in_range=in_range,
+        explained_excess=(float(min(gain / pj.excess, 1.0)) if pj.excess > 0 else 0.0),
+        columns=[col.label for col in combo], coef=b["coef"].tolist(), k=len(combo),
+        tied=[list(col.amp) for col in combo if len(col.amp) > 1],
+        interchangeable=interchangeable(c, b["Fw"]),
+        delta_bic_lin=b["bic_lin"] - pj.chi2_lin,
+        rmse_pred_m=float(np.sqrt(np.mean((b["e_w"] * pj.s) ** 2))),
+        estimate=est, estimate_se=b["se"], singles=b["singles"], dtheta_ln=beta_J.tolist(),
+        nonlinearity=nonlinearity(c, b["Fp"]), level_of_estimate=level_of_estimate(c, est),
+        explained_curve_m=np.split(pj.s * (pj.rp - b["e_w"]), pj.splits),
+        trials=[{"estimate": est_t, "dtheta_ln": (np.linalg.lstsq(
+            pj.Jw, pj.rw - col_t, rcond=None)[0].tolist() if pj.Jw.shape[1] else [])}
+            for est_t, col_t in b["trials"]])

@@ -27,7 +27,7 @@ class Verdict:
     failed: list = field(default_factory=list)   # names of the candidates / checks lost
 
 
-def failures(ana: dict, confirmations: list | None = None, floor: Floor | None = None
+def failures(ana, confirmations: list | None = None, floor: Floor | None = None
              ) -> list[FailedSolve]:
     """Every solve of the diagnosis that failed.
 
@@ -37,14 +37,14 @@ def failures(ana: dict, confirmations: list | None = None, floor: Floor | None =
         Fingerprint members, confirmations (a refit that failed where auto mode kept the
         linear figures too) and floor checks.
     """
-    out = list(ana.get("failed", []))
+    out = list(ana.failed)
     for cf in confirmations or []:
-        out += [f for f in (cf.get("failed"), cf.get("refit_failed")) if f is not None]
+        out += [f for f in (cf.failed, cf.refit_failed) if f is not None]
     out += [v.failed for v in (floor.variants.values() if floor else []) if v.failed]
     return out
 
 
-def not_evaluated(ana: dict, confirmations: list | None = None, floor: Floor | None = None
+def not_evaluated(ana, confirmations: list | None = None, floor: Floor | None = None
                   ) -> list[FailedSolve]:
     """The failures that left a candidate or a floor check without figures.
 
@@ -55,21 +55,21 @@ def not_evaluated(ana: dict, confirmations: list | None = None, floor: Floor | N
         its confirmation, a floor check.
     """
     out = {}
-    for r in ana.get("ranking", []):
-        if str(r.get("status", "ok")).startswith("every fingerprint run failed"):
-            f = next((f for f in ana.get("failed", []) if f.kind == r["kind"]), None)
+    for r in ana.ranking:
+        if r.status.startswith("every fingerprint run failed"):
+            f = next((f for f in ana.failed if f.kind == r.kind), None)
             if f is not None:
-                out.setdefault(r["kind"], f)
+                out.setdefault(r.kind, f)
     for cf in confirmations or []:
-        if cf.get("status") != "ok" and cf.get("failed") is not None:
-            out.setdefault(cf["kind"], cf["failed"])
+        if not cf.ok and cf.failed is not None:
+            out.setdefault(cf.kind, cf.failed)
     for v in (floor.variants.values() if floor else []):
         if v.failed is not None:
             out.setdefault(v.label, v.failed)
     return list(out.values())
 
 
-def effective_noise(win: dict, ana: dict, noise: float) -> tuple[float, dict | None]:
+def effective_noise(win, ana, noise: float) -> tuple[float, dict | None]:
     """The noise a confirmation is judged against: where its refit stays above NOISE_REACHED x
     the white-noise estimate but leaves correlated noise (`screening.correlated_noise`),
     that noise's std (the white estimate undercounts it).
@@ -79,9 +79,9 @@ def effective_noise(win: dict, ana: dict, noise: float) -> tuple[float, dict | N
     tuple
         (the noise, m; None or the AR(1) facts of what the refit leaves: phi, sigma_m).
     """
-    if win["rmse_m"] <= NOISE_REACHED * noise or win.get("residual") is None:
+    if win.rmse_m <= NOISE_REACHED * noise or win.residual is None:
         return noise, None
-    cn = correlated_noise(win["residual"], ana["time_s"])
+    cn = correlated_noise(win.residual, ana.time_s)
     if not cn["consistent"]:
         return noise, None
     p = max(cn["per_measurement"], key=lambda e: e["phi"])
@@ -89,30 +89,30 @@ def effective_noise(win: dict, ana: dict, noise: float) -> tuple[float, dict | N
     return sigma, {"phi": p["phi"], "sigma_m": sigma}
 
 
-def rest(ana: dict, row: dict | None) -> list:
+def rest(ana, row) -> list:
     """Per measurement: the linearised residual less a candidate's explained curve."""
-    cur = (row or {}).get("explained_curve_m")
+    cur = row.explained_curve_m if row is not None else None
     return [r - (cur[i] if cur is not None else 0.0)
-            for i, r in enumerate(ana.get("residual_lin", []))]
+            for i, r in enumerate(ana.residual_lin)]
 
 
-def periodic(ana: dict, rests: list) -> list:
+def periodic(ana, rests: list) -> list:
     """`compare.periodic_part` of each measurement's rest (None where there is none)."""
-    ts = ana.get("time_s") or [None] * len(rests)
-    sig = ana.get("sigma") or [None] * len(rests)
+    ts = ana.time_s or [None] * len(rests)
+    sig = ana.sigma or [None] * len(rests)
     return [cmp.periodic_part(t, r, float(np.sqrt(np.mean(s ** 2))))
             if t is not None and s is not None else None for t, r, s in zip(ts, rests, sig)]
 
 
-def verdict(ana: dict, confirmations: list | None = None, floor: Floor | None = None
+def verdict(ana, confirmations: list | None = None, floor: Floor | None = None
             ) -> Verdict:
     """The diagnosis in words and a code (a pure function of its arguments).
 
     Parameters
     ----------
-    ana : dict
+    ana : Analysis
         The analysis (`screening.analyse`).
-    confirmations : list of dict, optional
+    confirmations : list of Confirmation, optional
         The confirmations (`confirm.confirm`); None: not run.
     floor : Floor, optional
         The numerical floor (`floor.error_floor`).
@@ -125,24 +125,24 @@ def verdict(ana: dict, confirmations: list | None = None, floor: Floor | None = 
         the end of the text with the stage, parameter values and message of its failure
         (`failed`: their names); the rules act on what was evaluated.
     """
-    share = (floor_share(ana, floor) if floor is not None and ana["systematic"]
-             and near_floor(ana["rmse_lin_m"], floor.floor_m) else None)
-    judged = {cf["kind"]: effective_noise(cf, ana, ana["noise_m"])
-              for cf in confirmations or [] if cf.get("status") == "ok"}
+    share = (floor_share(ana, floor) if floor is not None and ana.systematic
+             and near_floor(ana.rmse_lin_m, floor.floor_m) else None)
+    judged = {cf.kind: effective_noise(cf, ana, ana.noise_m)
+              for cf in confirmations or [] if cf.ok}
     f = decide(ana, confirmations, floor, share, judged)
     per, said = None, ""
-    entries = ana["per_measurement"]
+    entries = ana.per_measurement
     if f.code == "unexplained":
         per = periodic(ana, rest(ana, f.best))
         said = periodic_words(entries, per)
     elif f.complete is False:
-        rests = ([np.asarray(x) for x in f.win["residual"]] if f.win.get("residual")
+        rests = ([np.asarray(x) for x in f.win.residual] if f.win.residual
                  is not None else rest(ana, f.row))
         said = periodic_words(entries, periodic(ana, rests))
     lost = not_evaluated(ana, confirmations, floor)
-    kept = [cf["refit_failed"] for cf in confirmations or [] if cf.get("status") == "ok"
-            and cf.get("refit_failed") is not None]
+    kept = [cf.refit_failed for cf in confirmations or [] if cf.ok
+            and cf.refit_failed is not None]
     text = verdict_text(f, said) + failure_words(lost, kept)
-    return Verdict(f.code, text, f, f.row["kind"] if f.code == "missing_physics" else None,
-                   [cf["kind"] for cf in f.alternatives], f.complete, per,
+    return Verdict(f.code, text, f, f.row.kind if f.code == "missing_physics" else None,
+                   [cf.kind for cf in f.alternatives], f.complete, per,
                    [x.kind for x in lost])

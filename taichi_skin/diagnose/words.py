@@ -68,8 +68,8 @@ def verdict_text(f: VerdictFacts, periodic: str = "") -> str:
                   f"explains only {f.floor_share.explained:.0%} of the residual (RMS left "
                   f"{um(f.floor_share.rms_after_m)}): the rest is not numerics.")
     best = f.best
-    best_words = (f"best: {best['kind'] if best else '-'}, "
-                  f"{(best or {}).get('explained_excess', 0):.0%} of the excess")
+    best_words = (f"best: {best.kind if best else '-'}, "
+                  f"{best.explained_excess if best else 0:.0%} of the excess")
     if f.rule == "at_noise":
         return (f"No effect needed: the residual is at the noise level (chi2 per point "
                 f"{f.chi2_per_point:.3f} <= {f.band:.3f}; RMS {um(f.rmse_lin_m)}, noise "
@@ -95,8 +95,8 @@ def _unexplained_words(f: VerdictFacts) -> str:
     if best is None:
         why = "no candidate changes the model"
     else:
-        why = (f"the best, {best['kind']}, explains {best['explained']:.0%} of the "
-               f"residual, {best['explained_excess']:.0%} of its part above the noise")
+        why = (f"the best, {best.kind}, explains {best.explained:.0%} of the "
+               f"residual, {best.explained_excess:.0%} of its part above the noise")
         if f.explains_linear and f.best_lost:
             why += ", but its confirmation could not be evaluated (below)"
         elif f.explains_linear:
@@ -109,15 +109,15 @@ def _unexplained_words(f: VerdictFacts) -> str:
 def _named_words(f: VerdictFacts, periodic: str) -> str:
     row, win = f.row, f.win
     what = ("Most likely cause, a measurement artefact rather than skin physics"
-            if row.get("artefact") else "Most likely missing")
-    text = (f" {what}: {row['description'][0].lower()}{row['description'][1:]} "
-            f"({row['kind']}); it explains {row['explained']:.0%} of the residual")
+            if row.artefact else "Most likely missing")
+    text = (f" {what}: {row.description[0].lower()}{row.description[1:]} "
+            f"({row.kind}); it explains {row.explained:.0%} of the residual")
     if f.screened_out:
         text += (" as a linear fingerprint, under the screening's "
                  f"{EF_MIN:.0%} (a large or strongly nonlinear effect: its change is not "
                  "proportional to its size), but the model with it reaches the noise")
     if win is None:
-        text += (f"; predicted RMSE after adding it {um(row['rmse_pred_m'])} (linear, not "
+        text += (f"; predicted RMSE after adding it {um(row.rmse_pred_m)} (linear, not "
                  "confirmed by a refit).")
     else:
         text += _confirmed_words(f)
@@ -130,11 +130,11 @@ def _named_words(f: VerdictFacts, periodic: str) -> str:
                  "(rivals are judged against it too).")
     if f.complete is False:
         text += (f" It explains part of the misfit only: with it the RMSE is "
-                 f"{um(win['rmse_m'])}, {win['rmse_m'] / f.judged_noise_m:.1f}x the noise, so "
+                 f"{um(win.rmse_m)}, {win.rmse_m / f.judged_noise_m:.1f}x the noise, so "
                  "another effect is missing as well (or a different one mimics part of it): "
                  "the rest is drawn in unexplained.png; a second round (`--rounds 2`, "
                  "diagnose_loop) looks for it." + periodic)
-    if row.get("artefact"):
+    if row.artefact:
         text += (" Correct the record for it (or keep the effect in the scene) before reading "
                  "skin parameters from the fit.")
     return text
@@ -142,32 +142,32 @@ def _named_words(f: VerdictFacts, periodic: str) -> str:
 
 def _confirmed_words(f: VerdictFacts) -> str:
     row, win, best = f.row, f.win, f.best
-    pars = "; ".join(param_words(k, win["values"][k], win["std_error"].get(k),
-                                 win["units"].get(k)) for k in win["free_added"])
-    how = "refit" if win["mode"] == "fit" else "linearised refit"
-    text = (f"; {how} RMSE {um(win['base_rmse_m'])} -> {um(win['rmse_m'])} against a "
-            f"noise of {um(f.noise_m)} (Delta BIC {win['delta_bic']:+.4g}); {pars}.")
+    pars = "; ".join(param_words(k, win.values[k], win.std_error.get(k),
+                                 win.units.get(k)) for k in win.free_added)
+    how = "refit" if win.mode == "fit" else "linearised refit"
+    text = (f"; {how} RMSE {um(win.base_rmse_m)} -> {um(win.rmse_m)} against a "
+            f"noise of {um(f.noise_m)} (Delta BIC {win.delta_bic:+.4g}); {pars}.")
     if f.swap:
         text += (" " + "; ".join(" and ".join(g) for g in f.swap) + " act alike on these "
                  "data: which one is the larger is not determined, only the pair.")
-    if row["kind"] != best["kind"] and f.best_lost:
-        text += (f" (First by explained fraction: {best['kind']}, "
-                 f"{best['explained']:.0%}, whose confirmation could not be evaluated.)")
-    elif row["kind"] != best["kind"]:
-        text += (f" (First by explained fraction: {best['kind']}, "
-                 f"{best['explained']:.0%}; the refits prefer {row['kind']}.)")
+    if row.kind != best.kind and f.best_lost:
+        text += (f" (First by explained fraction: {best.kind}, "
+                 f"{best.explained:.0%}, whose confirmation could not be evaluated.)")
+    elif row.kind != best.kind:
+        text += (f" (First by explained fraction: {best.kind}, "
+                 f"{best.explained:.0%}; the refits prefer {row.kind}.)")
     if f.alternatives:
         why = ("both refits reach the noise and their BIC differs by less than "
                f"{BIC_DECISIVE:g}" if f.complete else
                "neither refit reaches the noise, so the BIC difference is not decisive")
         text += (" Not separable from it with this protocol: " + ", ".join(
-            f"{cf['kind']} (refit RMSE {um(cf['rmse_m'])}, Delta BIC "
-            f"{cf['delta_bic']:+.4g}" + ("; its refit stopped at the evaluation limit "
-                                        "still gaining" if cf.get("unsettled") else "")
+            f"{cf.kind} (refit RMSE {um(cf.rmse_m)}, Delta BIC "
+            f"{cf.delta_bic:+.4g}" + ("; its refit stopped at the evaluation limit "
+                                        "still gaining" if cf.unsettled else "")
             + ")" for cf in f.alternatives) +
             f"; {why}. A longer dwell or return, or another probe depth, tells them "
             "apart" + ("; with linearised refits only (confirm linear) a refit of "
-                       "each (confirm fit) may decide." if win["mode"] == "linear" else "."))
+                       "each (confirm fit) may decide." if win.mode == "linear" else "."))
     return text
 
 
@@ -206,38 +206,42 @@ def failure_words(lost, kept) -> str:
     return text
 
 
-def status_words(conf: dict) -> str:
+def _or_nan(x) -> float:
+    return math.nan if x is None else x
+
+
+def status_words(conf) -> str:
     """A confirmation's status column in the report: its status and how it was reached."""
-    if conf.get("refit_failed") is not None:
-        return (f"{conf['status']} (linearised figures: its refit failed, "
-                f"{conf['refit_failed'].message})")
-    if conf.get("no_gain"):
-        return (f"no gain: both refits ended at {um3(conf['refit_rmse_m'])} µm, above the "
+    if conf.refit_failed is not None:
+        return (f"{conf.status} (linearised figures: its refit failed, "
+                f"{conf.refit_failed.message})")
+    if conf.no_gain:
+        return (f"no gain: both refits ended at {um3(conf.refit_rmse_m)} µm, above the "
                 "base; shown at the effect off")
-    if conf.get("unsettled"):
-        return (f"{conf['status']} (unsettled: at the evaluation limit twice, its forecast "
+    if conf.unsettled:
+        return (f"{conf.status} (unsettled: at the evaluation limit twice, its forecast "
                 "within reach of the best)")
-    if conf.get("resumed"):
-        return f"{conf['status']} (run on once from its evaluation limit)"
-    if conf.get("out_of_reach"):
-        return (f"{conf['status']} (stopped after {conf.get('n_evaluations')} evaluations: "
+    if conf.resumed:
+        return f"{conf.status} (run on once from its evaluation limit)"
+    if conf.out_of_reach:
+        return (f"{conf.status} (stopped after {conf.n_evaluations} evaluations: "
                 "out of reach of the best refit)")
-    if conf.get("tied"):
-        return f"{conf['status']} (tied: {'; '.join(' = '.join(g) for g in conf['tied'])})"
-    if conf.get("profiled"):
-        pr = conf["profiled"]
-        return (f"{conf['status']} (from a profile of its size: best at {pr['scale']:g} x "
+    if conf.tied:
+        return f"{conf.status} (tied: {'; '.join(' = '.join(g) for g in conf.tied)})"
+    if conf.profiled:
+        pr = conf.profiled
+        return (f"{conf.status} (from a profile of its size: best at {pr['scale']:g} x "
                 f"typical of {' + '.join(pr['lead'])}, RMSE {um3(pr['rmse_m'])} µm"
-                + ("; untied)" if conf.get("untied") else ")"))
-    if conf.get("untied"):
-        return (f"{conf['status']} (untied, from a one-sided start: the tied refit ended at "
-                f"{um3(conf.get('tied_refit_rmse_m', math.nan))} µm)")
-    return conf["status"]
+                + ("; untied)" if conf.untied else ")"))
+    if conf.untied:
+        return (f"{conf.status} (untied, from a one-sided start: the tied refit ended at "
+                f"{um3(_or_nan(conf.tied_refit_rmse_m))} µm)")
+    return conf.status
 
 
 def correlated_words(ana) -> str:
     """The report's sentence on the residual's short-range correlation ("" if none)."""
-    per = (ana.get("correlated_noise") or {}).get("per_measurement", [])
+    per = (ana.correlated_noise or {}).get("per_measurement", [])
     if not per or not any(e.get("phi", 0) > 0.1 for e in per):
         return ""
     return " Short-range correlation of the residual (AR(1), correlated_noise): " + "; ".join(
