@@ -120,9 +120,24 @@ def _scan_values(p: Param, durations) -> list[float]:
 def build_candidates(kinds=None, base_dir=None, durations=(), existing=()) -> list[Candidate]:
     """The candidate effects and their fingerprint columns (no solves).
 
-    kinds: effect kinds (built-in names or "file.py:Class"), default every built-in one;
-    durations: (ramp_s, dwell_s, return_s) per protocol, for the scan of time parameters;
-    existing: kinds already in the scene (left out: one effect of a kind per scene)."""
+    Parameters
+    ----------
+    kinds : list of str, optional
+        Effect kinds (built-in names or "file.py:Class"), default every built-in one.
+    base_dir : path, optional
+        The folder user effect files are relative to.
+    durations : list of tuple
+        (ramp_s, dwell_s, return_s) per protocol, for the scan of time parameters.
+    existing : collection of str
+        Kinds already in the scene (left out: one effect of a kind per scene).
+
+    Returns
+    -------
+    list of Candidate
+        Each with its columns: the amplitudes at LEVELS x typical, a ratio with room on both
+        sides also below off, each amplitude alone, each shape parameter scanned at
+        SCAN_LEVEL; and the column pairs that may be combined.
+    """
     effect_class("second_maxwell")                # fills the registry
     kinds = list(kinds) if kinds else sorted(registry)
     out = []
@@ -176,9 +191,15 @@ def build_candidates(kinds=None, base_dir=None, durations=(), existing=()) -> li
 
 
 def candidates_for_geometry(cands, scene) -> tuple[list, list]:
-    """The candidates whose every column (and so every refit) keeps the scene's symmetry,
-    and a FailedSolve for each one left out (on the ring lattice: unequal pre-tension
-    columns, a user effect that does not declare itself axisymmetric)."""
+    """The candidates that run on the scene's geometry.
+
+    Returns
+    -------
+    tuple
+        (the candidates whose every column, and so every refit, keeps the scene's symmetry;
+        a FailedSolve for each one left out: on the ring lattice unequal pre-tension
+        columns, a user effect that does not declare itself axisymmetric).
+    """
     if scene.geometry != "axisymmetric":
         return list(cands), []
     keep, out = [], []

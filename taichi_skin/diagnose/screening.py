@@ -143,7 +143,19 @@ def correlated_noise(residuals, times) -> dict:
     the residual's second differences (robust) is within rules.S1_BAND of AR(1)'s
     sigma^2 (6 - 8 phi + 2 phi^2) (the high frequencies are those of the same process).
     The second-difference noise estimate of white noise undercounts such noise
-    (by sqrt(1 - 4 phi / 3 + phi^2 / 3)), so its residual looks systematic."""
+    (by sqrt(1 - 4 phi / 3 + phi^2 / 3)), so its residual looks systematic.
+
+    Parameters
+    ----------
+    residuals, times : list of numpy.ndarray
+        Per measurement: the residual (m) and its times (s).
+
+    Returns
+    -------
+    dict
+        `per_measurement` (consistent, phi, sigma_m, s1_ratio, corr_time_s and the whitened
+        residual's Ljung-Box p and verdict) and `consistent` (every measurement is).
+    """
     per = []
     for r, t in zip(residuals, times):
         r = np.asarray(r, float)
