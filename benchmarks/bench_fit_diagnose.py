@@ -126,17 +126,16 @@ def main():
                 cached.write_text(json.dumps(base_ov))
         t0 = time.time()
         fitted = apply_overrides(start, base_ov)
-        res = dg.diagnose(fitted, [m], FREE, confirm_mode="fit", floor=False,
-                          out=ROOT / "outputs" / "benchmarks" / "diagnose", max_iter=8,
-                          jacobian_lattice=args.jacobian_lattice, quiet=not args.verbose)
+        res = dg.diagnose(fitted, [m], FREE, options=dg.DiagnoseOptions(
+            confirm_mode="fit", floor=False, max_iter=8, jacobian_lattice=args.jacobian_lattice,
+            quiet=not args.verbose), out=ROOT / "outputs" / "benchmarks" / "diagnose")
         out["diagnose"] = dict(wall_s=time.time() - t0, code=res.code, winner=res.winner,
                                verdict=res.verdict, fingerprints_s=res.fingerprints.wall_s,
                                members=res.fingerprints.n_members,
-                               confirmations=[(c["kind"], c.get("n_evaluations"),
-                                               c.get("rmse_m", float("nan")) * 1e6,
-                                               bool(c.get("out_of_reach")))
+                               confirmations=[(c.kind, c.n_evaluations, c.rmse_m * 1e6,
+                                               bool(c.out_of_reach))
                                               for c in res.confirmations],
-                               ranking=[(r["kind"], r["explained"]) for r in res.ranking],
+                               ranking=[(r.kind, r.explained) for r in res.ranking],
                                ladder=[(lab, v * 1e6) for lab, v in res.ladder])
         print(f"diagnose ({len(res.fingerprints.candidates)} candidates, top 3 refitted): "
               f"{out['diagnose']['wall_s']:.0f} s (fingerprints {res.fingerprints.n_members} "

@@ -104,18 +104,18 @@ def diagnose_curves(scene_fitted, measurements, free, settings: DiagnoseSettings
     Diagnosis
         The code, the effect named (None unless missing physics) and its parameter values.
     """
-    from ..diagnose import diagnose
-    res = diagnose(scene_fitted, measurements, list(free),
-                   list(settings.candidates) if settings.candidates else None, out,
-                   top=settings.top, confirm_mode=settings.confirm, floor=settings.floor,
-                   max_iter=settings.max_iter, quiet=True,
-                   jacobian_lattice=settings.jacobian_lattice)
+    from ..diagnose import DiagnoseOptions, diagnose
+    options = DiagnoseOptions(
+        candidates=list(settings.candidates) if settings.candidates else None,
+        top=settings.top, confirm_mode=settings.confirm, floor=settings.floor,
+        max_iter=settings.max_iter, quiet=True, jacobian_lattice=settings.jacobian_lattice)
+    res = diagnose(scene_fitted, measurements, list(free), options=options, out=out)
     values = {}
     if res.winner:
-        entry = next((c for c in res.confirmations if c.get("kind") == res.winner
-                      and c.get("status") == "ok"), None)
+        entry = next((c for c in res.confirmations if c.kind == res.winner
+                      and c.status == "ok"), None)
         if entry is not None:
-            values = {k: float(v) for k, v in entry.get("values", {}).items()
+            values = {k: float(v) for k, v in entry.values.items()
                       if isinstance(v, (int, float)) and math.isfinite(v)}
     return Diagnosis(code=res.code, effect=res.winner, effect_values=values,
                      complete=res.complete, text=" ".join(res.verdict.split()))
