@@ -40,7 +40,8 @@ LAYERS = ("SC", "VE", "DE", "HY")
 
 def make_data(out: Path, n: int, lattice: str) -> list[Path]:
     from taichi_skin.forward import solve_members
-    from taichi_skin.measurements import synth_noise, write_measurement
+    from taichi_skin.curves import synth_noise
+    from taichi_skin.measurements import write_measurement
     from taichi_skin.scene import load_scene
     rng = np.random.default_rng(7)
     scene = load_scene(YOUNG, {**SHORT, "lattice.preset": lattice, "solver.tolerance": 1e-8})

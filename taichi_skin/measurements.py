@@ -24,9 +24,6 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 from .spikes import screen_spikes
-# re-exported for diagnose.py, fit.py and their tests until they import from the new homes
-from .curves import synth_noise  # noqa: F401
-from .spikes import spikes_words  # noqa: F401
 
 # column name -> (stem, unit, factor to SI). Units are part of the name on purpose.
 COLUMNS = {

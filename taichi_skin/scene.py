@@ -24,12 +24,8 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 from .scene_checks import scene_from_dict
-from .scene_schema import Scene, SceneError, Schedule  # Scene: also for diagnose.py and fit.py
+from .scene_schema import Scene, SceneError, Schedule
 from .scene_values import check, check_range, fail, set_dotted, show
-# re-exported for diagnose.py and fit.py until they import from the new homes
-from .lattice_presets import FINER_PRESET, LATTICE_PRESETS  # noqa: F401
-from .scene_checks import MATERIAL_KEYS  # noqa: F401
-from .scene_toml import scene_to_toml  # noqa: F401
 
 
 def _deep_merge(a: dict, b: dict) -> dict:

@@ -17,7 +17,7 @@ from .effects import EffectContext, MaterialArrays, axisymmetric_problems, build
 from .lattice import build_lattice
 from .member_tangents import assembled_tangent, group_members, lmax_twins, member_bounds
 from .run_result import RunHistory
-from .scene_overrides import apply_overrides  # also re-exported for diagnose.py and fit.py
+from .scene_overrides import apply_overrides
 from .scene_schema import Scene, SceneError
 from .solver import kernels as kmod
 from .solver import precondition, stiffness

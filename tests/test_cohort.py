@@ -82,7 +82,8 @@ diagnose = {{ candidates = ["second_maxwell", "sensor_drift"], top = 2, confirm 
 def cohort_dir(tmp_path_factory):
     """The six measurements (one ensemble solve of the six truths) and the manifest."""
     from taichi_skin.forward import solve_members
-    from taichi_skin.measurements import synth_noise, write_measurement
+    from taichi_skin.curves import synth_noise
+    from taichi_skin.measurements import write_measurement
     from taichi_skin.scene import load_scene
     root = tmp_path_factory.mktemp("cohort")
     data = root / "data"

@@ -63,7 +63,8 @@ def _scene(lattice="tiny"):
 
 
 def _meas(u, seed, name):
-    from taichi_skin.measurements import Measurement, Protocol, synth_noise
+    from taichi_skin.curves import synth_noise
+    from taichi_skin.measurements import Measurement, Protocol
     return Measurement(name, f"<synthetic {name}>", T.copy(), synth_noise(u, T, NOISE * 1e6,
                                                                          0.0, seed),
                        protocol=Protocol(RAMP, DWELL, RETURN, 20.0))
@@ -180,7 +181,7 @@ def test_no_hidden_effect_no_effect_needed(model):
 
 def _ar1(phi, seed, sigma=NOISE):
     """Correlated laser noise (a sensor's internal filter): AR(1) of marginal std sigma."""
-    from taichi_skin.measurements import synth_noise
+    from taichi_skin.curves import synth_noise
     return synth_noise(np.zeros_like(T), T, sigma * 1e6, 0.0, seed, corr=phi)
 
 
@@ -530,7 +531,7 @@ def test_refit_ties_restarts_and_never_reports_worse_than_the_base(monkeypatch):
     from taichi_skin.diagnose.candidates import clip_values, kind_for_scene
     from taichi_skin.diagnose.refit import refit
     from taichi_skin.diagnose.solves import with_effect
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     scene = _scene()
     c = dg.build_candidates(["pretension"])[0]
     row = dg.RankEntry("pretension", estimate={"sigma_x_kPa": 7.0, "sigma_y_kPa": 7.0},
@@ -691,7 +692,7 @@ def test_a_pair_short_of_the_noise_revises_its_first_choice(monkeypatch, tmp_pat
     from taichi_skin import fit as fitmod
     from taichi_skin.diagnose import DiagnoseOptions, rules
     from taichi_skin.diagnose.loop import revise_first, without_effect
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     sc2 = apply_overrides(_scene(), {"effects": [
         {"kind": "sensor_drift", "drift_um_per_s": 1.0}, {"kind": "standoff_jet", "n": 1.5}]})
     free2 = FREE + ["effects.0.drift_um_per_s", "effects.1.n"]
@@ -1125,7 +1126,8 @@ def test_blind_pipeline_with_fit(tmp_path):
     diagnose with fit.py refits of the top 3 and the error floor (steps and solver)."""
     from taichi_skin import diagnose as dg
     from taichi_skin.fit import FitOptions, fit
-    from taichi_skin.simulate import Simulation, apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
+    from taichi_skin.simulate import Simulation
     scene = _scene(SLOW_LATTICE)
     truth = Simulation(scene, [{}, {"effects": [{"kind": "valve_lag", **HIDDEN["valve_lag"]}]}],
                        quiet=True).run()[1]
@@ -1151,12 +1153,12 @@ def test_cli_diagnose(tmp_path, capsys):
                                                      **HIDDEN["valve_lag"]}]}],
                        quiet=True).run()[1]
     u = truth.deflection_at(T)
-    from taichi_skin.measurements import synth_noise
+    from taichi_skin.curves import synth_noise
     p = write_measurement(tmp_path / "valve.csv", T, synth_noise(u, T, 0.5, 0.0, 3),
                           meta={"ramp_s": RAMP, "dwell_s": DWELL, "return_s": RETURN,
                                 "flux_nl_min": 20.0})
     scene_file = tmp_path / "scene.toml"
-    from taichi_skin.scene import scene_to_toml
+    from taichi_skin.scene_toml import scene_to_toml
     scene_file.write_text(scene_to_toml(_scene()), encoding="utf-8")
     rc = main(["diagnose", str(scene_file), str(p), "--free", *FREE, "--no-floor",
                "--confirm", "linear", "--out", str(tmp_path / "d"), "--quiet"])

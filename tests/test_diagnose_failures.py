@@ -52,7 +52,8 @@ class RupturingMaxwell(SecondMaxwell):
 
 
 def _meas(u, seed, name):
-    from taichi_skin.measurements import Measurement, Protocol, synth_noise
+    from taichi_skin.curves import synth_noise
+    from taichi_skin.measurements import Measurement, Protocol
     return Measurement(name, f"<synthetic {name}>", T.copy(), synth_noise(u, T, 0.5, 0.0, seed),
                        protocol=Protocol(1.0, 0.5, 1.0, 20.0))
 
@@ -162,7 +163,7 @@ def test_a_single_run_that_diverges_is_a_failed_model_not_a_solver_exception(set
     refits record (and start again nearer the effect switched off). The start here is
     beyond the rupture, so the coarse Jacobian lattice is never solved."""
     from taichi_skin.fit import FitError, FitOptions, fit
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     folder, kind, fp, truth = setup
     sc = apply_overrides(fp.scene, {"effects": [{"kind": kind, "E2_MPa": 2e-4,
                                                  "tau2_s": HIDDEN["tau2_s"]}]})

@@ -19,8 +19,8 @@ import pytest
 
 from taichi_skin import fit as F
 from taichi_skin import forward
-from taichi_skin.measurements import (Measurement, Protocol, read_measurement, synth_noise,
-                                      write_measurement)
+from taichi_skin.curves import synth_noise
+from taichi_skin.measurements import Measurement, Protocol, read_measurement, write_measurement
 from taichi_skin.scene import load_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -227,7 +227,7 @@ def test_a_negative_parameter_keeps_its_sign(scene, data):
     """A signed effect parameter below 0 (a downward sensor drift) is fitted as
     ln(p / p_start): from -0.2 um/s it comes back at the data's -0.6 um/s; bounds must lie on
     its side of 0 (the defaults do)."""
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     m = data["A"]
     drift = lambda d: apply_overrides(scene, {"effects": [  # noqa: E731
         {"kind": "sensor_drift", "drift_um_per_s": d}]})
@@ -249,7 +249,7 @@ def test_default_bounds_of_an_effect_stay_inside_its_param_bounds(scene):
     """A fitted scene file must load again (scene files are checked against the effects'
     Param bounds): a drift from 1 um/s may go up to 50 um/s, its Param's upper bound, not to
     1 x 100."""
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     sc = apply_overrides(scene, {"effects": [{"kind": "sensor_drift", "drift_um_per_s": 1.0}]})
     name = "effects.0.drift_um_per_s"
     bounds = F.effect_default_bounds(sc, [F.resolve_free(sc, name)], {name: 1.0})
@@ -312,7 +312,7 @@ def test_evaluate_sets_ranks_the_truth_first(scene, data):
 
 def test_cli_fit(scene, data, tmp_path, capsys):
     from taichi_skin.cli import main
-    from taichi_skin.scene import scene_to_toml
+    from taichi_skin.scene_toml import scene_to_toml
     path = tmp_path / "scene.toml"
     path.write_text(scene_to_toml(scene))      # the same scene: the kept Simulation is reused
     rc = main(["fit", str(path), data["A"].path, "--free", ",".join(FREE), "--lattice", "tiny",
@@ -337,7 +337,7 @@ def test_check_lattice_default_is_the_next_finer():
     """taichi-skin fit --check-lattice finer (default): one preset above the fit's."""
     import taichi_skin
     from taichi_skin.cli import _check_lattice
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     sc = taichi_skin.load_scene(ROOT / "scenes" / "young_in_vivo.toml")
     got = [_check_lattice("finer", apply_overrides(sc, {"lattice.preset": p}))
            for p in ("tiny", "coarse", "standard", "fine")]
@@ -355,7 +355,7 @@ def test_jacobian_from_a_cheaper_lattice(scene, tmp_path):
     noise. (Until session 17 this asked 0.2 standard errors per parameter, a bound older
     than the settle rule; with the scaled cheap Jacobian the fit settled at 0.23, 0.05 and
     0.07 of them.)"""
-    from taichi_skin.simulate import apply_overrides
+    from taichi_skin.scene_overrides import apply_overrides
     coarse = apply_overrides(scene, {"lattice.preset": "coarse"})
     m = _synth(tmp_path, coarse, DWELL_A, seed=21)
     start = {"HY.E_inf_MPa": 1.3 * TRUTH["HY.E_inf_MPa"], "all.E1_MPa": 0.7 * TRUTH["all.E1_MPa"],

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from taichi_skin.forward import solve_members
-from taichi_skin.measurements import synth_noise, write_measurement
+from taichi_skin.curves import synth_noise
+from taichi_skin.measurements import write_measurement
 from taichi_skin.scene import load_scene
 
 HERE = Path(__file__).resolve().parent

@@ -110,7 +110,8 @@ def plan_row(spec: RowSpec, rows_dir: Path, redo: bool = False) -> RowJob | RowR
     """A row's job, or its record when it needs none: done with the same key (kept as it is,
     unless `redo`) or failed already (its scene or a data file cannot be read)."""
     from ..forward import as_measurements
-    from ..scene import load_scene, scene_to_toml
+    from ..scene import load_scene
+    from ..scene_toml import scene_to_toml
     try:
         scene = load_scene(spec.scene, dict(spec.overrides))
     except (ValueError, OSError) as exc:

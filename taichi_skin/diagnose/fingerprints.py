@@ -14,7 +14,8 @@ from .. import fit as fitmod
 from ..effects import effect_class
 from ..fit import FIT_TOLERANCE, resolve_free
 from ..forward import as_measurements, loop_scene, protocol_groups, sample_model
-from ..scene import LATTICE_PRESETS, Scene, load_scene
+from ..lattice_presets import LATTICE_PRESETS
+from ..scene import Scene, load_scene
 from .candidates import Candidate, build_candidates, candidates_for_geometry, kind_for_scene
 from .options import DiagnoseOptions
 from .results import DiagnoseError, FailedSolve
@@ -152,7 +153,7 @@ def _members(base, params, cands) -> list[dict]:
 def _solve_group(g, members, extra_m, cheap, quiet):
     """One protocol's solves: (the members' runs, the base run on the scene's lattice, the
     extra members' runs); the base failing on either lattice is a DiagnoseError."""
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     n_own = len(members)
     if cheap:
         head = solve_once(g.scene, [{}] + extra_m, quiet)

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..forward import measurement_sigma, protocol_groups, sample_model
-from ..scene import FINER_PRESET
+from ..lattice_presets import FINER_PRESET
 from .fingerprints import Fingerprints
 from .results import DiagnoseError, FailedSolve
 from .rules import FLOOR_FACTOR
@@ -117,7 +117,7 @@ def error_floor(fp: Fingerprints, which=("steps", "solver", "lattice"), quiet=Tr
         change after projecting out the free parameters. A check whose run fails is recorded
         (`failed`: a FailedSolve) and left out of the floor, which the others give.
     """
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     ms = fp.measurements
     sig = stack([measurement_sigma(m)[0] for m in ms])
     J = np.vstack(fp.jac) if fp.jac else np.zeros((sig.size, 0))

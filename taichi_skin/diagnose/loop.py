@@ -44,7 +44,7 @@ def diagnose_loop(scene, measurements, free: list[str], *, rounds=2, fit_base=Tr
         One per round; a stepwise revision that replaces round 1's effect is appended
         (`revise_first`).
     """
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     opts = options or DiagnoseOptions(floor=False)
     sc = scene if isinstance(scene, Scene) else load_scene(scene)
     if opts.lattice:
@@ -127,7 +127,7 @@ def revise_first(results, ms, out, options: DiagnoseOptions, run=diagnose):
         (`rules.revision_replaces`), marked `replaces` and its verdict prefixed; else None.
         Its report is the caller's to write.
     """
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     first, second = results
     sc, free = without_effect(second.scene_with_winner, second.free_with_winner, 0)
     say(options.quiet, f"diagnose: {first.winner} + {second.winner} leave the data "

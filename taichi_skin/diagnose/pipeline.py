@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..forward import as_measurements
-from ..measurements import spikes_words
+from ..spikes import spikes_words
 from ..scene import Scene, load_scene
 from .confirm import confirm
 from .fingerprints import Fingerprints, fingerprints
@@ -86,7 +86,7 @@ def diagnose(scene_fitted, measurements, free: list[str], *,
     t0 = time.time()
     scene = scene_fitted if isinstance(scene_fitted, Scene) else load_scene(scene_fitted)
     if opts.lattice:
-        from ..simulate import apply_overrides
+        from ..scene_overrides import apply_overrides
         scene = apply_overrides(scene, {"lattice.preset": opts.lattice})
     ms = as_measurements(measurements)
     outdir = Path(out) if out else Path(scene.outputs.directory) / scene.name / "diagnose"
@@ -208,7 +208,7 @@ def scene_with(fp: Fingerprints, conf: Confirmation) -> tuple[Scene, list]:
     tuple
         (the scene, the free names extended by the effect's).
     """
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     if conf.mode == "fit":
         sc = copy.deepcopy(conf.fit.scene)
         sc.name = fp.scene.name

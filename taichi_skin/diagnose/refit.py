@@ -145,7 +145,7 @@ def profile(ctx: RefitContext, c: Candidate, row, lead) -> dict | None:
         The best point: chi2, RMSE, effect values, the free parameters' step (dtheta_ln),
         the lead and the scale; None when no point ran.
     """
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     fp, opts = ctx.fp, ctx.options
     base_dir = Path(fp.scene.source).parent if fp.scene.source else None
     top = max(1.5 * row.level_of_estimate, 2.0)
@@ -354,7 +354,7 @@ def _setup(ctx, c, row, untie, start_at, lin) -> _Setup:
 def _start_scene(ctx, c, su, j, prior, lin):
     """Start j's scene, its start values, the curves of its first evaluation if solved
     already (the path's member at this very start), and how it is said."""
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     fp = ctx.fp
     if j == 2:                 # on from where the prior refit stopped (rules.unsettled)
         sc = copy.deepcopy(prior.fit.scene)

@@ -12,8 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..forward import as_measurements, loop_scene, protocol_groups
-from ..measurements import Measurement, spikes_words
-from ..scene import LATTICE_PRESETS, Scene
+from ..measurements import Measurement
+from ..spikes import spikes_words
+from ..lattice_presets import LATTICE_PRESETS
+from ..scene import Scene
 from .options import STATUS_OUT_OF_REACH, STATUS_SETTLED, FitError, FitOptions
 from .params import (FreeParam, effect_default_bounds, overrides_of, resolve_bounds,
                      resolve_free)
@@ -133,7 +135,7 @@ def _optimise(s: _Setup, prob: Problem, options: FitOptions) -> _Optimum:
 
 def _finals(s: _Setup, prob: Problem, ev, ov) -> list[MeasurementFit]:
     """The final model on each measurement: the end point's own curves, no extra solve."""
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     finals = []
     for g in s.groups:
         for m in g.measurements:
@@ -158,7 +160,7 @@ def _warnings(s: _Setup, prob: Problem, opt: _Optimum, unc, ev, at_bound, option
 def _result(s: _Setup, prob: Problem, opt: _Optimum, options: FitOptions, holdout,
             wall0: float) -> FitResult:
     """The FitResult of the end point (the lattice check not yet run)."""
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     ev = prob.evaluate(opt.x)
     values = prob.values(opt.x)
     unc = uncertainty(ev.J, ev.r, len(s.params))

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..scene import MATERIAL_KEYS, Scene
+from ..scene import Scene
+from ..scene_checks import MATERIAL_KEYS
 from .options import DEFAULT_BOUND_FACTOR, FitError
 
 

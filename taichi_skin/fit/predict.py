@@ -67,7 +67,7 @@ def predict_fits(groups, overrides: dict) -> list[MeasurementFit]:
     FitError
         The model fails on a protocol.
     """
-    from ..simulate import apply_overrides
+    from ..scene_overrides import apply_overrides
     out = []
     for g in groups:
         res = solve_members(g.scene, [overrides])[0]

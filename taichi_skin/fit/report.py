@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import compare as cmp
 from .. import jsonio
-from ..scene import scene_to_toml
+from ..scene_toml import scene_to_toml
 from .result import FitResult, MeasurementFit
 
 
