@@ -224,8 +224,9 @@ class Simulation:
                                             self.tau_d, self.tau_v, dt)
         for e in self.effects:                   # the stress terms' declared share
             share = e.tangent_moduli(dt) if e.hook == "stress" else None
-            if share is not None:
-                Ge, Ke = Ge + share[0], Ke + share[1]
+            if share is not None:                # its stiffening part: M must stay SPD
+                Ge = Ge + _stiffening(share[0])
+                Ke = Ke + _stiffening(share[1])
         if self._built_for is not None and not self._stale:
             if np.max(np.abs(Ge / self._built_for - 1.0)) < REBUILD_MODULI:
                 return
@@ -581,3 +582,8 @@ class Simulation:
         return f", largest residual in layer {self.base.layers[lay].name} (node row {k})"
 
 
+def _stiffening(d):
+    """The part of a declared tangent share that stiffens (finite, >= 0): a softening one is
+    left to the dynamic relaxation, as the compressive stress is (stiffness.second_piola)."""
+    d = np.asarray(d, dtype=float)
+    return np.where(np.isfinite(d), np.maximum(d, 0.0), 0.0)

@@ -191,12 +191,13 @@ def test_first_run_completes_and_names_the_hidden_effects(first_run):
 
 
 def test_rows_equal_the_same_fit_run_alone(first_run, cohort_dir):
-    from taichi_skin.fit import fit
+    from taichi_skin.fit import FitOptions, fit
     from taichi_skin.scene import load_scene
     res, _ = first_run
     scene = load_scene(YOUNG, {**SHORT, "lattice.preset": "axi_tiny"})
     for sid in SUBJECTS:
-        alone = fit(scene, [cohort_dir / "data" / f"{sid}.csv"], FREE, max_iter=10)
+        alone = fit(scene, [cohort_dir / "data" / f"{sid}.csv"], FREE,
+                    options=FitOptions(max_iter=10))
         est = {e.name: e for e in _row_json(res.out, sid).summary.estimates}
         for name in FREE:
             assert est[name].value == pytest.approx(alone.values[name], rel=1e-6), (sid, name)

@@ -14,7 +14,9 @@ from taichi_skin.scene_toml import scene_to_toml
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 PRESETS = SCENES / "presets"
 YOUNG = PRESETS / "young.toml"
-SCENE_FILES = sorted(p for p in SCENES.rglob("*.toml") if PRESETS not in p.parents)
+COHORTS = SCENES / "cohort"                 # cohort manifests (docs/cohort.md), not scenes
+SCENE_FILES = sorted(p for p in SCENES.rglob("*.toml")
+                     if PRESETS not in p.parents and COHORTS not in p.parents)
 PAPER_DEPTHS_MM = [0.0, 0.005, 0.01, 0.11, 0.61, 1.11, 6.11]
 PAPER_NAMES = ["top_SC", "mid_SC", "SC_VE", "VE_DE", "mid_DE", "DE_HY", "mid_HY"]
 

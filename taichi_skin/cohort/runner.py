@@ -116,7 +116,7 @@ def run_cohort(manifest, options: CohortOptions | None = None) -> CohortResult:
     A Ctrl-C cancels the rows still running; every rows/<id>/ folder on disk stays whole
     (rows.write_row) and a rerun goes on from there.
     """
-    from ..records import claim_outdir, release_outdir
+    from ..outdir import claim_outdir, release_outdir
     o = options or CohortOptions()
     m = manifest if isinstance(manifest, Manifest) else read_manifest(manifest)
     out = Path(o.out) if o.out else Path("outputs") / f"cohort_{m.name}"

@@ -90,7 +90,8 @@ class Effect:
     def tangent_moduli(self, dt):
         """The effect's share of a step's small-strain tangent, for the preconditioner
         (hook "stress"): extra shear and bulk moduli (dG, dK), each (B, C) in Pa, added to
-        the Zener ones where the preconditioner is assembled (docs/physics.md section 6).
+        the Zener ones where the preconditioner is assembled (docs/physics.md section 6); only
+        the finite, stiffening (>= 0) part is used, so that the preconditioner stays SPD.
         None (the default): the term is left to the dynamic relaxation, which stays correct
         but needs more iterations when the term is stiff."""
         return None
