@@ -19,7 +19,18 @@ NOISE_ESTIMATOR = "MAD of second differences of the data / sqrt(6)"
 
 
 def estimate_noise(u) -> float:
-    """White-noise std of a smooth curve plus noise (see spikes.noise_from_second_differences)."""
+    """White-noise std of a smooth curve plus noise (see spikes.noise_from_second_differences).
+
+    Parameters
+    ----------
+    u : array_like
+        The sampled curve (any unit; m here).
+
+    Returns
+    -------
+    float
+        The noise standard deviation, in the unit of `u`.
+    """
     return noise_from_second_differences(u)
 
 
@@ -30,7 +41,20 @@ def _durations(protocol) -> tuple[float, float]:
 
 
 def phase_of(t, protocol) -> np.ndarray:
-    """Phase label per time; t = 0 is the ramp start, any pre-ramp baseline counts as ramp."""
+    """Phase label per time; t = 0 is the ramp start, any pre-ramp baseline counts as ramp.
+
+    Parameters
+    ----------
+    t : array_like
+        Times (s), 0 at the ramp start.
+    protocol : Protocol, Schedule or dict
+        Anything with ramp_s and dwell_s (s).
+
+    Returns
+    -------
+    numpy.ndarray of str
+        "ramp", "dwell" or "return" per time.
+    """
     ramp, dwell = _durations(protocol)
     t = np.asarray(t, float)
     return np.where(t < ramp, "ramp", np.where(t < ramp + dwell, "dwell", "return"))
@@ -43,10 +67,27 @@ def _rms(x) -> float:
 def metrics(t, data_u, model_u, protocol, sigma=None) -> dict:
     """Misfit of model_u against data_u (same times). Lengths in metres.
 
-    protocol: anything with ramp_s and dwell_s (Protocol, Schedule, dict), or None (no phases).
-
     chi2 uses the per-point sigma when given, else a noise level estimated from the data
     itself (`NOISE_ESTIMATOR`); `noise` and `noise_source` say which.
+
+    Parameters
+    ----------
+    t : array_like
+        Times (s).
+    data_u : array_like
+        Measured deflection (m), the shape of `t`.
+    model_u : array_like
+        Model deflection (m) at the same times.
+    protocol : Protocol, Schedule, dict or None
+        Anything with ramp_s and dwell_s (s), for the per-phase RMSE; None: no phases.
+    sigma : float, array_like or None
+        Per-point 1-sigma (m); None estimates the noise from `data_u`.
+
+    Returns
+    -------
+    dict
+        n_points, rmse, nrmse, max_abs_error, rmse_phase, n_phase, e_rel, chi2,
+        chi2_per_point, noise, noise_source and units (lengths in m).
     """
     t, d, m = (np.asarray(a, float) for a in (t, data_u, model_u))
     if not (t.shape == d.shape == m.shape):
@@ -107,6 +148,25 @@ def structure_test(residual, t=None, phase=None, lags=10, alpha=0.01) -> dict:
     is off zero by more than 2.58 standard errors (a bias neither of the two sees).
     The phase with the largest RMS residual relative to the noise (second-difference estimate
     on the residual) is named as the strongest misfit.
+
+    Parameters
+    ----------
+    residual : array_like
+        Data minus model (m).
+    t : array_like or None
+        Times (s); when given, the time of the largest smoothed residual is reported.
+    phase : array_like of str or None
+        Phase label per point (phase_of); when given, the RMS / noise per phase is reported.
+    lags : int
+        Most lags of the Ljung-Box test (at most n / 5 are used).
+    alpha : float
+        Significance level of each test.
+
+    Returns
+    -------
+    dict
+        The statistics (lag1_autocorr, runs_z, runs_p, ljung_box_q, ljung_box_p, mean_z, ...),
+        rejected_by (the tests that failed) and verdict (in words).
     """
     r = np.asarray(residual, float)
     n = r.size
@@ -159,7 +219,23 @@ def periodic_part(t, rest, noise) -> dict | None:
     sampling rate, fit a sin + b cos + c + d t (the line keeps a slow trend from leaking in).
     Called periodic when the peak's power z = N A^2 / (4 noise^2) passes the white-noise
     false-alarm level ln(M / PERIODIC_FAP) over the M frequencies tried, and the sinusoid
-    carries >= PERIODIC_SHARE of the rest's variance above the noise."""
+    carries >= PERIODIC_SHARE of the rest's variance above the noise.
+
+    Parameters
+    ----------
+    t : array_like
+        Times (s), increasing.
+    rest : array_like
+        The misfit to search (m).
+    noise : float
+        White-noise std of `rest` (m).
+
+    Returns
+    -------
+    dict or None
+        frequency_hz, amplitude_m (m), share (of the excess variance), cycles and z (peak
+        power); None when no periodic part passes both tests.
+    """
     t = np.asarray(t, float)
     r = np.asarray(rest, float)
     n = r.size
@@ -194,7 +270,18 @@ def periodic_part(t, rest, noise) -> dict | None:
 
 
 def periodic_words(per: dict) -> str:
-    """One sentence on a periodic part (see periodic_part)."""
+    """One sentence on a periodic part (see periodic_part).
+
+    Parameters
+    ----------
+    per : dict
+        A result of periodic_part.
+
+    Returns
+    -------
+    str
+        The sentence (amplitude in um).
+    """
     f = per["frequency_hz"]
     like = ("the pulse (0.8-2 Hz)" if 0.7 <= f <= 2.5 else
             "breathing (0.1-0.5 Hz)" if 0.08 <= f <= 0.6 else "vibration of the set-up")
@@ -217,7 +304,21 @@ _SHADE = {"ramp": "#dbe9f6", "dwell": "#fde2c4", "return": "#dcefd9"}
 
 
 def shade_phases(ax, t, protocol):
-    """Shade the ramp and dwell of a protocol on a time axis (nothing when it is unknown)."""
+    """Shade the ramp and dwell of a protocol on a time axis (nothing when it is unknown).
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+        The axes; the time axis is x (s).
+    t : array_like
+        Times (s); the last one ends the return band.
+    protocol : Protocol, Schedule, dict or None
+        Anything with ramp_s and dwell_s (s); None shades nothing.
+
+    Returns
+    -------
+    None
+    """
     if protocol is None:  # no protocol known: nothing to shade
         return
     ramp, dwell = _durations(protocol)
@@ -232,8 +333,33 @@ def shade_phases(ax, t, protocol):
 def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None,
                  spikes=None) -> list[Path]:
     """overlay.png (data points, model line, mm) and residual.png (um, +-noise band).
-    spikes: Measurement.spikes; those left out are drawn as crosses (overlay) and as thin
-    lines at their times (residual: their size would hide the noise band)."""
+
+    Parameters
+    ----------
+    outdir : str or Path
+        Folder to write to (made when missing).
+    t : array_like
+        Times (s).
+    data_u : array_like
+        Measured deflection (m).
+    model_u : array_like
+        Model deflection (m) at the same times.
+    protocol : Protocol, Schedule, dict or None
+        Anything with ramp_s and dwell_s (s), for the phase shading; None: none.
+    title : str
+        Plot title.
+    sigma : float, array_like or None
+        Per-point 1-sigma (m) for the noise band; None estimates it from the data.
+    spikes : dict or None
+        Measurement.spikes (time_s, deflection_m, dropped); the points left out are drawn
+        as crosses (overlay) and as thin lines at their times (residual: their size would
+        hide the noise band).
+
+    Returns
+    -------
+    list of Path
+        The overlay and residual PNGs.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -284,7 +410,22 @@ def plot_compare(outdir, t, data_u, model_u, protocol, title, sigma=None,
 
 
 def write_metrics(outdir, metrics: dict, structure: dict) -> list[Path]:
-    """metrics.json (everything) and metrics.md (a short table in um)."""
+    """metrics.json (everything) and metrics.md (a short table in um).
+
+    Parameters
+    ----------
+    outdir : str or Path
+        Folder to write to (made when missing).
+    metrics : dict
+        A result of metrics().
+    structure : dict
+        A result of structure_test().
+
+    Returns
+    -------
+    list of Path
+        metrics.json and metrics.md.
+    """
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     js = outdir / "metrics.json"

@@ -37,7 +37,18 @@ class ProtocolGroup:
 
 
 def scene_key(scene: Scene) -> tuple:
-    """A hashable value equal for equal scenes: the dataclass fields, nested, as tuples."""
+    """A hashable value equal for equal scenes: the dataclass fields, nested, as tuples.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene to key.
+
+    Returns
+    -------
+    tuple
+        Nested (name, value) tuples of the scene's fields; NaN as "nan", arrays flattened.
+    """
     def freeze(x):
         if dataclasses.is_dataclass(x) and not isinstance(x, type):
             return (type(x).__name__,) + tuple((f.name, freeze(getattr(x, f.name)))
@@ -114,7 +125,22 @@ def protocol_overrides(m: Measurement, scene: Scene) -> dict:
     """Scene overrides that put the model on the measurement's protocol.
 
     The return is lengthened when the record goes on after the protocol, so the model covers
-    every sample (nothing is extrapolated)."""
+    every sample (nothing is extrapolated).
+
+    Parameters
+    ----------
+    m : Measurement
+        The measurement; its protocol (ramp, dwell, return in s; flux in nl/min) and last
+        time (s).
+    scene : Scene
+        The model scene whose schedule is the default.
+
+    Returns
+    -------
+    dict
+        Dotted scene-key overrides ("schedule.ramp_s", "schedule.dwell_s",
+        "schedule.return_s", "jet.flux_nl_min"); empty when the scene already fits.
+    """
     s = scene.schedule
     ramp, dwell, ret = s.ramp_s, s.dwell_s, s.return_s
     ov = {}
@@ -130,7 +156,20 @@ def protocol_overrides(m: Measurement, scene: Scene) -> dict:
 
 
 def protocol_groups(scene: Scene, ms: list[Measurement]) -> list[ProtocolGroup]:
-    """The measurements grouped by protocol, each group with the scene on its protocol."""
+    """The measurements grouped by protocol, each group with the scene on its protocol.
+
+    Parameters
+    ----------
+    scene : Scene
+        The model scene.
+    ms : list of Measurement
+        The measurements to group.
+
+    Returns
+    -------
+    list of ProtocolGroup
+        One per distinct protocol, in order of first appearance.
+    """
     from .scene_overrides import apply_overrides
     out: dict[tuple, ProtocolGroup] = {}
     for m in ms:
@@ -144,13 +183,39 @@ def protocol_groups(scene: Scene, ms: list[Measurement]) -> list[ProtocolGroup]:
 
 def sample_model(res, m: Measurement) -> np.ndarray:
     """Model deflection at the measured times, as the laser sees it (measurement effects
-    applied: RunResult.observed_m when set); a pre-ramp baseline (t < 0) is at rest."""
+    applied: RunResult.observed_m when set); a pre-ramp baseline (t < 0) is at rest.
+
+    Parameters
+    ----------
+    res : RunResult
+        The solve's result.
+    m : Measurement
+        The measurement whose times (s) are sampled.
+
+    Returns
+    -------
+    numpy.ndarray
+        Model deflection (m) at ``m.time_s``.
+    """
     return res.deflection_at(m.time_s)
 
 
 def measurement_sigma(m: Measurement) -> tuple[np.ndarray, str]:
     """Per-point 1-sigma of a measurement and where it came from: the file's sigma_mm
-    column, else the noise estimated from the data (a floor of 1e-6 x peak when noise-free)."""
+    column, else the noise estimated from the data (a floor of 1e-6 x peak when noise-free).
+
+    Parameters
+    ----------
+    m : Measurement
+        The measurement (deflection in m, optional sigma_m in m).
+
+    Returns
+    -------
+    sigma : numpy.ndarray
+        1-sigma per point (m), the shape of ``m.time_s``.
+    source : str
+        Where sigma came from, in words.
+    """
     if m.sigma_m is not None:
         return np.asarray(m.sigma_m, float), "sigma_mm column"
     s = cmp.estimate_noise(m.deflection_m)
@@ -161,7 +226,20 @@ def measurement_sigma(m: Measurement) -> tuple[np.ndarray, str]:
 
 
 def as_measurements(items, drop_spikes=True) -> list[Measurement]:
-    """Measurement objects, CSV paths or folders -> screened Measurements (screen_spikes)."""
+    """Measurement objects, CSV paths or folders -> screened Measurements (screen_spikes).
+
+    Parameters
+    ----------
+    items : Measurement, str, Path, list of them, or None
+        Objects, CSV files or folders (a folder stands for its sorted *.csv files).
+    drop_spikes : bool
+        Drop the spikes found rather than only flag them.
+
+    Returns
+    -------
+    list of Measurement
+        The screened measurements; empty for None.
+    """
     if items is None:
         return []
     if isinstance(items, (Measurement, str, Path)):
@@ -176,7 +254,22 @@ def as_measurements(items, drop_spikes=True) -> list[Measurement]:
 
 def loop_scene(scene: Scene, lattice: str | None = None, tolerance: float | None = None) -> Scene:
     """The scene on `lattice` (a preset; None keeps the scene's) with the solver tolerance
-    tightened to `tolerance` when it is looser (the fit's and diagnosis's solves)."""
+    tightened to `tolerance` when it is looser (the fit's and diagnosis's solves).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene to start from.
+    lattice : str or None
+        A lattice preset name; None keeps the scene's lattice.
+    tolerance : float or None
+        The loosest relative solver tolerance allowed; None keeps the scene's.
+
+    Returns
+    -------
+    Scene
+        A new scene with the overrides applied.
+    """
     from .scene_overrides import apply_overrides
     ov = {}
     if lattice:

@@ -14,7 +14,21 @@ PHASES = ("ramp", "dwell", "return")
 
 
 def flux_fraction(t, schedule) -> np.ndarray:
-    """Q(t) / Q_set over the protocol (0 after the release)."""
+    """Q(t) / Q_set over the protocol (0 after the release).
+
+    Parameters
+    ----------
+    t : float or array_like
+        Times (s), 0 at the ramp start.
+    schedule : Schedule
+        The protocol: ramp_s, dwell_s (s), ramp_shape ("linear_flux", "linear_pressure" or
+        "table") and ramp_table ((t_s, fraction) pairs).
+
+    Returns
+    -------
+    numpy.ndarray
+        Q / Q_set per time, in [0, 1].
+    """
     t = np.asarray(t, dtype=float)
     s = schedule
     ramp = np.clip(t / s.ramp_s, 0.0, 1.0)
@@ -28,12 +42,38 @@ def flux_fraction(t, schedule) -> np.ndarray:
 
 
 def pressure_fraction(t, schedule) -> np.ndarray:
-    """p0(t) / p0_peak = (Q / Q_set)^2 (stagnation pressure of the jet, docs/physics.md 2)."""
+    """p0(t) / p0_peak = (Q / Q_set)^2 (stagnation pressure of the jet, docs/physics.md 2).
+
+    Parameters
+    ----------
+    t : float or array_like
+        Times (s), 0 at the ramp start.
+    schedule : Schedule
+        The protocol (see flux_fraction).
+
+    Returns
+    -------
+    numpy.ndarray
+        p0 / p0_peak per time, in [0, 1].
+    """
     return flux_fraction(t, schedule) ** 2
 
 
 def phase_at(t, schedule) -> str:
-    """Phase of the step ending at t."""
+    """Phase of the step ending at t.
+
+    Parameters
+    ----------
+    t : float
+        End time of the step (s).
+    schedule : Schedule
+        The protocol (ramp_s, dwell_s in s).
+
+    Returns
+    -------
+    str
+        "ramp", "dwell" or "return".
+    """
     if t <= schedule.ramp_s + 1e-12:
         return "ramp"
     if t <= schedule.ramp_s + schedule.dwell_s + 1e-12:
@@ -42,11 +82,38 @@ def phase_at(t, schedule) -> str:
 
 
 def gaussian_profile(r, a):
+    """The jet's pressure profile exp(-(r / a)^2), per unit peak pressure.
+
+    Parameters
+    ----------
+    r : float or array_like
+        Radius from the jet axis (m).
+    a : float
+        Gaussian radius of the jet (m).
+
+    Returns
+    -------
+    float or numpy.ndarray
+        p(r) / p0, the shape of `r`.
+    """
     return np.exp(-(r / a) ** 2)
 
 
 def quarter_resultant(a, Lx, Ly) -> float:
-    """Exact integral of exp(-(r/a)^2) over the quarter [0, Lx] x [0, Ly] (per unit p0)."""
+    """Exact integral of exp(-(r/a)^2) over the quarter [0, Lx] x [0, Ly] (per unit p0).
+
+    Parameters
+    ----------
+    a : float
+        Gaussian radius of the jet (m).
+    Lx, Ly : float
+        Extent of the quarter domain in x and y (m).
+
+    Returns
+    -------
+    float
+        The integral (m^2); times p0 (Pa) it is the resultant force (N) on the quarter.
+    """
     from math import erf, pi, sqrt
     return (0.5 * sqrt(pi) * a) ** 2 * erf(Lx / a) * erf(Ly / a)
 
@@ -54,7 +121,22 @@ def quarter_resultant(a, Lx, Ly) -> float:
 def nodal_load(lattice, a_m: float, order: int = 6) -> np.ndarray:
     """Consistent nodal forces (n_nodes, 3) of the unit-peak Gaussian pressure on the top
     reference surface, pointing down (-z): f_n = -e_z int p N_n dA (Gauss order^2 per face;
-    on the ring lattice dA = r dr per radian, order points per edge)."""
+    on the ring lattice dA = r dr per radian, order points per edge).
+
+    Parameters
+    ----------
+    lattice : Lattice
+        The mesh (box or axisymmetric ring lattice), coordinates in m.
+    a_m : float
+        Gaussian radius of the jet (m).
+    order : int
+        Gauss points per direction.
+
+    Returns
+    -------
+    numpy.ndarray
+        (n_nodes, 3) forces (N per Pa of peak pressure; per radian on the ring lattice).
+    """
     if lattice.geometry == "axisymmetric":
         return _ring_load(lattice, np.zeros((lattice.n_nodes, 3)), a_m, order, follower=False)
     pts, wts = np.polynomial.legendre.leggauss(order)
@@ -79,7 +161,21 @@ def nodal_load(lattice, a_m: float, order: int = 6) -> np.ndarray:
 def time_grid(schedule, dt_scale: float = 1.0) -> np.ndarray:
     """Fixed-step times over ramp, dwell and return (docs/physics.md section 1; paper's steps).
 
-    The return may grow geometrically (schedule.return_growth) from its first step."""
+    The return may grow geometrically (schedule.return_growth) from its first step.
+
+    Parameters
+    ----------
+    schedule : Schedule
+        The protocol: phase durations and steps (s), return_growth, dt_return_first_s,
+        dt_max_s.
+    dt_scale : float
+        Factor on every step size (refinement studies).
+
+    Returns
+    -------
+    numpy.ndarray
+        Increasing times (s) from 0 to schedule.total_s.
+    """
     s = schedule
     out = [0.0]
 
@@ -113,7 +209,24 @@ def time_grid(schedule, dt_scale: float = 1.0) -> np.ndarray:
 def follower_load(lattice, u, a_m: float, order: int = 6) -> np.ndarray:
     """Nodal forces (n_nodes, 3) of the unit-peak Gaussian pressure acting normal to the
     DEFORMED top surface, the jet fixed in space (p evaluated at the current radius):
-    f_n = -int p(r(x)) N_n n da, with n da = dx/dxi x dx/deta dxi deta (docs/physics.md 2)."""
+    f_n = -int p(r(x)) N_n n da, with n da = dx/dxi x dx/deta dxi deta (docs/physics.md 2).
+
+    Parameters
+    ----------
+    lattice : Lattice
+        The mesh (box or axisymmetric ring lattice), coordinates in m.
+    u : numpy.ndarray
+        (n_nodes, 3) current displacement (m).
+    a_m : float
+        Gaussian radius of the jet (m).
+    order : int
+        Gauss points per direction.
+
+    Returns
+    -------
+    numpy.ndarray
+        (n_nodes, 3) forces (N per Pa of peak pressure; per radian on the ring lattice).
+    """
     if lattice.geometry == "axisymmetric":
         return _ring_load(lattice, u, a_m, order, follower=True)
     pts, wts = np.polynomial.legendre.leggauss(order)
