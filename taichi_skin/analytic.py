@@ -24,12 +24,42 @@ from scipy import integrate, special
 # ----------------------------------------------------------------------------- load
 
 def gaussian_pressure(r, p0, a):
-    """p(r) = p0 exp(-(r/a)^2)."""
+    """p(r) = p0 exp(-(r/a)^2).
+
+    Parameters
+    ----------
+    r : float or array_like
+        Radius (m).
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+
+    Returns
+    -------
+    numpy.ndarray
+        p(r) (Pa), the shape of `r`.
+    """
     return p0 * np.exp(-(np.asarray(r, dtype=float) / a) ** 2)
 
 
 def gaussian_hankel(k, p0, a):
-    """Order-0 Hankel transform of the Gaussian load: P(k) = p0 a^2 / 2 exp(-k^2 a^2 / 4)."""
+    """Order-0 Hankel transform of the Gaussian load: P(k) = p0 a^2 / 2 exp(-k^2 a^2 / 4).
+
+    Parameters
+    ----------
+    k : float or array_like
+        Radial wavenumber (1/m).
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+
+    Returns
+    -------
+    numpy.ndarray
+        P(k) (Pa m^2), the shape of `k`.
+    """
     return 0.5 * p0 * a**2 * np.exp(-0.25 * (np.asarray(k, dtype=float) * a) ** 2)
 
 
@@ -42,6 +72,24 @@ def halfspace_deflection(r, p0, a, E, nu):
          = sqrt(pi) (1 - nu^2) p0 a / E * exp(-x) I0(x),   x = r^2 / (2 a^2),
     using int_0^inf exp(-k^2 a^2/4) J0(k r) dk = sqrt(pi)/a exp(-x) I0(x).
     Centre: w0 = sqrt(pi) (1 - nu^2) p0 a / E.
+
+    Parameters
+    ----------
+    r : float or array_like
+        Radius (m).
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+    E : float
+        Young's modulus (Pa).
+    nu : float
+        Poisson's ratio.
+
+    Returns
+    -------
+    numpy.ndarray
+        w(r) (m, > 0 into the material), the shape of `r`.
     """
     x = 0.5 * (np.asarray(r, dtype=float) / a) ** 2
     return np.sqrt(np.pi) * (1.0 - nu**2) * p0 * a / E * special.i0e(x)
@@ -54,6 +102,24 @@ def boussinesq_deflection_numeric(r, p0, a, E, nu):
     w(r) = (1 - nu^2)/(pi E) int_0^inf p(s) s [4 K(m) / (r + s)] ds,  m = 4 r s / (r + s)^2,
     the bracket being int_0^{2 pi} dtheta / |x - y| (K: complete elliptic integral, parameter m;
     log-singular at s = r, integrated by adaptive quadrature on each side). Scalar r.
+
+    Parameters
+    ----------
+    r : float
+        Radius (m), a scalar.
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+    E : float
+        Young's modulus (Pa).
+    nu : float
+        Poisson's ratio.
+
+    Returns
+    -------
+    float
+        w(r) (m, > 0 into the material).
     """
     r = float(r)
 
@@ -80,6 +146,18 @@ def bonded_layer_factor(x, nu):
 
     evaluated in the scaled form (numerator and denominator times exp(-2x)), free of overflow. C -> 1 (x -> inf),
     C ~ (1 - 2 nu) x / (2 (1 - nu)^2) (x -> 0: confined compression of the layer).
+
+    Parameters
+    ----------
+    x : float or array_like
+        k h (dimensionless): wavenumber times layer thickness.
+    nu : float
+        Poisson's ratio of the layer.
+
+    Returns
+    -------
+    numpy.ndarray
+        C(x) (dimensionless), the shape of `x`.
     """
     x = np.asarray(x, dtype=float)
     kap = 3.0 - 4.0 * nu
@@ -93,6 +171,26 @@ def thin_layer_deflection(r, p0, a, h, E, nu):
     """Thin-layer limit h << a of the bonded layer: confined (oedometric) compression,
 
     w(r) = p(r) h / M,   M = E (1 - nu) / ((1 + nu)(1 - 2 nu)).
+
+    Parameters
+    ----------
+    r : float or array_like
+        Radius (m).
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+    h : float
+        Layer thickness (m).
+    E : float
+        Young's modulus (Pa).
+    nu : float
+        Poisson's ratio (< 0.5).
+
+    Returns
+    -------
+    numpy.ndarray
+        w(r) (m), the shape of `r`.
     """
     M = E * (1.0 - nu) / ((1.0 + nu) * (1.0 - 2.0 * nu))
     return gaussian_pressure(r, p0, a) * h / M
@@ -162,14 +260,27 @@ def _check_layers(layers):
 def surface_compliance(k, layers, base="rigid"):
     """Surface compliance F(k) = k W(k, 0) / P(k) (1/Pa) of bonded layers, top to bottom.
 
-    layers: [(thickness_m, E_Pa, nu), ...]. base: "rigid" (bonded to a fixed base) or
-    "halfspace" (the last layer continues to infinite depth; its thickness is ignored).
     Recursion from the base up: C = 0 at a rigid base, C = C_halfspace for a half-space, then
     _layer_up through each layer; at the top T = 0, S = -P gives F = -C[1, 1].
     One layer on a rigid base: F = 2 (1 - nu^2)/E * bonded_layer_factor(k h, nu).
     No exponential overflows for any k h; round-off grows like 1e-16 (kh)^2 for kh >> 1 and
     1e-16 / kh for kh << 1 (relative error < 1e-9 for 1e-6 < kh < 1e3, checked by splitting
     layers in tests/test_analytic.py).
+
+    Parameters
+    ----------
+    k : float or array_like
+        Radial wavenumbers (1/m).
+    layers : list of (float, float, float)
+        (thickness_m, E_Pa, nu) per layer, top to bottom.
+    base : {"rigid", "halfspace"}
+        "rigid": bonded to a fixed base; "halfspace": the last layer continues to infinite
+        depth (its thickness is ignored).
+
+    Returns
+    -------
+    numpy.ndarray
+        F(k) (1/Pa), at least 1-D, the shape of `k`.
     """
     layers = _check_layers(layers)
     k = np.atleast_1d(np.asarray(k, dtype=float))
@@ -206,7 +317,25 @@ def surface_deflection(r, p0, a, layers, base="rigid"):
 
     w(r) = int_0^inf P(k) F(k) J0(k r) dk,  P(k) = p0 a^2/2 exp(-k^2 a^2/4),
     F from surface_compliance(k, layers, base); composite Gauss-Legendre in k a.
-    layers: [(thickness_m, E_Pa, nu), ...] top to bottom.
+
+    Parameters
+    ----------
+    r : float or array_like
+        Radius (m).
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+    layers : list of (float, float, float)
+        (thickness_m, E_Pa, nu) per layer, top to bottom.
+    base : {"rigid", "halfspace"}
+        "rigid": bonded to a fixed base; "halfspace": the last layer continues to infinite
+        depth (its thickness is ignored).
+
+    Returns
+    -------
+    float or numpy.ndarray
+        w(r) (m): a float for scalar `r`, else the shape of `r`.
     """
     r_arr = np.atleast_1d(np.asarray(r, dtype=float))
     x, wx = _k_nodes(a, float(np.max(np.abs(r_arr))))
@@ -217,7 +346,25 @@ def surface_deflection(r, p0, a, layers, base="rigid"):
 
 
 def central_deflection(p0, a, layers, base="rigid"):
-    """w(0) = int_0^inf P(k) F(k) dk: the deflection under the jet axis (m)."""
+    """w(0) = int_0^inf P(k) F(k) dk: the deflection under the jet axis (m).
+
+    Parameters
+    ----------
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+    layers : list of (float, float, float)
+        (thickness_m, E_Pa, nu) per layer, top to bottom.
+    base : {"rigid", "halfspace"}
+        "rigid": bonded to a fixed base; "halfspace": the last layer continues to infinite
+        depth (its thickness is ignored).
+
+    Returns
+    -------
+    float
+        w(0) (m).
+    """
     return surface_deflection(0.0, p0, a, layers, base)
 
 
@@ -225,6 +372,26 @@ def layer_deflection(r, p0, a, h, E, nu):
     """One layer of thickness h bonded to a rigid base, with the closed Burmister factor:
 
     w(r) = 2 (1 - nu^2)/E int_0^inf P(k) C(k h) J0(k r) dk  (C: bonded_layer_factor).
+
+    Parameters
+    ----------
+    r : float or array_like
+        Radius (m).
+    p0 : float
+        Peak pressure (Pa).
+    a : float
+        Gaussian radius of the load (m).
+    h : float
+        Layer thickness (m).
+    E : float
+        Young's modulus (Pa).
+    nu : float
+        Poisson's ratio.
+
+    Returns
+    -------
+    float or numpy.ndarray
+        w(r) (m): a float for scalar `r`, else the shape of `r`.
     """
     r_arr = np.atleast_1d(np.asarray(r, dtype=float))
     x, wx = _k_nodes(a, float(np.max(np.abs(r_arr))))
@@ -237,7 +404,22 @@ def layer_deflection(r, p0, a, h, E, nu):
 # ------------------------------------------------------------------- the paper's sets
 
 def skin_layers(E_MPa, thickness_mm=(0.01, 0.1, 1.0, 10.0), nu=0.45):
-    """[(thickness_m, E_Pa, nu)] for the SC, VE, DE, HY stack (E_MPa: four moduli, top first)."""
+    """[(thickness_m, E_Pa, nu)] for the SC, VE, DE, HY stack.
+
+    Parameters
+    ----------
+    E_MPa : sequence of float
+        Four Young's moduli (MPa), SC first.
+    thickness_mm : sequence of float
+        Four layer thicknesses (mm), SC first.
+    nu : float
+        Poisson's ratio of every layer.
+
+    Returns
+    -------
+    list of (float, float, float)
+        (thickness_m, E_Pa, nu) per layer, top first (the `layers` of surface_deflection).
+    """
     return [(h * 1e-3, E * 1e6, nu) for h, E in zip(thickness_mm, E_MPa)]
 
 

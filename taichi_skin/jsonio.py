@@ -13,7 +13,18 @@ import numpy as np
 def clean(obj: Any) -> Any:
     """obj with numpy scalars and arrays as Python numbers and lists, NaN and inf as None,
     dataclass instances as dicts of their fields, keys and Paths as str (anything else too):
-    what `json.dumps` writes as strict JSON (RFC 8259 has no NaN)."""
+    what `json.dumps` writes as strict JSON (RFC 8259 has no NaN).
+
+    Parameters
+    ----------
+    obj : Any
+        The value to convert (nested containers are converted throughout).
+
+    Returns
+    -------
+    Any
+        dicts, lists, str, int, float, bool and None only.
+    """
     if isinstance(obj, dict):
         return {str(k): clean(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -35,12 +46,40 @@ def clean(obj: Any) -> Any:
 
 
 def dumps(obj: Any, indent: int | None = 2) -> str:
-    """The strict JSON text of clean(obj)."""
+    """The strict JSON text of clean(obj).
+
+    Parameters
+    ----------
+    obj : Any
+        The value to write (see clean).
+    indent : int or None
+        Indentation of json.dumps; None: one line.
+
+    Returns
+    -------
+    str
+        The JSON text.
+    """
     return json.dumps(clean(obj), indent=indent)
 
 
 def write(path: str | Path, obj: Any, indent: int | None = 2) -> Path:
-    """Write clean(obj) to path as UTF-8 JSON with a final newline; returns the path."""
+    """Write clean(obj) to path as UTF-8 JSON with a final newline; returns the path.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write (replaced).
+    obj : Any
+        The value to write (see clean).
+    indent : int or None
+        Indentation of json.dumps; None: one line.
+
+    Returns
+    -------
+    Path
+        `path`.
+    """
     path = Path(path)
     path.write_text(dumps(obj, indent) + "\n", encoding="utf-8")
     return path

@@ -13,7 +13,23 @@ except ModuleNotFoundError:  # pragma: no cover
 
 def targets(path=None) -> dict:
     """paper_targets.toml as a dict: from `path`, $TAICHI_SKIN_PAPER_TARGETS, the copy shipped
-    in the package, or ../shared of a checkout, the first that exists."""
+    in the package, or ../shared of a checkout, the first that exists.
+
+    Parameters
+    ----------
+    path : str, Path or None
+        An explicit paper_targets.toml, tried first.
+
+    Returns
+    -------
+    dict
+        The parsed TOML.
+
+    Raises
+    ------
+    FileNotFoundError
+        When none of the candidates exists.
+    """
     cands = [Path(path)] if path else []
     if os.environ.get("TAICHI_SKIN_PAPER_TARGETS"):
         cands.append(Path(os.environ["TAICHI_SKIN_PAPER_TARGETS"]))
@@ -45,7 +61,20 @@ def _paper_table(subject, path):
 def paper_sets(subject: str, path=None) -> dict[str, dict]:
     """Table 1's trial sets of a subject ("young": set2, set3, set5; "elderly": set101,
     set102, set111) as scene overrides: per-layer E_i as E_inf_MPa, one E1 and eta_d (and
-    nu = 0.45) in every layer (docs/physics.md section 5)."""
+    nu = 0.45) in every layer (docs/physics.md section 5).
+
+    Parameters
+    ----------
+    subject : str
+        "young" or "elderly".
+    path : str, Path or None
+        paper_targets.toml to read (see targets).
+
+    Returns
+    -------
+    dict of str to dict
+        Set name -> dotted scene-key overrides (MPa, MPa s).
+    """
     table, nu = _paper_table(subject, path)
     out = {}
     for name, s in table.items():
@@ -60,6 +89,19 @@ def paper_sets(subject: str, path=None) -> dict[str, dict]:
 
 
 def paper_relative_errors(subject: str, path=None) -> dict[str, float]:
-    """The paper's relative error (Eq. 11) of each trial set of Table 1."""
+    """The paper's relative error (Eq. 11) of each trial set of Table 1.
+
+    Parameters
+    ----------
+    subject : str
+        "young" or "elderly".
+    path : str, Path or None
+        paper_targets.toml to read (see targets).
+
+    Returns
+    -------
+    dict of str to float
+        Set name -> relative error (dimensionless).
+    """
     table, _ = _paper_table(subject, path)
     return {name: float(s["relative_error"]) for name, s in table.items()}

@@ -92,7 +92,33 @@ def _scene(name: str, lattice: str, overrides: dict):
 
 
 def full_run(name: str, overrides: dict, lattice: str, outdir: Path, fresh: bool, quiet: bool):
-    """One scene with every record and picture; reused when already done."""
+    """One scene with every record and picture; reused when already done.
+
+    Parameters
+    ----------
+    name : str
+        Scene name in the study's scenes folder (scene_name).
+    overrides : dict
+        Dotted scene-key overrides; ``material.X`` means X in every layer.
+    lattice : str
+        Lattice preset.
+    outdir : Path
+        The run's folder (replaced when the run is redone).
+    fresh : bool
+        Redo the run even when a matching one is on disk.
+    quiet : bool
+        No progress lines.
+
+    Returns
+    -------
+    dict
+        The run's summary.json, with study_scene and wall_time_s (s) added.
+
+    Raises
+    ------
+    RuntimeError
+        When the run does not end with status "ok".
+    """
     from .api import run
     scene = _scene(name, lattice, overrides)
     if not fresh and (s := _reusable(outdir, scene)) is not None:
@@ -112,7 +138,33 @@ def full_run(name: str, overrides: dict, lattice: str, outdir: Path, fresh: bool
 def variant_run(subject: str, dwell: float, name: str, overrides: dict, lattice: str,
                 cache: Path, fresh: bool, quiet: bool) -> dict:
     """Max deflection (mm) of one open choice: ramp + dwell + a short return, its own solve
-    (own preconditioner and time steps: a far softer variant must not hold the others back)."""
+    (own preconditioner and time steps: a far softer variant must not hold the others back).
+
+    Parameters
+    ----------
+    subject : str
+        "young" or "elderly".
+    dwell : float
+        Dwell time (s).
+    name : str
+        The open choice's name (a key of study_plan.variants).
+    overrides : dict
+        Its dotted scene-key overrides.
+    lattice : str
+        Lattice preset.
+    cache : Path
+        Folder of the cached results, one JSON per variant.
+    fresh : bool
+        Redo the solve even when a cached result of the same request exists.
+    quiet : bool
+        No progress lines.
+
+    Returns
+    -------
+    dict
+        request (overrides and lattice), wall_s (s), status and max_deflection_mm (mm; None
+        unless status is "ok").
+    """
     from .simulate import Simulation
     key = f"{subject}_{dwell_tag(dwell)}_{name}_{lattice}"
     path = cache / f"{key}.json"
@@ -140,7 +192,20 @@ def variant_run(subject: str, dwell: float, name: str, overrides: dict, lattice:
 
 def best_width(defl_by_a: dict[float, float], target_mm: float) -> float | None:
     """The a (mm) at which the max deflection meets the target: linear interpolation in
-    (ln a, ln w) through the scanned widths, None when the target is not bracketed."""
+    (ln a, ln w) through the scanned widths, None when the target is not bracketed.
+
+    Parameters
+    ----------
+    defl_by_a : dict of float to float
+        Max deflection (mm) per jet width a (mm).
+    target_mm : float
+        The deflection to meet (mm).
+
+    Returns
+    -------
+    float or None
+        The width a (mm), or None when no pair of scanned widths brackets the target.
+    """
     a = np.array(sorted(defl_by_a))
     w = np.array([defl_by_a[x] for x in a])
     la, lw, lt = np.log(a), np.log(w), math.log(target_mm)
@@ -152,7 +217,21 @@ def best_width(defl_by_a: dict[float, float], target_mm: float) -> float | None:
 
 def scan_widths(res: dict, dwell: float) -> tuple:
     """The width on the side of a = 1 mm where the young deflection meets 1.038 mm (the young
-    base at this dwell says which), so that one extra width brackets it."""
+    base at this dwell says which), so that one extra width brackets it.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results so far (its "runs" with the base runs' max_deflection_mm).
+    dwell : float
+        Dwell time (s).
+
+    Returns
+    -------
+    tuple of float
+        The widths (mm) to scan: both WIDTHS_MM when the young base is not done yet, else the
+        one on the side of the target.
+    """
     base = res["runs"].get(scene_name("young", dwell), {}).get("max_deflection_mm")
     if base is None:
         return WIDTHS_MM
@@ -161,14 +240,56 @@ def scan_widths(res: dict, dwell: float) -> tuple:
 
 def calibration_dwells(dwells, variant_dwells):
     """The elderly prediction: every dwell of the study (its five deflections; 1 s and 100 s
-    also give the Table 2 ratio)."""
+    also give the Table 2 ratio).
+
+    Parameters
+    ----------
+    dwells : sequence of float
+        The study's dwells (s).
+    variant_dwells : sequence of float
+        The dwells of the open choices (s); not used.
+
+    Returns
+    -------
+    list of float
+        The dwells (s) of the elderly prediction, sorted.
+    """
     return sorted(dwells)
 
 
 def run_dwell_study(lattice: str = LOOP_LATTICE, out: str | Path = "outputs/dwell_study",
                     dwells=DWELLS, variant_dwells=None, do_variants: bool = True,
                     fresh: bool = False, quiet: bool = False) -> dict:
-    """The whole study; returns the numbers of the report (also in study.json)."""
+    """The whole study; returns the numbers of the report (also in study.json).
+
+    Parameters
+    ----------
+    lattice : str
+        Lattice preset of every run.
+    out : str or Path
+        Output folder (runs/, variants/, report.md, study.json).
+    dwells : sequence of float
+        Dwells to run (s), a non-empty subset of DWELLS.
+    variant_dwells : sequence of float or None
+        Dwells of the open choices (s), a subset of `dwells`; None: all of `dwells`.
+    do_variants : bool
+        Run the open choices and the calibration.
+    fresh : bool
+        Redo runs found on disk.
+    quiet : bool
+        No progress lines.
+
+    Returns
+    -------
+    dict
+        lattice, dwells, runs (summaries by scene name), variants, targets, calibration (with
+        the variants) and wall_s (s).
+
+    Raises
+    ------
+    SceneError
+        When `dwells` or `variant_dwells` is empty or not allowed.
+    """
     out = Path(out)
     runs = out / "runs"
     tg = targets()
@@ -228,7 +349,22 @@ def calibrate(res: dict, tg: dict) -> dict:
     every dwell, which the continuous width matches exactly for any discrete choice: so the
     width a is interpolated to it (over the scanned widths, averaged over the dwells) and the
     discrete choices stay at the documented reading (per-layer E_i of Table 1, the flux ramp
-    of the mass-flow controller, tau_v = tau_d); their effect is reported beside."""
+    of the mass-flow controller, tau_v = tau_d); their effect is reported beside.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results with res["variants"]["young"] (rows of max deflections in mm per
+        dwell tag).
+    tg : dict
+        The paper's targets (paper.targets()).
+
+    Returns
+    -------
+    dict
+        overrides (jet.width_mm and its convention; empty when no width matches), width_mm
+        (mm or None), widths_per_dwell_mm and note.
+    """
     target = tg["results"]["max_deflection_mm"]["young"]
     rows = res["variants"]["young"]
     widths = {}
