@@ -46,7 +46,22 @@ def shape_gradients_ref() -> np.ndarray:
 
 
 def geometric_spacing(length: float, n: int, first: float) -> np.ndarray:
-    """Node coordinates 0..length with n cells, the first of size `first`, growing geometrically."""
+    """Node coordinates 0..length with n cells, the first of size `first`, growing geometrically.
+
+    Parameters
+    ----------
+    length : float
+        Total length (m).
+    n : int
+        Number of cells.
+    first : float
+        Size of the first cell (m); uniform cells when n * first >= length.
+
+    Returns
+    -------
+    numpy.ndarray
+        n + 1 increasing coordinates (m), from 0 to `length`.
+    """
     if n * first >= length:            # cannot grow: uniform cells
         return np.linspace(0.0, length, n + 1)
     lo, hi = 1.0 + 1e-12, 2.0
@@ -368,7 +383,22 @@ class RingLattice:
 
 
 def to_meshio(lattice, point_data=None, cell_data=None):
-    """A lattice as a meshio.Mesh of its cells, with layer_id and any cell_data."""
+    """A lattice as a meshio.Mesh of its cells, with layer_id and any cell_data.
+
+    Parameters
+    ----------
+    lattice : Lattice or RingLattice
+        The mesh (points in m).
+    point_data : dict or None
+        Arrays per node, by name.
+    cell_data : dict or None
+        Arrays per cell, by name (layer_id is always added).
+
+    Returns
+    -------
+    meshio.Mesh
+        The mesh of the lattice's cells.
+    """
     import meshio
     cd = {"layer_id": [lattice.cell_layer_id]}
     if cell_data:
@@ -379,7 +409,19 @@ def to_meshio(lattice, point_data=None, cell_data=None):
 
 def build_lattice(scene) -> Lattice | RingLattice:
     """The lattice of a scene (uses the scene's own z node depths so probes sit on nodes):
-    the quarter box, or for geometry "axisymmetric" the ring lattice of radius size_mm[0]."""
+    the quarter box, or for geometry "axisymmetric" the ring lattice of radius size_mm[0].
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene: size_mm, lattice (nx, ny, dx0_mm), layers (cells per layer), geometry and
+        probes (depth_mm, names).
+
+    Returns
+    -------
+    Lattice or RingLattice
+        The mesh, coordinates in m, z up with the top surface at the largest z.
+    """
     from .scene_schema import z_node_depths_m
     spec = scene.lattice
     Lx, Ly = scene.size_mm[0] * 1e-3, scene.size_mm[1] * 1e-3

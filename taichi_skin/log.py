@@ -34,7 +34,20 @@ def quiet() -> bool:
 
 def configure(verbose: bool = False, quiet: bool = False) -> logging.Logger:
     """Send the package's messages to stderr, one line each: DEBUG with verbose, WARNING and
-    above with quiet (and Taichi's banner and start-up line silenced), else INFO."""
+    above with quiet (and Taichi's banner and start-up line silenced), else INFO.
+
+    Parameters
+    ----------
+    verbose : bool
+        Show DEBUG messages.
+    quiet : bool
+        Show WARNING and above only.
+
+    Returns
+    -------
+    logging.Logger
+        The package's root logger.
+    """
     logger = logging.getLogger(ROOT)
     logger.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
     if not any(isinstance(h, _Stderr) for h in logger.handlers):

@@ -479,6 +479,34 @@ class PerMember:
 
 
 def build(name, A, lattice, fixed, backend="taichi", sweeps=1):
+    """The preconditioner of a name (solver.preconditioner), built for A.
+
+    Parameters
+    ----------
+    name : str
+        "diagonal", "line", "direct", "multigrid" or "auto" (direct on the ring lattice on
+        the CPU, else multigrid).
+    A : scipy.sparse matrix
+        (n_dofs, n_dofs) SPD stiffness with the Dirichlet rows applied.
+    lattice : Lattice or RingLattice
+        The mesh (node shape and coordinates in m).
+    fixed : numpy.ndarray of bool
+        Fixed dofs.
+    backend : str
+        Multigrid backend: "taichi" (Taichi kernels) or "host" (numpy).
+    sweeps : int
+        Smoothing sweeps per multigrid level.
+
+    Returns
+    -------
+    Diagonal, ZLine, Direct or Multigrid
+        The preconditioner (its apply(R) acts on (n_dofs, m) blocks).
+
+    Raises
+    ------
+    ValueError
+        For an unknown name.
+    """
     if name == "diagonal":
         return Diagonal(A)
     if name == "line":
@@ -497,7 +525,24 @@ def build(name, A, lattice, fixed, backend="taichi", sweeps=1):
 
 def lanczos_extremes(A, M, b, iters=30):
     """Extreme eigenvalues of M^-1 A from the Lanczos tridiagonal of preconditioned CG on
-    A x = b (b: (n, m) -> one estimate per column)."""
+    A x = b (b: (n, m) -> one estimate per column).
+
+    Parameters
+    ----------
+    A : sparse matrix or linear operator
+        (n, n) SPD matrix (supports A @ x on (n, m) blocks).
+    M : preconditioner
+        Any object with apply(R) on (n, m) blocks.
+    b : numpy.ndarray
+        (n, m) right-hand sides, one estimate per column.
+    iters : int
+        Most CG iterations.
+
+    Returns
+    -------
+    lo, hi : numpy.ndarray
+        (m,) smallest and largest Ritz values of M^-1 A.
+    """
     m = b.shape[1]
     x = np.zeros_like(b)
     r = b.copy()

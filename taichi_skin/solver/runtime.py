@@ -12,7 +12,24 @@ PRECISIONS = ("f64", "f32")
 
 
 def init(arch: str = "cpu", precision: str = "f64", threads: int | None = None):
-    """Initialise Taichi (first call only). Returns (ti, real dtype)."""
+    """Initialise Taichi (first call only). Returns (ti, real dtype).
+
+    Parameters
+    ----------
+    arch : {"cpu", "cuda", "vulkan", "auto"}
+        Taichi backend ("auto": any GPU).
+    precision : {"f64", "f32"}
+        Default float type of the fields.
+    threads : int or None
+        CPU threads; None: $TAICHI_SKIN_THREADS, else every core.
+
+    Returns
+    -------
+    ti : module
+        The taichi module.
+    real : taichi dtype
+        ti.f64 or ti.f32; the first call's when a later one asks for another.
+    """
     import taichi as ti
     if arch not in ARCHS:
         raise ValueError(f"solver.arch: unknown arch {arch!r}; allowed: {', '.join(ARCHS)}")

@@ -15,12 +15,42 @@ from ..zener import step_factors
 
 def element_gradients(lattice):
     """grad_X N of the element rows at the Gauss points (n_cells, n_gp, 8, 3) and the
-    integration weights (n_cells, n_gp): the lattice's own (hexahedron or ring cell)."""
+    integration weights (n_cells, n_gp): the lattice's own (hexahedron or ring cell).
+
+    Parameters
+    ----------
+    lattice : Lattice or RingLattice
+        The mesh (coordinates in m).
+
+    Returns
+    -------
+    G : numpy.ndarray
+        (n_cells, n_gp, 8, 3) shape-function gradients (1/m).
+    detJ : numpy.ndarray
+        (n_cells, n_gp) integration weights (m^3; per radian on the ring lattice).
+    """
     return lattice.element_gradients()
 
 
 def effective_moduli(G_inf, K_inf, G1, K1, tau_d, tau_v, dt):
-    """Per-layer moduli of one implicit step of the exponential integrator (docs/physics.md 5)."""
+    """Per-layer moduli of one implicit step of the exponential integrator (docs/physics.md 5).
+
+    Parameters
+    ----------
+    G_inf, K_inf : array_like
+        Shear and bulk moduli of the elastic branch per layer (Pa).
+    G1, K1 : array_like
+        Shear and bulk moduli of the Maxwell branch per layer (Pa).
+    tau_d, tau_v : array_like
+        Deviatoric and volumetric relaxation times per layer (s); inf: no relaxation.
+    dt : float
+        Step size (s).
+
+    Returns
+    -------
+    G, K : numpy.ndarray
+        Effective shear and bulk moduli per layer (Pa).
+    """
     def g(tau):
         return step_factors(dt, tau)[1]
     return np.asarray(G_inf) + np.asarray(G1) * g(tau_d), \
@@ -44,7 +74,30 @@ def assemble(lattice, G_cell, K_cell, cache=None, u=None, S_cell=None, chunk=204
     delta E = sym(F^T grad delta u), plus the initial-stress part grad N_a . S grad N_b with
     the cell 2nd Piola-Kirchhoff stress S_cell (n_cells, 3, 3). It matters here: the
     stretched stratum corneum is a membrane whose stiffness comes from its tension.
-    Cells go in chunks so that the per-cell temporaries stay in cache."""
+    Cells go in chunks so that the per-cell temporaries stay in cache.
+
+    Parameters
+    ----------
+    lattice : Lattice or RingLattice
+        The mesh (coordinates in m).
+    G_cell, K_cell : numpy.ndarray
+        (n_cells,) effective shear and bulk moduli (Pa).
+    cache : dict or None
+        Geometry and CSR pattern kept between calls on the same lattice; None: a new one.
+    u : numpy.ndarray or None
+        (n_nodes, 3) displacement (m) to linearise at; None: u = 0.
+    S_cell : numpy.ndarray or None
+        (n_cells, 3, 3) 2nd Piola-Kirchhoff stress (Pa) of the initial-stress part; None: none.
+    chunk : int
+        Cells per chunk of the numpy path.
+
+    Returns
+    -------
+    K : scipy.sparse.csr_matrix
+        (n_dofs, n_dofs) tangent (N/m).
+    cache : dict
+        The cache, filled.
+    """
     cache = {} if cache is None else cache
     G, detJ = _geometry(lattice, cache)
     C = G.shape[0]
@@ -123,7 +176,24 @@ def _element_tangents(G, detJ, G_cell, K_cell, ue, S_cell):
 
 
 def second_piola(lattice, u, cauchy6, cache):
-    """Tensile part of the cell 2nd Piola-Kirchhoff stress S = J F^-1 sigma F^-T."""
+    """Tensile part of the cell 2nd Piola-Kirchhoff stress S = J F^-1 sigma F^-T.
+
+    Parameters
+    ----------
+    lattice : Lattice or RingLattice
+        The mesh (coordinates in m).
+    u : numpy.ndarray
+        (n_nodes, 3) displacement (m).
+    cauchy6 : numpy.ndarray
+        (n_cells, 6) Cauchy stress in Voigt order xx, yy, zz, yz, xz, xy (Pa).
+    cache : dict
+        The assembly cache (not used here).
+
+    Returns
+    -------
+    numpy.ndarray
+        (n_cells, 3, 3) S with its negative eigenvalues set to 0 (Pa).
+    """
     Gc = lattice.element_gradients(centre=True)                     # (C, 8, 3)
     F = np.eye(3) + np.einsum("cai,caj->cij", lattice.element_displacements(u), Gc)
     s = cauchy6
@@ -139,7 +209,20 @@ def second_piola(lattice, u, cauchy6, cache):
 
 
 def apply_dirichlet(K, fixed):
-    """Zero rows and columns of fixed dofs, unit diagonal (homogeneous Dirichlet)."""
+    """Zero rows and columns of fixed dofs, unit diagonal (homogeneous Dirichlet).
+
+    Parameters
+    ----------
+    K : scipy.sparse matrix
+        (n_dofs, n_dofs) stiffness.
+    fixed : numpy.ndarray of bool
+        Fixed dofs, any shape with n_dofs entries.
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        The constrained matrix.
+    """
     free = (~fixed.ravel()).astype(float)
     D = sp.diags(free)
     return (D @ K @ D + sp.diags(1.0 - free)).tocsr()
