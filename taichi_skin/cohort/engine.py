@@ -42,7 +42,19 @@ class EngineOptions:
 
 def worker_setup(arch: str = "cpu", precision: str = "f64"):
     """Once per worker process (later calls do nothing): Taichi on one CPU thread, numpy's
-    BLAS on one thread, the package's messages at warnings only."""
+    BLAS on one thread, the package's messages at warnings only.
+
+    Parameters
+    ----------
+    arch : str
+        Taichi arch of the worker ("cpu", "cuda", ...).
+    precision : str
+        "f64" or "f32".
+
+    Returns
+    -------
+    None
+    """
     from .. import log
     from ..solver import runtime
     if runtime.info():
@@ -58,7 +70,22 @@ def worker_setup(arch: str = "cpu", precision: str = "f64"):
 
 
 def row_task(job: RowJob, arch: str, precision: str) -> RowOutcome:
-    """A worker's task: set the worker up (once), then run the row."""
+    """A worker's task: set the worker up (once), then run the row.
+
+    Parameters
+    ----------
+    job : RowJob
+        The row to run.
+    arch : str
+        Taichi arch of the worker.
+    precision : str
+        "f64" or "f32".
+
+    Returns
+    -------
+    RowOutcome
+        The row's record and files.
+    """
     worker_setup(arch, precision)
     return run_job(job)
 

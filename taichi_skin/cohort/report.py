@@ -42,7 +42,19 @@ def _ok(records):
 
 def paper_values(parameter: str) -> dict:
     """{"young": {set: value}, "elderly": {...}} of a fitted parameter name in Table 1's
-    trial sets ({} when the sets do not hold it: jet and effect parameters)."""
+    trial sets ({} when the sets do not hold it: jet and effect parameters).
+
+    Parameters
+    ----------
+    parameter : str
+        A fitted parameter name ("all.E1_MPa", "HY.E_inf_MPa", ...).
+
+    Returns
+    -------
+    dict
+        Subject -> {trial set: value} in the parameter's unit; {} when the paper's targets
+        are not found.
+    """
     from ..paper import paper_sets
     head, _, key = parameter.partition(".")
     out = {}
@@ -122,7 +134,20 @@ def _plot_misfit(path: Path, records, manifest) -> Path:
 
 
 def effect_counts(records, manifest) -> dict:
-    """{group label: {effect or diagnosis code: rows}} of the diagnosed rows."""
+    """{group label: {effect or diagnosis code: rows}} of the diagnosed rows.
+
+    Parameters
+    ----------
+    records : list of RowRecord
+        The cohort's rows; only ok rows with a diagnosis count.
+    manifest : Manifest
+        Its group columns make the labels.
+
+    Returns
+    -------
+    dict of str to dict of str to int
+        Group label -> {effect name, or the diagnosis code when none: rows}.
+    """
     out: dict[str, dict[str, int]] = {}
     for r in _ok(records):
         d = r.summary.diagnosis

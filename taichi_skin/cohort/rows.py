@@ -51,7 +51,18 @@ class RowOutcome:
 
 
 def one_line(exc: BaseException) -> str:
-    """An exception as one line: its message (or its type when it has none)."""
+    """An exception as one line: its message (or its type when it has none).
+
+    Parameters
+    ----------
+    exc : BaseException
+        The exception.
+
+    Returns
+    -------
+    str
+        Its message with whitespace collapsed, or its type's name.
+    """
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
 
@@ -88,7 +99,26 @@ def row_key(spec: RowSpec, scene_text: str) -> str:
 
 def failed_record(spec: RowSpec, key: str, message: str, worker: str = "",
                   wall_s: float = 0.0) -> RowRecord:
-    """The record of a row that failed, with its one-line message."""
+    """The record of a row that failed, with its one-line message.
+
+    Parameters
+    ----------
+    spec : RowSpec
+        The row.
+    key : str
+        Its content hash (row_key).
+    message : str
+        Why it failed, one line.
+    worker : str
+        The worker that ran it ("" when it did not run).
+    wall_s : float
+        Time spent on it (s).
+
+    Returns
+    -------
+    RowRecord
+        Status ROW_FAILED, no summary.
+    """
     return RowRecord(row_id=spec.row_id, subject=spec.subject, groups=dict(spec.groups),
                      key=key, status=ROW_FAILED, message=message, tasks=spec.tasks,
                      data=tuple(Path(p).stem for p in spec.data), summary=None,
@@ -96,7 +126,19 @@ def failed_record(spec: RowSpec, key: str, message: str, worker: str = "",
 
 
 def read_row(rows_dir: Path, row_id: str) -> RowRecord | None:
-    """The row.json of a row folder, or None (no folder, or one from an older format)."""
+    """The row.json of a row folder, or None (no folder, or one from an older format).
+
+    Parameters
+    ----------
+    rows_dir : Path
+        The cohort's rows/ folder.
+    row_id : str
+        The row's id (its folder's name).
+
+    Returns
+    -------
+    RowRecord or None
+    """
     p = Path(rows_dir) / row_id / ROW_FILE
     if not p.is_file():
         return None
@@ -108,7 +150,22 @@ def read_row(rows_dir: Path, row_id: str) -> RowRecord | None:
 
 def plan_row(spec: RowSpec, rows_dir: Path, redo: bool = False) -> RowJob | RowRecord:
     """A row's job, or its record when it needs none: done with the same key (kept as it is,
-    unless `redo`) or failed already (its scene or a data file cannot be read)."""
+    unless `redo`) or failed already (its scene or a data file cannot be read).
+
+    Parameters
+    ----------
+    spec : RowSpec
+        The row.
+    rows_dir : Path
+        The cohort's rows/ folder, where a done row's record is looked for.
+    redo : bool
+        Run the row again even when it is done with the same key.
+
+    Returns
+    -------
+    RowJob or RowRecord
+        The job to run, or the kept or failed record.
+    """
     from ..forward import as_measurements
     from ..scene import load_scene
     from ..scene_toml import scene_to_toml
@@ -224,5 +281,15 @@ def write_row(rows_dir: Path, outcome: RowOutcome) -> Path:
 
 
 def clear_partial(rows_dir: Path):
-    """Remove what interrupted writes left in rows/.partial/."""
+    """Remove what interrupted writes left in rows/.partial/.
+
+    Parameters
+    ----------
+    rows_dir : Path
+        The cohort's rows/ folder.
+
+    Returns
+    -------
+    None
+    """
     shutil.rmtree(Path(rows_dir) / PARTIAL, ignore_errors=True)

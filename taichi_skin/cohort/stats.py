@@ -35,12 +35,40 @@ class GroupDifference:
 
 
 def levels(records: list[RowRecord], column: str) -> list[str]:
-    """The labels of a group column, in the order they first appear."""
+    """The labels of a group column, in the order they first appear.
+
+    Parameters
+    ----------
+    records : list of RowRecord
+        The cohort's rows.
+    column : str
+        A group column of the manifest.
+
+    Returns
+    -------
+    list of str
+        The labels ("" for a row without the column).
+    """
     return list(dict.fromkeys(r.groups.get(column, "") for r in records))
 
 
 def values_by_level(records: list[RowRecord], parameter: str, column: str) -> dict:
-    """{label: [fitted value of each ok row that has the parameter]}."""
+    """{label: [fitted value of each ok row that has the parameter]}.
+
+    Parameters
+    ----------
+    records : list of RowRecord
+        The cohort's rows; failed rows and non-finite values are left out.
+    parameter : str
+        A fitted parameter name.
+    column : str
+        A group column of the manifest.
+
+    Returns
+    -------
+    dict of str to list of float
+        Label -> fitted values (the parameter's unit); every label of `column` is a key.
+    """
     out: dict[str, list[float]] = {lv: [] for lv in levels(records, column)}
     for r in records:
         if r.status != ROW_OK or r.summary is None:
@@ -53,7 +81,21 @@ def values_by_level(records: list[RowRecord], parameter: str, column: str) -> di
 
 def difference(a, b, parameter="", column="", level_a="", level_b="") -> GroupDifference:
     """b - a: Welch interval and test, Mann-Whitney U (two-sided); NaN where a group has fewer
-    than two values."""
+    than two values.
+
+    Parameters
+    ----------
+    a, b : array_like
+        The values of the two groups (the parameter's unit).
+    parameter, column, level_a, level_b : str
+        Labels carried into the result.
+
+    Returns
+    -------
+    GroupDifference
+        Means, b - a with its interval at LEVEL, Welch and Mann-Whitney p-values, and whether
+        a group is under SMALL_GROUP.
+    """
     from scipy import stats
     a, b = np.asarray(a, float), np.asarray(b, float)
     ma = float(a.mean()) if a.size else math.nan

@@ -21,7 +21,17 @@ from .results import RowRecord
 
 
 def parameter_names(records: list[RowRecord]) -> list[str]:
-    """The fitted parameters of the cohort, in the order they first appear."""
+    """The fitted parameters of the cohort, in the order they first appear.
+
+    Parameters
+    ----------
+    records : list of RowRecord
+        The cohort's rows (those with a summary).
+
+    Returns
+    -------
+    list of str
+    """
     names: dict[str, None] = {}
     for r in records:
         if r.summary:
@@ -71,7 +81,19 @@ def _lines(rec: RowRecord, groups, params) -> list[dict]:
 
 
 def columns(manifest: Manifest, params: list[str]) -> list[str]:
-    """The header of cohort.csv."""
+    """The header of cohort.csv.
+
+    Parameters
+    ----------
+    manifest : Manifest
+        Its group columns follow subject.
+    params : list of str
+        The fitted parameters, each with its se_ column.
+
+    Returns
+    -------
+    list of str
+    """
     return (["row_id", "subject", *manifest.group_columns, "measurement", "status", "message",
              "tasks"] + [c for p in params for c in (p, f"se_{p}")]
             + ["rmse_um", "noise_um", "rmse_over_noise", "e_rel", "verdict", "compare_rmse_um",

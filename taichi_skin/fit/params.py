@@ -141,7 +141,20 @@ def resolve_free(scene: Scene, name: str) -> FreeParam:
 
 
 def overrides_of(params: list[FreeParam], values) -> dict[str, float]:
-    """The scene overrides {key: value} that set each parameter's keys to its value."""
+    """The scene overrides {key: value} that set each parameter's keys to its value.
+
+    Parameters
+    ----------
+    params : list of FreeParam
+        The free parameters.
+    values : sequence of float
+        One value per parameter, in the unit of its scene keys.
+
+    Returns
+    -------
+    dict of str to float
+        Dotted scene key -> value.
+    """
     return {k: float(v) for p, v in zip(params, values) for k in p.keys}
 
 
