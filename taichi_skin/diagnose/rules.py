@@ -33,7 +33,18 @@ INSEPARABLE_RMSE_RATIO = 1.2     # neither reaches the noise: a rival this near 
 def rank_untrustworthy(row) -> bool:
     """A linear rank that says little: the estimate extrapolates a strongly nonlinear
     fingerprint far beyond its levels (a pre-tension of 18 kPa seen through columns of
-    1.25-5 kPa explained 4 % where its refit may explain all)."""
+    1.25-5 kPa explained 4 % where its refit may explain all).
+
+    Parameters
+    ----------
+    row : RankEntry
+        A ranked candidate (reads level_of_estimate and the eta of its nonlinearity).
+
+    Returns
+    -------
+    bool
+        True when level_of_estimate > EXTRAPOLATED_LEVEL and the largest eta > NONLINEAR_ETA.
+    """
     eta = max((x["eta"] for x in row.nonlinearity), default=0.0)
     return (row.level_of_estimate > EXTRAPOLATED_LEVEL
             and eta > NONLINEAR_ETA)
@@ -43,7 +54,22 @@ def chosen(ana, top, kinds=None) -> list:
     """The candidates to confirm: the top ones by explained fraction; and, when even the
     first explains less than WEAK_FIRST of the residual (the ranking has not found its
     cause), up to EXTRA_REFITS more whose linear rank is untrustworthy (rank_untrustworthy).
-    kinds: these candidates instead (in ranked order)."""
+    kinds: these candidates instead (in ranked order).
+
+    Parameters
+    ----------
+    ana : Analysis
+        The analysis; its ranking (ok, kind, explained) is read.
+    top : int
+        How many of the top candidates (at least 1).
+    kinds : collection of str or None
+        Confirm these candidate kinds instead (in ranked order).
+
+    Returns
+    -------
+    list of RankEntry
+        The candidates to confirm, in ranked order.
+    """
     ok = [r for r in ana.ranking if r.ok]
     if kinds:
         return [r for r in ok if r.kind in kinds]
@@ -55,13 +81,41 @@ def chosen(ana, top, kinds=None) -> list:
 
 def near_floor(rmse_lin_m: float, floor_m: float) -> bool:
     """The residual is within FLOOR_FACTOR of the numerical floor: the floor's curves must
-    be tried on it before a missing-physics verdict."""
+    be tried on it before a missing-physics verdict.
+
+    Parameters
+    ----------
+    rmse_lin_m : float
+        RMS of the residual after the linearised base refit (m).
+    floor_m : float
+        The numerical floor (m).
+
+    Returns
+    -------
+    bool
+        True when rmse_lin_m < FLOOR_FACTOR x floor_m.
+    """
     return rmse_lin_m < FLOOR_FACTOR * floor_m
 
 
 def ar1_consistent(phi: float, whitened_verdict: str, s1_ratio: float) -> bool:
     """A residual is AR(1) noise when 0 < phi <= PHI_MAX, its prewhitened residual passes the
-    structure test and its second differences are within S1_BAND of AR(1)'s."""
+    structure test and its second differences are within S1_BAND of AR(1)'s.
+
+    Parameters
+    ----------
+    phi : float
+        The residual's AR(1) coefficient.
+    whitened_verdict : str
+        The structure test's verdict on the prewhitened residual.
+    s1_ratio : float
+        RMS of its second differences over AR(1)'s prediction.
+
+    Returns
+    -------
+    bool
+        True when all three hold.
+    """
     return (0.0 < phi <= PHI_MAX and whitened_verdict == "consistent with noise"
             and 1.0 / S1_BAND <= s1_ratio <= S1_BAND)
 
@@ -73,19 +127,53 @@ def _or_inf(x) -> float:
 
 
 def usable(entries) -> list:
-    """Confirmations that ran ("ok") with a finite RMSE."""
+    """Confirmations that ran ("ok") with a finite RMSE.
+
+    Parameters
+    ----------
+    entries : list of Confirmation
+        The confirmations (reads ok and rmse_m).
+
+    Returns
+    -------
+    list of Confirmation
+        Those that ran with a finite RMSE, in order.
+    """
     return [e for e in entries if e.ok and math.isfinite(e.rmse_m)]
 
 
 def bic_best(entries):
     """The entry with the lowest Delta BIC among usable confirmations that gained (None if
-    none; linear ones never carry no_gain)."""
+    none; linear ones never carry no_gain).
+
+    Parameters
+    ----------
+    entries : list of Confirmation
+        The confirmations (reads ok, rmse_m, no_gain, delta_bic).
+
+    Returns
+    -------
+    Confirmation or None
+    """
     ok = [e for e in usable(entries) if not e.no_gain]
     return min(ok, key=lambda e: e.delta_bic) if ok else None
 
 
 def reaches(e, noise) -> bool:
-    """A confirmation entry whose refit explains the data to the noise (NOISE_REACHED)."""
+    """A confirmation entry whose refit explains the data to the noise (NOISE_REACHED).
+
+    Parameters
+    ----------
+    e : Confirmation
+        The entry (reads ok, no_gain, rmse_m in m).
+    noise : float
+        The white-noise level (m).
+
+    Returns
+    -------
+    bool
+        True when it ran, gained, and rmse_m <= NOISE_REACHED x noise.
+    """
     return (e.ok and not e.no_gain
             and e.rmse_m <= NOISE_REACHED * noise)
 
@@ -93,7 +181,21 @@ def reaches(e, noise) -> bool:
 def rival_chi2(entries, noise):
     """The lowest chi2 among refits that reached the noise (None if none did): a refit that
     cannot come near it is stopped (fit's rival_chi2), since the BIC decision between the
-    two is already taken by a wide margin (docs/effects.md, "Confirmation")."""
+    two is already taken by a wide margin (docs/effects.md, "Confirmation").
+
+    Parameters
+    ----------
+    entries : list of Confirmation
+        The confirmations (reads ok, no_gain, rmse_m in m, delta_bic, kind).
+    noise : float
+        The white-noise level (m).
+        The chi2 of each entry is read too.
+
+    Returns
+    -------
+    float or None
+        The lowest chi2 of the entries that reach the noise.
+    """
     chis = [e.chi2 for e in entries if reaches(e, noise)]
     return min(chis) if chis else None
 
@@ -103,7 +205,21 @@ def close_rivals(entries, noise) -> list:
     the noise: their own refit may reach the noise too. So may one whose ranking predicted
     that close but whose linear estimate could not be evaluated (out of range: a large,
     nonlinear effect) or evaluated far worse than predicted: the linearisation failed there,
-    so only a refit can tell."""
+    so only a refit can tell.
+
+    Parameters
+    ----------
+    entries : list of Confirmation
+        The confirmations (reads ok, no_gain, rmse_m in m, delta_bic, kind).
+    noise : float
+        The white-noise level (m).
+        rmse_pred_m (m, the ranking's prediction) is read too.
+
+    Returns
+    -------
+    list of Confirmation
+        The close rivals of bic_best(entries), in order.
+    """
     ok = usable(entries)
     win = bic_best(entries)
     return [e for e in entries if e.kind != win.kind
@@ -114,7 +230,20 @@ def close_rivals(entries, noise) -> list:
 def linear_decisive(entries, noise) -> bool:
     """The linearised confirmations settle the question when the one with the lowest BIC
     reaches the noise and no rival comes close to it: the data are explained, a refit could
-    only confirm it."""
+    only confirm it.
+
+    Parameters
+    ----------
+    entries : list of Confirmation
+        The confirmations (reads ok, no_gain, rmse_m in m, delta_bic, kind).
+    noise : float
+        The white-noise level (m).
+
+    Returns
+    -------
+    bool
+        True when bic_best reaches NOISE_REACHED x noise and close_rivals is empty.
+    """
     win = bic_best(entries)
     if win is None:
         return False
@@ -123,7 +252,20 @@ def linear_decisive(entries, noise) -> bool:
 
 def refit_kinds(entries, noise) -> list:
     """What auto mode refits when the linear answer is not decisive: every entry when no
-    linear estimate reaches the noise, else the winner and its close rivals."""
+    linear estimate reaches the noise, else the winner and its close rivals.
+
+    Parameters
+    ----------
+    entries : list of Confirmation
+        The confirmations (reads ok, no_gain, rmse_m in m, delta_bic, kind).
+    noise : float
+        The white-noise level (m).
+
+    Returns
+    -------
+    list of str
+        The candidate kinds to refit, the winner first where there is one.
+    """
     win = bic_best(entries)
     if win is not None and win.rmse_m <= NOISE_REACHED * noise:
         return [win.kind] + [e.kind for e in close_rivals(entries, noise)]
@@ -133,7 +275,21 @@ def refit_kinds(entries, noise) -> list:
 def needs_second_start(e, any_reached: bool, noise) -> bool:
     """A refit is run once more from its other start where it failed or ended above the
     base (no_gain), and, while no candidate has reached the noise (`any_reached`), where it
-    fell short of it (a local minimum may hide the effect that explains the data)."""
+    fell short of it (a local minimum may hide the effect that explains the data).
+
+    Parameters
+    ----------
+    e : Confirmation
+        The refit (reads ok, no_gain, rmse_m).
+    any_reached : bool
+        Whether some candidate's refit has reached the noise.
+    noise : float
+        The white-noise level (m).
+
+    Returns
+    -------
+    bool
+    """
     return not e.ok or bool(e.no_gain) or not (
         any_reached or reaches(e, noise))
 
@@ -141,35 +297,101 @@ def needs_second_start(e, any_reached: bool, noise) -> bool:
 def should_profile(row, e, entries, rival, rival_factor) -> bool:
     """A candidate whose linear rank is untrustworthy and whose refit is not the BIC best is
     profiled along its size; not where another refit reached the noise (chi2 `rival`) and
-    this one ended beyond rival_factor x it: at its best it could tie, not replace it."""
+    this one ended beyond rival_factor x it: at its best it could tie, not replace it.
+
+    Parameters
+    ----------
+    row : RankEntry
+        The candidate's ranking entry (rank_untrustworthy is read).
+    e : Confirmation
+        Its refit (reads chi2).
+    entries : list of Confirmation
+        All the refits (for bic_best).
+    rival : float or None
+        The lowest chi2 of a refit that reached the noise (rival_chi2).
+    rival_factor : float
+        How far above `rival` a chi2 may end and still be profiled.
+
+    Returns
+    -------
+    bool
+    """
     return (rank_untrustworthy(row) and e is not bic_best(entries) and not (
         rival is not None and _or_inf(e.chi2) > rival_factor * rival))
 
 
 def profile_replaces(alt, e) -> bool:
     """A profiled refit `alt` replaces the entry `e` when it ran, and `e` failed, gained
-    nothing, or ended at a higher chi2."""
+    nothing, or ended at a higher chi2.
+
+    Parameters
+    ----------
+    alt : Confirmation or None
+        The profiled refit (reads ok, chi2).
+    e : Confirmation
+        The entry it may replace (reads ok, no_gain, chi2).
+
+    Returns
+    -------
+    bool
+    """
     return (alt is not None and alt.ok
             and (not e.ok or e.no_gain or alt.chi2 < e.chi2))
 
 
 def untie_replaces(alt, e) -> bool:
     """An untied refit `alt` replaces the tied entry `e` when it ran and gained, and `e`
-    failed or ended at a higher chi2."""
+    failed or ended at a higher chi2.
+
+    Parameters
+    ----------
+    alt : Confirmation
+        The untied refit (reads ok, no_gain, chi2).
+    e : Confirmation
+        The tied entry (reads ok, chi2).
+
+    Returns
+    -------
+    bool
+    """
     return (alt.ok and not alt.no_gain
             and (not e.ok or alt.chi2 < e.chi2))
 
 
 def should_untie(e, entries) -> bool:
     """A tied refit (its column moved several amplitudes together) that is not the BIC best:
-    the data may want them unequal, which only an untied refit can reach."""
+    the data may want them unequal, which only an untied refit can reach.
+
+    Parameters
+    ----------
+    e : Confirmation
+        The refit (reads tied).
+    entries : list of Confirmation
+        All the refits (for bic_best).
+
+    Returns
+    -------
+    bool
+    """
     return bool(e.tied) and e is not bic_best(entries)
 
 
 def unsettled(e, entries) -> bool:
     """A refit that hit its evaluation limit (fit status 0) behind the best of `entries`
     whose Gauss-Newton forecast (FitResult.chi2_forecast, in BIC) comes within
-    BIC_DECISIVE of that best: the comparison is not decided yet."""
+    BIC_DECISIVE of that best: the comparison is not decided yet.
+
+    Parameters
+    ----------
+    e : Confirmation
+        The refit (reads ok, no_gain, chi2, delta_bic and fit: its status and chi2_forecast).
+    entries : list of Confirmation
+        All the refits; the others that ran and gained give the best delta_bic.
+
+    Returns
+    -------
+    bool
+    """
     fr = e.fit
     if not e.ok or e.no_gain or fr is None or fr.status != 0:
         return False
@@ -190,7 +412,26 @@ def inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED,
     winner's is as plausible. When it does, a rival that reaches the noise as well with a
     BIC within BIC_DECISIVE of the winner's explains the data as well. A rival whose refit
     is still unsettled (at its evaluation limit twice, forecast within reach) is not
-    rejected either."""
+    rejected either.
+
+    Parameters
+    ----------
+    win : Confirmation
+        The winner (reads kind, rmse_m, delta_bic).
+    confirmed : list of Confirmation
+        The confirmed candidates (reads kind, rmse_m, delta_bic, unsettled).
+    noise : float
+        The noise the winner is judged against (m).
+    noise_factor : float
+        A refit with RMSE <= noise_factor x noise reaches the noise.
+    rmse_ratio : float
+        A rival this near the winner's RMSE is as plausible when neither reaches the noise.
+
+    Returns
+    -------
+    list of Confirmation
+        The rivals not rejected, in order.
+    """
     rivals = [cf for cf in confirmed if cf is not win and cf.kind != win.kind]
     if win.rmse_m <= noise_factor * noise:
         return [cf for cf in rivals if (cf.rmse_m <= noise_factor * noise
@@ -203,14 +444,37 @@ def screened_out(code: str, ana) -> bool:
     """An "unexplained" linear verdict (`code`) that the confirmation must still test: a
     misfit well above the noise (RMSE > CLOSE_FACTOR x noise) with candidates that change
     the model. Linear fingerprints, built at sizes up to `typical`, can underrate an effect
-    much larger than that; a refit does not."""
+    much larger than that; a refit does not.
+
+    Parameters
+    ----------
+    code : str
+        The linear verdict code.
+    ana : Analysis
+        The analysis (reads ranking, rmse_lin_m and noise_m, in m).
+
+    Returns
+    -------
+    bool
+    """
     ranked = [r for r in ana.ranking if r.ok]
     return (code == "unexplained" and bool(ranked)
             and ana.rmse_lin_m > CLOSE_FACTOR * ana.noise_m)
 
 
 def pair_short(results) -> bool:
-    """Two rounds named two effects and the pair's refit still falls short of the noise."""
+    """Two rounds named two effects and the pair's refit still falls short of the noise.
+
+    Parameters
+    ----------
+    results : list of DiagnoseResult
+        The rounds' diagnoses (reads code, scene_with_winner, the last ladder RMSE in m and
+        analysis.noise_m).
+
+    Returns
+    -------
+    bool
+    """
     if len(results) != 2 or any(r.code != "missing_physics" or r.scene_with_winner is None
                                 for r in results):
         return False
@@ -219,7 +483,22 @@ def pair_short(results) -> bool:
 
 def revision_replaces(first, second, revised) -> bool:
     """A stepwise revision's diagnosis `revised` (round 2's effect alone in the model)
-    replaces round 1's effect when it names another one and the new pair ends lower."""
+    replaces round 1's effect when it names another one and the new pair ends lower.
+
+    Parameters
+    ----------
+    first : DiagnoseResult
+        Round 1's diagnosis (reads winner).
+    second : DiagnoseResult
+        Round 2's diagnosis, the pair (reads the last ladder RMSE, m).
+    revised : DiagnoseResult
+        Round 2's effect alone in the model (reads code, winner, scene_with_winner, the last
+        ladder RMSE).
+
+    Returns
+    -------
+    bool
+    """
     before, after = second.ladder[-1][1], revised.ladder[-1][1]
     return not (revised.code != "missing_physics" or revised.winner in (None, first.winner)
                 or revised.scene_with_winner is None or not after < before)
