@@ -50,28 +50,81 @@ def _first_line(cls) -> str:
 
 def level_value(p: Param, s: float) -> float:
     """A parameter a fraction s of the way from off to typical (geometric for log params
-    whose off value is positive, e.g. a ratio with off = 1)."""
+    whose off value is positive, e.g. a ratio with off = 1).
+
+    Parameters
+    ----------
+    p : Param
+        The effect parameter (reads off, typical, log and its bounds; in its own unit).
+    s : float
+        The fraction of the way (0: off, 1: typical).
+
+    Returns
+    -------
+    float
+        The parameter's value (its unit).
+    """
     if p.log and p.off > 0 and p.typical > 0:
         return p.off * (p.typical / p.off) ** s
     return p.off + s * (p.typical - p.off)
 
 
 def level_of(p: Param, v: float) -> float:
-    """The inverse of level_value: the fraction s of the way from off to typical at v."""
+    """The inverse of level_value: the fraction s of the way from off to typical at v.
+
+    Parameters
+    ----------
+    p : Param
+        The effect parameter (reads off, typical, log and its bounds; in its own unit).
+    v : float
+        A value of the parameter (its unit).
+
+    Returns
+    -------
+    float
+        The fraction s (inf for a non-positive v of a log parameter).
+    """
     if p.log and p.off > 0 and p.typical > 0:
         return math.log(v / p.off) / math.log(p.typical / p.off) if v > 0 else math.inf
     return (v - p.off) / (p.typical - p.off)
 
 
 def from_coefficient(p: Param, level_value: float, c: float) -> float:
-    """Linear estimate: the column at level_value, scaled by c."""
+    """Linear estimate: the column at level_value, scaled by c.
+
+    Parameters
+    ----------
+    p : Param
+        The effect parameter (reads off, typical, log and its bounds; in its own unit).
+    level_value : float
+        The parameter's value at the column's level (its unit).
+    c : float
+        The column's coefficient in the linear fit.
+
+    Returns
+    -------
+    float
+        The estimated value (its unit): geometric in c for a log parameter with off > 0.
+    """
     if p.log and p.off > 0 and level_value > 0:
         return p.off * (level_value / p.off) ** c
     return p.off + c * (level_value - p.off)
 
 
 def one_sided(p: Param, level_value: float) -> bool:
-    """True when the parameter cannot cross its off value (c >= 0)."""
+    """True when the parameter cannot cross its off value (c >= 0).
+
+    Parameters
+    ----------
+    p : Param
+        The effect parameter (reads off, typical, log and its bounds; in its own unit).
+    level_value : float
+        The parameter's value at the column's level (its unit).
+
+    Returns
+    -------
+    bool
+    """
     if level_value >= p.off:
         return p.lower >= p.off
     return p.upper <= p.off
@@ -80,7 +133,17 @@ def one_sided(p: Param, level_value: float) -> bool:
 def two_sided_ratio(p: Param) -> bool:
     """A log parameter whose off value is a positive ratio with room on both sides (the
     volumetric creep's tau_v / tau_d): switched on above or below off, with responses
-    that are not mirror images (a fast volumetric relaxation saturates, a slow one does not)."""
+    that are not mirror images (a fast volumetric relaxation saturates, a slow one does not).
+
+    Parameters
+    ----------
+    p : Param
+        The effect parameter (reads off, typical, log and its bounds; in its own unit).
+
+    Returns
+    -------
+    bool
+    """
     return p.log and p.off > 0 and p.lower < p.off < p.upper and p.typical != p.off
 
 
@@ -217,7 +280,20 @@ def candidates_for_geometry(cands, scene) -> tuple[list, list]:
 
 
 def kind_for_scene(kind: str, base_dir) -> str:
-    """A user effect "file.py:Class" with an absolute path (members lose the scene's folder)."""
+    """A user effect "file.py:Class" with an absolute path (members lose the scene's folder).
+
+    Parameters
+    ----------
+    kind : str
+        An effect kind: a catalogue name, or "file.py:Class".
+    base_dir : str, Path or None
+        The scene's folder, against which a relative file is resolved.
+
+    Returns
+    -------
+    str
+        The kind, with the file made absolute for a user effect.
+    """
     if ":" in kind:
         file, cls = kind.rsplit(":", 1)
         path = Path(file)
@@ -229,12 +305,40 @@ def kind_for_scene(kind: str, base_dir) -> str:
 
 def a_little(p: Param, like: float) -> float:
     """The effect switched on a little (the smallest fingerprint level), on the side of off
-    where `like` lies (a signed parameter estimated below 0 is started below 0)."""
+    where `like` lies (a signed parameter estimated below 0 is started below 0).
+
+    Parameters
+    ----------
+    p : Param
+        The effect parameter (reads off, typical, log and its bounds; in its own unit).
+    like : float
+        An estimate whose sign says on which side to start.
+
+    Returns
+    -------
+    float
+        The starting value (its unit).
+    """
     v = level_value(p, LEVELS[-1])
     return p.off - (v - p.off) if like < 0 <= p.off and not p.log else v
 
 
 def clip_values(c: Candidate, vals: dict) -> dict:
+    """Effect values within their parameters' bounds; a one-sided parameter on the wrong
+    side of its off value is set to off.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params: off, typical, lower, upper).
+    vals : dict of str to float
+        Parameter name -> value (its unit).
+
+    Returns
+    -------
+    dict of str to float
+        The clipped values, same keys.
+    """
     out = {}
     for k, v in vals.items():
         p = c.cls.params[k]

@@ -147,7 +147,25 @@ class Refitter:
 def confirm_fit(fp: Fingerprints, ana, options: DiagnoseOptions, *, kinds=None,
                 on_entry=None) -> list:
     """Mode "fit" of `confirm`: one ensemble solve along each candidate's linearised path
-    (its best point a refit's start), then the refits (`refine_refits`)."""
+    (its best point a refit's start), then the refits (`refine_refits`).
+
+    Parameters
+    ----------
+    fp : Fingerprints
+        The fingerprints (candidates, measurements).
+    ana : Analysis
+        The analysis.
+    options : DiagnoseOptions
+        top and quiet are read.
+    kinds : collection of str or None
+        Confirm these candidates instead of the chosen ones.
+    on_entry : callable or None
+        Called with each confirmation entry as it is made.
+
+    Returns
+    -------
+    list of Confirmation
+    """
     ms = analysed_data(fp, ana)
     cands = {c.kind: c for c in fp.candidates}
     lin = {e.kind: e for e in confirm_linear(fp, [ana], options.top, kinds=kinds,
@@ -226,7 +244,19 @@ def refine_refits(rows, noise, refitter, on_entry=None) -> list:
 
 def analysed_data(fp: Fingerprints, ana) -> list:
     """The measurements the analysis ran on: fp's (times, protocols) with ana's data values
-    (analyse() takes other data on the fingerprints' times: the refits must fit those)."""
+    (analyse() takes other data on the fingerprints' times: the refits must fit those).
+
+    Parameters
+    ----------
+    fp : Fingerprints
+        The fingerprints (reads measurements).
+    ana : Analysis
+        The analysis (reads data_m, deflection per measurement in m).
+
+    Returns
+    -------
+    list of Measurement
+    """
     return [m if np.array_equal(m.deflection_m, d) else
             dataclasses.replace(m, deflection_m=np.asarray(d, float))
             for m, d in zip(fp.measurements, ana.data_m)]
@@ -236,7 +266,22 @@ def path_points(c: Candidate, row, fractions=PATH_FRACTIONS) -> list:
     """Points part of the way along the linearised step (effect amplitudes and the free
     parameters' step scaled by s; shape parameters kept): a strongly nonlinear effect's
     linear estimate overshoots (the fingerprint's slope at a small size overstates what a
-    large one does), and the best of these is where a refit starts."""
+    large one does), and the best of these is where a refit starts.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    row : RankEntry
+        Its ranking entry (reads estimate and dtheta_ln).
+    fractions : sequence of float
+        The fractions s of the way along the step.
+
+    Returns
+    -------
+    list of (dict, list of float)
+        Per fraction: effect values (their units) and the free parameters' step in ln p.
+    """
     out = []
     for f in fractions:
         est = dict(row.estimate)

@@ -16,7 +16,20 @@ TRIALS = (-0.2, -0.15, -0.1, -0.05, 0.05, 0.1, 0.15, 0.2)
 def interchangeable(c: Candidate, Fw) -> list:
     """Amplitude parameters whose own ("alone") columns at one level give the same curves
     (within 1e-3): the data cannot tell them apart, only their pattern (sigma_x and sigma_y
-    seen from the jet axis of a lattice symmetric in x and y)."""
+    seen from the jet axis of a lattice symmetric in x and y).
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    Fw : dict
+        id(column) -> its weighted fingerprint (numpy.ndarray).
+
+    Returns
+    -------
+    list of list of str
+        Pairs of amplitude parameter names.
+    """
     alone = [col for col in c.columns if len(col.amp) == 1 and not col.shape
              and len(c.amp) > 1 and id(col) in Fw]
     out = []
@@ -34,7 +47,22 @@ def estimate(c: Candidate, combo, coef) -> dict:
 
     One column: each amplitude parameter scaled from its level by c, shape values as in the
     column. Two scan points of a shape parameter q: amplitude from c1 + c2, q from the
-    coefficient-weighted geometric mean. Two single-parameter columns: each on its own."""
+    coefficient-weighted geometric mean. Two single-parameter columns: each on its own.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    combo : sequence of Column
+        The chosen columns (one or two).
+    coef : array_like
+        Their coefficients in the linear fit.
+
+    Returns
+    -------
+    dict of str to float
+        Effect parameter values (their units).
+    """
     vals = dict(combo[0].values)
     coef = np.asarray(coef, float)
     qs = set(combo[0].shape) | (set(combo[1].shape) if len(combo) > 1 else set())
@@ -106,7 +134,27 @@ def family_fit(c: Candidate, Fp, rp, Fw=None) -> dict | None:
     columns interpolated in x. Amplitude family (the levels of one parameter a): the model is
     a H(ln a) with H = column / level value interpolated (constant for an effect linear in a,
     so the minimum is then the linear estimate), min over ln a, a factor 4 beyond the
-    levels allowed. Returns the estimate, its chi2 and the parameter, or None."""
+    levels allowed. Returns the estimate, its chi2 and the parameter, or None.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    Fp : dict
+        id(column) -> its projected, weighted fingerprint (numpy.ndarray).
+    rp : numpy.ndarray
+        The projected, weighted residual.
+    Fw : dict or None
+        id(column) -> the weighted fingerprint, not projected; when given, the fitted column
+        and trial points are added.
+
+    Returns
+    -------
+    dict or None
+        estimate, chi2, x (the parameter's value), param, residual, trials (and column_w with
+        `Fw`); None without a family of three or more nodes, or when the amplitude wants to
+        leave the levels.
+    """
     q, nodes = _family(c, Fp)
     if q is None or len(nodes) < 3:
         return None
@@ -171,7 +219,26 @@ def family_fit(c: Candidate, Fp, rp, Fw=None) -> dict | None:
 def estimate_se(c: Candidate, combo, coef, cov_c, est) -> dict:
     """Standard errors of the estimated parameters: the coefficients' covariance propagated
     through estimate (numerical derivative). Parameters the columns do not estimate
-    (a shape at a single scan point) get nan."""
+    (a shape at a single scan point) get nan.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    combo : sequence of Column
+        The chosen columns.
+    coef : array_like
+        Their coefficients.
+    cov_c : numpy.ndarray
+        The coefficients' covariance.
+    est : dict of str to float
+        The estimate at `coef` (estimate()).
+
+    Returns
+    -------
+    dict of str to float
+        Standard error per parameter of `est` (its unit; nan where not estimated).
+    """
     coef = np.asarray(coef, float)
     keys = list(est)
     G = np.zeros((len(keys), coef.size))
@@ -190,7 +257,20 @@ def estimate_se(c: Candidate, combo, coef, cov_c, est) -> dict:
 
 def level_of_estimate(c: Candidate, est) -> float:
     """How far out the linear estimate lies, in units of the typical size (the largest
-    fingerprint level, 1): the largest |s| of its amplitude parameters (level_value's s)."""
+    fingerprint level, 1): the largest |s| of its amplitude parameters (level_value's s).
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    est : dict of str to float
+        The linear estimate (its units).
+
+    Returns
+    -------
+    float
+        The largest |s|, 0 when none is finite.
+    """
     levels = [abs(level_of(c.cls.params[q], est[q])) for q in c.amp
               if math.isfinite(est.get(q, math.nan))
               and c.cls.params[q].typical != c.cls.params[q].off]
@@ -199,7 +279,20 @@ def level_of_estimate(c: Candidate, est) -> float:
 
 
 def nonlinearity(c: Candidate, Fp) -> list:
-    """|F(s1) - (s1/s2) F(s2)| / |F(s1)| between consecutive levels of the joint column."""
+    """|F(s1) - (s1/s2) F(s2)| / |F(s1)| between consecutive levels of the joint column.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    Fp : dict
+        id(column) -> its fingerprint (numpy.ndarray).
+
+    Returns
+    -------
+    list of dict
+        One per pair of consecutive levels: levels (s1, s2) and eta.
+    """
     out = []
     lev = [col for col in c.columns if not col.shape and col.amp == tuple(c.amp)
            and col.status == "ok" and col.level > 0]

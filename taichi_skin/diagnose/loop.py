@@ -84,7 +84,24 @@ def diagnose_loop(scene, measurements, free: list[str], *, rounds=2, fit_base=Tr
 
 def without_effect(scene: Scene, free: list, i: int) -> tuple[Scene, list]:
     """The scene without its effect i, the free names re-indexed (effects.j.q with j > i
-    -> effects.(j-1).q, effect i's own dropped; tied names "a+b" alike)."""
+    -> effects.(j-1).q, effect i's own dropped; tied names "a+b" alike).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (not changed).
+    free : list of str
+        The free parameter names.
+    i : int
+        Index of the effect to drop.
+
+    Returns
+    -------
+    scene : Scene
+        A copy without effect i.
+    free : list of str
+        The re-indexed names.
+    """
     sc = copy.deepcopy(scene)
     del sc.effects[i]
 

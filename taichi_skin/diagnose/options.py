@@ -46,6 +46,18 @@ class DiagnoseOptions:
 
 
 def say(quiet: bool, msg: str) -> None:
-    """A stage line on the log for a long diagnosis (the solves print their own progress)."""
+    """A stage line on the log for a long diagnosis (the solves print their own progress).
+
+    Parameters
+    ----------
+    quiet : bool
+        Say nothing.
+    msg : str
+        The line.
+
+    Returns
+    -------
+    None
+    """
     if not quiet:
         log.info("[%s] %s", time.strftime("%H:%M:%S"), msg)

@@ -117,7 +117,17 @@ def diagnose(scene_fitted, measurements, free: list[str], *,
 
 
 def model_label(scene: Scene) -> str:
-    """The ladder's name of a model: "base" and its effects."""
+    """The ladder's name of a model: "base" and its effects.
+
+    Parameters
+    ----------
+    scene : Scene
+        The model.
+
+    Returns
+    -------
+    str
+    """
     return "base" + "".join(f" + {e.kind}" for e in scene.effects)
 
 

@@ -62,14 +62,41 @@ class RefitContext:
 
 
 def aic_bic(chi2, k, N) -> tuple[float, float]:
-    """AIC = chi2 + 2k and BIC = chi2 + k ln N."""
+    """AIC = chi2 + 2k and BIC = chi2 + k ln N.
+
+    Parameters
+    ----------
+    chi2 : float
+        The fit's chi2.
+    k : int
+        Number of fitted parameters.
+    N : int
+        Number of data points.
+
+    Returns
+    -------
+    aic, bic : float
+    """
     return chi2 + 2 * k, chi2 + k * math.log(N)
 
 
 def effect_free_params(c: Candidate, row) -> list[str]:
     """The effect's parameters the data determine: its amplitudes and (estimated from the
     scan) its shape parameters, those away from their off value (positive ones for log
-    parameters); the rest stay at the estimate."""
+    parameters); the rest stay at the estimate.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    row : RankEntry
+        Its ranking entry (reads estimate).
+
+    Returns
+    -------
+    list of str
+        Effect parameter names, amplitudes first.
+    """
     names = list(c.amp) + list(c.shape)
     return [n for n in names if n in row.estimate and row.estimate[n] != c.cls.params[n].off
             and (row.estimate[n] > 0 or not c.cls.params[n].log)]
@@ -79,12 +106,42 @@ def fit_free(names, est) -> list[str]:
     """Of those, the ones fit.fit refits: every nonzero one (it works in ln(p / p_start),
     keeping the sign: a downward sensor drift is refitted as a negative value; holding it at
     its linear estimate froze it for a later round, where a second drift-like effect then
-    could not be found)."""
+    could not be found).
+
+    Parameters
+    ----------
+    names : list of str
+        Effect parameter names (effect_free_params).
+    est : dict of str to float
+        Their linear estimates.
+
+    Returns
+    -------
+    list of str
+    """
     return [n for n in names if est.get(n, 0) != 0]
 
 
 def start_and_bounds(c: Candidate, estimate: dict, names) -> tuple[dict, dict]:
-    """Start at the linear `estimate` (inside the effect's bounds), bounds the effect's."""
+    """Start at the linear `estimate` (inside the effect's bounds), bounds the effect's.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    estimate : dict of str to float
+        The linear estimate per parameter (its unit).
+    names : iterable of str
+        The parameters to start.
+
+    Returns
+    -------
+    start : dict of str to float
+        Starting values, strictly inside the bounds; a non-finite, non-positive or off
+        estimate starts at the smallest fingerprint level.
+    bounds : dict of str to (float, float)
+        (lower, upper) per parameter; a negative estimate keeps the parameter below 0.
+    """
     start, bounds = {}, {}
     for k in names:
         p = c.cls.params[k]
@@ -220,7 +277,22 @@ def _toward(sv: dict, small: dict) -> dict:
 def untied_start(c: Candidate, row, start_v: dict) -> dict:
     """One-sided start of an untied refit: in each group a column tied, the parameter whose
     own ("alone") column explains most, at that column's linear estimate (else the group's
-    sum), the others switched on a little."""
+    sum), the others switched on a little.
+
+    Parameters
+    ----------
+    c : Candidate
+        The candidate (its effect class's params, amplitude and shape names, columns).
+    row : RankEntry
+        Its ranking entry (reads singles and tied).
+    start_v : dict of str to float
+        The tied refit's start per parameter.
+
+    Returns
+    -------
+    dict of str to float
+        The untied start, within the bounds (start_and_bounds).
+    """
     singles = {s["column"]: s for s in row.singles}
     alone = {col.amp[0]: (col, singles[col.label]) for col in c.columns
              if len(col.amp) == 1 and not col.shape and col.label in singles}

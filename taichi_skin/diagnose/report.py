@@ -104,7 +104,23 @@ def _write_bars(path, res):
 
 def write_ladder(path, ladder, noise, floor):
     """ladder.png: the RMSE of each model of the ladder [(label, m)], the noise and the
-    floor (a Floor or None)."""
+    floor (a Floor or None).
+
+    Parameters
+    ----------
+    path : str or Path
+        The PNG to write (its folder is made).
+    ladder : list of (str, float or None)
+        Model label and RMSE (m); None or non-finite ones are left out.
+    noise : float
+        The noise level (m).
+    floor : Floor or None
+        The numerical floor (floor_m in m).
+
+    Returns
+    -------
+    None
+    """
     plt = _plt()
     items = [(lab, v) for lab, v in ladder if v is not None and math.isfinite(v)]
     fig, ax = plt.subplots(figsize=(6, 4), layout="constrained")
@@ -183,7 +199,18 @@ def write_report(res, outdir, pictures=True) -> Path:
 
 def summary(res) -> dict:
     """diagnose.json's content: the verdict, the ranking and confirmations without their
-    curves, the floor's checks, the ladder, the structure tests, the failed solves."""
+    curves, the floor's checks, the ladder, the structure tests, the failed solves.
+
+    Parameters
+    ----------
+    res : DiagnoseResult
+        The diagnosis.
+
+    Returns
+    -------
+    dict
+        The JSON-ready content (lengths in m).
+    """
     ana, fp = res.analysis, res.fingerprints
     return {"verdict": res.verdict, "code": res.code, "winner": res.winner,
             "free": fp.free, "noise_m": ana.noise_m, "rmse_actual_m": ana.rmse_actual_m,

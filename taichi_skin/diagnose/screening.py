@@ -22,12 +22,33 @@ from .rules import MAX_LINEAR_STEP, ar1_consistent
 
 
 def stack(lst):
-    """The per-measurement arrays as one (empty: length 0)."""
+    """The per-measurement arrays as one (empty: length 0).
+
+    Parameters
+    ----------
+    lst : list of numpy.ndarray
+        The arrays.
+
+    Returns
+    -------
+    numpy.ndarray
+    """
     return np.concatenate(lst) if lst else np.zeros(0)
 
 
 def projector(Jw):
-    """Orthonormal basis Q of the column space of W J (rank-revealing)."""
+    """Orthonormal basis Q of the column space of W J (rank-revealing).
+
+    Parameters
+    ----------
+    Jw : numpy.ndarray
+        (n, k) weighted Jacobian W J.
+
+    Returns
+    -------
+    numpy.ndarray
+        (n, r) Q, r the numerical rank (singular values > 1e-10 x the largest).
+    """
     if Jw.shape[1] == 0:
         return np.zeros((Jw.shape[0], 0))
     U, s, _ = np.linalg.svd(Jw, full_matrices=False)
@@ -36,7 +57,20 @@ def projector(Jw):
 
 
 def perp(Q, x):
-    """x with its part in the column space of the orthonormal Q removed."""
+    """x with its part in the column space of the orthonormal Q removed.
+
+    Parameters
+    ----------
+    Q : numpy.ndarray
+        (n, r) orthonormal columns.
+    x : numpy.ndarray
+        (n,) or (n, m) vectors.
+
+    Returns
+    -------
+    numpy.ndarray
+        The projected copy.
+    """
     return x - Q @ (Q.T @ x) if Q.shape[1] else x.copy()
 
 

@@ -15,7 +15,27 @@ _MEMO: dict = {}
 
 def solve_once(scene: Scene, members: list[dict], quiet=True):
     """One ensemble solve. Members that carry effects the scene lacks are run on a Simulation
-    built for them (anchored to member 0); identical solves are remembered for the process."""
+    built for them (anchored to member 0); identical solves are remembered for the process.
+
+    Parameters
+    ----------
+    scene : Scene
+        The base scene.
+    members : list of dict
+        Dotted scene-key overrides per member.
+    quiet : bool
+        No progress line.
+
+    Returns
+    -------
+    list of RunResult
+        One per member, in order.
+
+    Raises
+    ------
+    KeyboardInterrupt
+        When the solve was interrupted.
+    """
     key = (scene_key(scene), json.dumps(members, sort_keys=True, default=str))
     if key in _MEMO:
         return _MEMO[key]
@@ -48,7 +68,18 @@ def _run(scene, members, quiet):
 
 
 def effect_dicts(scene: Scene) -> list[dict]:
-    """The scene's effects as override dicts, user files with absolute paths."""
+    """The scene's effects as override dicts, user files with absolute paths.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (reads effects and source).
+
+    Returns
+    -------
+    list of dict
+        {"kind": ..., **params} per effect.
+    """
     base_dir = Path(scene.source).parent if scene.source else None
     return [{"kind": kind_for_scene(e.kind, base_dir), **e.params} for e in scene.effects]
 
@@ -56,7 +87,24 @@ def effect_dicts(scene: Scene) -> list[dict]:
 def with_effect(scene: Scene, params, dtheta_ln, spec) -> dict:
     """Overrides of `scene`: the free parameters `params` (fit.FreeParam) stepped by dtheta_ln
     and the effect `spec` appended to the scene's effects (a stepped free effect parameter
-    goes into its effect's entry: the whole "effects" list replaces the scene's)."""
+    goes into its effect's entry: the whole "effects" list replaces the scene's).
+
+    Parameters
+    ----------
+    scene : Scene
+        The base scene.
+    params : list of FreeParam
+        The free parameters.
+    dtheta_ln : sequence of float
+        Their steps in ln p.
+    spec : dict
+        The effect to append ({"kind": ..., **params}).
+
+    Returns
+    -------
+    dict
+        Dotted scene-key overrides, with the whole "effects" list.
+    """
     ov = overrides_at(params, dtheta_ln)
     effs = effect_dicts(scene)
     for k in [k for k in ov if k.startswith("effects.")]:
@@ -67,5 +115,18 @@ def with_effect(scene: Scene, params, dtheta_ln, spec) -> dict:
 
 
 def overrides_at(params, dtheta_ln) -> dict:
-    """Overrides of the free parameters `params` (fit.FreeParam) stepped by dtheta_ln."""
+    """Overrides of the free parameters `params` (fit.FreeParam) stepped by dtheta_ln.
+
+    Parameters
+    ----------
+    params : list of FreeParam
+        The free parameters.
+    dtheta_ln : sequence of float
+        Their steps in ln p.
+
+    Returns
+    -------
+    dict of str to float
+        Dotted scene key -> value (in the key's unit).
+    """
     return {k: p.value * math.exp(float(d)) for p, d in zip(params, dtheta_ln) for k in p.keys}

@@ -90,14 +90,39 @@ def effective_noise(win, ana, noise: float) -> tuple[float, dict | None]:
 
 
 def rest(ana, row) -> list:
-    """Per measurement: the linearised residual less a candidate's explained curve."""
+    """Per measurement: the linearised residual less a candidate's explained curve.
+
+    Parameters
+    ----------
+    ana : Analysis
+        The analysis (reads residual_lin, m per measurement).
+    row : RankEntry or None
+        The candidate (reads explained_curve_m); None: the residual itself.
+
+    Returns
+    -------
+    list of numpy.ndarray
+        What is left per measurement (m).
+    """
     cur = row.explained_curve_m if row is not None else None
     return [r - (cur[i] if cur is not None else 0.0)
             for i, r in enumerate(ana.residual_lin)]
 
 
 def periodic(ana, rests: list) -> list:
-    """`compare.periodic_part` of each measurement's rest (None where there is none)."""
+    """`compare.periodic_part` of each measurement's rest (None where there is none).
+
+    Parameters
+    ----------
+    ana : Analysis
+        The analysis (reads time_s in s and sigma in m, per measurement).
+    rests : list of numpy.ndarray
+        What is left per measurement (m), as rest() gives.
+
+    Returns
+    -------
+    list of dict or None
+    """
     ts = ana.time_s or [None] * len(rests)
     sig = ana.sigma or [None] * len(rests)
     return [cmp.periodic_part(t, r, float(np.sqrt(np.mean(s ** 2))))

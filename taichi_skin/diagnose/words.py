@@ -11,17 +11,53 @@ PHASE_WORDS = {"ramp": "loading ramp", "dwell": "dwell", "return": "free return"
 
 
 def um(x) -> str:
-    """A length in m as "x.xx um"."""
+    """A length in m as "x.xx um".
+
+    Parameters
+    ----------
+    x : float
+        A length (m).
+
+    Returns
+    -------
+    str
+    """
     return f"{x * 1e6:.2f} um"
 
 
 def um3(x) -> str:
-    """A length in m in um to 3 digits ("-" for None or not finite), for the report's tables."""
+    """A length in m in um to 3 digits ("-" for None or not finite), for the report's tables.
+
+    Parameters
+    ----------
+    x : float or None
+        A length (m).
+
+    Returns
+    -------
+    str
+    """
     return "-" if x is None or not math.isfinite(x) else f"{x * 1e6:.3g}"
 
 
 def param_words(k, v, se, unit) -> str:
-    """"k = v +- se unit", or "(fixed at a scan point)" without a standard error."""
+    """"k = v +- se unit", or "(fixed at a scan point)" without a standard error.
+
+    Parameters
+    ----------
+    k : str
+        The parameter's name.
+    v : float
+        Its value (in `unit`).
+    se : float or None
+        Its standard error (in `unit`); None or not finite: fixed.
+    unit : str
+        The unit ("" or "-": none shown).
+
+    Returns
+    -------
+    str
+    """
     u = f" {unit}" if unit and unit != "-" else ""
     if se is None or not math.isfinite(se):
         return f"{k} = {v:.4g}{u} (fixed at a scan point)"
@@ -177,7 +213,20 @@ def _confirmed_words(f: VerdictFacts) -> str:
 
 def periodic_words(entries, periodic) -> str:
     """The sentence on the strongest periodic part (`compare.periodic_part` per measurement,
-    None where there is none; `entries` the analysis's per_measurement), "" if none."""
+    None where there is none; `entries` the analysis's per_measurement), "" if none.
+
+    Parameters
+    ----------
+    entries : list of dict
+        The analysis's per_measurement entries (reads name).
+    periodic : list of dict or None
+        compare.periodic_part of each measurement's rest.
+
+    Returns
+    -------
+    str
+        The sentence with a leading space, or "".
+    """
     found = [(e["name"], p) for e, p in zip(entries, periodic) if p]
     if not found:
         return ""
@@ -215,7 +264,18 @@ def _or_nan(x) -> float:
 
 
 def status_words(conf) -> str:
-    """A confirmation's status column in the report: its status and how it was reached."""
+    """A confirmation's status column in the report: its status and how it was reached.
+
+    Parameters
+    ----------
+    conf : Confirmation
+        The confirmation (reads status, refit_failed, no_gain, unsettled, resumed,
+        out_of_reach, tied, profiled, untied and their figures).
+
+    Returns
+    -------
+    str
+    """
     if conf.refit_failed is not None:
         return (f"{conf.status} (linearised figures: its refit failed, "
                 f"{conf.refit_failed.message})")
@@ -244,7 +304,19 @@ def status_words(conf) -> str:
 
 
 def correlated_words(ana) -> str:
-    """The report's sentence on the residual's short-range correlation ("" if none)."""
+    """The report's sentence on the residual's short-range correlation ("" if none).
+
+    Parameters
+    ----------
+    ana : Analysis
+        The analysis (reads correlated_noise's per_measurement: phi, whitened_verdict,
+        s1_ratio, consistent).
+
+    Returns
+    -------
+    str
+        The sentence with a leading space, or "" when no lag-1 correlation exceeds 0.1.
+    """
     per = (ana.correlated_noise or {}).get("per_measurement", [])
     if not per or not any(e.get("phi", 0) > 0.1 for e in per):
         return ""
