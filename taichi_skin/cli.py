@@ -73,6 +73,18 @@ def _loop_scene(args, overrides=None):
 
 
 def cmd_run(args):
+    """taichi-skin run: one scene's simulation and its records (taichi_skin.api.run).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: scene, overrides, lattice, out, quiet.
+
+    Returns
+    -------
+    int
+        EXIT_OK, EXIT_NOT_OK (the run did not end "ok") or EXIT_INTERRUPTED.
+    """
     from .api import run
     scene = _loop_scene(args)
     res = run(scene, out=args.out, quiet=args.quiet)
@@ -90,6 +102,18 @@ def cmd_run(args):
 
 
 def cmd_render(args):
+    """taichi-skin render: the pictures of a run's record folder (taichi_skin.render).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: outdir (the record folder).
+
+    Returns
+    -------
+    int
+        EXIT_OK, or EXIT_NOT_OK when some pictures were left out.
+    """
     from .render import render_outputs
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -129,6 +153,19 @@ def _model_run(scene, quiet=True):
 
 
 def cmd_synth(args):
+    """taichi-skin synth: a synthetic measurement CSV of a scene's model plus noise and drift.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: scene and overrides, o (the CSV), rate_hz, noise_um, noise_corr,
+        drift_um_per_s, seed, quiet.
+
+    Returns
+    -------
+    int
+        0, or 2 for a bad --noise-corr.
+    """
     from .curves import check_noise_corr, synth_noise
     from .measurements import write_measurement
     try:                                  # before the model run, not after it
@@ -168,6 +205,18 @@ def _read_data(args, paths=None, say=True):
 
 
 def cmd_compare(args):
+    """taichi-skin compare: the model against each measurement (metrics, structure test, plots).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: scene and overrides, data, keep_spikes, out, exit_zero, quiet.
+
+    Returns
+    -------
+    int
+        EXIT_OK, or EXIT_NOT_OK when a residual is systematic (unless --exit-zero).
+    """
     from . import compare as cmp
     base_ov = _overrides(args)
     out_root = Path(args.out) if args.out else None
@@ -222,7 +271,19 @@ def _check_covered(scene, m):
 
 
 def cmd_fit(args):
-    """Weighted least squares of --free parameters on the measurements (taichi_skin.fit)."""
+    """Weighted least squares of --free parameters on the measurements (taichi_skin.fit).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: scene and overrides, data, the --free parameters and the fit's
+        options.
+
+    Returns
+    -------
+    int
+        0 on a fit, 2 for a fit that cannot be set up.
+    """
     from .fit import FitError, FitOptions, fit
     ov = _overrides(args)
     scene = _loop_scene(args, ov)
@@ -297,7 +358,18 @@ def _check_lattice(choice: str, scene) -> str | None:
 
 
 def cmd_diagnose(args):
-    """Which effect is missing from a fitted scene (taichi_skin.diagnose)."""
+    """Which effect is missing from a fitted scene (taichi_skin.diagnose).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: scene and overrides, data and the diagnosis's options.
+
+    Returns
+    -------
+    int
+        0 on a diagnosis, 2 for one that cannot be set up.
+    """
     from .diagnose import DiagnoseError, DiagnoseOptions, diagnose, diagnose_loop
     from .fit import FitError
     from .scene_overrides import apply_overrides
@@ -351,7 +423,19 @@ def cmd_diagnose(args):
 
 
 def cmd_cohort(args):
-    """A cohort manifest's rows on the Dask engine (taichi_skin.cohort)."""
+    """A cohort manifest's rows on the Dask engine (taichi_skin.cohort).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: manifest, out, workers, scheduler, redo, quiet.
+
+    Returns
+    -------
+    int
+        EXIT_OK when every row is ok, EXIT_NOT_OK when some failed, EXIT_INPUT for a bad
+        manifest.
+    """
     from .cohort import CohortOptions, ManifestError, run_cohort
     try:
         res = run_cohort(args.manifest, CohortOptions(
@@ -370,6 +454,18 @@ def cmd_cohort(args):
 
 
 def cmd_study(args):
+    """taichi-skin study: the paper's dwell-time study (taichi_skin.study.run_dwell_study).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: lattice, out, no_variants, dwells, variant_dwells, fresh, quiet.
+
+    Returns
+    -------
+    int
+        0.
+    """
     from .study import DWELLS, run_dwell_study
     res = run_dwell_study(lattice=args.lattice, out=args.out, do_variants=not args.no_variants,
                           dwells=args.dwells or DWELLS, variant_dwells=args.variant_dwells,
@@ -383,6 +479,19 @@ COMMANDS = {"run": cmd_run, "render": cmd_render, "synth": cmd_synth, "compare":
 
 
 def main(argv=None):
+    """The taichi-skin command line: parse, set up logging, run the command.
+
+    Parameters
+    ----------
+    argv : list of str or None
+        The arguments; None: sys.argv[1:].
+
+    Returns
+    -------
+    int
+        The exit status: the command's, or EXIT_INPUT, EXIT_LOCKED, EXIT_OUTPUT, EXIT_WRITE,
+        EXIT_SOLVER or EXIT_INTERRUPTED for the errors the command raised.
+    """
     from .measurements import MeasurementError
     from .outdir import OutputError, OutputLocked
     from .record_readers import RecordError
