@@ -45,6 +45,20 @@ def _felupe(name):
 
 # ============================================================================ tables
 def deflection_table(res) -> tuple[list[str], dict]:
+    """Section 1's table: the max deflection of each run against the paper's and felupe's.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study).
+
+    Returns
+    -------
+    lines : list of str
+        The Markdown table, the in vivo runs last.
+    vals : dict
+        (subject, dwell in s) -> (taichi-skin, paper) max deflection (mm).
+    """
     tg = res["targets"]["results"]["max_deflection_mm"]
     lines = ["| subject | dwell (s) | taichi-skin (mm) | paper (mm) | difference | felupe (mm) |",
              "|---|---|---|---|---|---|"]
@@ -66,6 +80,21 @@ def deflection_table(res) -> tuple[list[str], dict]:
 
 
 def area_tables(res) -> tuple[list[str], dict]:
+    """Section 2's tables: hysteresis-cycle areas (Pa m) and their 100 s / 1 s ratios by probe.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study).
+
+    Returns
+    -------
+    lines : list of str
+        The explanation and the Markdown tables.
+    out : dict
+        Per subject (mean, sd of the ratio, paper's mean, sd); elderly_top_by_dwell: (ratio,
+        paper's ratio) per dwell. Empty when the 1 s and 100 s dwells were not run.
+    """
     tg = res["targets"]["results"]
     paper = tg["hysteresis_area_paper_units"]
     names = tg["probes"]["names"]
@@ -116,6 +145,18 @@ def area_tables(res) -> tuple[list[str], dict]:
 
 
 def gap_table(res) -> list[str]:
+    """The table of how far each dwell run's cycle is from closed after its return.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study).
+
+    Returns
+    -------
+    list of str
+        Markdown lines: deflection at the end (um) and the cycle gaps (relative).
+    """
     lines = ["| run | deflection at 3600 s (um) | cycle gap, top probe | worst probe gap |",
              "|---|---|---|---|"]
     for name, s in res["runs"].items():
@@ -130,6 +171,18 @@ def gap_table(res) -> list[str]:
 
 
 def variant_tables(res) -> list[str]:
+    """The open choices' max deflections (mm) per subject and dwell, beside the paper's.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study).
+
+    Returns
+    -------
+    list of str
+        Markdown lines, or a note when the variants were not run.
+    """
     if not res.get("variants"):
         return ["(the open choices were not run: --no-variants)"]
     tg = res["targets"]["results"]["max_deflection_mm"]
@@ -176,6 +229,18 @@ def variant_tables(res) -> list[str]:
 
 
 def calibration_section(res) -> list[str]:
+    """The calibration's section: the young-fixed width and the elderly prediction (mm).
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study).
+
+    Returns
+    -------
+    list of str
+        Markdown lines, or "(not run)".
+    """
     cal = res.get("calibration")
     if not cal:
         return ["(not run)"]
@@ -221,6 +286,22 @@ def _save(fig, path: Path) -> Path:
 
 
 def fig_loading(res, out, figdir) -> Path:
+    """Fig. 3's analogue: the peak jet pressure (Pa) of the young runs against time.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study); its "dwells" are drawn.
+    out : str or Path
+        The study's folder (its runs/ hold the time series).
+    figdir : Path
+        Where the figure goes.
+
+    Returns
+    -------
+    Path
+        fig3_loading.png.
+    """
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
     for c, d in zip(DWELL_COLOURS, res["dwells"]):
         ts = _ts(res, out, scene_name("young", d))
@@ -236,6 +317,22 @@ def fig_loading(res, out, figdir) -> Path:
 
 
 def fig_deflection(res, out, figdir) -> Path:
+    """Fig. 7's analogue: the top-centre deflection (mm) against time, felupe dotted.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study); its "dwells" are drawn.
+    out : str or Path
+        The study's folder (its runs/ hold the time series).
+    figdir : Path
+        Where the figure goes.
+
+    Returns
+    -------
+    Path
+        fig7_deflection.png.
+    """
     fig, axs = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, subject in zip(axs[:2], SUBJECTS):
         for c, d in zip(DWELL_COLOURS, res["dwells"]):
@@ -264,6 +361,22 @@ def fig_deflection(res, out, figdir) -> Path:
 
 
 def fig_cycles_top(res, out, figdir) -> Path:
+    """Fig. 11's analogue: -sigma_zz (kPa) against deflection (mm) at the top probe.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study); its "dwells" are drawn.
+    out : str or Path
+        The study's folder (its runs/ hold the time series).
+    figdir : Path
+        Where the figure goes.
+
+    Returns
+    -------
+    Path
+        fig11_top_cycles.png.
+    """
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, subject in zip(axs, SUBJECTS):
         for c, d in zip(DWELL_COLOURS, res["dwells"]):
@@ -280,6 +393,22 @@ def fig_cycles_top(res, out, figdir) -> Path:
 
 
 def fig_cycles_probes(res, out, figdir) -> Path | None:
+    """Fig. 12's analogue: the cycles at every probe for the 1 s and 100 s dwells.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study); its "dwells" are drawn.
+    out : str or Path
+        The study's folder (its runs/ hold the time series).
+    figdir : Path
+        Where the figure goes.
+
+    Returns
+    -------
+    Path or None
+        fig12_probe_cycles.png; None when the 1 s or 100 s dwell was not run.
+    """
     if not all(scene_name(s, d) in res["runs"] for s in SUBJECTS for d in (1.0, 100.0)):
         return None
     fig, axs = plt.subplots(2, 2, figsize=(10, 7))
@@ -300,7 +429,22 @@ def fig_cycles_probes(res, out, figdir) -> Path | None:
 
 
 def fig10_pictures(res, out, figdir) -> list[tuple[str, Path]]:
-    """The runs' own isovalue pictures at the end of the dwell, copied beside the report."""
+    """The runs' own isovalue pictures at the end of the dwell, copied beside the report.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (not read: the runs are found by name).
+    out : str or Path
+        The study's folder.
+    figdir : Path
+        Where the copies go.
+
+    Returns
+    -------
+    list of (str, Path)
+        Caption and copied picture, for those that exist.
+    """
     got = []
     want = [(scene_name("young", d), "uz_section", f"young, u_z at the end of the {d:g} s dwell")
             for d in (0.1, 0.5, 1.0)]
@@ -317,6 +461,20 @@ def fig10_pictures(res, out, figdir) -> list[tuple[str, Path]]:
 
 # ============================================================================ report
 def conclusion(res, vals) -> list[str]:
+    """The conclusion's points: whether the max deflection depends on the dwell, per subject.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study).
+    vals : dict
+        (subject, dwell in s) -> (taichi-skin, paper) max deflection in mm (deflection_table).
+
+    Returns
+    -------
+    list of str
+        Markdown bullet lines.
+    """
     lines = []
     yd = [vals[("young", d)][0] for d in res["dwells"] if ("young", d) in vals]
     ed = {d: vals[("elderly", d)][0] for d in res["dwells"] if ("elderly", d) in vals}
@@ -378,7 +536,20 @@ def _elderly_lines(vals) -> list[str]:
 
 
 def discussion(res, vals) -> list[str]:
-    """Where the numbers differ from the paper's, and the likely causes, with our figures."""
+    """Where the numbers differ from the paper's, and the likely causes, with our figures.
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study).
+    vals : dict
+        (subject, dwell in s) -> (taichi-skin, paper) max deflection in mm (deflection_table).
+
+    Returns
+    -------
+    list of str
+        Markdown lines.
+    """
     L = []
     for subject in SUBJECTS:
         for d in (1.0, 100.0):
@@ -405,6 +576,20 @@ def discussion(res, vals) -> list[str]:
 
 
 def write_report(res: dict, out) -> Path:
+    """Write report.md with its figures and study.json (the results without the targets).
+
+    Parameters
+    ----------
+    res : dict
+        The study's results (run_dwell_study); its "areas" are set here.
+    out : str or Path
+        The study's folder; figures go to its figures/.
+
+    Returns
+    -------
+    Path
+        report.md.
+    """
     out = Path(out)
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
