@@ -145,17 +145,12 @@ def area_tables(res) -> tuple[list[str], dict]:
 
 
 def gap_table(res) -> list[str]:
-    """The table of how far each dwell run's cycle is from closed after its return.
+    """Markdown lines of how far each dwell run's cycle is from closed after its return.
 
     Parameters
     ----------
     res : dict
         The study's results (run_dwell_study).
-
-    Returns
-    -------
-    list of str
-        Markdown lines: deflection at the end (um) and the cycle gaps (relative).
     """
     lines = ["| run | deflection at 3600 s (um) | cycle gap, top probe | worst probe gap |",
              "|---|---|---|---|"]
@@ -171,17 +166,12 @@ def gap_table(res) -> list[str]:
 
 
 def variant_tables(res) -> list[str]:
-    """The open choices' max deflections (mm) per subject and dwell, beside the paper's.
+    """Markdown lines: the open choices' max deflections (mm) per dwell, beside the paper's.
 
     Parameters
     ----------
     res : dict
         The study's results (run_dwell_study).
-
-    Returns
-    -------
-    list of str
-        Markdown lines, or a note when the variants were not run.
     """
     if not res.get("variants"):
         return ["(the open choices were not run: --no-variants)"]
@@ -229,17 +219,12 @@ def variant_tables(res) -> list[str]:
 
 
 def calibration_section(res) -> list[str]:
-    """The calibration's section: the young-fixed width and the elderly prediction (mm).
+    """Markdown lines of the calibration: the young-fixed width, the elderly prediction (mm).
 
     Parameters
     ----------
     res : dict
         The study's results (run_dwell_study).
-
-    Returns
-    -------
-    list of str
-        Markdown lines, or "(not run)".
     """
     cal = res.get("calibration")
     if not cal:
@@ -286,7 +271,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def fig_loading(res, out, figdir) -> Path:
-    """Fig. 3's analogue: the peak jet pressure (Pa) of the young runs against time.
+    """fig3_loading.png (its path): the young runs' peak jet pressure (Pa) against time (Fig. 3).
 
     Parameters
     ----------
@@ -296,11 +281,6 @@ def fig_loading(res, out, figdir) -> Path:
         The study's folder (its runs/ hold the time series).
     figdir : Path
         Where the figure goes.
-
-    Returns
-    -------
-    Path
-        fig3_loading.png.
     """
     fig, ax = plt.subplots(figsize=(6.4, 3.2))
     for c, d in zip(DWELL_COLOURS, res["dwells"]):
@@ -317,7 +297,7 @@ def fig_loading(res, out, figdir) -> Path:
 
 
 def fig_deflection(res, out, figdir) -> Path:
-    """Fig. 7's analogue: the top-centre deflection (mm) against time, felupe dotted.
+    """fig7_deflection.png (its path): the top-centre deflection (mm) against time (Fig. 7).
 
     Parameters
     ----------
@@ -327,11 +307,6 @@ def fig_deflection(res, out, figdir) -> Path:
         The study's folder (its runs/ hold the time series).
     figdir : Path
         Where the figure goes.
-
-    Returns
-    -------
-    Path
-        fig7_deflection.png.
     """
     fig, axs = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, subject in zip(axs[:2], SUBJECTS):
@@ -361,7 +336,7 @@ def fig_deflection(res, out, figdir) -> Path:
 
 
 def fig_cycles_top(res, out, figdir) -> Path:
-    """Fig. 11's analogue: -sigma_zz (kPa) against deflection (mm) at the top probe.
+    """fig11_top_cycles.png (its path, Fig. 11): -sigma_zz (kPa) against deflection (mm), top.
 
     Parameters
     ----------
@@ -371,11 +346,6 @@ def fig_cycles_top(res, out, figdir) -> Path:
         The study's folder (its runs/ hold the time series).
     figdir : Path
         Where the figure goes.
-
-    Returns
-    -------
-    Path
-        fig11_top_cycles.png.
     """
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, subject in zip(axs, SUBJECTS):
@@ -393,7 +363,7 @@ def fig_cycles_top(res, out, figdir) -> Path:
 
 
 def fig_cycles_probes(res, out, figdir) -> Path | None:
-    """Fig. 12's analogue: the cycles at every probe for the 1 s and 100 s dwells.
+    """fig12_probe_cycles.png (its path, Fig. 12; None without the 1 s and 100 s dwells).
 
     Parameters
     ----------
@@ -403,11 +373,6 @@ def fig_cycles_probes(res, out, figdir) -> Path | None:
         The study's folder (its runs/ hold the time series).
     figdir : Path
         Where the figure goes.
-
-    Returns
-    -------
-    Path or None
-        fig12_probe_cycles.png; None when the 1 s or 100 s dwell was not run.
     """
     if not all(scene_name(s, d) in res["runs"] for s in SUBJECTS for d in (1.0, 100.0)):
         return None
@@ -461,7 +426,7 @@ def fig10_pictures(res, out, figdir) -> list[tuple[str, Path]]:
 
 # ============================================================================ report
 def conclusion(res, vals) -> list[str]:
-    """The conclusion's points: whether the max deflection depends on the dwell, per subject.
+    """The conclusion's Markdown bullets: is the max deflection dwell-dependent, per subject.
 
     Parameters
     ----------
@@ -469,11 +434,6 @@ def conclusion(res, vals) -> list[str]:
         The study's results (run_dwell_study).
     vals : dict
         (subject, dwell in s) -> (taichi-skin, paper) max deflection in mm (deflection_table).
-
-    Returns
-    -------
-    list of str
-        Markdown bullet lines.
     """
     lines = []
     yd = [vals[("young", d)][0] for d in res["dwells"] if ("young", d) in vals]
@@ -544,11 +504,6 @@ def discussion(res, vals) -> list[str]:
         The study's results (run_dwell_study).
     vals : dict
         (subject, dwell in s) -> (taichi-skin, paper) max deflection in mm (deflection_table).
-
-    Returns
-    -------
-    list of str
-        Markdown lines.
     """
     L = []
     for subject in SUBJECTS:
@@ -576,7 +531,7 @@ def discussion(res, vals) -> list[str]:
 
 
 def write_report(res: dict, out) -> Path:
-    """Write report.md with its figures and study.json (the results without the targets).
+    """Write report.md (path returned), its figures and study.json (results less targets).
 
     Parameters
     ----------
@@ -584,11 +539,6 @@ def write_report(res: dict, out) -> Path:
         The study's results (run_dwell_study); its "areas" are set here.
     out : str or Path
         The study's folder; figures go to its figures/.
-
-    Returns
-    -------
-    Path
-        report.md.
     """
     out = Path(out)
     figdir = out / "figures"

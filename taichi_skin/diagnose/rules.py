@@ -68,7 +68,6 @@ def chosen(ana, top, kinds=None) -> list:
     Returns
     -------
     list of RankEntry
-        The candidates to confirm, in ranked order.
     """
     ok = [r for r in ana.ranking if r.ok]
     if kinds:
@@ -89,11 +88,6 @@ def near_floor(rmse_lin_m: float, floor_m: float) -> bool:
         RMS of the residual after the linearised base refit (m).
     floor_m : float
         The numerical floor (m).
-
-    Returns
-    -------
-    bool
-        True when rmse_lin_m < FLOOR_FACTOR x floor_m.
     """
     return rmse_lin_m < FLOOR_FACTOR * floor_m
 
@@ -110,11 +104,6 @@ def ar1_consistent(phi: float, whitened_verdict: str, s1_ratio: float) -> bool:
         The structure test's verdict on the prewhitened residual.
     s1_ratio : float
         RMS of its second differences over AR(1)'s prediction.
-
-    Returns
-    -------
-    bool
-        True when all three hold.
     """
     return (0.0 < phi <= PHI_MAX and whitened_verdict == "consistent with noise"
             and 1.0 / S1_BAND <= s1_ratio <= S1_BAND)
@@ -137,7 +126,6 @@ def usable(entries) -> list:
     Returns
     -------
     list of Confirmation
-        Those that ran with a finite RMSE, in order.
     """
     return [e for e in entries if e.ok and math.isfinite(e.rmse_m)]
 
@@ -168,11 +156,6 @@ def reaches(e, noise) -> bool:
         The entry (reads ok, no_gain, rmse_m in m).
     noise : float
         The white-noise level (m).
-
-    Returns
-    -------
-    bool
-        True when it ran, gained, and rmse_m <= NOISE_REACHED x noise.
     """
     return (e.ok and not e.no_gain
             and e.rmse_m <= NOISE_REACHED * noise)
@@ -194,7 +177,6 @@ def rival_chi2(entries, noise):
     Returns
     -------
     float or None
-        The lowest chi2 of the entries that reach the noise.
     """
     chis = [e.chi2 for e in entries if reaches(e, noise)]
     return min(chis) if chis else None
@@ -242,7 +224,6 @@ def linear_decisive(entries, noise) -> bool:
     Returns
     -------
     bool
-        True when bic_best reaches NOISE_REACHED x noise and close_rivals is empty.
     """
     win = bic_best(entries)
     if win is None:
@@ -285,10 +266,6 @@ def needs_second_start(e, any_reached: bool, noise) -> bool:
         Whether some candidate's refit has reached the noise.
     noise : float
         The white-noise level (m).
-
-    Returns
-    -------
-    bool
     """
     return not e.ok or bool(e.no_gain) or not (
         any_reached or reaches(e, noise))
@@ -330,10 +307,6 @@ def profile_replaces(alt, e) -> bool:
         The profiled refit (reads ok, chi2).
     e : Confirmation
         The entry it may replace (reads ok, no_gain, chi2).
-
-    Returns
-    -------
-    bool
     """
     return (alt is not None and alt.ok
             and (not e.ok or e.no_gain or alt.chi2 < e.chi2))
@@ -349,10 +322,6 @@ def untie_replaces(alt, e) -> bool:
         The untied refit (reads ok, no_gain, chi2).
     e : Confirmation
         The tied entry (reads ok, chi2).
-
-    Returns
-    -------
-    bool
     """
     return (alt.ok and not alt.no_gain
             and (not e.ok or alt.chi2 < e.chi2))
@@ -368,10 +337,6 @@ def should_untie(e, entries) -> bool:
         The refit (reads tied).
     entries : list of Confirmation
         All the refits (for bic_best).
-
-    Returns
-    -------
-    bool
     """
     return bool(e.tied) and e is not bic_best(entries)
 
@@ -387,10 +352,6 @@ def unsettled(e, entries) -> bool:
         The refit (reads ok, no_gain, chi2, delta_bic and fit: its status and chi2_forecast).
     entries : list of Confirmation
         All the refits; the others that ran and gained give the best delta_bic.
-
-    Returns
-    -------
-    bool
     """
     fr = e.fit
     if not e.ok or e.no_gain or fr is None or fr.status != 0:
@@ -430,7 +391,6 @@ def inseparable(win, confirmed, noise, noise_factor=NOISE_REACHED,
     Returns
     -------
     list of Confirmation
-        The rivals not rejected, in order.
     """
     rivals = [cf for cf in confirmed if cf is not win and cf.kind != win.kind]
     if win.rmse_m <= noise_factor * noise:
@@ -470,10 +430,6 @@ def pair_short(results) -> bool:
     results : list of DiagnoseResult
         The rounds' diagnoses (reads code, scene_with_winner, the last ladder RMSE in m and
         analysis.noise_m).
-
-    Returns
-    -------
-    bool
     """
     if len(results) != 2 or any(r.code != "missing_physics" or r.scene_with_winner is None
                                 for r in results):
@@ -494,10 +450,6 @@ def revision_replaces(first, second, revised) -> bool:
     revised : DiagnoseResult
         Round 2's effect alone in the model (reads code, winner, scene_with_winner, the last
         ladder RMSE).
-
-    Returns
-    -------
-    bool
     """
     before, after = second.ladder[-1][1], revised.ladder[-1][1]
     return not (revised.code != "missing_physics" or revised.winner in (None, first.winner)
