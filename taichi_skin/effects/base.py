@@ -1,7 +1,6 @@
 """The effect interface and registry (see the package docstring)."""
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -134,7 +133,3 @@ def taichi():
 def register(cls):
     registry[cls.name] = cls
     return cls
-
-
-def finite(x):
-    return math.isfinite(x)

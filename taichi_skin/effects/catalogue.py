@@ -11,7 +11,21 @@ from .base import Effect, registry
 
 
 def effect_class(kind: str, base_dir: str | Path | None = None) -> type:
-    """A built-in effect by name, or "file.py:ClassName" loaded from a user file."""
+    """A built-in effect by name, or "file.py:ClassName" loaded from a user file.
+
+    Parameters
+    ----------
+    kind : str
+        A registered name (`second_maxwell`, ...) or "file.py:ClassName".
+    base_dir : path, optional
+        Where a relative file lies (the scene file's folder).
+
+    Returns
+    -------
+    type
+        The Effect subclass. ValueError (one line, with what is allowed) for an unknown kind,
+        a missing file, a file that fails to import or lacks the class.
+    """
     if ":" in kind:
         file, cls_name = kind.rsplit(":", 1)
         path = Path(file)
@@ -56,7 +70,18 @@ def _run_user_file(path: Path):
 
 def build_effects(scenes, ctx=None) -> list[Effect]:
     """One Effect object per kind used by any member; absent members get the off values.
-    ctx: the EffectContext of the simulation they join (None: values only)."""
+
+    Parameters
+    ----------
+    scenes : sequence of Scene
+        The ensemble members' scenes.
+    ctx : EffectContext, optional
+        The context of the simulation they join (None: the values only, no kernel terms).
+
+    Returns
+    -------
+    list of Effect
+    """
     kinds: dict[str, type] = {}
     per_member: dict[str, list[dict]] = {}
     for b, s in enumerate(scenes):
@@ -73,7 +98,17 @@ def build_effects(scenes, ctx=None) -> list[Effect]:
 
 
 def axisymmetric_problems(scenes) -> list[str]:
-    """One line per effect of the scenes (the ensemble members) that cannot run on the
-    axisymmetric lattice, naming the effect and why (empty: all can)."""
+    """The effects of the scenes that cannot run on the axisymmetric lattice.
+
+    Parameters
+    ----------
+    scenes : sequence of Scene
+        The ensemble members' scenes.
+
+    Returns
+    -------
+    list of str
+        One line per such effect, naming it and why (empty: all can).
+    """
     return [f"{e.name} {why}" for e in build_effects(scenes, None)
             if (why := e.axisymmetric_problem())]

@@ -41,7 +41,30 @@ def build_kernels(lattice, batch: int = 1, n_layers: int | None = None, arch="cp
     """The kernel object for one lattice shape: compiled once per (shape, members, layers,
     kinematics, precision) and reused by later simulations of the same shape (a fit or a
     study builds many), unless its previous owner is still alive. Effect terms carry their
-    own fields, so kernels with terms are never shared; nor are kernels without an owner."""
+    own fields, so kernels with terms are never shared; nor are kernels without an owner.
+
+    Parameters
+    ----------
+    lattice : Lattice or RingLattice
+        The lattice (its nodes, cells, Gauss points, layer of each cell).
+    batch : int
+        Ensemble members B.
+    n_layers : int, optional
+        Layers of the per-layer fields (default the lattice's).
+    arch, precision : str
+        "cpu" | "cuda" | "vulkan" | "auto"; "f64" | "f32".
+    small_strain : bool
+        The linear (small-strain) element instead of the Hencky one.
+    terms : sequence
+        Effect stress terms compiled into the force kernel (Effect.term()).
+    owner : object, optional
+        The Simulation that holds the kernels (shared kernels are lent to one owner at a time).
+
+    Returns
+    -------
+    LatticeKernels
+        The fields (u, f, state, per-cell parameters) and the kernels on them.
+    """
     ti, real = init(arch, precision)
     L = n_layers or len(lattice.layer_names)
     cls = _make_class(ti, real)
@@ -435,7 +458,20 @@ def _make_class(ti, real):
 
 def hencky_strain(E, arch="cpu", precision="f64", ring=False):
     """(H, U^-1) of the kernels' spectral routine for Green strains E (n, 3, 3); ring: the
-    ring element's block routine (E_rt = E_tz = 0)."""
+    ring element's block routine (E_rt = E_tz = 0).
+
+    Parameters
+    ----------
+    E : numpy.ndarray
+        Green strains, (n, 3, 3).
+    arch, precision : str
+    ring : bool
+
+    Returns
+    -------
+    H, U_inv : numpy.ndarray
+        The Hencky strains 1/2 ln(I + 2E) and the inverse stretches (I + 2E)^-1/2, (n, 3, 3).
+    """
     ti, real = init(arch, precision)
     cls = _make_class(ti, real)
     dt = np.float64 if real == ti.f64 else np.float32
