@@ -78,7 +78,7 @@ def plain_loop(man: Path, out: Path) -> tuple[float, list]:
     """The rows' fits one after the other in this process (one Taichi thread): the total and
     each row's wall time."""
     from taichi_skin.cohort import read_manifest
-    from taichi_skin.fit import fit
+    from taichi_skin.fit import FitOptions, fit
     from taichi_skin.scene import load_scene
     from taichi_skin.solver import runtime
     t0 = time.time()
@@ -87,7 +87,7 @@ def plain_loop(man: Path, out: Path) -> tuple[float, list]:
     for r in read_manifest(man).rows:
         t1 = time.time()
         fit(load_scene(r.scene, dict(r.overrides)), list(r.data), list(r.free),
-            max_iter=r.fit.max_iter, out=out / r.row_id, quiet=True)
+            out=out / r.row_id, options=FitOptions(max_iter=r.fit.max_iter))
         walls.append(time.time() - t1)
     return time.time() - t0, walls
 
@@ -96,14 +96,14 @@ def fits_on_a_worker(manifest_path: str, n: int) -> list:
     """A worker's task of the scaling check: the first n rows' fits, (wall s, CPU s) each."""
     from taichi_skin.cohort import read_manifest
     from taichi_skin.cohort.engine import worker_setup
-    from taichi_skin.fit import fit
+    from taichi_skin.fit import FitOptions, fit
     from taichi_skin.scene import load_scene
     worker_setup()
     out = []
     for r in read_manifest(manifest_path).rows[:n]:
         t0, c0 = time.time(), time.process_time()
         fit(load_scene(r.scene, dict(r.overrides)), list(r.data), list(r.free),
-            max_iter=r.fit.max_iter, quiet=True)
+            options=FitOptions(max_iter=r.fit.max_iter))
         out.append((time.time() - t0, time.process_time() - c0))
     return out
 

@@ -69,21 +69,22 @@ print(f"hidden: {args.hidden} {HIDDEN[args.hidden]}; {t.size} samples, noise "
 start = apply_overrides(scene, {"layers.HY.E_inf_MPa": 0.0023, "layers.SC.E1_MPa": 0.0033,
                                 "layers.VE.E1_MPa": 0.0033, "layers.DE.E1_MPa": 0.0033,
                                 "layers.HY.E1_MPa": 0.0033})
+options = dg.DiagnoseOptions(confirm_mode=args.confirm,
+                             floor=("steps", "solver") if args.floor else False)
 results = dg.diagnose_loop(start, [data], FREE, rounds=args.rounds, fit_base=True,
-                           confirm_mode=args.confirm,
-                           floor=("steps", "solver") if args.floor else False, out=args.out)
+                           options=options, out=args.out)
 for k, res in enumerate(results):
     print(f"\n{'revision' if res.replaces else f'round {k + 1}'}: {res.verdict}")
     for r in res.ranking:
-        print(f"   {r['rank']}. {r['kind']:20s} explains {r['explained']:6.1%}")
+        print(f"   {r.rank}. {r.kind:20s} explains {r.explained:6.1%}")
     print(f"   report: {res.report}")
 
 # 5. the error ladder
-noise = results[0].analysis["noise_m"]
+noise = results[0].analysis.noise_m
 print("\nerror ladder (RMSE):")
 for label, v in results[-1].ladder:
     print(f"   {label:45s} {v * 1e6:8.3f} um")
 print(f"   {'noise':45s} {noise * 1e6:8.3f} um")
 if results[0].floor:
-    print(f"   {'numerical floor':45s} {results[0].floor['floor_m'] * 1e6:8.3f} um")
+    print(f"   {'numerical floor':45s} {results[0].floor.floor_m * 1e6:8.3f} um")
 print(f"picture: {Path(args.out) / 'ladder.png'}")
