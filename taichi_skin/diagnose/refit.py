@@ -191,7 +191,7 @@ def profile(ctx: RefitContext, c: Candidate, row, lead) -> dict | None:
     ----------
     ctx : RefitContext
     c : Candidate
-    row : dict
+    row : RankEntry
         The candidate's ranking entry (`screening.analyse`).
     lead : list of str
         The amplitude parameters profiled together.
@@ -332,7 +332,7 @@ def refit(ctx: RefitContext, c: Candidate, row, *, lin=None, which=(0, 1), prior
     ----------
     ctx : RefitContext
     c : Candidate
-    row : dict
+    row : RankEntry
         The candidate's ranking entry (`screening.analyse`).
     lin : Confirmation, optional
         Its linear confirmation along the path (`confirm.confirm_linear`, path=True).
